@@ -1,0 +1,201 @@
+"""Configs: a TOML file loaded into frozen dataclasses; unknown keys and wrong types are errors.
+
+Each ``[section]`` of the file maps to one dataclass below; keys left out take the defaults.
+The resolved config (every field, defaults filled in) is saved beside every output
+(:func:`config_to_toml`) and inside store attributes (:func:`config_to_dict`).
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from pipelines.contract import StageError
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    """The procedural nuScenes-format world (``sfcli synth``)."""
+
+    version: str = "v1.0-synth"
+    scenes: int = 4                     # scenes in total
+    val_scenes: int = 1                 # of which the last ones form the val split
+    frames: int = 12                    # keyframes per scene (2 Hz)
+    image_scale: float = 0.2            # rendered size as a fraction of 1600 x 900
+    sweeps: int = 0                     # camera sweeps between consecutive keyframes (per camera)
+    seed: int = 0
+    jpeg_quality: int = 90
+    lidar_beams: int = 32
+    lidar_azimuths: int = 1080          # LIDAR_TOP columns per revolution
+    objects: int = 40                   # annotated objects per scene (all 10 detection classes)
+    distractors: int = 4                # non-detection annotated objects per scene (racks, wheelchairs...)
+    structures: int = 40                # static unannotated structures per scene (buildings, walls, poles)
+    moving_fraction: float = 0.4        # share of movable objects that move
+    speed_min: float = 3.0              # ego speed range while driving (m/s)
+    speed_max: float = 12.0
+    turn_prob: float = 0.4              # probability a scene contains a 30-90 degree turn
+    stop_prob: float = 0.25             # probability a scene contains a stop
+    noise_std: float = 2.0              # Gaussian sensor noise, 8-bit levels
+    train_split: str = "synth_train"
+    val_split: str = "synth_val"
+
+
+@dataclass(frozen=True)
+class IngestConfig:
+    """What ``sfcli ingest`` keeps."""
+
+    min_depth: float = 0.5              # LiDAR depth targets closer than this are dropped (m)
+    max_depth: float = 80.0             # and farther than this
+    cam_sweeps: int = 0                 # previous camera sweeps referenced per keyframe
+
+
+@dataclass(frozen=True)
+class GridConfig:
+    """The BEV grid (DESIGN section 2); see :class:`pipelines.geometry.BevGrid`."""
+
+    x_min: float = -51.2
+    x_max: float = 51.2
+    y_min: float = -51.2
+    y_max: float = 51.2
+    cell: float = 0.8
+
+
+@dataclass(frozen=True)
+class Config:
+    """The whole resolved configuration; stages read the sections they need."""
+
+    synth: SynthConfig = field(default_factory=SynthConfig)
+    ingest: IngestConfig = field(default_factory=IngestConfig)
+    grid: GridConfig = field(default_factory=GridConfig)
+
+
+# ----------------------------------------------------------------------------- loading
+def _type_name(tp: object) -> str:
+    return getattr(tp, "__name__", str(tp))
+
+
+def _coerce(value: object, tp: object, where: str) -> object:
+    """Check ``value`` against the annotation ``tp`` (int, float, str, bool, tuple[...], dataclass)."""
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise StageError(f"{where}: expected a table, got {type(value).__name__}")
+        return _build(tp, value, where)
+    if origin in (tuple, list):
+        if not isinstance(value, list):
+            raise StageError(f"{where}: expected an array, got {type(value).__name__} {value!r}")
+        args = typing.get_args(tp)
+        if origin is tuple and len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(v, args[0], f"{where}[{i}]") for i, v in enumerate(value))
+        if origin is tuple:
+            if len(value) != len(args):
+                raise StageError(f"{where}: expected {len(args)} values, got {len(value)}")
+            return tuple(_coerce(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
+        return [_coerce(v, args[0], f"{where}[{i}]") for i, v in enumerate(value)]
+    if origin in (typing.Union, types.UnionType):
+        for arg in typing.get_args(tp):
+            try:
+                return _coerce(value, arg, where)
+            except StageError:
+                continue
+        raise StageError(f"{where}: {value!r} does not fit {tp}")
+    if tp is type(None):
+        if value is not None:
+            raise StageError(f"{where}: expected nothing, got {value!r}")
+        return None
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise StageError(f"{where}: expected true or false, got {type(value).__name__} {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise StageError(f"{where}: expected an integer, got {type(value).__name__} {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise StageError(f"{where}: expected a number, got {type(value).__name__} {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise StageError(f"{where}: expected a string, got {type(value).__name__} {value!r}")
+        return value
+    raise StageError(f"{where}: unsupported config type {_type_name(tp)}")
+
+
+def _build(cls: type, table: dict, where: str) -> object:
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
+    unknown = sorted(set(table) - set(names))
+    if unknown:
+        raise StageError(f"{where}: unknown key '{unknown[0]}' (known: {', '.join(names)})")
+    kwargs = {k: _coerce(v, hints[k], f"{where} [{k}]" if dataclasses.is_dataclass(hints[k]) else f"{where} {k}")
+              for k, v in table.items()}
+    return cls(**kwargs)
+
+
+def config_from_dict(data: dict, source: str = "config") -> Config:
+    """Build a :class:`Config` from a nested dict, rejecting unknown keys and wrong types."""
+    return _build(Config, data, source)  # type: ignore[return-value]
+
+
+def load_config(path: str | Path | None) -> Config:
+    """Load a TOML config file (None -> all defaults)."""
+    if path is None:
+        return Config()
+    p = Path(path)
+    if not p.is_file():
+        raise StageError(f"{p}: config file not found")
+    try:
+        data = tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise StageError(f"{p}: not valid TOML: {e}") from None
+    return config_from_dict(data, str(p))
+
+
+def replace_section(cfg: Config, section: str, **changes: object) -> Config:
+    """A copy of ``cfg`` with fields of one section replaced (CLI overrides such as ``--scenes``)."""
+    changes = {k: v for k, v in changes.items() if v is not None}
+    if not changes:
+        return cfg
+    current = config_to_dict(cfg)
+    current[section].update(changes)
+    return config_from_dict(current, f"[{section}] override")
+
+
+# ----------------------------------------------------------------------------- saving
+def config_to_dict(cfg: object) -> dict:
+    """Resolved config as plain JSON-able data (tuples become lists)."""
+    return json.loads(json.dumps(dataclasses.asdict(cfg)))
+
+
+def _toml_value(v: object) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def config_to_toml(cfg: Config) -> str:
+    """Resolved config as TOML text that :func:`load_config` reads back to an equal config."""
+    lines: list[str] = []
+    for section, table in config_to_dict(cfg).items():
+        lines.append(f"[{section}]")
+        lines += [f"{k} = {_toml_value(v)}" for k, v in table.items()]
+        lines.append("")
+    return "\n".join(lines)
+
+
+def fingerprint(data: object) -> str:
+    """Stable short hash of JSON-able data (configs, provenance records)."""
+    blob = json.dumps(data, sort_keys=True, separators=(",", ":")).encode()
+    return hashlib.sha256(blob).hexdigest()[:16]

@@ -1,0 +1,175 @@
+"""Chunked zarr v3 stores shared by every stage (DESIGN section 4).
+
+A store is a zarr group. Its attributes carry ``stage``, ``package_version``, the resolved ``config``,
+``upstream`` (name -> fingerprint record of each input), ``complete`` (set true as the very last write) and,
+once complete, its own ``fingerprint``. Rows are chunked one per sample/frame along the first axis;
+ragged per-row data is stored as ``<name>/values`` plus ``<name>/offsets`` (``[rows + 1]``).
+Paths may be local paths or fsspec URLs (``file://``, ``memory://``, ``s3://`` ...).
+"""
+from __future__ import annotations
+
+import os
+import warnings
+from pathlib import Path
+from typing import Iterable
+
+import numpy as np
+import zarr
+import zarr.codecs
+
+from pipelines import __version__
+from pipelines.config import fingerprint
+from pipelines.contract import StageError, is_url
+
+STRING = np.dtypes.StringDType()
+_COMPRESSOR = zarr.codecs.ZstdCodec(level=3)
+_RAGGED_CHUNK = 1 << 16
+
+
+def _location(url: str | os.PathLike) -> str:
+    """Local path for plain paths and ``file://`` URLs; other URLs unchanged."""
+    s = str(url)
+    return s[len("file://"):] if s.startswith("file://") else s
+
+
+def exists(url: str | os.PathLike) -> bool:
+    """True if a zarr group is present at ``url``."""
+    loc = _location(url)
+    if not is_url(loc):
+        return (Path(loc) / "zarr.json").is_file()
+    try:
+        zarr.open_group(loc, mode="r")
+        return True
+    except (FileNotFoundError, zarr.errors.GroupNotFoundError, KeyError, ValueError):
+        return False
+
+
+def state(url: str | os.PathLike) -> bool | None:
+    """None when no store is at ``url``, else whether its stage completed."""
+    if not exists(url):
+        return None
+    return bool(zarr.open_group(_location(url), mode="r").attrs.get("complete", False))
+
+
+def open_store(url: str | os.PathLike, mode: str = "r") -> zarr.Group:
+    """Open an existing store (``r`` or ``r+``); a missing or unreadable store is a StageError."""
+    loc = _location(url)
+    try:
+        return zarr.open_group(loc, mode=mode)
+    except (FileNotFoundError, zarr.errors.GroupNotFoundError, KeyError, ValueError) as e:
+        raise StageError(f"{url}: not a readable zarr store ({type(e).__name__})") from None
+
+
+def create_store(url: str | os.PathLike, stage: str, config: dict, upstream: dict[str, dict],
+                 **attrs: object) -> zarr.Group:
+    """Create (replacing anything there) a store stamped with its provenance and ``complete = False``."""
+    loc = _location(url)
+    if not is_url(loc):
+        Path(loc).mkdir(parents=True, exist_ok=True)
+    group = zarr.open_group(loc, mode="w")
+    group.attrs.update({"stage": stage, "package_version": __version__, "config": config,
+                        "upstream": upstream, "complete": False, **attrs})
+    return group
+
+
+def finalize(group: zarr.Group, identity: dict) -> str:
+    """Compute the store's fingerprint from its provenance + ``identity`` and mark it complete (last write)."""
+    attrs = dict(group.attrs)
+    fp = fingerprint({"stage": attrs["stage"], "config": attrs["config"], "upstream": attrs["upstream"],
+                      "identity": identity})
+    group.attrs.update({"fingerprint": fp, "identity": identity})
+    group.attrs["complete"] = True
+    return fp
+
+
+def provenance(group: zarr.Group) -> dict:
+    """The record a downstream stage keeps of this store: stage, fingerprint, version."""
+    a = group.attrs
+    return {"stage": a.get("stage"), "fingerprint": a.get("fingerprint"), "package_version": a.get("package_version")}
+
+
+def require_complete(url: str | os.PathLike, stage: str, rerun: str) -> zarr.Group:
+    """Open an upstream store, insisting it exists, was written by ``stage`` and completed; else say ``rerun``."""
+    st = state(url)
+    if st is None:
+        raise StageError(f"{url}: no {stage} store here; run `{rerun}` first")
+    group = open_store(url)
+    if group.attrs.get("stage") != stage:
+        raise StageError(f"{url}: is a '{group.attrs.get('stage')}' store, expected '{stage}'; run `{rerun}`")
+    if not st:
+        raise StageError(f"{url}: {stage} store is incomplete (interrupted run); run `{rerun} --resume`")
+    return group
+
+
+# ----------------------------------------------------------------------------- arrays
+def _chunks(shape: tuple[int, ...], rows: int) -> tuple[int, ...]:
+    return (max(1, min(rows, shape[0])) if shape else 1,) + tuple(max(1, s) for s in shape[1:])
+
+
+def put(group: zarr.Group, name: str, data: np.ndarray, chunk_rows: int = 1) -> zarr.Array:
+    """Write a whole array, ``chunk_rows`` rows per chunk along the first axis (strings as variable-length)."""
+    data = np.asarray(data)
+    if data.dtype.kind in "US":
+        data = data.astype(STRING)
+    arr = empty(group, name, data.shape, data.dtype, chunk_rows)
+    if data.size:
+        arr[...] = data
+    return arr
+
+
+def empty(group: zarr.Group, name: str, shape: tuple[int, ...], dtype: object, chunk_rows: int = 1,
+          fill_value: object = None) -> zarr.Array:
+    """Create an array to be filled row by row (one chunk per ``chunk_rows`` rows)."""
+    shape = tuple(int(s) for s in shape)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", category=UserWarning)
+        return group.create_array(name, shape=shape, dtype=dtype, chunks=_chunks(shape, chunk_rows),
+                                  compressors=_COMPRESSOR, fill_value=fill_value, overwrite=True)
+
+
+def put_ragged(group: zarr.Group, name: str, pieces: list[np.ndarray], trailing: tuple[int, ...] = (),
+               dtype: object = np.float32) -> None:
+    """Write per-row arrays of varying length as ``name/values`` ``[sum(len), *trailing]`` + ``name/offsets``."""
+    lengths = np.array([len(p) for p in pieces], dtype=np.int64)
+    offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+    values = (np.concatenate([np.asarray(p).reshape((-1,) + trailing) for p in pieces])
+              if len(pieces) and offsets[-1] else np.zeros((0,) + trailing))
+    sub = group.require_group(name)
+    put(sub, "offsets", offsets, chunk_rows=max(1, len(offsets)))
+    put(sub, "values", np.asarray(values).astype(dtype), chunk_rows=_RAGGED_CHUNK)
+
+
+def ragged_offsets(group: zarr.Group, name: str) -> np.ndarray:
+    """Offsets ``[rows + 1]`` of a ragged array."""
+    return np.asarray(group[f"{name}/offsets"][:])
+
+
+def read_ragged(group: zarr.Group, name: str, row: int, offsets: np.ndarray | None = None) -> np.ndarray:
+    """Values of one row of a ragged array ``[len, *trailing]``."""
+    off = ragged_offsets(group, name) if offsets is None else offsets
+    return np.asarray(group[f"{name}/values"][int(off[row]):int(off[row + 1])])
+
+
+# ----------------------------------------------------------------------------- resumable rows
+def rows_done(group: zarr.Group) -> np.ndarray:
+    """Per-row completion flags ``[rows]`` of a resumable stage (all False when absent)."""
+    if "done" not in group:
+        return np.zeros(0, dtype=bool)
+    return np.asarray(group["done"][:])
+
+
+def mark_done(group: zarr.Group, rows: Iterable[int]) -> None:
+    """Flag rows complete; call only after the rows' data chunks are written."""
+    idx = np.fromiter(rows, dtype=np.int64)
+    if len(idx):
+        group["done"].set_coordinate_selection((idx,), np.ones(len(idx), dtype=bool))
+
+
+def stored_bytes(group: zarr.Group) -> int:
+    """Compressed bytes of every array in the store."""
+    total = 0
+    for _, arr in group.arrays():
+        total += int(arr.nbytes_stored())
+    for _, sub in group.groups():
+        total += stored_bytes(sub)
+    return total

@@ -1,0 +1,3 @@
+from sfcli.cli import main
+
+main()

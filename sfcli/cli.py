@@ -1,0 +1,124 @@
+"""The ``sfcli`` command line: parse, load the config, call the stage in ``pipelines``. Nothing else."""
+from __future__ import annotations
+
+import functools
+import json
+import sys
+from pathlib import Path
+from typing import Callable, Optional
+
+import typer
+
+from pipelines.config import load_config, replace_section
+from pipelines.contract import StageError, StageRun, fail
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  help="SOLOFusion, staged: synth -> ingest -> train --stage encoder -> features -> costvolume -> "
+                       "train -> eval. Every stage reads and writes explicit stores.")
+
+ConfigOpt = typer.Option(None, "--config", "-c", help="TOML config (defaults: the embedded synthetic config).",
+                         dir_okay=False)
+OverwriteOpt = typer.Option(False, "--overwrite", help="Replace an existing output.")
+ResumeOpt = typer.Option(False, "--resume", help="Continue an interrupted run.")
+DebugOpt = typer.Option(False, "--debug", help="Show tracebacks.")
+QuietOpt = typer.Option(False, "--quiet", "-q", help="No progress bars or summary.")
+
+
+def stage_command(fn: Callable) -> Callable:
+    """Run a command body, turning StageError into one line + exit code 2 (traceback only with --debug)."""
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        debug = kwargs.get("debug", False)
+        try:
+            return fn(*args, **kwargs)
+        except StageError as e:
+            if debug:
+                raise
+            fail(str(e))
+            raise typer.Exit(2) from None
+        except KeyboardInterrupt:
+            fail("interrupted; rerun with --resume to continue")
+            raise typer.Exit(130) from None
+    return wrapper
+
+
+@app.command()
+@stage_command
+def synth(
+    out: Path = typer.Argument(..., help="Dataset root to write (nuScenes layout)."),
+    config: Optional[Path] = ConfigOpt,
+    scenes: Optional[int] = typer.Option(None, help="Number of scenes (overrides [synth] scenes)."),
+    frames: Optional[int] = typer.Option(None, help="Keyframes per scene."),
+    seed: Optional[int] = typer.Option(None, help="Random seed."),
+    image_scale: Optional[float] = typer.Option(None, help="Image size as a fraction of 1600x900."),
+    preview: bool = typer.Option(False, "--preview", help="Also write OUT/preview.png (a contact sheet)."),
+    overwrite: bool = OverwriteOpt,
+    resume: bool = ResumeOpt,
+    debug: bool = DebugOpt,
+    quiet: bool = QuietOpt,
+) -> None:
+    """Render a synthetic nuScenes-format world into OUT."""
+    from pipelines import stages
+
+    cfg = replace_section(load_config(config), "synth", scenes=scenes, frames=frames, seed=seed, image_scale=image_scale)
+    stages.synth(out, cfg, preview=preview, overwrite=overwrite, resume=resume, run=StageRun("synth", quiet))
+
+
+@app.command()
+@stage_command
+def ingest(
+    dataroot: Path = typer.Argument(..., help="nuScenes-format dataset root."),
+    version: Optional[str] = typer.Option(None, help="Table version, e.g. v1.0-mini (default: the only one there)."),
+    split: Optional[str] = typer.Option(None, help="Keep only this split (official or from splits.json)."),
+    out: str = typer.Option("work/ingest.zarr", help="Output store (path or fsspec URL)."),
+    config: Optional[Path] = ConfigOpt,
+    overwrite: bool = OverwriteOpt,
+    resume: bool = ResumeOpt,
+    debug: bool = DebugOpt,
+    quiet: bool = QuietOpt,
+) -> None:
+    """Index a nuScenes-format dataset into ingest.zarr (frames, calibration, poses, GT, LiDAR depth)."""
+    from pipelines import stages
+
+    stages.ingest(dataroot, version, split, out, load_config(config), overwrite=overwrite, resume=resume,
+                  run=StageRun("ingest", quiet))
+
+
+@app.command()
+@stage_command
+def inspect(
+    path: str = typer.Argument(..., help="A store, checkpoint or dataset root."),
+    as_json: bool = typer.Option(False, "--json", help="Print JSON instead of tables."),
+    debug: bool = DebugOpt,
+) -> None:
+    """Describe what is in a store, checkpoint or dataset."""
+    from pipelines import inspect as inspect_mod
+
+    info = inspect_mod.describe(path)
+    if as_json:
+        sys.stdout.write(json.dumps(info, indent=2, default=str) + "\n")
+    else:
+        inspect_mod.print_description(info)
+
+
+@app.command()
+@stage_command
+def demo(
+    workdir: Path = typer.Argument(Path("work/demo"), help="Work directory; completed stages are reused."),
+    config: Optional[Path] = ConfigOpt,
+    debug: bool = DebugOpt,
+    quiet: bool = QuietOpt,
+) -> None:
+    """Everything, end to end, on the embedded default config."""
+    from pipelines import stages
+
+    stages.demo(workdir, load_config(config), quiet=quiet)
+
+
+def main() -> None:
+    """Console entry point."""
+    app()
+
+
+if __name__ == "__main__":
+    main()
