@@ -67,14 +67,9 @@ def describe_store(group: zarr.Group, path: str) -> dict:
 
 def describe_checkpoint(path: Path) -> dict:
     """Metadata of a checkpoint saved by this project (loaded with ``weights_only=True``)."""
-    import torch
+    from pipelines.checkpoint import load_checkpoint
 
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # noqa: BLE001 - any unpickling failure means we refuse the file
-        raise StageError(f"{path}: not a loadable weights-only checkpoint ({type(e).__name__}: {e})".split("\n")[0])
-    if not isinstance(ckpt, dict):
-        raise StageError(f"{path}: checkpoint is a {type(ckpt).__name__}, expected a dict")
+    ckpt = load_checkpoint(path)
     state = ckpt.get("model", ckpt.get("state_dict", {}))
     params = sum(int(v.numel()) for v in state.values() if hasattr(v, "numel")) if isinstance(state, dict) else 0
     meta = {k: v for k, v in ckpt.items() if k not in ("model", "state_dict", "optimizer")}

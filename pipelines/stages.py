@@ -40,10 +40,10 @@ def synth_size_estimate(cfg: Config) -> int:
 
 def synth(out: Path, cfg: Config, preview: bool, overwrite: bool, resume: bool, run: StageRun) -> dict:
     """``sfcli synth``: render the world into ``out`` (atomically), optionally with ``out/preview.png``."""
-    from pipelines.synth import generate, write_preview
-
     out = Path(out)
     state = synth_state(out)
+    from pipelines.synth import generate, write_preview
+
     if state and preview and not overwrite:
         run.say(f"{out} is complete; writing its preview only")
     else:
@@ -88,11 +88,11 @@ def save_config_beside(out: str, cfg: Config) -> None:
 def ingest(dataroot: Path, version: str | None, split: str | None, out: str, cfg: Config, overwrite: bool,
            resume: bool, run: StageRun) -> dict:
     """``sfcli ingest``: index a nuScenes-format dataset into ``out`` (a zarr store)."""
+    dataroot = Path(dataroot)
+    version = version or detect_version(dataroot)
+    claim_output(out, overwrite, resume, stores.state(out))
     from pipelines.ingest import run_ingest
 
-    dataroot = Path(dataroot)
-    claim_output(out, overwrite, resume, stores.state(out))
-    version = version or detect_version(dataroot)
     stats = run_ingest(dataroot, version, split, out, cfg, run)
     save_config_beside(out, cfg)
     run.bytes_written = stores.stored_bytes(stores.open_store(out))

@@ -39,6 +39,12 @@ def stage_command(fn: Callable) -> Callable:
         except KeyboardInterrupt:
             fail("interrupted; rerun with --resume to continue")
             raise typer.Exit(130) from None
+        except Exception as e:  # noqa: BLE001 - one line for users; the traceback with --debug
+            if debug:
+                raise
+            fail(f"internal error: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''} "
+                 f"(rerun with --debug for the traceback)")
+            raise typer.Exit(1) from None
     return wrapper
 
 

@@ -1,0 +1,83 @@
+"""The CLI's stage contract: exit code 2 with one line on bad input, no traceback without --debug; inspect."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from pipelines import stores
+
+
+def sfcli(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "sfcli", *args], capture_output=True, text=True, cwd=cwd,
+                          timeout=120)
+
+
+def _one_line_error(proc: subprocess.CompletedProcess) -> str:
+    assert proc.returncode == 2, proc.stderr
+    assert "Traceback" not in proc.stderr
+    lines = [ln for ln in proc.stderr.strip().splitlines() if ln.strip()]
+    assert len(lines) == 1, proc.stderr
+    return lines[0]
+
+
+def test_unknown_flag_is_a_usage_error():
+    proc = sfcli("ingest", "somewhere", "--no-such-flag")
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr and "no-such-flag" in proc.stderr
+
+
+def test_bad_config_key_names_file_and_key(tmp_path):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text("[synth]\nscnes = 3\n")
+    line = _one_line_error(sfcli("synth", str(tmp_path / "out"), "--config", str(cfg)))
+    assert "bad.toml" in line and "scnes" in line
+    assert not (tmp_path / "out").exists()
+
+
+def test_debug_shows_the_traceback(tmp_path):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text("[synth]\nscenes = 'x'\n")
+    proc = sfcli("synth", str(tmp_path / "out"), "--config", str(cfg), "--debug")
+    assert proc.returncode != 0 and "Traceback" in proc.stderr
+
+
+def test_missing_dataset_root(tmp_path):
+    line = _one_line_error(sfcli("ingest", str(tmp_path / "nothing"), "--out", str(tmp_path / "i.zarr")))
+    assert "nothing" in line
+
+
+def test_synth_refuses_a_foreign_directory(tmp_path):
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "precious.txt").write_text("keep")
+    line = _one_line_error(sfcli("synth", str(tmp_path / "mine"), "--overwrite"))
+    assert "refusing" in line and (tmp_path / "mine" / "precious.txt").read_text() == "keep"
+
+
+def test_inspect_store_as_json(tmp_path):
+    g = stores.create_store(str(tmp_path / "s.zarr"), "ingest", {"synth": {}}, {"dataset": {"fingerprint": "f"}},
+                            splits=["a", "b"])
+    stores.put(g, "samples/split", np.array([0, 0, 1, -1], dtype=np.int8))
+    stores.finalize(g, {})
+    proc = sfcli("inspect", str(tmp_path / "s.zarr"), "--json")
+    assert proc.returncode == 0, proc.stderr
+    info = json.loads(proc.stdout)
+    assert info["stage"] == "ingest" and info["complete"] is True
+    assert info["split_counts"] == {"a": 2, "b": 1, "(none)": 1}
+    assert info["arrays"][0]["name"] == "samples/split" and info["arrays"][0]["shape"] == [4]
+    table = sfcli("inspect", str(tmp_path / "s.zarr"))
+    assert table.returncode == 0 and "samples/split" in table.stdout
+
+
+def test_inspect_refuses_unknown_things_and_pickles(tmp_path):
+    _one_line_error(sfcli("inspect", str(tmp_path / "absent")))
+    import pickle
+
+    class Evil:
+        def __reduce__(self):
+            return (print, ("pwned",))
+
+    ckpt = tmp_path / "evil.pt"
+    ckpt.write_bytes(pickle.dumps({"x": Evil()}))
+    line = _one_line_error(sfcli("inspect", str(ckpt)))
+    assert "weights-only" in line
