@@ -1,0 +1,178 @@
+"""The one training loop both phases use: AdamW, gradient clipping, exact resume, JSONL log, PNG loss curve.
+
+Determinism: batch order is a permutation drawn from ``(seed, epoch)`` and every sample's augmentation from
+``(seed, epoch, index)``, so a resumed run replays the same batches; model/optimizer state and the torch RNG
+are checkpointed. While training, state goes to ``OUT.resume``; ``OUT`` itself is written once, at the end,
+with ``complete = True``.
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterator
+
+import cv2
+import numpy as np
+import torch
+
+from pipelines.checkpoint import load_checkpoint, save_checkpoint
+from pipelines.contract import StageError, StageRun
+
+LossFn = Callable[[torch.nn.Module, dict], tuple[torch.Tensor, dict[str, float]]]
+
+
+@dataclass(frozen=True)
+class TrainPlan:
+    """What :func:`fit` needs to know about a run (taken from a ``TrainConfig``)."""
+
+    steps: int
+    batch_size: int
+    lr: float
+    weight_decay: float
+    grad_clip: float
+    seed: int
+    log_every: int
+    checkpoint_every: int
+
+
+def batch_order(num_items: int, batch_size: int, seed: int, epoch: int) -> list[np.ndarray]:
+    """Item indices of each batch of one epoch (a seeded permutation; the last short batch is dropped)."""
+    perm = np.random.default_rng([seed, epoch]).permutation(num_items)
+    n = max(1, num_items // batch_size)
+    return [perm[i * batch_size:(i + 1) * batch_size] for i in range(n)] if num_items >= batch_size else [perm]
+
+
+def schedule(plan: TrainPlan, num_items: int, start_step: int) -> Iterator[tuple[int, int, np.ndarray]]:
+    """Yield ``(step, epoch, indices)`` from ``start_step`` to ``plan.steps``."""
+    per_epoch = len(batch_order(num_items, plan.batch_size, plan.seed, 0))
+    step = start_step
+    while step < plan.steps:
+        epoch, k = divmod(step, per_epoch)
+        yield step, epoch, batch_order(num_items, plan.batch_size, plan.seed, epoch)[k]
+        step += 1
+
+
+def resume_path(out: Path) -> Path:
+    """Where the in-progress state of ``out`` lives."""
+    return out.with_name(out.name + ".resume")
+
+
+def _restore(model: torch.nn.Module, opt: torch.optim.Optimizer, out: Path, resume: bool) -> int:
+    state = resume_path(out)
+    if not resume:
+        return 0
+    if not state.is_file():
+        raise StageError(f"{state}: nothing to resume; start without --resume")
+    ckpt = load_checkpoint(state)
+    model.load_state_dict(ckpt["model"])
+    opt.load_state_dict(ckpt["optimizer"])
+    torch.set_rng_state(ckpt["torch_rng"])
+    return int(ckpt["step"])
+
+
+def _save(path: Path, model, opt, step: int, meta: dict, complete: bool) -> None:
+    save_checkpoint(path, {"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step,
+                           "torch_rng": torch.get_rng_state(), "complete": complete, **meta})
+
+
+class _Batches(torch.utils.data.Sampler):
+    """Batch sampler replaying :func:`schedule`: each batch is a list of ``(index, epoch)`` pairs."""
+
+    def __init__(self, plan: TrainPlan, num_items: int, start: int) -> None:
+        self.plan, self.num_items, self.start = plan, num_items, start
+
+    def __iter__(self):
+        for _, epoch, idx in schedule(self.plan, self.num_items, self.start):
+            yield [(int(i), epoch) for i in idx]
+
+    def __len__(self) -> int:
+        return self.plan.steps - self.start
+
+
+def fit(model: torch.nn.Module, dataset: torch.utils.data.Dataset, collate: Callable, loss_fn: LossFn,
+        plan: TrainPlan, out: Path, resume: bool, run: StageRun, meta: dict, workers: int = 0,
+        device: torch.device = torch.device("cpu")) -> dict:
+    """Train ``model`` for ``plan.steps`` steps. ``dataset[(index, epoch)]`` gives one sample; ``collate`` a batch.
+
+    Batches are loaded by ``workers`` processes ahead of the step (overlapping compute); ``loss_fn(model, batch)``
+    returns the loss and a dict of named parts to log. Writes ``out`` (checkpoint), ``<stem>.log.jsonl`` and
+    ``<stem>.loss.png``.
+    """
+    torch.manual_seed(plan.seed)
+    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=plan.lr,
+                            weight_decay=plan.weight_decay)
+    start = _restore(model, opt, out, resume)
+    log_path = out.with_name(out.stem + ".log.jsonl")
+    _truncate_log(log_path, start)
+    loader = torch.utils.data.DataLoader(dataset, batch_sampler=_Batches(plan, len(dataset), start),
+                                         collate_fn=collate, num_workers=workers,
+                                         persistent_workers=False, prefetch_factor=2 if workers else None)
+    model.train()
+    t0, last = time.perf_counter(), {}
+    data_t = time.perf_counter()
+    for step, batch in zip(range(start, plan.steps), run.track(loader, plan.steps - start, "steps")):
+        run.phases["data"] = run.phases.get("data", 0.0) + time.perf_counter() - data_t
+        with run.phase("step"):
+            batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
+            loss, parts = loss_fn(model, batch)
+            if not torch.isfinite(loss):
+                raise StageError(f"{out}: loss became {loss.item()} at step {step}; lower the learning rate")
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            gnorm = torch.nn.utils.clip_grad_norm_(model.parameters(), plan.grad_clip)
+            opt.step()
+        n = plan.batch_size * (step + 1 - start)
+        last = {"step": step + 1, "loss": loss.item(), "grad_norm": float(gnorm), **parts,
+                "samples_per_s": n / max(time.perf_counter() - t0, 1e-9)}
+        _append_log(log_path, last, (step + 1) % plan.log_every == 0 or step + 1 == plan.steps or step == start)
+        if (step + 1) % plan.checkpoint_every == 0 and step + 1 < plan.steps:
+            with run.phase("checkpoint"):
+                _save(resume_path(out), model, opt, step + 1, meta, complete=False)
+        data_t = time.perf_counter()
+    run.items, run.item_name = plan.batch_size * (plan.steps - start), "samples"
+    _save(out, model, opt, plan.steps, meta, complete=True)
+    resume_path(out).unlink(missing_ok=True)
+    plot_losses(log_path, out.with_name(out.stem + ".loss.png"))
+    return {"final_loss": last.get("loss", math.nan), "log": str(log_path)}
+
+
+def _truncate_log(path: Path, start: int) -> None:
+    """Drop log records after the resumed step (they will be replayed)."""
+    if not path.exists():
+        return
+    keep = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] <= start]
+    path.write_text("".join(ln + "\n" for ln in keep))
+
+
+def _append_log(path: Path, record: dict, keep: bool) -> None:
+    if keep:
+        with path.open("a") as f:
+            f.write(json.dumps(record) + "\n")
+
+
+def plot_losses(log_path: Path, png_path: Path, size: tuple[int, int] = (360, 640)) -> Path:
+    """Draw every ``loss*`` series of a JSONL log as lines on one PNG (log scale on y)."""
+    records = [json.loads(line) for line in log_path.read_text().splitlines() if line.strip()]
+    keys = sorted({k for r in records for k in r if k.startswith("loss")})
+    h, w = size
+    img = np.full((h, w, 3), 255, np.uint8)
+    steps = np.array([r["step"] for r in records], dtype=np.float64)
+    colours = [(200, 60, 30), (30, 120, 200), (40, 160, 40), (150, 40, 160), (20, 20, 20), (0, 140, 140)]
+    vals = np.log10(np.clip([[r.get(k, np.nan) for k in keys] for r in records], 1e-6, None))
+    lo, hi = np.nanmin(vals), np.nanmax(vals) + 1e-9
+    x = 50 + (steps - steps.min()) / max(np.ptp(steps), 1) * (w - 70)
+    for j, key in enumerate(keys):
+        y = h - 30 - (vals[:, j] - lo) / (hi - lo) * (h - 60)
+        pts = np.stack([x, y], -1)[np.isfinite(y)].astype(np.int32)
+        cv2.polylines(img, [pts], False, colours[j % len(colours)], 2, cv2.LINE_AA)
+        cv2.putText(img, key, (w - 200, 20 + 18 * j), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colours[j % len(colours)], 1)
+    cv2.rectangle(img, (50, 30), (w - 20, h - 30), (120, 120, 120), 1)
+    cv2.putText(img, f"log10 loss  {10 ** lo:.3g} .. {10 ** hi:.3g}", (52, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
+                (0, 0, 0), 1)
+    cv2.putText(img, f"step {int(steps.min())} .. {int(steps.max())}", (52, h - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
+                (0, 0, 0), 1)
+    cv2.imwrite(str(png_path), img)
+    return png_path

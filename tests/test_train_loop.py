@@ -1,0 +1,91 @@
+"""The shared training loop: deterministic batches, exact resume, logs and loss curve."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from pipelines.checkpoint import load_checkpoint
+from pipelines.contract import StageRun
+from pipelines.train import TrainPlan, batch_order, fit, resume_path, schedule
+
+
+class Toy(torch.utils.data.Dataset):
+    """y = 3x + noise drawn from (index, epoch): augmentation randomness is replayable."""
+
+    def __len__(self):
+        return 10
+
+    def __getitem__(self, key):
+        i, epoch = key
+        rng = np.random.default_rng([i, epoch])
+        x = np.float32(i) / 10
+        return {"x": torch.tensor([x]), "y": torch.tensor([3 * x + 0.01 * rng.normal()], dtype=torch.float32)}
+
+
+def collate(items):
+    return {k: torch.stack([it[k] for it in items]) for k in items[0]}
+
+
+def loss_fn(model, batch):
+    loss = ((model(batch["x"]) - batch["y"]) ** 2).mean()
+    return loss, {"loss_mse": float(loss.detach())}
+
+
+def _plan(steps):
+    return TrainPlan(steps=steps, batch_size=4, lr=0.05, weight_decay=0.0, grad_clip=5.0, seed=3, log_every=1,
+                     checkpoint_every=3)
+
+
+def test_schedule_is_a_seeded_epoch_permutation():
+    a = batch_order(10, 4, 3, 0)
+    assert len(a) == 2 and len(set(np.concatenate(a))) == 8
+    assert [x.tolist() for x in a] == [x.tolist() for x in batch_order(10, 4, 3, 0)]
+    steps = list(schedule(_plan(5), 10, 2))
+    assert [s for s, _, _ in steps] == [2, 3, 4] and steps[0][1] == 1
+
+
+class Kill(Exception):
+    """Stands in for SIGKILL part-way through a run."""
+
+
+def test_resume_continues_exactly(tmp_path):
+    torch.manual_seed(0)
+    ref = torch.nn.Linear(1, 1)
+    init = {k: v.clone() for k, v in ref.state_dict().items()}
+    fit(ref, Toy(), collate, loss_fn, _plan(7), tmp_path / "ref.pt", False, StageRun("t", quiet=True), {})
+
+    calls = {"n": 0}
+
+    def dying_loss(model, batch):
+        calls["n"] += 1
+        if calls["n"] == 5:  # dies during step 5, after the checkpoint at step 3
+            raise Kill()
+        return loss_fn(model, batch)
+
+    part, out = torch.nn.Linear(1, 1), tmp_path / "run.pt"
+    part.load_state_dict(init)
+    with pytest.raises(Kill):
+        fit(part, Toy(), collate, dying_loss, _plan(7), out, False, StageRun("t", quiet=True), {})
+    assert not out.exists() and int(load_checkpoint(resume_path(out))["step"]) == 3
+    with pytest.raises(Exception, match="nothing to resume"):
+        fit(torch.nn.Linear(1, 1), Toy(), collate, loss_fn, _plan(7), tmp_path / "other.pt", True,
+            StageRun("t", quiet=True), {})
+
+    resumed = torch.nn.Linear(1, 1)  # fresh weights: everything must come from the resume state
+    fit(resumed, Toy(), collate, loss_fn, _plan(7), out, True, StageRun("t", quiet=True), {})
+    for k, v in ref.state_dict().items():
+        torch.testing.assert_close(resumed.state_dict()[k], v, rtol=0, atol=0)
+    final = load_checkpoint(out)
+    assert final["complete"] is True and final["step"] == 7 and not resume_path(out).exists()
+    log = [json.loads(x) for x in (tmp_path / "run.log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log] == [1, 2, 3, 4, 5, 6, 7]  # step 4 was logged, dropped on resume, replayed
+    assert (tmp_path / "run.loss.png").stat().st_size > 1000
+
+
+def test_training_lowers_the_loss(tmp_path):
+    torch.manual_seed(0)
+    model = torch.nn.Linear(1, 1)
+    fit(model, Toy(), collate, loss_fn, _plan(60), tmp_path / "m.pt", False, StageRun("t", quiet=True), {})
+    log = [json.loads(x) for x in (tmp_path / "m.log.jsonl").read_text().splitlines()]
+    assert log[-1]["loss"] < 0.1 * log[0]["loss"]
