@@ -55,6 +55,39 @@ class IngestConfig:
 
 
 @dataclass(frozen=True)
+class DataConfig:
+    """Network input and augmentation (both training phases)."""
+
+    image_size: tuple[int, int] = (128, 320)        # network input (H, W) after resize + crop
+    resize_jitter: tuple[float, float] = (-0.06, 0.06)  # training: resize factor = W_in / W_orig * (1 + jitter)
+    crop_bottom: float = 0.0                        # fraction of the resized height always cut from the bottom
+    flip: bool = True                               # random horizontal image flip (training)
+    rotate_deg: float = 5.4                         # random image rotation range +-deg (training)
+    bev_flip: bool = True                           # random BEV flips in x and y (training)
+    bev_rotate_deg: float = 22.5                    # random BEV rotation +-deg (training)
+    bev_scale: tuple[float, float] = (0.95, 1.05)   # random BEV scale range (training)
+    max_boxes: int = 500                            # GT boxes kept per sample
+    workers: int = 0                                # DataLoader worker processes
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training phase: ``[train_encoder]`` (phase 1, images) or ``[train]`` (phase 2, cached volumes)."""
+
+    steps: int = 200
+    batch_size: int = 2
+    lr: float = 2e-4
+    weight_decay: float = 1e-2
+    grad_clip: float = 5.0
+    seed: int = 0
+    log_every: int = 10
+    checkpoint_every: int = 50
+    depth_weight: float = 3.0           # BCE depth loss weight (phase 1)
+    velocity_weight: float = 1.0        # velocity channels of the L1 regression loss
+    ema: float = 0.0                    # EMA decay of the weights (0: off)
+
+
+@dataclass(frozen=True)
 class GridConfig:
     """The BEV grid (DESIGN section 2); see :class:`pipelines.geometry.BevGrid`."""
 
@@ -66,12 +99,52 @@ class GridConfig:
 
 
 @dataclass(frozen=True)
+class ModelConfig:
+    """Phase-1 image encoder, depth net, temporal stereo and lift-splat (DESIGN section 3).
+
+    Defaults are the paper's; CPU configs shrink widths (``backbone_base``, channels), not the structure.
+    Depth bin ``i`` covers ``[depth_min + i * depth_step, depth_min + (i + 1) * depth_step)`` and its
+    centre is ``depth_min + (i + 0.5) * depth_step`` (see :func:`pipelines.splat.depth_bin_centres`).
+    """
+
+    backbone_depth: int = 50            # ResNet 18, 34, 50 or 101
+    backbone_base: int = 64             # stem / stage-1 width (torchvision: 64); state-dict names never change
+    backbone_weights: str = ""          # local torchvision-layout checkpoint; "" -> random init
+    neck_level_channels: int = 128      # per backbone level after resampling to stride 16 (then concatenated)
+    neck_channels: int = 512            # neck output, the depth net's input
+    depth_channels: int = 512           # depth net width
+    depth_blocks: int = 3               # residual blocks in the depth branch
+    context_channels: int = 80          # C, the BEV feature channels
+    depth_min: float = 2.0              # metres
+    depth_max: float = 58.0
+    depth_step: float = 0.5             # -> 112 bins
+    stereo: bool = True                 # short-term temporal stereo at stride 4
+    stereo_channels: int = 64           # matching feature channels
+    stereo_groups: int = 8              # group-wise correlation groups
+    stereo_k: int = 7                   # depth hypotheses per pixel
+    stereo_sigma: float = 2.0           # Gaussian-spaced top-k damping width (bins)
+    stereo_uniform: bool = False        # ablation: k uniformly spaced bins (k = D: all bins) instead of top-k
+    stereo_head_channels: int = 16      # 3D-conv cost head width
+    z_min: float = -5.0                 # BEV-frame height range kept by lift-splat (metres)
+    z_max: float = 3.0
+
+    @property
+    def depth_bins(self) -> int:
+        """D, the number of depth bins."""
+        return int(round((self.depth_max - self.depth_min) / self.depth_step))
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole resolved configuration; stages read the sections they need."""
 
     synth: SynthConfig = field(default_factory=SynthConfig)
     ingest: IngestConfig = field(default_factory=IngestConfig)
     grid: GridConfig = field(default_factory=GridConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    train_encoder: TrainConfig = field(default_factory=lambda: TrainConfig(velocity_weight=0.2))
+    train: TrainConfig = field(default_factory=TrainConfig)
 
 
 # ----------------------------------------------------------------------------- loading
@@ -127,14 +200,29 @@ def _coerce(value: object, tp: object, where: str) -> object:
     raise StageError(f"{where}: unsupported config type {_type_name(tp)}")
 
 
+def _field_default(f: dataclasses.Field) -> object:
+    if f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
+        return f.default_factory()  # type: ignore[misc]
+    return None if f.default is dataclasses.MISSING else f.default
+
+
 def _build(cls: type, table: dict, where: str) -> object:
+    """Instance of ``cls`` from ``table``; keys left out keep the field defaults (a section's own defaults too)."""
     hints = typing.get_type_hints(cls)
-    names = [f.name for f in dataclasses.fields(cls)]
-    unknown = sorted(set(table) - set(names))
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(table) - set(fields))
     if unknown:
-        raise StageError(f"{where}: unknown key '{unknown[0]}' (known: {', '.join(names)})")
-    kwargs = {k: _coerce(v, hints[k], f"{where} [{k}]" if dataclasses.is_dataclass(hints[k]) else f"{where} {k}")
-              for k, v in table.items()}
+        raise StageError(f"{where}: unknown key '{unknown[0]}' (known: {', '.join(fields)})")
+    kwargs = {}
+    for k, v in table.items():
+        if dataclasses.is_dataclass(hints[k]):
+            if not isinstance(v, dict):
+                raise StageError(f"{where} [{k}]: expected a table, got {type(v).__name__}")
+            base = _field_default(fields[k])
+            section = _build(hints[k], v, f"{where} [{k}]")
+            kwargs[k] = dataclasses.replace(base, **{n: getattr(section, n) for n in v}) if base else section
+        else:
+            kwargs[k] = _coerce(v, hints[k], f"{where} {k}")
     return cls(**kwargs)
 
 

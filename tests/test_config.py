@@ -62,3 +62,10 @@ def test_ints_are_accepted_for_floats_and_overrides_are_checked():
     assert cfg.synth.scenes == 3 and cfg.synth.seed == Config().synth.seed
     with pytest.raises(StageError, match="scenes"):
         replace_section(Config(), "synth", scenes="x")
+
+
+def test_a_section_keeps_its_own_defaults_for_keys_left_out(tmp_path):
+    cfg = load_config(_write(tmp_path, "[train_encoder]\nsteps = 10\n"))
+    assert cfg.train_encoder.steps == 10
+    assert cfg.train_encoder.velocity_weight == Config().train_encoder.velocity_weight == 0.2
+    assert cfg.train.velocity_weight == 1.0
