@@ -13,7 +13,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import torch
 
 from pipelines import stores
 from pipelines.config import DataConfig

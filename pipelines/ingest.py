@@ -67,9 +67,8 @@ from pipelines.geometry import apply_transform, cam2bev, invert_transform, quat_
 from pipelines.nusc import ATTRIBUTE_NAMES, CAMERAS, CATEGORY_TO_DETECTION, CLASS_INDEX, DETECTION_CLASSES
 from pipelines.nusc_tables import Annotations, Dataset, Frames, annotations, check_files, is_rack, key_frames, \
     load_dataset, read_points, select_scenes
-from pipelines.stores import STRING, create_store, empty, finalize, put, put_ragged, stored_bytes
+from pipelines.stores import STRING, RaggedAppender, create_store, finalize, put, put_ragged, stored_bytes
 
-DEPTH_CHUNK = 1 << 16  # depth values per chunk
 
 
 def run_ingest(dataroot: Path, version: str, split: str | None, out: str, cfg: Config, run: StageRun) -> dict:
@@ -246,43 +245,3 @@ def write_depth(group: zarr.Group, ds: Dataset, frames: Frames, cfg: Config, run
             writer.add(depth_targets(points, lidar2cam[n, c], frames.intrinsic[n, c], frames.hw[n, c],
                                      cfg.ingest.min_depth, cfg.ingest.max_depth))
     return writer.close()
-
-
-class RaggedAppender:
-    """A ragged array written row by row in ``stores.put_ragged``'s layout (``name/values`` +
-    ``name/offsets [rows + 1]``) without holding all values: they are appended in whole chunks."""
-
-    def __init__(self, group: zarr.Group, name: str, rows: int, trailing: tuple[int, ...], dtype: object,
-                 chunk: int = DEPTH_CHUNK) -> None:
-        self.group = group.require_group(name)
-        self.values = empty(self.group, "values", (chunk,) + trailing, dtype, chunk_rows=chunk)
-        self.values.resize((0,) + trailing)
-        self.lengths = np.zeros(rows, dtype=np.int64)
-        self.chunk, self.trailing, self.dtype = chunk, trailing, dtype
-        self.row, self.pending, self.buffered = 0, [], 0
-
-    def add(self, piece: np.ndarray) -> None:
-        """Append the next row's values ``[len, *trailing]``."""
-        self.lengths[self.row] = len(piece)
-        self.row += 1
-        self.pending.append(piece)
-        self.buffered += len(piece)
-        if self.buffered >= self.chunk:
-            self._flush(final=False)
-
-    def _flush(self, final: bool) -> None:
-        block = np.concatenate(self.pending).astype(self.dtype) if self.pending else \
-            np.zeros((0,) + self.trailing, self.dtype)
-        cut = len(block) if final else len(block) // self.chunk * self.chunk
-        if cut:
-            self.values.append(block[:cut])
-        self.pending, self.buffered = [block[cut:]], len(block) - cut
-
-    def close(self) -> int:
-        """Write what is buffered and the offsets; returns the number of values."""
-        if self.row != len(self.lengths):
-            raise ValueError(f"RaggedAppender: {self.row} rows added, {len(self.lengths)} expected")
-        self._flush(final=True)
-        offsets = np.concatenate([[0], np.cumsum(self.lengths)]).astype(np.int64)
-        put(self.group, "offsets", offsets, chunk_rows=len(offsets))
-        return int(offsets[-1])

@@ -79,10 +79,16 @@ def detect_version(dataroot: Path) -> str:
     return found[0]
 
 
+def config_beside(out: str | Path) -> Path:
+    """Where the resolved config of a local store or checkpoint is saved: ``<out>.config.toml``."""
+    p = Path(out)
+    return p.with_name(p.name + ".config.toml")
+
+
 def save_config_beside(out: str, cfg: Config) -> None:
-    """Write the resolved config into a local store folder (stores at URLs carry it in their attributes)."""
+    """Write the resolved config next to a local output (stores at URLs carry it in their attributes)."""
     if not is_url(out):
-        Path(out, CONFIG_NAME).write_text(config_to_toml(cfg))
+        config_beside(out).write_text(config_to_toml(cfg))
 
 
 def ingest(dataroot: Path, version: str | None, split: str | None, out: str, cfg: Config, overwrite: bool,
@@ -96,7 +102,7 @@ def ingest(dataroot: Path, version: str | None, split: str | None, out: str, cfg
     stats = run_ingest(dataroot, version, split, out, cfg, run)
     save_config_beside(out, cfg)
     run.bytes_written = stores.stored_bytes(stores.open_store(out))
-    run.extra.update({k: v for k, v in stats.items() if isinstance(v, (int, float, str))})
+    run.extra.update({k: v for k, v in stats.items() if isinstance(v, (int, float, str, dict))})
     return run.print_summary()
 
 

@@ -150,6 +150,46 @@ def read_ragged(group: zarr.Group, name: str, row: int, offsets: np.ndarray | No
     return np.asarray(group[f"{name}/values"][int(off[row]):int(off[row + 1])])
 
 
+class RaggedAppender:
+    """A ragged array written row by row in ``stores.put_ragged``'s layout (``name/values`` +
+    ``name/offsets [rows + 1]``) without holding all values: they are appended in whole chunks."""
+
+    def __init__(self, group: zarr.Group, name: str, rows: int, trailing: tuple[int, ...], dtype: object,
+                 chunk: int = _RAGGED_CHUNK) -> None:
+        self.group = group.require_group(name)
+        self.values = empty(self.group, "values", (chunk,) + trailing, dtype, chunk_rows=chunk)
+        self.values.resize((0,) + trailing)
+        self.lengths = np.zeros(rows, dtype=np.int64)
+        self.chunk, self.trailing, self.dtype = chunk, trailing, dtype
+        self.row, self.pending, self.buffered = 0, [], 0
+
+    def add(self, piece: np.ndarray) -> None:
+        """Append the next row's values ``[len, *trailing]``."""
+        self.lengths[self.row] = len(piece)
+        self.row += 1
+        self.pending.append(piece)
+        self.buffered += len(piece)
+        if self.buffered >= self.chunk:
+            self._flush(final=False)
+
+    def _flush(self, final: bool) -> None:
+        block = np.concatenate(self.pending).astype(self.dtype) if self.pending else \
+            np.zeros((0,) + self.trailing, self.dtype)
+        cut = len(block) if final else len(block) // self.chunk * self.chunk
+        if cut:
+            self.values.append(block[:cut])
+        self.pending, self.buffered = [block[cut:]], len(block) - cut
+
+    def close(self) -> int:
+        """Write what is buffered and the offsets; returns the number of values."""
+        if self.row != len(self.lengths):
+            raise ValueError(f"RaggedAppender: {self.row} rows added, {len(self.lengths)} expected")
+        self._flush(final=True)
+        offsets = np.concatenate([[0], np.cumsum(self.lengths)]).astype(np.int64)
+        put(self.group, "offsets", offsets, chunk_rows=len(offsets))
+        return int(offsets[-1])
+
+
 # ----------------------------------------------------------------------------- resumable rows
 def rows_done(group: zarr.Group) -> np.ndarray:
     """Per-row completion flags ``[rows]`` of a resumable stage (all False when absent)."""
