@@ -127,6 +127,9 @@ class ModelConfig:
     stereo_head_channels: int = 16      # 3D-conv cost head width
     z_min: float = -5.0                 # BEV-frame height range kept by lift-splat (metres)
     z_max: float = 3.0
+    bev_widths: tuple[int, ...] = (160, 320, 640)  # BEV encoder stage widths (strides 1, 2, 2)
+    bev_out_channels: int = 256         # BEV encoder neck output, the head's input
+    head_channels: int = 64             # CenterPoint shared and per-task head width
 
     @property
     def depth_bins(self) -> int:
@@ -231,11 +234,22 @@ def config_from_dict(data: dict, source: str = "config") -> Config:
     return _build(Config, data, source)  # type: ignore[return-value]
 
 
+DEFAULT_CONFIG = "synthetic.toml"
+
+
+def shipped_config(name: str = DEFAULT_CONFIG) -> Path:
+    """Path of a config shipped in ``configs/`` (installed as the package data ``pipelines.configs``)."""
+    source_tree = Path(__file__).resolve().parents[1] / "configs" / name  # running from a checkout
+    if source_tree.is_file():
+        return source_tree
+    from importlib.resources import files
+
+    return Path(str(files("pipelines.configs") / name))
+
+
 def load_config(path: str | Path | None) -> Config:
-    """Load a TOML config file (None -> all defaults)."""
-    if path is None:
-        return Config()
-    p = Path(path)
+    """Load a TOML config file; None -> the embedded default, ``configs/synthetic.toml``."""
+    p = Path(path) if path is not None else shipped_config()
     if not p.is_file():
         raise StageError(f"{p}: config file not found")
     try:

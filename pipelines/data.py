@@ -13,10 +13,12 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import torch
 
 from pipelines import stores
 from pipelines.config import DataConfig
 from pipelines.contract import StageError
+from pipelines.bev_aug import augment_boxes, random_bev_augment
 from pipelines.geometry import invert_transform
 
 IMAGE_MEAN = np.array([123.675, 116.28, 103.53], dtype=np.float32)
@@ -105,7 +107,7 @@ class IngestReader:
     def _open(self):
         if self._pid != os.getpid():
             self._group, self._pid = stores.open_store(self.url), os.getpid()
-            self._cache = {f"{k}_offsets": stores.ragged_offsets(self._group, k) for k in ("boxes", "depth")}
+            self._cache = {k: stores.ragged_offsets(self._group, k) for k in ("boxes/center", "depth/uvd")}
         return self._group
 
     def column(self, key: str) -> np.ndarray:
@@ -120,13 +122,13 @@ class IngestReader:
     def boxes(self, row: int) -> dict[str, np.ndarray]:
         """GT boxes (BEV frame) of one row: center [M,3], size [M,3], yaw [M], velocity [M,2], label [M]."""
         g = self._open()
-        off = self._cache["boxes_offsets"]
+        off = self._cache["boxes/center"]
         return {k: np.asarray(g[f"boxes/{k}/values"][int(off[row]):int(off[row + 1])]) for k in BOX_KEYS}
 
     def lidar_depth(self, row: int, cam: int, num_cams: int) -> np.ndarray:
         """LiDAR depth targets ``[P, 3]`` (u, v, depth) of one camera of one row."""
         g = self._open()
-        off, r = self._cache["depth_offsets"], row * num_cams + cam
+        off, r = self._cache["depth/uvd"], row * num_cams + cam
         return np.asarray(g["depth/uvd/values"][int(off[r]):int(off[r + 1])])
 
     def image(self, rel_path: str) -> np.ndarray:
@@ -143,3 +145,70 @@ def camera_pair_transforms(curr: dict[str, np.ndarray], prev: dict[str, np.ndarr
     c2g = curr["cam_ego2global"] @ curr["cam_sensor2ego"]  # N x 4 x 4, camera -> global (current)
     p2g = prev["cam_ego2global"] @ prev["cam_sensor2ego"]
     return invert_transform(p2g)[None, :] @ c2g[:, None]
+
+
+# ----------------------------------------------------------------------------- phase-1 pairs
+class PairDataset(torch.utils.data.Dataset):
+    """(current, previous keyframe) pairs for phase 1; ``dataset[(row, epoch)]`` -> one sample dict.
+
+    The previous keyframe is the row's ``prev`` (the row itself at a scene start: it matches against itself).
+    Both frames share one image augmentation per camera; training adds a BEV augmentation ``bda``.
+    With ``pairs=False`` only the current frame's images are loaded (``images`` is ``1 x N x 3 x H x W``).
+    """
+
+    def __init__(self, reader: IngestReader, rows: np.ndarray, cfg: DataConfig, stride: int, train: bool,
+                 seed: int = 0, pairs: bool = True) -> None:
+        self.reader, self.rows, self.cfg, self.stride, self.train, self.seed = reader, rows, cfg, stride, train, seed
+        self.pairs = pairs
+        self.prev = reader.column("prev")
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def __getitem__(self, key: tuple[int, int]) -> dict:
+        index, epoch = key
+        row = int(self.rows[index])
+        prev_row = int(self.prev[row]) if self.prev[row] >= 0 else row
+        rng = np.random.default_rng([self.seed, epoch, row])
+        cur, prev = self.reader.sample(row), self.reader.sample(prev_row)
+        n = len(cur["image_path"])
+        augs = [sample_image_aug(tuple(cur["image_hw"][c]), self.cfg, self.train, rng) for c in range(n)]
+        ida = np.stack([image_aug_matrix(a, self.cfg.image_size) for a in augs])  # N x 3 x 3
+        bda = self._bev_aug(rng)
+        boxes = augment_boxes(self.reader.boxes(row), bda)
+        frames = (cur, prev) if self.pairs else (cur,)
+        return {
+            "images": torch.from_numpy(np.stack([self._images(f, ida) for f in frames])),  # F x N x 3 x H x W
+            "intrinsics": torch.from_numpy(cur["cam_intrinsic"]).float(),
+            "sensor2ego": torch.from_numpy(cur["cam_sensor2ego"]).float(),
+            "cam2bev": torch.from_numpy(bda @ cur["cam2bev"]).float(),
+            "prev_intrinsics": torch.from_numpy(prev["cam_intrinsic"]).float(),
+            "curr2prev": torch.from_numpy(camera_pair_transforms(cur, prev)).float(),  # N x N x 4 x 4
+            "ida": torch.from_numpy(ida).float(),
+            "depth": torch.from_numpy(np.stack([depth_targets(self.reader.lidar_depth(row, c, n), ida[c],
+                                                              self.cfg.image_size, self.stride) for c in range(n)])),
+            "bda": torch.from_numpy(bda).float(),
+            "boxes": {k: v[: self.cfg.max_boxes] for k, v in boxes.items()},
+            "row": row,
+        }
+
+    def _images(self, frame: dict, ida: np.ndarray) -> np.ndarray:
+        """One frame's six images, warped and normalised: ``N x 3 x H x W``."""
+        return np.stack([normalise_image(warp_image(self.reader.image(p), ida[c], self.cfg.image_size))
+                         for c, p in enumerate(frame["image_path"])])
+
+    def _bev_aug(self, rng: np.random.Generator) -> np.ndarray:
+        if not self.train:
+            return np.eye(4)
+        c = self.cfg
+        rot = np.deg2rad(c.bev_rotate_deg)
+        return random_bev_augment(rng, (-rot, rot), c.bev_scale, 0.5 if c.bev_flip else 0.0,
+                                  0.5 if c.bev_flip else 0.0)
+
+
+def collate_pairs(items: list[dict]) -> dict:
+    """Stack a list of :class:`PairDataset` samples; boxes stay a list of per-sample dicts."""
+    out = {k: torch.stack([it[k] for it in items]) for k in items[0] if torch.is_tensor(items[0][k])}
+    out["boxes"] = [it["boxes"] for it in items]
+    out["row"] = torch.tensor([it["row"] for it in items])
+    return out

@@ -110,6 +110,7 @@ def print_description(info: dict) -> None:
     _out.print(head)
     if info.get("arrays"):
         t = Table("array", "shape", "dtype", "chunks", "stored")
+        t.columns[0].no_wrap = True
         for a in info["arrays"]:
             t.add_row(a["name"], str(tuple(a["shape"])), a["dtype"], str(tuple(a["chunks"])),
                       human_bytes(a["stored_bytes"]))

@@ -8,10 +8,17 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from pipelines import __version__, stores
 from pipelines.config import Config, config_to_dict, config_to_toml, fingerprint
 from pipelines.contract import StageError, StageRun, atomic_dir, claim_output, dir_bytes, human_bytes, is_url
+
+if TYPE_CHECKING:
+    import numpy as np
+    import torch
+
+    from pipelines.train import TrainPlan
 
 SYNTH_RECORD = "sfcli-synth.json"
 CONFIG_NAME = "sfcli-config.toml"
@@ -128,3 +135,130 @@ def demo(workdir: Path, cfg: Config, quiet: bool = False) -> dict:
         inspect_mod.print_description(inspect_mod.describe(ingest_out))
         StageRun("demo").say(f"dataset {data}, preview {data / 'preview.png'}, store {ingest_out}")
     return results
+
+
+# ----------------------------------------------------------------------------- phase 1
+def pick_device(name: str) -> "torch.device":
+    """``auto`` -> CUDA when present, else CPU; ``cpu`` / ``cuda`` / ``cuda:1`` as given."""
+    import torch
+
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise StageError(f"--device {name}: CUDA is not available on this machine; use --device cpu")
+    return torch.device(name)
+
+
+def checkpoint_state(out: Path) -> bool | None:
+    """None if no checkpoint and no resume state; True if ``out`` is complete; False if only ``out.resume`` is."""
+    from pipelines.train import resume_path
+
+    if out.is_file():
+        return True
+    return False if resume_path(out).is_file() else None
+
+
+def split_rows(split_index: "np.ndarray", names: list[str], split: str | None, default_suffix: str) -> "np.ndarray":
+    """Rows of the named split; default: the split whose name ends with ``default_suffix`` (else every row)."""
+    import numpy as np
+
+    if split is None:
+        match = [n for n in names if n.endswith(default_suffix)]
+        if not match:
+            return np.arange(len(split_index))
+        split = match[0]
+    if split not in names:
+        raise StageError(f"--split {split}: not in this ingest store (it has: {', '.join(names) or 'none'})")
+    rows = np.flatnonzero(split_index == names.index(split))
+    if not len(rows):
+        raise StageError(f"--split {split}: no samples of this split in the ingest store")
+    return rows
+
+
+def train_plan(t) -> "TrainPlan":
+    """The loop settings of a ``TrainConfig`` section."""
+    from pipelines.train import TrainPlan
+
+    return TrainPlan(t.steps, t.batch_size, t.lr, t.weight_decay, t.grad_clip, t.seed, t.log_every,
+                     t.checkpoint_every)
+
+
+def train_encoder(ingest_url: str, out: Path, cfg: Config, split: str | None, overwrite: bool, resume: bool,
+                  device: str, run: StageRun) -> dict:
+    """``sfcli train --stage encoder``: phase 1, single-frame detection + depth + stereo on images."""
+    from pipelines.data import IngestReader, PairDataset, collate_pairs
+    from pipelines.encoder import STRIDE, EncoderModel, phase1_loss
+    from pipelines.train import fit
+
+    out = Path(out)
+    mode = claim_output(out, overwrite, resume, checkpoint_state(out))
+    dev = pick_device(device)
+    reader = IngestReader(ingest_url)
+    rows = split_rows(reader.column("split"), reader.splits, split, "train")
+    t = cfg.train_encoder
+    torch_seed(t.seed)
+    model = EncoderModel(cfg).to(dev)
+    ingest_prov = stores.provenance(stores.open_store(ingest_url))
+    meta = {"stage": "encoder", "config": config_to_dict(cfg), "upstream": {"ingest": ingest_prov},
+            "fingerprint": fingerprint({"stage": "encoder", "config": config_to_dict(cfg), "ingest": ingest_prov,
+                                        "rows": int(len(rows))})}
+    run.say(f"phase 1 on {len(rows)} samples, {t.steps} steps of {t.batch_size} on {dev}")
+    ds = PairDataset(reader, rows, cfg.data, STRIDE, train=True, seed=t.seed)
+    result = fit(model, ds, collate_pairs, phase1_loss, train_plan(t), out, mode == "resume", run, meta,
+                 cfg.data.workers, dev)
+    save_config_beside(str(out), cfg)
+    run.bytes_written = out.stat().st_size
+    run.extra.update({"checkpoint": str(out), "final loss": f"{result['final_loss']:.4f}",
+                      "loss curve": str(out.with_name(out.stem + ".loss.png"))})
+    return run.print_summary()
+
+
+def torch_seed(seed: int) -> None:
+    """Seed torch's global RNG (model initialisation)."""
+    import torch
+
+    torch.manual_seed(seed)
+
+
+def load_stage_checkpoint(path: Path, stage: str, rerun: str) -> dict:
+    """A complete checkpoint written by ``stage``; anything else is refused naming ``rerun``."""
+    from pipelines.checkpoint import load_checkpoint
+
+    ckpt = load_checkpoint(path)
+    if ckpt.get("stage") != stage:
+        raise StageError(f"{path}: is a '{ckpt.get('stage')}' checkpoint, expected '{stage}'; run `{rerun}`")
+    if not ckpt.get("complete"):
+        raise StageError(f"{path}: checkpoint is incomplete; run `{rerun} --resume`")
+    return ckpt
+
+
+def features(ingest_url: str, checkpoint: Path, out: str, report: bool, overwrite: bool, resume: bool,
+             device: str, run: StageRun) -> dict:
+    """``sfcli features``: per-frame context and depth of every keyframe into features.zarr (+ depth report).
+
+    With ``report`` and a complete ``out``, only the depth report runs.
+    """
+    from pipelines.features import depth_report, run_features
+
+    ckpt = load_stage_checkpoint(Path(checkpoint), "encoder", "sfcli train --stage encoder")
+    stores.require_complete(ingest_url, "ingest", "sfcli ingest DATAROOT --out " + ingest_url)
+    dev = pick_device(device)
+    if not (report and stores.state(out) and not overwrite):
+        mode = claim_output(out, overwrite, resume, stores.state(out))
+        run_features(ingest_url, ckpt, out, mode, run, dev)
+        save_config_beside(out, _config_of(ckpt))
+        run.bytes_written = stores.stored_bytes(stores.open_store(out))
+    if report:
+        with run.phase("depth report"):
+            table = depth_report(ingest_url, ckpt, dev, run)
+        path = Path(str(out) + ".depth-report.json") if not is_url(out) else None
+        if path:
+            path.write_text(json.dumps(table, indent=2))
+            run.extra["depth report"] = str(path)
+    return run.print_summary()
+
+
+def _config_of(ckpt: dict) -> Config:
+    from pipelines.config import config_from_dict
+
+    return config_from_dict(ckpt["config"], "checkpoint config")

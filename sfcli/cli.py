@@ -90,6 +90,59 @@ def ingest(
                   run=StageRun("ingest", quiet))
 
 
+DeviceOpt = typer.Option("auto", help="auto (CUDA when present), cpu or cuda.")
+
+
+@app.command()
+@stage_command
+def train(
+    stage: str = typer.Option("head", help="encoder (phase 1: images) or head (phase 2: cached volumes)."),
+    ingest: str = typer.Option("work/ingest.zarr", help="ingest store."),
+    costvolume: Optional[str] = typer.Option(None, help="costvolume store (phase 2)."),
+    out: Path = typer.Option(None, help="Checkpoint to write (default work/encoder.pt or work/head.pt)."),
+    init: Optional[Path] = typer.Option(None, help="Phase 2: initialise matching weights from this checkpoint."),
+    split: Optional[str] = typer.Option(None, help="Training split (default: the store's *train split)."),
+    config: Optional[Path] = ConfigOpt,
+    device: str = DeviceOpt,
+    overwrite: bool = OverwriteOpt,
+    resume: bool = ResumeOpt,
+    debug: bool = DebugOpt,
+    quiet: bool = QuietOpt,
+) -> None:
+    """Train phase 1 (--stage encoder) or phase 2 (--stage head, the default)."""
+    from pipelines import stages
+
+    if stage == "encoder":
+        stages.train_encoder(ingest, out or Path("work/encoder.pt"), load_config(config), split, overwrite,
+                             resume, device, StageRun("train-encoder", quiet))
+    elif stage == "head":
+        if costvolume is None:
+            raise StageError("--costvolume is required for phase 2 (sfcli costvolume writes it)")
+        stages.train_head(costvolume, ingest, out or Path("work/head.pt"), init, load_config(config), split,
+                          overwrite, resume, device, StageRun("train", quiet))
+    else:
+        raise StageError(f"--stage {stage}: expected 'encoder' or 'head'")
+
+
+@app.command()
+@stage_command
+def features(
+    ingest: str = typer.Option("work/ingest.zarr", help="ingest store."),
+    checkpoint: Path = typer.Option(Path("work/encoder.pt"), help="Phase-1 encoder checkpoint."),
+    out: str = typer.Option("work/features.zarr", help="Output store (path or fsspec URL)."),
+    depth_report: bool = typer.Option(False, "--depth-report", help="Also measure depth against LiDAR."),
+    device: str = DeviceOpt,
+    overwrite: bool = OverwriteOpt,
+    resume: bool = ResumeOpt,
+    debug: bool = DebugOpt,
+    quiet: bool = QuietOpt,
+) -> None:
+    """Encode every keyframe with the frozen phase-1 encoder into features.zarr."""
+    from pipelines import stages
+
+    stages.features(ingest, checkpoint, out, depth_report, overwrite, resume, device, StageRun("features", quiet))
+
+
 @app.command()
 @stage_command
 def inspect(

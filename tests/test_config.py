@@ -4,7 +4,7 @@ from pathlib import Path
 
 import pytest
 
-from pipelines.config import Config, config_to_toml, fingerprint, load_config, replace_section
+from pipelines.config import Config, config_to_toml, fingerprint, load_config, replace_section, shipped_config
 from pipelines.contract import StageError
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -25,7 +25,8 @@ def test_shipped_configs_load_and_round_trip(name, tmp_path):
 
 
 def test_synthetic_config_is_the_embedded_default():
-    assert load_config(CONFIGS / "synthetic.toml") == Config()
+    assert load_config(None) == load_config(CONFIGS / "synthetic.toml")
+    assert shipped_config("tiny.toml").read_text() == (CONFIGS / "tiny.toml").read_text()
 
 
 def test_configs_are_frozen():

@@ -1,0 +1,103 @@
+"""The phase-1 model (DESIGN section 3): images -> depth + context -> BEV -> per-frame BEV layers -> head.
+
+``EncoderModel`` is what ``sfcli train --stage encoder`` trains and what its checkpoint holds. Its
+submodules keep fixed names that later stages load by prefix: ``encoder.*`` (backbone, neck, depth net,
+stereo), ``bev_layers.*`` (per-frame BEV layers, used by ``costvolume``), ``bev_encoder.*`` and
+``head.*`` (the single-frame detector; the head's weights can initialise phase 2).
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from pipelines.bev import BevEncoder, FrameBevLayers
+from pipelines.config import Config
+from pipelines.depthnet import DepthEncoder, EncoderOutput
+from pipelines.geometry import BevGrid
+from pipelines.head import CenterPointHead, build_targets, centerpoint_loss
+from pipelines.splat import depth_bin_index, plan_splat, splat
+from pipelines.stereo import PrevFrame
+
+STRIDE = 16
+
+
+def bev_grid(cfg: Config) -> BevGrid:
+    """The configured BEV grid."""
+    g = cfg.grid
+    return BevGrid(g.x_min, g.x_max, g.y_min, g.y_max, g.cell)
+
+
+def bev_to_frame(depth_probs: Tensor, context: Tensor, cam2bev: Tensor, intrinsics: Tensor, ida: Tensor,
+                 image_size: tuple[int, int], depths: Tensor, grid: BevGrid, z_range: tuple[float, float]) -> Tensor:
+    """Lift-splat one frame per sample: probs ``B x N x D x h x w``, context ``B x N x C x h x w`` -> ``B x C x H x W``."""
+    plan = plan_splat(cam2bev, intrinsics, ida, image_size, depth_probs.shape[-2:], depths, grid, z_range)
+    return splat(depth_probs, context, plan)
+
+
+class EncoderModel(nn.Module):
+    """Single-frame detector with short-term stereo: the phase-1 network."""
+
+    def __init__(self, cfg: Config):
+        super().__init__()
+        m = cfg.model
+        self.cfg, self.grid = cfg, bev_grid(cfg)
+        self.encoder = DepthEncoder(m)
+        self.bev_layers = FrameBevLayers(m.context_channels)
+        self.bev_encoder = BevEncoder(m.context_channels, widths=tuple(m.bev_widths), out_ch=m.bev_out_channels)
+        self.head = CenterPointHead(m.bev_out_channels, share_ch=m.head_channels, head_ch=m.head_channels)
+        self.z_range = (m.z_min, m.z_max)
+
+    @property
+    def depths(self) -> Tensor:
+        return self.encoder.depths
+
+    def encode(self, batch: dict) -> EncoderOutput:
+        """Depth logits and context of the current frame, stereo-matched against the previous one."""
+        images = batch["images"]  # B x 2 x N x 3 x H x W (current, previous)
+        prev = None
+        if self.encoder.stereo is not None:
+            with torch.no_grad():
+                match = self.encoder.matching_features(images[:, 1])
+            prev = PrevFrame(match, batch["prev_intrinsics"], batch["ida"], batch["curr2prev"])
+        return self.encoder(images[:, 0], batch["intrinsics"], batch["sensor2ego"], batch["ida"], prev)
+
+    def frame_bev(self, out: EncoderOutput, batch: dict) -> Tensor:
+        """Per-frame BEV map after the BEV layers: ``B x C x H x W``."""
+        probs = out.depth_logits.softmax(2)
+        bev = bev_to_frame(probs, out.context, batch["cam2bev"], batch["intrinsics"], batch["ida"],
+                           tuple(batch["images"].shape[-2:]), self.depths, self.grid, self.z_range)
+        return self.bev_layers(bev)
+
+    def forward(self, batch: dict) -> tuple[list[dict[str, Tensor]], Tensor]:
+        """Head predictions per task and the depth logits ``B x N x D x h x w``."""
+        out = self.encode(batch)
+        return self.head(self.bev_encoder(self.frame_bev(out, batch))), out.depth_logits
+
+
+def depth_loss(depth_logits: Tensor, depth_target: Tensor, depths_cfg: tuple[float, float, float]) -> Tensor:
+    """BCE of softmax depth against one-hot LiDAR bins over cells with a target.
+
+    depth_logits ``B x N x D x h x w``, depth_target ``B x N x h x w`` metres (0 = no LiDAR point).
+    """
+    idx = depth_bin_index(depth_target, *depths_cfg)  # B x N x h x w, -1 outside
+    valid = idx >= 0
+    if not valid.any():
+        return depth_logits.sum() * 0.0
+    probs = depth_logits.softmax(2).permute(0, 1, 3, 4, 2)[valid]  # V x D
+    onehot = F.one_hot(idx[valid], probs.shape[-1]).float()
+    with torch.autocast(device_type=probs.device.type, enabled=False):
+        bce = F.binary_cross_entropy(probs.float().clamp(1e-6, 1 - 1e-6), onehot, reduction="none").sum(-1)
+    return bce.mean()
+
+
+def phase1_loss(model: EncoderModel, batch: dict) -> tuple[Tensor, dict[str, float]]:
+    """Depth BCE (weighted) + CenterPoint detection loss (velocity weight from ``[train_encoder]``)."""
+    cfg = model.cfg
+    preds, depth_logits = model(batch)
+    targets = build_targets(batch["boxes"], model.grid, max_objs=cfg.data.max_boxes, device=depth_logits.device)
+    det = centerpoint_loss(preds, targets, vel_weight=cfg.train_encoder.velocity_weight)
+    d = depth_loss(depth_logits, batch["depth"], (cfg.model.depth_min, cfg.model.depth_max, cfg.model.depth_step))
+    total = det["total"] + cfg.train_encoder.depth_weight * d
+    return total, {"loss_depth": float(d.detach()), "loss_heatmap": float(det["heatmap"].detach()),
+                   "loss_bbox": float(det["bbox"].detach())}

@@ -1,0 +1,194 @@
+"""``sfcli features``: the frozen phase-1 encoder over every keyframe, in scene order, into features.zarr.
+
+Store layout (stage ``features``; row i = ingest row i):
+
+| array | shape | dtype | meaning |
+|---|---|---|---|
+| ``frames/context`` | ``[N, 6, C, h, w]`` | float16 | context features at stride 16 |
+| ``frames/depth`` | ``[N, 6, D, h, w]`` | float16 | depth probabilities (mono + stereo), softmax over D |
+| ``frames/ida`` | ``[N, 6, 3, 3]`` | float32 | the test-time image transform (original pixel -> network pixel) |
+| ``done`` | ``[N]`` | bool | per-row completion (resume) |
+
+Attributes: ``image_size``, ``feature_hw``, ``depth_bins`` {min, max, step}, ``context_channels``, ``num_frames``,
+``upstream`` {ingest, encoder}. Stereo matches each frame against the previous keyframe, whose matching
+features are kept from the previous step (a scene's first frame matches against itself).
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+import zarr
+
+from pipelines import stores
+from pipelines.config import Config, config_to_dict
+from pipelines.contract import StageError, StageRun, human_bytes
+from pipelines.data import IngestReader, PairDataset
+from pipelines.encoder import STRIDE, EncoderModel
+from pipelines.stereo import PrevFrame
+
+
+def feature_shape(cfg: Config) -> tuple[int, int]:
+    """(h, w) of the stride-16 feature maps."""
+    h, w = cfg.data.image_size
+    return h // STRIDE, w // STRIDE
+
+
+def frame_batch(ds: PairDataset, row: int) -> dict:
+    """Test-time inputs of one row as a batch of one (current images only)."""
+    item = ds[(int(np.searchsorted(ds.rows, row)), 0)]
+    return {k: v[None] for k, v in item.items() if torch.is_tensor(v)}
+
+
+def encode_frame(model: EncoderModel, batch: dict, prev: PrevFrame | None):
+    """Encoder outputs of one frame against ``prev`` (None: the frame matches against itself)."""
+    images = batch["images"][:, 0]  # 1 x N x 3 x H x W
+    return model.encoder(images, batch["intrinsics"], batch["sensor2ego"], batch["ida"], prev)
+
+
+def scene_runs(scene: np.ndarray) -> list[np.ndarray]:
+    """Rows of each scene, in order: ``[N]`` scene index -> list of row arrays."""
+    starts = np.flatnonzero(np.r_[True, scene[1:] != scene[:-1]])
+    return np.split(np.arange(len(scene)), starts[1:])
+
+
+def create_features_store(out: str, reader: IngestReader, ckpt: dict, cfg: Config, ingest_prov: dict) -> zarr.Group:
+    """Empty features store with provenance and ``done`` flags."""
+    n, (h, w), m = reader.num_samples, feature_shape(cfg), cfg.model
+    g = stores.create_store(out, "features", config_to_dict(cfg),
+                            {"ingest": ingest_prov, "encoder": {"stage": "encoder", "fingerprint": ckpt["fingerprint"]}},
+                            image_size=list(cfg.data.image_size), feature_hw=[h, w], num_frames=n,
+                            depth_bins={"min": m.depth_min, "max": m.depth_max, "step": m.depth_step},
+                            context_channels=m.context_channels)
+    stores.empty(g, "frames/context", (n, 6, m.context_channels, h, w), np.float16)
+    stores.empty(g, "frames/depth", (n, 6, m.depth_bins, h, w), np.float16)
+    stores.empty(g, "frames/ida", (n, 6, 3, 3), np.float32)
+    stores.empty(g, "done", (n,), bool, chunk_rows=n, fill_value=False)
+    return g
+
+
+def features_bytes(cfg: Config, n: int) -> int:
+    """Uncompressed bytes of the feature arrays for ``n`` frames."""
+    h, w = feature_shape(cfg)
+    return n * 6 * (cfg.model.context_channels + cfg.model.depth_bins) * h * w * 2
+
+
+@torch.no_grad()
+def run_features(ingest: str, ckpt: dict, out: str, mode: str, run: StageRun,
+                 device: torch.device = torch.device("cpu")) -> dict:
+    """Encode every keyframe of ``ingest`` with the checkpoint's encoder into ``out`` (resumable)."""
+    from pipelines.config import config_from_dict
+
+    cfg = config_from_dict(ckpt["config"], "checkpoint config")
+    reader = IngestReader(ingest)
+    model = EncoderModel(cfg)
+    model.load_state_dict(ckpt["model"])
+    model.to(device).eval()
+    ingest_prov = stores.provenance(stores.open_store(ingest))
+    n = reader.num_samples
+    run.say(f"features: {n} frames x {features_bytes(cfg, 1) / 1e6:.1f} MB = "
+            f"{human_bytes(features_bytes(cfg, n))} (float16, before compression)")
+    if mode == "resume":
+        group = stores.open_store(out, "r+")
+        if group.attrs["upstream"]["encoder"]["fingerprint"] != ckpt["fingerprint"]:
+            raise StageError(f"{out}: was started with another encoder checkpoint; rerun with --overwrite")
+    else:
+        group = create_features_store(out, reader, ckpt, cfg, ingest_prov)
+    done = stores.rows_done(group)
+    ds = PairDataset(reader, np.arange(n), cfg.data, STRIDE, train=False, pairs=False)
+    todo = [rows for rows in scene_runs(reader.column("scene")) if not done[rows].all()]
+    it = run.track((r for rows in todo for r in _scene_rows(rows, done)), int((~done).sum()), "frames")
+    with run.phase("encode"):
+        _encode_rows(it, ds, model, group, device)
+    run.items, run.item_name = int((~done).sum()), "frames"
+    fp = stores.finalize(group, {"ingest": ingest_prov["fingerprint"], "encoder": ckpt["fingerprint"]})
+    return {"fingerprint": fp}
+
+
+def _scene_rows(rows: np.ndarray, done: np.ndarray):
+    """Rows of one scene still to encode, each with whether its predecessor must be re-encoded first."""
+    for i, r in enumerate(rows):
+        if not done[r]:
+            yield int(r), (int(rows[i - 1]) if i > 0 else -1)
+
+
+def _encode_rows(rows, ds: PairDataset, model: EncoderModel, group, device: torch.device) -> None:
+    """Encode rows in scene order, keeping the previous frame's matching features for stereo."""
+    cache: dict[int, tuple[torch.Tensor, dict]] = {}
+    for row, prev_row in rows:
+        batch = {k: v.to(device) for k, v in frame_batch(ds, row).items()}
+        prev = None
+        if model.encoder.stereo is not None and prev_row >= 0:
+            if prev_row not in cache:  # resuming mid-scene: recompute the predecessor's matching features
+                pb = {k: v.to(device) for k, v in frame_batch(ds, prev_row).items()}
+                cache = {prev_row: (model.encoder.matching_features(pb["images"][:, 0]), pb)}
+            match, pb = cache[prev_row]
+            prev = PrevFrame(match, pb["intrinsics"], pb["ida"], batch["curr2prev"])
+        out = encode_frame(model, batch, prev)
+        cache = {row: (out.match, batch)} if out.match is not None else {}
+        group["frames/context"][row] = out.context[0].half().cpu().numpy()
+        group["frames/depth"][row] = out.depth_logits[0].softmax(1).half().cpu().numpy()
+        group["frames/ida"][row] = batch["ida"][0].cpu().numpy()
+        stores.mark_done(group, [row])
+
+
+# ----------------------------------------------------------------------------- depth quality
+DEPTH_BANDS = ((0.0, 20.0), (20.0, 40.0), (40.0, 58.0), (0.0, float("inf")))
+
+
+def depth_metrics(pred: np.ndarray, target: np.ndarray) -> dict[str, dict[str, float]]:
+    """abs-rel, RMSE and delta < 1.25 of depths ``[P]`` against LiDAR ``[P]`` (metres), per distance band."""
+    out = {}
+    for lo, hi in DEPTH_BANDS:
+        m = (target >= lo) & (target < hi)
+        p, t = pred[m], target[m]
+        name = f"{lo:g}-{hi:g} m" if np.isfinite(hi) else "all"
+        out[name] = {"abs_rel": float(np.mean(np.abs(p - t) / t)) if m.any() else float("nan"),
+                     "rmse": float(np.sqrt(np.mean((p - t) ** 2))) if m.any() else float("nan"),
+                     "delta_1.25": float(np.mean(np.maximum(p / t, t / p) < 1.25)) if m.any() else float("nan"),
+                     "points": int(m.sum())}
+    return out
+
+
+@torch.no_grad()
+def depth_report(ingest: str, ckpt: dict, device: torch.device, run: StageRun, split: str | None = None) -> dict:
+    """Depth (centre of the most probable bin) vs LiDAR at stride 16, mono only and mono + stereo, same weights."""
+    from pipelines.config import config_from_dict
+    from pipelines.stages import split_rows
+
+    cfg = config_from_dict(ckpt["config"], "checkpoint config")
+    reader = IngestReader(ingest)
+    rows = split_rows(reader.column("split"), reader.splits, split, "val")
+    model = EncoderModel(cfg)
+    model.load_state_dict(ckpt["model"])
+    model.to(device).eval()
+    ds = PairDataset(reader, rows, cfg.data, STRIDE, train=False)
+    depths = model.depths.cpu().numpy()
+    preds = {"mono": [], "mono+stereo": []}
+    targets = []
+    for i in run.track(range(len(rows)), len(rows), "depth report"):
+        batch = {k: v[None].to(device) for k, v in ds[(i, 0)].items() if torch.is_tensor(v)}
+        out = model.encode(batch)
+        target = batch["depth"][0].cpu().numpy()  # N x h x w
+        valid = (target >= cfg.model.depth_min) & (target < cfg.model.depth_max)
+        targets.append(target[valid])
+        for name, logits in (("mono", out.mono_logits), ("mono+stereo", out.depth_logits)):
+            preds[name].append(depths[logits[0].argmax(1).cpu().numpy()][valid])
+    target = np.concatenate(targets)
+    report = {name: depth_metrics(np.concatenate(p), target) for name, p in preds.items()}
+    _print_depth_report(report, run)
+    return report
+
+
+def _print_depth_report(report: dict, run: StageRun) -> None:
+    from rich.table import Table
+
+    from pipelines.contract import console
+
+    if run.quiet:
+        return
+    t = Table("model", "band", "abs-rel", "RMSE (m)", "δ<1.25", "points", title="depth vs LiDAR (stride 16)")
+    for name, bands in report.items():
+        for band, m in bands.items():
+            t.add_row(name, band, f"{m['abs_rel']:.3f}", f"{m['rmse']:.2f}", f"{m['delta_1.25']:.3f}",
+                      str(m["points"]))
+    console.print(t)
