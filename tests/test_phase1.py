@@ -1,0 +1,115 @@
+"""Phase 1 end to end on the tiny world: train --stage encoder, features (resumable), depth report."""
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipelines import stages, stores
+from pipelines.checkpoint import load_checkpoint
+from pipelines.config import load_config
+from pipelines.contract import StageError, StageRun
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory) -> dict:
+    cfg = load_config(REPO / "configs" / "tiny.toml")
+    root = tmp_path_factory.mktemp("phase1")
+    stages.synth(root / "data", cfg, False, False, False, StageRun("synth", quiet=True))
+    stages.ingest(root / "data", None, None, str(root / "ingest.zarr"), cfg, False, False, StageRun("i", quiet=True))
+    return {"root": root, "cfg": cfg, "ingest": str(root / "ingest.zarr")}
+
+
+@pytest.fixture(scope="module")
+def encoder(world) -> Path:
+    out = world["root"] / "encoder.pt"
+    stages.train_encoder(world["ingest"], out, world["cfg"], None, False, False, "cpu", StageRun("t", quiet=True))
+    return out
+
+
+def test_encoder_checkpoint_records_its_provenance(world, encoder):
+    ckpt = load_checkpoint(encoder)
+    assert ckpt["stage"] == "encoder" and ckpt["complete"] is True and ckpt["step"] == world["cfg"].train_encoder.steps
+    assert ckpt["upstream"]["ingest"]["fingerprint"] == stores.open_store(world["ingest"]).attrs["fingerprint"]
+    assert any(k.startswith("bev_layers.") for k in ckpt["model"]) and any(k.startswith("head.") for k in ckpt["model"])
+    assert (world["root"] / "encoder.pt.config.toml").is_file() and (world["root"] / "encoder.loss.png").is_file()
+    with pytest.raises(StageError, match="--overwrite"):
+        stages.train_encoder(world["ingest"], encoder, world["cfg"], None, False, False, "cpu",
+                             StageRun("t", quiet=True))
+
+
+def test_short_training_lowers_the_depth_loss(world):
+    cfg = dataclasses.replace(world["cfg"], train_encoder=dataclasses.replace(
+        world["cfg"].train_encoder, steps=16, lr=3e-3, log_every=1, checkpoint_every=1000))
+    out = world["root"] / "longer.pt"
+    stages.train_encoder(world["ingest"], out, cfg, None, False, False, "cpu", StageRun("t", quiet=True))
+    log = [json.loads(x) for x in (world["root"] / "longer.log.jsonl").read_text().splitlines()]
+    depth = np.array([r["loss_depth"] for r in log])
+    assert len(depth) == 16 and depth[-4:].mean() < 0.9 * depth[:4].mean()
+
+
+@pytest.fixture(scope="module")
+def features(world, encoder) -> str:
+    out = str(world["root"] / "features.zarr")
+    stages.features(world["ingest"], encoder, out, False, False, False, "cpu", StageRun("f", quiet=True))
+    return out
+
+
+def test_features_store_layout(world, features):
+    g = stores.open_store(features)
+    cfg, n = world["cfg"], stores.open_store(world["ingest"]).attrs["num_samples"]
+    h, w = cfg.data.image_size[0] // 16, cfg.data.image_size[1] // 16
+    assert g.attrs["complete"] and g.attrs["stage"] == "features" and g.attrs["feature_hw"] == [h, w]
+    assert g["frames/context"].shape == (n, 6, cfg.model.context_channels, h, w)
+    assert g["frames/depth"].shape == (n, 6, cfg.model.depth_bins, h, w) and g["frames/depth"].dtype == np.float16
+    np.testing.assert_allclose(np.asarray(g["frames/depth"][0], np.float32).sum(1), 1.0, atol=2e-2)
+    assert stores.rows_done(g).all()
+    assert g.attrs["upstream"]["encoder"]["fingerprint"] == load_checkpoint(Path(world["root"] / "encoder.pt"))[
+        "fingerprint"]
+
+
+def test_features_resume_equals_an_uninterrupted_run(world, encoder, features, monkeypatch):
+    import pipelines.features as feat
+
+    calls = {"n": 0}
+    real = feat.encode_frame
+
+    def dies_at_5(*a, **k):
+        calls["n"] += 1
+        if calls["n"] == 5:
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    out = str(world["root"] / "features-resumed.zarr")
+    monkeypatch.setattr(feat, "encode_frame", dies_at_5)
+    with pytest.raises(KeyboardInterrupt):
+        stages.features(world["ingest"], encoder, out, False, False, False, "cpu", StageRun("f", quiet=True))
+    monkeypatch.setattr(feat, "encode_frame", real)
+    assert stores.state(out) is False and stores.rows_done(stores.open_store(out)).sum() == 4
+    with pytest.raises(StageError, match="--resume"):
+        stages.features(world["ingest"], encoder, out, False, False, False, "cpu", StageRun("f", quiet=True))
+    stages.features(world["ingest"], encoder, out, False, False, True, "cpu", StageRun("f", quiet=True))
+    a, b = stores.open_store(features), stores.open_store(out)
+    for key in ("frames/context", "frames/depth", "frames/ida"):
+        np.testing.assert_array_equal(np.asarray(a[key][:]), np.asarray(b[key][:]))
+
+
+def test_depth_report_has_every_band(world, encoder, features):
+    stages.features(world["ingest"], encoder, features, True, False, False, "cpu", StageRun("f", quiet=True))
+    report = json.loads(Path(features + ".depth-report.json").read_text())
+    assert set(report) == {"mono", "mono+stereo"}
+    for bands in report.values():
+        assert set(bands) == {"0-20 m", "20-40 m", "40-58 m", "all"}
+        assert bands["all"]["points"] > 0 and 0 < bands["all"]["abs_rel"] < 10
+
+
+def test_features_refuses_a_non_encoder_checkpoint(world, tmp_path):
+    from pipelines.checkpoint import save_checkpoint
+
+    save_checkpoint(tmp_path / "head.pt", {"stage": "head", "complete": True})
+    with pytest.raises(StageError, match="expected 'encoder'"):
+        stages.features(world["ingest"], tmp_path / "head.pt", str(tmp_path / "f.zarr"), False, False, False,
+                        "cpu", StageRun("f", quiet=True))
