@@ -10,13 +10,15 @@ import json
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import numpy as np
+
 from pipelines import __version__, stores
 from pipelines.config import Config, config_to_dict, config_to_toml, fingerprint
 from pipelines.contract import StageError, StageRun, atomic_dir, claim_output, dir_bytes, human_bytes, is_url
 
 if TYPE_CHECKING:
-    import numpy as np
     import torch
+    import zarr
 
     from pipelines.train import TrainPlan
 
@@ -160,8 +162,6 @@ def checkpoint_state(out: Path) -> bool | None:
 
 def split_rows(split_index: "np.ndarray", names: list[str], split: str | None, default_suffix: str) -> "np.ndarray":
     """Rows of the named split; default: the split whose name ends with ``default_suffix`` (else every row)."""
-    import numpy as np
-
     if split is None:
         match = [n for n in names if n.endswith(default_suffix)]
         if not match:
@@ -180,7 +180,7 @@ def train_plan(t) -> "TrainPlan":
     from pipelines.train import TrainPlan
 
     return TrainPlan(t.steps, t.batch_size, t.lr, t.weight_decay, t.grad_clip, t.seed, t.log_every,
-                     t.checkpoint_every)
+                     t.checkpoint_every, t.ema)
 
 
 def train_encoder(ingest_url: str, out: Path, cfg: Config, split: str | None, overwrite: bool, resume: bool,
@@ -246,7 +246,7 @@ def features(ingest_url: str, checkpoint: Path, out: str, report: bool, overwrit
     if not (report and stores.state(out) and not overwrite):
         mode = claim_output(out, overwrite, resume, stores.state(out))
         run_features(ingest_url, ckpt, out, mode, run, dev)
-        save_config_beside(out, _config_of(ckpt))
+        save_config_beside(out, stored_config(ckpt["config"]))
         run.bytes_written = stores.stored_bytes(stores.open_store(out))
     if report:
         with run.phase("depth report"):
@@ -258,7 +258,109 @@ def features(ingest_url: str, checkpoint: Path, out: str, report: bool, overwrit
     return run.print_summary()
 
 
-def _config_of(ckpt: dict) -> Config:
+def stored_config(data: dict) -> Config:
+    """The resolved config recorded in a checkpoint or store."""
     from pipelines.config import config_from_dict
 
-    return config_from_dict(ckpt["config"], "checkpoint config")
+    return config_from_dict(data, "stored config")
+
+
+# ----------------------------------------------------------------------------- history
+def costvolume(features_url: str, ingest_url: str, checkpoint: Path, frames: int, out: str, overwrite: bool,
+               resume: bool, device: str, run: StageRun) -> dict:
+    """``sfcli costvolume --frames T``: per sample the current BEV map plus T warped previous ones."""
+    from pipelines.costvolume import run_costvolume
+
+    ckpt = load_stage_checkpoint(Path(checkpoint), "encoder", "sfcli train --stage encoder")
+    cfg = stored_config(ckpt["config"])
+    mode = claim_output(out, overwrite, resume, stores.state(out))
+    run_costvolume(features_url, ingest_url, Path(checkpoint), frames, out, cfg, run, mode,
+                   device=str(pick_device(device)))
+    save_config_beside(out, cfg)
+    return run.print_summary()
+
+
+# ----------------------------------------------------------------------------- phase 2 and eval
+def open_costvolume(url: str, ingest_url: str) -> "zarr.Group":
+    """A complete costvolume store built from this ingest store (else a StageError naming the command)."""
+    cv = stores.require_complete(url, "costvolume", "sfcli costvolume --frames T --out " + url)
+    ing = stores.require_complete(ingest_url, "ingest", "sfcli ingest DATAROOT --out " + ingest_url)
+    if cv.attrs["upstream"]["ingest"]["fingerprint"] != ing.attrs["fingerprint"]:
+        raise StageError(f"{url}: was built from another ingest store than {ingest_url}; rerun `sfcli features` "
+                         f"and `sfcli costvolume` on it")
+    return cv
+
+
+def train_head(costvolume_url: str, ingest_url: str, out: Path, init: Path | None, cfg: Config,
+               split: str | None, overwrite: bool, resume: bool, device: str, run: StageRun) -> dict:
+    """``sfcli train``: phase 2 on cached volumes (history fusion + BEV encoder + head)."""
+    from pipelines.checkpoint import load_checkpoint
+    from pipelines.phase2 import HeadModel, VolumeDataset, collate_volumes, init_from, phase2_loss
+    from pipelines.train import fit
+
+    out = Path(out)
+    cv = open_costvolume(costvolume_url, ingest_url)
+    mode = claim_output(out, overwrite, resume, checkpoint_state(out))
+    cfg = _with_model_of(cfg, cv)
+    frames, dev = int(cv.attrs["frames"]), pick_device(device)
+    ing = stores.open_store(ingest_url)
+    rows = split_rows(np.asarray(ing["samples/split"][:]), list(ing.attrs["splits"]), split, "train")
+    torch_seed(cfg.train.seed)
+    model = HeadModel(cfg, frames).to(dev)
+    if init is not None:
+        copied = init_from(model, load_checkpoint(init)["model"])
+        run.say(f"initialised {len(copied)} tensors from {init}")
+    up = {"costvolume": stores.provenance(cv), "ingest": stores.provenance(ing)}
+    meta = {"stage": "head", "frames": frames, "config": config_to_dict(cfg), "upstream": up,
+            "fingerprint": fingerprint({"stage": "head", "config": config_to_dict(cfg), "upstream": up})}
+    run.say(f"phase 2 on {len(rows)} samples x {frames + 1} frames, {cfg.train.steps} steps of "
+            f"{cfg.train.batch_size} on {dev}")
+    ds = VolumeDataset(costvolume_url, ingest_url, rows, cfg, train=True, seed=cfg.train.seed)
+    result = fit(model, ds, collate_volumes, phase2_loss, train_plan(cfg.train), out, mode == "resume", run, meta,
+                 cfg.data.workers, dev)
+    save_config_beside(str(out), cfg)
+    run.bytes_written = out.stat().st_size
+    run.extra.update({"checkpoint": str(out), "final loss": f"{result['final_loss']:.4f}"})
+    return run.print_summary()
+
+
+def _with_model_of(cfg: Config, cv: "zarr.Group") -> Config:
+    """``cfg`` with the [model] and [grid] the costvolume was built with (they fix the volume's shape)."""
+    import dataclasses
+
+    built = stored_config(cv.attrs["config"])
+    return dataclasses.replace(cfg, model=built.model, grid=built.grid)
+
+
+def evaluate(ingest_url: str, out_dir: Path, split: str | None, costvolume_url: str | None,
+             checkpoint: Path | None, submission: Path | None, device: str, run: StageRun) -> dict:
+    """``sfcli eval``: a head checkpoint on a costvolume store, or any submission file, against ingest GT."""
+    from pipelines.evaluate import run_eval, split_samples
+    from pipelines.phase2 import HeadModel, VolumeDataset, predict
+
+    if (submission is None) == (checkpoint is None):
+        raise StageError("pass either --checkpoint (with --costvolume) or --submission")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if submission is not None:
+        summary = run_eval(ingest_url, out_dir, split, run, submission=Path(submission))
+        return {"metrics": summary, **run.print_summary()}
+    if costvolume_url is None:
+        raise StageError("--costvolume is required with --checkpoint")
+    cv = open_costvolume(costvolume_url, ingest_url)
+    ckpt = load_stage_checkpoint(Path(checkpoint), "head", "sfcli train --costvolume ...")
+    if ckpt["frames"] != int(cv.attrs["frames"]):
+        raise StageError(f"{checkpoint}: trained on {ckpt['frames']} history frames, {costvolume_url} has "
+                         f"{cv.attrs['frames']}; evaluate with the matching costvolume")
+    cfg = stored_config(ckpt["config"])
+    dev = pick_device(device)
+    model = HeadModel(cfg, ckpt["frames"]).to(dev)
+    model.load_state_dict(ckpt["ema"] if ckpt.get("ema") else ckpt["model"])
+    rows = split_samples(stores.open_store(ingest_url), split)
+    ds = VolumeDataset(costvolume_url, ingest_url, rows, cfg, train=False)
+    with run.phase("predict"):
+        preds = predict(model, ds, cfg.train.batch_size, dev, lambda it, n: run.track(it, n, "batches"))
+    with run.phase("metric"):
+        summary = run_eval(ingest_url, out_dir, split, run, preds=preds)
+    run.items, run.item_name = len(rows), "samples"
+    return {"metrics": summary, **run.print_summary()}

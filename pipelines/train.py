@@ -36,6 +36,23 @@ class TrainPlan:
     seed: int
     log_every: int
     checkpoint_every: int
+    ema: float = 0.0
+
+
+class Ema:
+    """Exponential moving average of a model's floating-point state (``decay`` per step; 0 disables)."""
+
+    def __init__(self, model: torch.nn.Module, decay: float) -> None:
+        self.decay = decay
+        self.state = {k: v.detach().clone() for k, v in model.state_dict().items()} if decay > 0 else {}
+
+    @torch.no_grad()
+    def update(self, model: torch.nn.Module) -> None:
+        for k, v in model.state_dict().items() if self.decay > 0 else ():
+            if v.dtype.is_floating_point:
+                self.state[k].mul_(self.decay).add_(v.detach(), alpha=1 - self.decay)
+            else:
+                self.state[k].copy_(v)
 
 
 def batch_order(num_items: int, batch_size: int, seed: int, epoch: int) -> list[np.ndarray]:
@@ -60,7 +77,7 @@ def resume_path(out: Path) -> Path:
     return out.with_name(out.name + ".resume")
 
 
-def _restore(model: torch.nn.Module, opt: torch.optim.Optimizer, out: Path, resume: bool) -> int:
+def _restore(model: torch.nn.Module, opt: torch.optim.Optimizer, ema: Ema, out: Path, resume: bool) -> int:
     state = resume_path(out)
     if not resume:
         return 0
@@ -69,13 +86,15 @@ def _restore(model: torch.nn.Module, opt: torch.optim.Optimizer, out: Path, resu
     ckpt = load_checkpoint(state)
     model.load_state_dict(ckpt["model"])
     opt.load_state_dict(ckpt["optimizer"])
+    if ckpt.get("ema"):
+        ema.state = ckpt["ema"]
     torch.set_rng_state(ckpt["torch_rng"])
     return int(ckpt["step"])
 
 
-def _save(path: Path, model, opt, step: int, meta: dict, complete: bool) -> None:
-    save_checkpoint(path, {"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step,
-                           "torch_rng": torch.get_rng_state(), "complete": complete, **meta})
+def _save(path: Path, model, opt, ema: Ema, step: int, meta: dict, complete: bool) -> None:
+    save_checkpoint(path, {"model": model.state_dict(), "optimizer": opt.state_dict(), "ema": ema.state or None,
+                           "step": step, "torch_rng": torch.get_rng_state(), "complete": complete, **meta})
 
 
 class _Batches(torch.utils.data.Sampler):
@@ -104,7 +123,8 @@ def fit(model: torch.nn.Module, dataset: torch.utils.data.Dataset, collate: Call
     torch.manual_seed(plan.seed)
     opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=plan.lr,
                             weight_decay=plan.weight_decay)
-    start = _restore(model, opt, out, resume)
+    ema = Ema(model, plan.ema)
+    start = _restore(model, opt, ema, out, resume)
     log_path = out.with_name(out.stem + ".log.jsonl")
     _truncate_log(log_path, start)
     loader = torch.utils.data.DataLoader(dataset, batch_sampler=_Batches(plan, len(dataset), start),
@@ -124,16 +144,17 @@ def fit(model: torch.nn.Module, dataset: torch.utils.data.Dataset, collate: Call
             loss.backward()
             gnorm = torch.nn.utils.clip_grad_norm_(model.parameters(), plan.grad_clip)
             opt.step()
+            ema.update(model)
         n = plan.batch_size * (step + 1 - start)
         last = {"step": step + 1, "loss": loss.item(), "grad_norm": float(gnorm), **parts,
                 "samples_per_s": n / max(time.perf_counter() - t0, 1e-9)}
         _append_log(log_path, last, (step + 1) % plan.log_every == 0 or step + 1 == plan.steps or step == start)
         if (step + 1) % plan.checkpoint_every == 0 and step + 1 < plan.steps:
             with run.phase("checkpoint"):
-                _save(resume_path(out), model, opt, step + 1, meta, complete=False)
+                _save(resume_path(out), model, opt, ema, step + 1, meta, complete=False)
         data_t = time.perf_counter()
     run.items, run.item_name = plan.batch_size * (plan.steps - start), "samples"
-    _save(out, model, opt, plan.steps, meta, complete=True)
+    _save(out, model, opt, ema, plan.steps, meta, complete=True)
     resume_path(out).unlink(missing_ok=True)
     plot_losses(log_path, out.with_name(out.stem + ".loss.png"))
     return {"final_loss": last.get("loss", math.nan), "log": str(log_path)}

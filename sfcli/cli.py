@@ -145,6 +145,46 @@ def features(
 
 @app.command()
 @stage_command
+def costvolume(
+    frames: int = typer.Option(16, help="T, the number of previous keyframes per sample (0: no history)."),
+    features: str = typer.Option("work/features.zarr", help="features store."),
+    ingest: str = typer.Option("work/ingest.zarr", help="ingest store."),
+    checkpoint: Path = typer.Option(Path("work/encoder.pt"), help="Phase-1 encoder checkpoint."),
+    out: Optional[str] = typer.Option(None, help="Output store (default work/costvolume-T.zarr)."),
+    device: str = DeviceOpt,
+    overwrite: bool = OverwriteOpt,
+    resume: bool = ResumeOpt,
+    debug: bool = DebugOpt,
+    quiet: bool = QuietOpt,
+) -> None:
+    """Build per-sample BEV history volumes: the current map plus T previous maps warped into its frame."""
+    from pipelines import stages
+
+    stages.costvolume(features, ingest, checkpoint, frames, out or f"work/costvolume-{frames}.zarr", overwrite,
+                      resume, device, StageRun("costvolume", quiet))
+
+
+@app.command("eval")
+@stage_command
+def eval_(
+    ingest: str = typer.Option("work/ingest.zarr", help="ingest store (GT)."),
+    costvolume: Optional[str] = typer.Option(None, help="costvolume store to predict from."),
+    checkpoint: Optional[Path] = typer.Option(None, help="Phase-2 head checkpoint."),
+    submission: Optional[Path] = typer.Option(None, help="Evaluate this submission JSON instead (any tool's)."),
+    out: Path = typer.Option(Path("work/eval"), help="Output folder."),
+    split: Optional[str] = typer.Option(None, help="Evaluated split (default: the store's *val split)."),
+    device: str = DeviceOpt,
+    debug: bool = DebugOpt,
+    quiet: bool = QuietOpt,
+) -> None:
+    """nuScenes detection metrics (mAP, TP errors, NDS) with plots and BEV renders."""
+    from pipelines import stages
+
+    stages.evaluate(ingest, out, split, costvolume, checkpoint, submission, device, StageRun("eval", quiet))
+
+
+@app.command()
+@stage_command
 def inspect(
     path: str = typer.Argument(..., help="A store, checkpoint or dataset root."),
     as_json: bool = typer.Option(False, "--json", help="Print JSON instead of tables."),

@@ -89,3 +89,17 @@ def test_training_lowers_the_loss(tmp_path):
     fit(model, Toy(), collate, loss_fn, _plan(60), tmp_path / "m.pt", False, StageRun("t", quiet=True), {})
     log = [json.loads(x) for x in (tmp_path / "m.log.jsonl").read_text().splitlines()]
     assert log[-1]["loss"] < 0.1 * log[0]["loss"]
+
+
+def test_ema_tracks_the_weights_and_is_checkpointed(tmp_path):
+    import dataclasses
+
+    torch.manual_seed(0)
+    model = torch.nn.Linear(1, 1)
+    plan = dataclasses.replace(_plan(30), ema=0.9)
+    fit(model, Toy(), collate, loss_fn, plan, tmp_path / "e.pt", False, StageRun("t", quiet=True), {})
+    ema = load_checkpoint(tmp_path / "e.pt")["ema"]
+    assert set(ema) == set(model.state_dict())
+    # The average lags the trained weight but has moved most of the way from the initial one.
+    assert not torch.equal(ema["weight"], model.weight.detach())
+    assert abs(float(ema["weight"]) - float(model.weight)) < 0.5

@@ -1,0 +1,141 @@
+"""Phase 2 (DESIGN section 3): cached history volumes -> history fusion -> BEV encoder -> CenterPoint head.
+
+``HeadModel`` is what ``sfcli train`` (phase 2) trains and ``sfcli eval`` runs. It reads a costvolume store
+(``volume [N, T+1, C, H, W]``, ``ages [N, T+1]``) and the ingest store's GT boxes; BEV augmentation
+resamples whole volumes and moves the boxes with the same 4x4.
+"""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from pipelines import stores
+from pipelines.bev import BevEncoder
+from pipelines.bev_aug import augment_bev, augment_boxes, random_bev_augment
+from pipelines.config import Config, DataConfig
+from pipelines.decode import decode
+from pipelines.encoder import bev_grid
+from pipelines.head import CenterPointHead, build_targets, centerpoint_loss
+from pipelines.data import BOX_KEYS
+
+
+class HistoryFusion(nn.Module):
+    """[current, T previous] maps + their ages -> one fused map (SOLOFusion's long-term fusion).
+
+    Each frame gets its age in seconds as an extra channel, a shared 1x1 conv (C+1 -> C), then a 1x1 conv over
+    the (T+1) C stacked channels -> 2C.
+    """
+
+    def __init__(self, channels: int, frames: int):
+        super().__init__()
+        self.per_frame = nn.Sequential(nn.Conv2d(channels + 1, channels, 1, bias=False), nn.BatchNorm2d(channels),
+                                       nn.ReLU(inplace=True))
+        self.fuse = nn.Sequential(nn.Conv2d((frames + 1) * channels, 2 * channels, 1, bias=False),
+                                  nn.BatchNorm2d(2 * channels), nn.ReLU(inplace=True))
+
+    def forward(self, volume: Tensor, ages: Tensor) -> Tensor:
+        """volume ``B x (T+1) x C x H x W``, ages ``B x (T+1)`` seconds -> ``B x 2C x H x W``."""
+        b, f, c, h, w = volume.shape
+        age = ages.to(volume.dtype)[:, :, None, None, None].expand(b, f, 1, h, w)
+        x = self.per_frame(torch.cat([volume, age], 2).flatten(0, 1))  # (B F) x C x H x W
+        return self.fuse(x.view(b, f * c, h, w))
+
+
+class HeadModel(nn.Module):
+    """History fusion + BEV encoder + the CenterPoint head (the same head class phase 1 uses)."""
+
+    def __init__(self, cfg: Config, frames: int):
+        super().__init__()
+        m = cfg.model
+        self.cfg, self.grid, self.frames = cfg, bev_grid(cfg), frames
+        self.fusion = HistoryFusion(m.context_channels, frames)
+        self.bev_encoder = BevEncoder(2 * m.context_channels, widths=tuple(m.bev_widths), out_ch=m.bev_out_channels)
+        self.head = CenterPointHead(m.bev_out_channels, share_ch=m.head_channels, head_ch=m.head_channels)
+
+    def forward(self, batch: dict) -> list[dict[str, Tensor]]:
+        """Per-task head maps for ``batch['volume']`` ``B x (T+1) x C x H x W``."""
+        return self.head(self.bev_encoder(self.fusion(batch["volume"], batch["ages"])))
+
+
+def init_from(model: nn.Module, state: dict[str, Tensor]) -> list[str]:
+    """Copy every tensor of ``state`` whose name and shape match ``model``'s; returns the names copied."""
+    own = model.state_dict()
+    same = {k: v for k, v in state.items() if k in own and own[k].shape == v.shape}
+    own.update(same)
+    model.load_state_dict(own)
+    return sorted(same)
+
+
+def phase2_loss(model: HeadModel, batch: dict) -> tuple[Tensor, dict[str, float]]:
+    """CenterPoint loss with the ``[train]`` velocity weight."""
+    preds = model(batch)
+    targets = build_targets(batch["boxes"], model.grid, max_objs=model.cfg.data.max_boxes,
+                            device=batch["volume"].device)
+    det = centerpoint_loss(preds, targets, vel_weight=model.cfg.train.velocity_weight)
+    return det["total"], {"loss_heatmap": float(det["heatmap"].detach()), "loss_bbox": float(det["bbox"].detach())}
+
+
+class VolumeDataset(torch.utils.data.Dataset):
+    """``dataset[(index, epoch)]`` -> one cached volume, its ages and its (augmented) GT boxes."""
+
+    def __init__(self, costvolume: str, ingest: str, rows: np.ndarray, cfg: Config, train: bool, seed: int = 0):
+        self.costvolume, self.ingest, self.rows = costvolume, ingest, rows
+        self.data_cfg: DataConfig = cfg.data
+        self.grid, self.train, self.seed = bev_grid(cfg), train, seed
+        self._pid = -1
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def _open(self) -> None:
+        if self._pid != os.getpid():  # zarr's event loop does not survive fork: open in each worker
+            self._cv, self._ing = stores.open_store(self.costvolume), stores.open_store(self.ingest)
+            self._ages = np.asarray(self._cv["ages"][:], np.float32)
+            self._off = stores.ragged_offsets(self._ing, "boxes/center")
+            self._pid = os.getpid()
+
+    def boxes(self, row: int) -> dict[str, np.ndarray]:
+        """GT boxes of one ingest row (BEV frame)."""
+        a, b = int(self._off[row]), int(self._off[row + 1])
+        return {k: np.asarray(self._ing[f"boxes/{k}/values"][a:b]) for k in BOX_KEYS}
+
+    def __getitem__(self, key: tuple[int, int]) -> dict:
+        self._open()
+        index, epoch = key
+        row = int(self.rows[index])
+        volume = torch.from_numpy(np.asarray(self._cv["volume"][row], np.float32))  # (T+1) x C x H x W
+        boxes = self.boxes(row)
+        if self.train:
+            m = self._bev_aug(np.random.default_rng([self.seed, epoch, row]))
+            volume, boxes = augment_bev(volume, m, self.grid), augment_boxes(boxes, m)
+        return {"volume": volume, "ages": torch.from_numpy(self._ages[row]),
+                "boxes": {k: v[: self.data_cfg.max_boxes] for k, v in boxes.items()}, "row": row}
+
+    def _bev_aug(self, rng: np.random.Generator) -> np.ndarray:
+        c = self.data_cfg
+        rot = np.deg2rad(c.bev_rotate_deg)
+        flip = 0.5 if c.bev_flip else 0.0
+        return random_bev_augment(rng, (-rot, rot), c.bev_scale, flip, flip)
+
+
+def collate_volumes(items: list[dict]) -> dict:
+    """Stack volumes and ages; boxes stay a list of per-sample dicts."""
+    return {"volume": torch.stack([it["volume"] for it in items]), "ages": torch.stack([it["ages"] for it in items]),
+            "boxes": [it["boxes"] for it in items], "row": torch.tensor([it["row"] for it in items])}
+
+
+@torch.no_grad()
+def predict(model: HeadModel, dataset: VolumeDataset, batch_size: int, device: torch.device,
+            progress=lambda it, n: it) -> list[dict[str, np.ndarray]]:
+    """Decoded BEV-frame boxes (numpy dicts, best first) for every row of ``dataset``, in order."""
+    model.eval()
+    out: list[dict[str, np.ndarray]] = []
+    starts = range(0, len(dataset), batch_size)
+    for s in progress(starts, len(starts)):
+        batch = collate_volumes([dataset[(i, 0)] for i in range(s, min(s + batch_size, len(dataset)))])
+        preds = model({"volume": batch["volume"].to(device), "ages": batch["ages"].to(device)})
+        out += [{k: v.cpu().numpy() for k, v in d.items()} for d in decode(preds, model.grid)]
+    return out
