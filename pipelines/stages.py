@@ -116,27 +116,40 @@ def ingest(dataroot: Path, version: str | None, split: str | None, out: str, cfg
 
 
 # ----------------------------------------------------------------------------- demo
-def demo(workdir: Path, cfg: Config, quiet: bool = False) -> dict:
+def demo(workdir: Path, cfg: Config, quiet: bool = False, frames: int = 16) -> dict:
     """``sfcli demo``: every stage on the embedded default, reusing stages already complete in ``workdir``."""
-    from pipelines import inspect as inspect_mod
-
-    workdir = Path(workdir)
-    data, ingest_out = workdir / "data", str(workdir / "ingest.zarr")
-    results: dict = {}
-    if synth_state(data):
-        StageRun("synth", quiet).say(f"reusing {data}")
-    else:
-        results["synth"] = synth(data, cfg, preview=True, overwrite=False, resume=synth_state(data) is False,
-                                 run=StageRun("synth", quiet))
-    if stores.state(ingest_out):
-        StageRun("ingest", quiet).say(f"reusing {ingest_out}")
-    else:
-        results["ingest"] = ingest(data, cfg.synth.version, None, ingest_out, cfg, overwrite=False,
-                                   resume=stores.state(ingest_out) is False, run=StageRun("ingest", quiet))
-    if not quiet:
-        inspect_mod.print_description(inspect_mod.describe(ingest_out))
-        StageRun("demo").say(f"dataset {data}, preview {data / 'preview.png'}, store {ingest_out}")
-    return results
+    w = Path(workdir)
+    paths = {"data": w / "data", "ingest": str(w / "ingest.zarr"), "encoder": w / "encoder.pt",
+             "features": str(w / "features.zarr"), "costvolume": str(w / f"costvolume-{frames}.zarr"),
+             "head": w / "head.pt", "eval": w / "eval"}
+    steps = [
+        ("synth", lambda: synth_state(paths["data"]),
+         lambda r, res: synth(paths["data"], cfg, True, False, res, r)),
+        ("ingest", lambda: stores.state(paths["ingest"]),
+         lambda r, res: ingest(paths["data"], cfg.synth.version, None, paths["ingest"], cfg, False, res, r)),
+        ("train-encoder", lambda: checkpoint_state(paths["encoder"]),
+         lambda r, res: train_encoder(paths["ingest"], paths["encoder"], cfg, None, False, res, "auto", r)),
+        ("features", lambda: stores.state(paths["features"]),
+         lambda r, res: features(paths["ingest"], paths["encoder"], paths["features"], False, False, res, "auto", r)),
+        ("costvolume", lambda: stores.state(paths["costvolume"]),
+         lambda r, res: costvolume(paths["features"], paths["ingest"], paths["encoder"], frames,
+                                   paths["costvolume"], False, res, "auto", r)),
+        ("train", lambda: checkpoint_state(paths["head"]),
+         lambda r, res: train_head(paths["costvolume"], paths["ingest"], paths["head"], paths["encoder"], cfg, None,
+                                   False, res, "auto", r)),
+    ]
+    summaries = {}
+    for name, state_of, step in steps:  # each state is read just before its stage (earlier ones may rerun)
+        run, state = StageRun(name, quiet), state_of()
+        if state:
+            run.say("complete, reusing it")
+            continue
+        summaries[name] = step(run, state is False)
+    summaries["eval"] = evaluate(paths["ingest"], paths["eval"], None, paths["costvolume"], paths["head"], None,
+                                 "auto", StageRun("eval", quiet))
+    StageRun("demo", quiet).say(f"preview {paths['data'] / 'preview.png'}; metrics, plots and renders in "
+                                f"{paths['eval']}")
+    return summaries
 
 
 # ----------------------------------------------------------------------------- phase 1

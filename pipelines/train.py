@@ -133,7 +133,7 @@ def fit(model: torch.nn.Module, dataset: torch.utils.data.Dataset, collate: Call
     model.train()
     t0, last = time.perf_counter(), {}
     data_t = time.perf_counter()
-    for step, batch in zip(range(start, plan.steps), run.track(loader, plan.steps - start, "steps")):
+    for step, batch in enumerate(run.track(loader, plan.steps - start, "steps"), start):
         run.phases["data"] = run.phases.get("data", 0.0) + time.perf_counter() - data_t
         with run.phase("step"):
             batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}

@@ -1,0 +1,165 @@
+"""Lift-splat, fast (precomputed ranks + sparse products) vs naive (materialised frustum), forward + backward.
+
+Paper sizes: 6 nuScenes cameras (256 x 704 input, stride 16 -> 16 x 44), 112 depth bins, 80 channels,
+128 x 128 BEV. Variants: ``naive`` (:func:`splat_naive`), ``fast`` (:func:`plan_splat` + :func:`splat`
+every step, as with per-sample augmentation) and ``fast_cached`` (the plan computed once).
+Time: wall and process-CPU medians over ``--repeats`` in this process, variants interleaved.
+Peak memory: CUDA ``max_memory_allocated`` above the inputs; on CPU (Linux) the growth of the RSS
+high-water mark over one step in a fresh subprocess per variant, reset after building the inputs
+(``malloc_trim`` + ``/proc/self/clear_refs``).
+
+    python benchmarks/bench_splat.py [--device cuda] [--repeats 10] [--threads 2]
+"""
+from __future__ import annotations
+
+import argparse
+import ctypes
+import functools
+import gc
+import json
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from pipelines import rig_path  # noqa: E402
+from pipelines.geometry import BevGrid, make_transform  # noqa: E402
+from pipelines.splat import SplatPlan, depth_bin_centres, plan_splat, splat, splat_naive  # noqa: E402
+
+CAMERAS = ("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT")
+IMAGE, FEAT, BINS, CHANNELS, Z_RANGE = (256, 704), (16, 44), (2.0, 58.0, 0.5), 80, (-5.0, 3.0)
+
+
+def nuscenes_rig(image_size: tuple[int, int], n: int = 6, device: str = "cpu") -> tuple[torch.Tensor, ...]:
+    """Rig intrinsics ``[1, n, 3, 3]``, sensor2ego ``[1, n, 4, 4]`` (= cam2bev for a static ego) and the image
+    aug ``[1, n, 3, 3]`` resizing 1600 x 900 to the target width and keeping the bottom rows."""
+    cams = json.loads(Path(rig_path()).read_text())["cameras"]
+    k = np.stack([cams[c]["camera_intrinsic"] for c in CAMERAS[:n]])
+    s2e = np.stack([make_transform(cams[c]["translation"], cams[c]["rotation"]) for c in CAMERAS[:n]])
+    h, w = image_size
+    s = w / 1600
+    aug = np.array([[s, 0, 0.5 * s - 0.5], [0, s, 0.5 * s - 0.5 - (900 * s - h)], [0, 0, 1]])
+    as_t = lambda x: torch.tensor(x, dtype=torch.float32, device=device)  # noqa: E731
+    return as_t(k)[None], as_t(s2e)[None], as_t(aug).expand(1, n, 3, 3).contiguous()
+
+
+def make_inputs(device: str) -> dict:
+    """Depth probs / context (requiring grad), rig geometry, bins and a fixed upstream gradient."""
+    g = torch.Generator().manual_seed(0)
+    k, s2e, aug = nuscenes_rig(IMAGE, device=device)
+    depth = torch.randn(1, 6, 112, *FEAT, generator=g).softmax(2).to(device).requires_grad_()
+    context = torch.randn(1, 6, CHANNELS, *FEAT, generator=g).to(device).requires_grad_()
+    upstream = torch.randn(1, CHANNELS, 128, 128, generator=g).to(device)
+    return dict(depth=depth, context=context, k=k, s2e=s2e, aug=aug, upstream=upstream,
+                depths=depth_bin_centres(*BINS, device=device))
+
+
+def step(variant: str, x: dict, plan: SplatPlan | None) -> None:
+    """One forward + backward of a variant."""
+    grid = BevGrid()
+    if variant == "naive":
+        bev = splat_naive(x["depth"], x["context"], x["s2e"], x["k"], x["aug"], IMAGE, x["depths"], grid, Z_RANGE)
+    else:
+        if variant == "fast":
+            plan = plan_splat(x["s2e"], x["k"], x["aug"], IMAGE, FEAT, x["depths"], grid, Z_RANGE)
+        bev = splat(x["depth"], x["context"], plan)
+    torch.autograd.grad((bev * x["upstream"]).sum(), (x["depth"], x["context"]))
+
+
+def sync(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def interleaved_ms(steps: dict[str, Callable[[], object]], repeats: int, device: str) -> dict[str, dict[str, float]]:
+    """Median wall and process-CPU milliseconds per step, the steps run round-robin after one warm-up each
+    so that load from other processes hits them alike. CPU time (summed over threads) leaves out time spent
+    waiting for a core: on a shared machine, with ``--threads 1``, it is the figure to compare."""
+    for fn in steps.values():
+        fn()
+    wall: dict[str, list[float]] = {name: [] for name in steps}
+    cpu: dict[str, list[float]] = {name: [] for name in steps}
+    for _ in range(repeats):
+        for name, fn in steps.items():
+            sync(device)
+            t0, c0 = time.perf_counter(), time.process_time()
+            fn()
+            sync(device)
+            wall[name].append((time.perf_counter() - t0) * 1e3)
+            cpu[name].append((time.process_time() - c0) * 1e3)
+    return {"wall_ms": {k: round(statistics.median(v), 2) for k, v in wall.items()},
+            "cpu_ms": {k: round(statistics.median(v), 2) for k, v in cpu.items()}}
+
+
+def cuda_peak_mb(variant: str, x: dict, plan: SplatPlan) -> float:
+    torch.cuda.synchronize()
+    torch.cuda.reset_peak_memory_stats()
+    base = torch.cuda.memory_allocated()
+    step(variant, x, plan)
+    torch.cuda.synchronize()
+    return (torch.cuda.max_memory_allocated() - base) / 2 ** 20
+
+
+def _status_mb(field: str) -> float:
+    text = Path("/proc/self/status").read_text()
+    return int(text.split(field + ":")[1].split()[0]) / 1024
+
+
+def rss_peak_child(variant: str, device: str) -> None:
+    """Subprocess body: build the inputs, return freed memory to the OS, reset the RSS high-water mark
+    (Linux ``clear_refs`` 5), run one step, print the peak RSS growth (MB)."""
+    x = make_inputs(device)
+    plan = plan_splat(x["s2e"], x["k"], x["aug"], IMAGE, FEAT, x["depths"], BevGrid(), Z_RANGE)
+    gc.collect()
+    ctypes.CDLL("libc.so.6").malloc_trim(0)
+    Path("/proc/self/clear_refs").write_text("5")
+    before = _status_mb("VmRSS")
+    step(variant, x, plan)
+    print(json.dumps({"peak_mb": _status_mb("VmHWM") - before}))
+
+
+def cpu_peak_mb(variant: str) -> float:
+    out = subprocess.run([sys.executable, __file__, "--child", variant], check=True, capture_output=True, text=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])["peak_mb"]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--repeats", type=int, default=10)
+    ap.add_argument("--threads", type=int, help="torch CPU threads (default: torch's)")
+    ap.add_argument("--child", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if args.child:
+        return rss_peak_child(args.child, args.device)
+    x = make_inputs(args.device)
+    plan = plan_splat(x["s2e"], x["k"], x["aug"], IMAGE, FEAT, x["depths"], BevGrid(), Z_RANGE)
+    variants = ("naive", "fast", "fast_cached")
+    report: dict = {"device": torch.cuda.get_device_name() if args.device.startswith("cuda") else "cpu",
+                    "threads": torch.get_num_threads(), "cameras": 6, "bins": 112, "feat": FEAT, "channels": CHANNELS,
+                    "bev": [128, 128], "frustum_points": x["depth"].numel(), "kept_points": plan.point_depth.numel(),
+                    "pairs": plan.col.numel(), "peak_mb": {}}
+    report.update(interleaved_ms({v: functools.partial(step, v, x, plan) for v in variants}, args.repeats, args.device))
+    if args.device.startswith("cuda"):
+        for v in variants:
+            report["peak_mb"][v] = round(cuda_peak_mb(v, x, plan), 2)
+    else:
+        for v in variants:
+            report["peak_mb"][v] = round(cpu_peak_mb(v), 2)
+    for v in ("fast", "fast_cached"):
+        report[f"speedup_{v}"] = {k: round(t["naive"] / t[v], 2) for k, t in
+                                  (("wall", report["wall_ms"]), ("cpu", report["cpu_ms"]))}
+        report[f"memory_ratio_{v}"] = round(report["peak_mb"]["naive"] / max(report["peak_mb"][v], 1e-3), 2)
+    print(json.dumps(report, indent=2))
+
+
+if __name__ == "__main__":
+    main()

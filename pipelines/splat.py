@@ -1,0 +1,199 @@
+"""Lift-splat: camera pixels x depth bins -> BEV cells, summed, without materialising the frustum.
+
+Conventions:
+- images are the *augmented* images the network sees; ``img_aug`` (3 x 3, affine) maps a pixel of the
+  original camera image to the augmented one (resize / crop / flip / rotate); ``intrinsics`` are the
+  original camera's;
+- pixel centres sit at integer coordinates; feature pixel ``j`` of a stride-``s`` map is image pixel
+  ``(j + 0.5) * s - 0.5`` (the convention of :func:`pipelines.geometry.scale_intrinsic`);
+- depth is the camera z coordinate; bin ``i`` covers ``[min + i step, min + (i + 1) step)``, centre
+  ``min + (i + 0.5) step`` (:func:`depth_bin_centres`);
+- BEV cells follow :class:`pipelines.geometry.BevGrid`: column ``floor((x - x_min) / cell)``, row
+  ``floor((y - y_min) / cell)``, output ``[B, C, ny, nx]``.
+
+The fast path (BEVPool-v2 idea) precomputes, once per camera geometry, the cell of every frustum point
+(:func:`plan_splat`); per forward the depth probabilities of a pixel's bins that share a cell are summed
+into one entry of a sparse (cells x pixels) matrix ``S`` and the BEV map is ``S @ context``. The
+backward is explicit: ``grad_context = S^T @ grad``, ``grad_S = (grad @ context^T)`` sampled on ``S``'s
+pattern. No ``points x C`` tensor is ever built. :func:`splat_naive` is the materialising oracle.
+"""
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from pipelines.geometry import BevGrid
+
+
+# ----------------------------------------------------------------------------- depth bins
+def depth_bin_centres(depth_min: float, depth_max: float, step: float, device: torch.device | None = None) -> Tensor:
+    """Centres of the depth bins ``[D]`` (metres): ``depth_min + (i + 0.5) * step``."""
+    n = int(round((depth_max - depth_min) / step))
+    return depth_min + (torch.arange(n, device=device, dtype=torch.float32) + 0.5) * step
+
+
+def depth_bin_index(depth: Tensor, depth_min: float, depth_max: float, step: float) -> Tensor:
+    """Depths ``[...]`` (metres) -> bin index ``[...]`` (int64), -1 outside ``[depth_min, depth_max)``."""
+    n = int(round((depth_max - depth_min) / step))
+    idx = torch.floor((depth - depth_min) / step).long()
+    return torch.where((idx >= 0) & (idx < n), idx, torch.full_like(idx, -1))
+
+
+# ----------------------------------------------------------------------------- lift
+def feature_pixels(image_size: tuple[int, int], feat_size: tuple[int, int],
+                   device: torch.device | None = None) -> Tensor:
+    """Image-pixel coordinates ``[h * w, 2]`` (u, v; row-major) of a feature map's pixel centres."""
+    (img_h, img_w), (h, w) = image_size, feat_size
+    u = (torch.arange(w, device=device, dtype=torch.float32) + 0.5) * (img_w / w) - 0.5
+    v = (torch.arange(h, device=device, dtype=torch.float32) + 0.5) * (img_h / h) - 0.5
+    vv, uu = torch.meshgrid(v, u, indexing="ij")
+    return torch.stack([uu, vv], -1).reshape(-1, 2)
+
+
+def pixel_rays(uv: Tensor, intrinsics: Tensor, img_aug: Tensor) -> Tensor:
+    """Augmented-image pixels ``[P, 2]`` -> camera-frame rays with z = 1, ``[B, N, P, 3]``.
+
+    ``ray = K^-1 A^-1 [u, v, 1]`` with ``K`` = intrinsics ``[B, N, 3, 3]`` and ``A`` = img_aug ``[B, N, 3, 3]``;
+    a point at depth ``d`` on the pixel is ``d * ray``.
+    """
+    homog = torch.cat([uv, torch.ones_like(uv[:, :1])], -1)  # P x 3
+    back = torch.linalg.inv(img_aug.double() @ intrinsics.double()).float()  # B x N x 3 x 3, (A K)^-1
+    return torch.einsum("bnij,pj->bnpi", back, homog.to(back))
+
+
+def frustum_points(cam2bev: Tensor, intrinsics: Tensor, img_aug: Tensor, image_size: tuple[int, int],
+                   feat_size: tuple[int, int], depths: Tensor) -> Tensor:
+    """BEV-frame positions of every (camera, depth bin, feature pixel): ``[B, N, D, h, w, 3]`` metres.
+
+    Only 3 floats per point: this is the geometry, not the C-channel frustum.
+    """
+    rays = pixel_rays(feature_pixels(image_size, feat_size, cam2bev.device), intrinsics, img_aug)  # B x N x P x 3
+    rot, trans = cam2bev[..., :3, :3].float(), cam2bev[..., :3, 3].float()
+    rays_bev = torch.einsum("bnij,bnpj->bnpi", rot, rays)  # B x N x P x 3
+    pts = depths.to(rays)[None, None, :, None, None] * rays_bev[:, :, None] + trans[:, :, None, None]  # B N D P 3
+    return pts.view(*pts.shape[:3], *feat_size, 3)
+
+
+def bev_cells(points: Tensor, grid: BevGrid, z_range: tuple[float, float]) -> tuple[Tensor, Tensor]:
+    """BEV-frame points ``[..., 3]`` -> flat cell ``row * nx + col`` ``[...]`` (int64) and a kept mask ``[...]``.
+
+    Kept: inside the grid and ``z_range[0] <= z < z_range[1]``.
+    """
+    col = torch.floor((points[..., 0] - grid.x_min) / grid.cell).long()
+    row = torch.floor((points[..., 1] - grid.y_min) / grid.cell).long()
+    z = points[..., 2]
+    kept = (col >= 0) & (col < grid.nx) & (row >= 0) & (row < grid.ny) & (z >= z_range[0]) & (z < z_range[1])
+    return row * grid.nx + col, kept
+
+
+# ----------------------------------------------------------------------------- splat plan
+@dataclass(frozen=True)
+class SplatPlan:
+    """Precomputed frustum -> BEV ranks for one batch geometry (BEVPool-v2 "rank" tensors).
+
+    Kept frustum points are sorted by (cell, pixel); points of one pixel that share a cell form a *pair*,
+    one entry of the sparse ``cells x pixels`` matrix.
+    """
+
+    point_depth: Tensor    # [P] flat index of each kept point into depth probs [B, N, D, h, w]
+    point_pair: Tensor     # [P] index of the point's (cell, pixel) pair, non-decreasing
+    crow: Tensor           # [cells + 1] CSR row pointers of S (rows = B * ny * nx cells)
+    col: Tensor            # [U] pixel of each pair (flat into [B, N, h, w])
+    crow_t: Tensor         # [pixels + 1] CSR row pointers of S^T
+    col_t: Tensor          # [U] cell of each pair in S^T order
+    perm_t: Tensor         # [U] pair index of each S^T entry
+    n_cells: int
+    n_pixels: int
+    bev_shape: tuple[int, int, int]   # (B, ny, nx)
+
+
+def _csr_pointers(rows: Tensor, n_rows: int) -> Tensor:
+    """Sorted row ids ``[U]`` -> CSR row pointers ``[n_rows + 1]``."""
+    counts = torch.bincount(rows, minlength=n_rows)
+    return torch.cat([counts.new_zeros(1), counts.cumsum(0)])
+
+
+def plan_splat(cam2bev: Tensor, intrinsics: Tensor, img_aug: Tensor, image_size: tuple[int, int],
+               feat_size: tuple[int, int], depths: Tensor, grid: BevGrid, z_range: tuple[float, float]) -> SplatPlan:
+    """Ranks for :func:`splat` from the batch geometry (cam2bev / intrinsics / img_aug ``[B, N, ...]``)."""
+    pts = frustum_points(cam2bev, intrinsics, img_aug, image_size, feat_size, depths)  # B x N x D x h x w x 3
+    b, n, d, h, w, _ = pts.shape
+    cell, kept = bev_cells(pts, grid, z_range)
+    cells_per_map, n_pixels = grid.ny * grid.nx, b * n * h * w
+    point_depth = torch.nonzero(kept.reshape(-1)).squeeze(1)  # flat (b, n, d, i, j) of kept points
+    camera, pix_in_cam = point_depth // (d * h * w), point_depth % (h * w)
+    cell = cell.reshape(-1)[point_depth] + (camera // n) * cells_per_map
+    key, order = torch.sort(cell * n_pixels + camera * (h * w) + pix_in_cam)
+    pair_key, point_pair = torch.unique_consecutive(key, return_inverse=True)
+    rows, cols = pair_key // n_pixels, pair_key % n_pixels
+    _, perm_t = torch.sort(cols * (b * cells_per_map) + rows)
+    return SplatPlan(
+        point_depth=point_depth[order], point_pair=point_pair,
+        crow=_csr_pointers(rows, b * cells_per_map), col=cols,
+        crow_t=_csr_pointers(cols[perm_t], n_pixels), col_t=rows[perm_t], perm_t=perm_t,
+        n_cells=b * cells_per_map, n_pixels=n_pixels, bev_shape=(b, grid.ny, grid.nx),
+    )
+
+
+# ----------------------------------------------------------------------------- splat
+def _csr(crow: Tensor, col: Tensor, values: Tensor, shape: tuple[int, int]) -> Tensor:
+    with warnings.catch_warnings():  # "sparse CSR support is in beta"
+        warnings.simplefilter("ignore", UserWarning)
+        return torch.sparse_csr_tensor(crow, col, values, size=shape, check_invariants=False)
+
+
+class _SparseSplat(torch.autograd.Function):
+    """``bev = S(depth) @ context`` with ``S[cell, pixel] = sum of the pixel's depth probs in that cell``."""
+
+    @staticmethod
+    def forward(ctx, depth_flat: Tensor, context_flat: Tensor, plan: SplatPlan) -> Tensor:  # cells x C
+        pair_vals = depth_flat.new_zeros(plan.col.numel()).index_add_(0, plan.point_pair, depth_flat[plan.point_depth])
+        ctx.save_for_backward(pair_vals, context_flat)
+        ctx.plan, ctx.depth_numel = plan, depth_flat.numel()
+        return _csr(plan.crow, plan.col, pair_vals, (plan.n_cells, plan.n_pixels)) @ context_flat
+
+    @staticmethod
+    def backward(ctx, grad_out: Tensor) -> tuple[Tensor | None, Tensor | None, None]:
+        pair_vals, context_flat = ctx.saved_tensors
+        plan: SplatPlan = ctx.plan
+        grad_out = grad_out.contiguous()
+        grad_depth = grad_context = None
+        if ctx.needs_input_grad[1]:
+            s_t = _csr(plan.crow_t, plan.col_t, pair_vals[plan.perm_t], (plan.n_pixels, plan.n_cells))
+            grad_context = s_t @ grad_out
+        if ctx.needs_input_grad[0]:
+            pattern = _csr(plan.crow, plan.col, torch.ones_like(pair_vals), (plan.n_cells, plan.n_pixels))
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)
+                grad_pairs = torch.sparse.sampled_addmm(pattern, grad_out, context_flat.t(), beta=0.0).values()
+            grad_depth = grad_out.new_zeros(ctx.depth_numel)
+            grad_depth[plan.point_depth] = grad_pairs[plan.point_pair]
+        return grad_depth, grad_context, None
+
+
+def splat(depth_probs: Tensor, context: Tensor, plan: SplatPlan) -> Tensor:
+    """Sum-pool depth x context into BEV: depth ``[B, N, D, h, w]``, context ``[B, N, C, h, w]`` -> ``[B, C, ny, nx]``.
+
+    Differentiable in both inputs; memory ~ (pairs + pixels x C + cells x C), never points x C.
+    """
+    b, ny, nx = plan.bev_shape
+    c = context.shape[2]
+    context_flat = context.float().permute(0, 1, 3, 4, 2).reshape(-1, c)  # (B N h w) x C
+    bev = _SparseSplat.apply(depth_probs.float().reshape(-1), context_flat, plan)  # (B ny nx) x C
+    return bev.view(b, ny, nx, c).permute(0, 3, 1, 2).contiguous()
+
+
+def splat_naive(depth_probs: Tensor, context: Tensor, cam2bev: Tensor, intrinsics: Tensor, img_aug: Tensor,
+                image_size: tuple[int, int], depths: Tensor, grid: BevGrid, z_range: tuple[float, float]) -> Tensor:
+    """Oracle for :func:`splat`: materialise the ``B x N x D x h x w x C`` frustum and ``index_add_`` it."""
+    b, n, d, h, w = depth_probs.shape
+    c = context.shape[2]
+    pts = frustum_points(cam2bev, intrinsics, img_aug, image_size, (h, w), depths)
+    cell, kept = bev_cells(pts, grid, z_range)  # B x N x D x h x w
+    cell = cell + torch.arange(b, device=cell.device).view(b, 1, 1, 1, 1) * (grid.ny * grid.nx)
+    frustum = depth_probs.float()[..., None] * context.float().permute(0, 1, 3, 4, 2)[:, :, None]  # B N D h w C
+    bev = frustum.new_zeros(b * grid.ny * grid.nx, c).index_add(0, cell[kept], frustum[kept])
+    return bev.view(b, grid.ny, grid.nx, c).permute(0, 3, 1, 2).contiguous()

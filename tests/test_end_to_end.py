@@ -1,0 +1,55 @@
+"""The whole pipeline on the tiny world: the head overfits two short scenes (train = eval) to mAP >= 0.3.
+
+It fails if any stage is broken: synth -> ingest -> train --stage encoder -> features -> costvolume -> train -> eval.
+"""
+import dataclasses
+import json
+from pathlib import Path
+
+import pytest
+
+from pipelines import stages
+from pipelines.config import load_config
+from pipelines.contract import StageRun
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def pipeline(tmp_path_factory) -> dict:
+    base = load_config(REPO / "configs" / "tiny.toml")
+    # Overfitting: no augmentation, one scene, and enough steps for the head to memorise it.
+    cfg = dataclasses.replace(
+        base, synth=dataclasses.replace(base.synth, val_scenes=0),  # both scenes in synth_train: train = eval
+        data=dataclasses.replace(base.data, flip=False, rotate_deg=0.0, resize_jitter=(0.0, 0.0),
+                                       bev_flip=False, bev_rotate_deg=0.0, bev_scale=(1.0, 1.0)),
+        train=dataclasses.replace(base.train, steps=150, batch_size=2, lr=4e-3, checkpoint_every=1000))
+    w = tmp_path_factory.mktemp("e2e")
+    q = dict(quiet=True)
+    stages.synth(w / "data", cfg, False, False, False, StageRun("synth", **q))
+    stages.ingest(w / "data", None, None, str(w / "ingest.zarr"), cfg, False, False, StageRun("ingest", **q))
+    stages.train_encoder(str(w / "ingest.zarr"), w / "encoder.pt", cfg, None, False, False, "cpu", StageRun("t", **q))
+    stages.features(str(w / "ingest.zarr"), w / "encoder.pt", str(w / "features.zarr"), False, False, False, "cpu",
+                    StageRun("f", **q))
+    stages.costvolume(str(w / "features.zarr"), str(w / "ingest.zarr"), w / "encoder.pt", 2, str(w / "cv.zarr"),
+                      False, False, "cpu", StageRun("cv", **q))
+    train_split = cfg.synth.train_split
+    stages.train_head(str(w / "cv.zarr"), str(w / "ingest.zarr"), w / "head.pt", w / "encoder.pt", cfg, train_split,
+                      False, False, "cpu", StageRun("train", **q))
+    result = stages.evaluate(str(w / "ingest.zarr"), w / "eval", train_split, str(w / "cv.zarr"), w / "head.pt",
+                             None, "cpu", StageRun("eval", **q))
+    return {"dir": w, "result": result, "cfg": cfg}
+
+
+def test_head_overfits_two_short_scenes(pipeline):
+    summary = json.loads((pipeline["dir"] / "eval" / "metrics_summary.json").read_text())
+    assert summary["mean_ap"] >= 0.3, summary["mean_ap"]
+    assert 0 < summary["nd_score"] <= 1
+
+
+def test_eval_writes_the_submission_and_pictures(pipeline):
+    out = pipeline["dir"] / "eval"
+    sub = json.loads((out / "results_nusc.json").read_text())
+    assert sub["meta"]["use_camera"] is True and len(sub["results"]) == 2 * pipeline["cfg"].synth.frames
+    assert any(p.suffix == ".png" for p in (out / "plots").iterdir())
+    assert any(p.suffix == ".png" for p in (out / "renders").iterdir())
