@@ -14,7 +14,7 @@ import numpy as np
 
 from pipelines import __version__, stores
 from pipelines.config import Config, config_to_dict, config_to_toml, fingerprint
-from pipelines.contract import StageError, StageRun, atomic_dir, claim_output, dir_bytes, human_bytes, is_url
+from pipelines.contract import StageError, StageRun, atomic_dir, claim_output, dir_bytes, is_url
 
 if TYPE_CHECKING:
     import torch
@@ -38,15 +38,6 @@ def synth_state(out: Path) -> bool | None:
     return None
 
 
-def synth_size_estimate(cfg: Config) -> int:
-    """Approximate bytes a synth run writes (JPEGs ~ 0.3 B/pixel at q90, LiDAR 20 B/point)."""
-    s = cfg.synth
-    frames = s.scenes * s.frames
-    pixels = round(1600 * s.image_scale) * round(900 * s.image_scale)
-    images = frames * 6 * (1 + s.sweeps)
-    return int(images * pixels * 0.3 + frames * s.lidar_beams * s.lidar_azimuths * 20 * 0.7)
-
-
 def synth(out: Path, cfg: Config, preview: bool, overwrite: bool, resume: bool, run: StageRun) -> dict:
     """``sfcli synth``: render the world into ``out`` (atomically), optionally with ``out/preview.png``."""
     out = Path(out)
@@ -57,11 +48,8 @@ def synth(out: Path, cfg: Config, preview: bool, overwrite: bool, resume: bool, 
         run.say(f"{out} is complete; writing its preview only")
     else:
         claim_output(out, overwrite, resume, state)
-        s = cfg.synth
-        run.say(f"{s.scenes} scenes x {s.frames} keyframes x 6 cameras at "
-                f"{round(1600 * s.image_scale)}x{round(900 * s.image_scale)} = ~{human_bytes(synth_size_estimate(cfg))}")
-        with atomic_dir(out) as tmp:
-            stats = generate(tmp, s, run)
+        with atomic_dir(out) as tmp:  # generate prints the size it is about to write
+            stats = generate(tmp, cfg.synth, run)
             record = {"stage": "synth", "package_version": __version__, "config": config_to_dict(cfg),
                       "stats": stats, "fingerprint": fingerprint({"synth": config_to_dict(cfg.synth),
                                                                    "version": __version__})}
