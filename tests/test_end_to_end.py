@@ -18,12 +18,14 @@ REPO = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def pipeline(tmp_path_factory) -> dict:
     base = load_config(REPO / "configs" / "tiny.toml")
-    # Overfitting: no augmentation, one scene, and enough steps for the head to memorise it.
+    # Overfitting: no augmentation, both scenes for training and evaluation, enough steps for phase 1 to make the BEV
+    # features informative (measured: 40 + 200 steps give mAP 0.67) and for the head to memorise the scenes.
     cfg = dataclasses.replace(
         base, synth=dataclasses.replace(base.synth, val_scenes=0),  # both scenes in synth_train: train = eval
         data=dataclasses.replace(base.data, flip=False, rotate_deg=0.0, resize_jitter=(0.0, 0.0),
                                        bev_flip=False, bev_rotate_deg=0.0, bev_scale=(1.0, 1.0)),
-        train=dataclasses.replace(base.train, steps=150, batch_size=2, lr=4e-3, checkpoint_every=1000))
+        train_encoder=dataclasses.replace(base.train_encoder, steps=40, lr=3e-3, checkpoint_every=1000),
+        train=dataclasses.replace(base.train, steps=160, batch_size=2, lr=4e-3, checkpoint_every=1000))
     w = tmp_path_factory.mktemp("e2e")
     q = dict(quiet=True)
     stages.synth(w / "data", cfg, False, False, False, StageRun("synth", **q))
