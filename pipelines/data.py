@@ -19,7 +19,7 @@ from pipelines import stores
 from pipelines.config import DataConfig
 from pipelines.contract import StageError
 from pipelines.bev_aug import augment_boxes, random_bev_augment
-from pipelines.geometry import invert_transform
+from pipelines.stereo import curr2prev_transforms
 
 IMAGE_MEAN = np.array([123.675, 116.28, 103.53], dtype=np.float32)
 IMAGE_STD = np.array([58.395, 57.12, 57.375], dtype=np.float32)
@@ -140,13 +140,6 @@ class IngestReader:
         return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
-def camera_pair_transforms(curr: dict[str, np.ndarray], prev: dict[str, np.ndarray]) -> np.ndarray:
-    """``[N, N, 4, 4]``: current camera i -> previous camera j, each through its own ego pose."""
-    c2g = curr["cam_ego2global"] @ curr["cam_sensor2ego"]  # N x 4 x 4, camera -> global (current)
-    p2g = prev["cam_ego2global"] @ prev["cam_sensor2ego"]
-    return invert_transform(p2g)[None, :] @ c2g[:, None]
-
-
 # ----------------------------------------------------------------------------- phase-1 pairs
 class PairDataset(torch.utils.data.Dataset):
     """(current, previous keyframe) pairs for phase 1; ``dataset[(row, epoch)]`` -> one sample dict.
@@ -183,7 +176,8 @@ class PairDataset(torch.utils.data.Dataset):
             "sensor2ego": torch.from_numpy(cur["cam_sensor2ego"]).float(),
             "cam2bev": torch.from_numpy(bda @ cur["cam2bev"]).float(),
             "prev_intrinsics": torch.from_numpy(prev["cam_intrinsic"]).float(),
-            "curr2prev": torch.from_numpy(camera_pair_transforms(cur, prev)).float(),  # N x N x 4 x 4
+            "curr2prev": curr2prev_transforms(*[torch.from_numpy(x)[None] for x in (
+                cur["cam_ego2global"], cur["cam_sensor2ego"], prev["cam_ego2global"], prev["cam_sensor2ego"])])[0],
             "ida": torch.from_numpy(ida).float(),
             "depth": torch.from_numpy(np.stack([depth_targets(self.reader.lidar_depth(row, c, n), ida[c],
                                                               self.cfg.image_size, self.stride) for c in range(n)])),

@@ -72,9 +72,13 @@ def describe_checkpoint(path: Path) -> dict:
     ckpt = load_checkpoint(path)
     state = ckpt.get("model", ckpt.get("state_dict", {}))
     params = sum(int(v.numel()) for v in state.values() if hasattr(v, "numel")) if isinstance(state, dict) else 0
-    meta = {k: v for k, v in ckpt.items() if k not in ("model", "state_dict", "optimizer")}
+    meta = {k: v for k, v in ckpt.items()
+            if k not in ("model", "state_dict", "optimizer", "ema", "torch_rng", "config", "upstream", "stage",
+                         "complete", "fingerprint")}
     return {"kind": "checkpoint", "path": str(path), "stage": ckpt.get("stage"), "parameters": params,
-            "tensors": len(state) if isinstance(state, dict) else 0, "meta": meta,
+            "tensors": len(state) if isinstance(state, dict) else 0, "complete": ckpt.get("complete"),
+            "fingerprint": ckpt.get("fingerprint"), "upstream": ckpt.get("upstream", {}),
+            "config": ckpt.get("config"), "has_ema": bool(ckpt.get("ema")), "meta": meta,
             "stored_bytes": path.stat().st_size}
 
 
@@ -98,7 +102,8 @@ def describe_dataset(root: Path) -> dict:
 def print_description(info: dict) -> None:
     """Render :func:`describe`'s dict as rich tables."""
     head = Table(show_header=False, box=None, title=f"{info['kind']}: {info['path']}")
-    for key in ("stage", "package_version", "complete", "fingerprint", "rows_done", "parameters", "preview"):
+    for key in ("stage", "package_version", "complete", "fingerprint", "rows_done", "parameters", "tensors",
+                "has_ema", "preview"):
         if info.get(key) is not None:
             head.add_row(key, str(info[key]))
     if "stored_bytes" in info:
@@ -107,6 +112,8 @@ def print_description(info: dict) -> None:
         head.add_row(f"upstream {name}", json.dumps(up, default=str)[:120])
     for name, n in (info.get("split_counts") or {}).items():
         head.add_row(f"split {name}", str(n))
+    for name, v in (info.get("meta") or {}).items():
+        head.add_row(name, str(v)[:120])
     _out.print(head)
     if info.get("arrays"):
         t = Table("array", "shape", "dtype", "chunks", "stored")

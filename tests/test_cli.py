@@ -81,3 +81,16 @@ def test_inspect_refuses_unknown_things_and_pickles(tmp_path):
     ckpt.write_bytes(pickle.dumps({"x": Evil()}))
     line = _one_line_error(sfcli("inspect", str(ckpt)))
     assert "weights-only" in line
+
+
+def test_inspect_checkpoint(tmp_path):
+    import torch
+
+    from pipelines.checkpoint import save_checkpoint
+
+    save_checkpoint(tmp_path / "e.pt", {"stage": "encoder", "model": {"w": torch.zeros(3, 2)}, "complete": True,
+                                        "step": 7, "fingerprint": "abc", "config": {"model": {}},
+                                        "upstream": {"ingest": {"fingerprint": "i"}}, "torch_rng": torch.zeros(4)})
+    info = json.loads(sfcli("inspect", str(tmp_path / "e.pt"), "--json").stdout)
+    assert info["stage"] == "encoder" and info["parameters"] == 6 and info["meta"] == {"step": 7}
+    assert info["upstream"]["ingest"]["fingerprint"] == "i" and info["complete"] is True
