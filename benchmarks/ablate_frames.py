@@ -31,7 +31,7 @@ def ablate(workdir: Path, frames: list[int], steps: int | None, config: str | No
         t1 = time.perf_counter()
         stages.train_head(cv, ingest, head, encoder, cfg, None, True, False, "auto", StageRun("train", True))
         t2 = time.perf_counter()
-        stages.evaluate(ingest, ev, None, cv, head, None, "auto", StageRun("eval", True))
+        stages.evaluate(ingest, ev, None, cv, head, None, "auto", StageRun("eval", True), overwrite=True)
         s = json.loads((ev / "metrics_summary.json").read_text())
         rows.append({"frames": t, "mAP": s["mean_ap"], "NDS": s["nd_score"], "mATE": s["tp_errors"]["trans_err"],
                      "mAVE": s["tp_errors"]["vel_err"], "costvolume_s": round(t1 - t0, 1),

@@ -134,7 +134,7 @@ def demo(workdir: Path, cfg: Config, quiet: bool = False, frames: int = 16) -> d
             continue
         summaries[name] = step(run, state is False)
     summaries["eval"] = evaluate(paths["ingest"], paths["eval"], None, paths["costvolume"], paths["head"], None,
-                                 "auto", StageRun("eval", quiet))
+                                 "auto", StageRun("eval", quiet), overwrite=True)
     StageRun("demo", quiet).say(f"preview {paths['data'] / 'preview.png'}; metrics, plots and renders in "
                                 f"{paths['eval']}")
     return summaries
@@ -334,7 +334,8 @@ def _with_model_of(cfg: Config, cv: "zarr.Group") -> Config:
 
 
 def evaluate(ingest_url: str, out_dir: Path, split: str | None, costvolume_url: str | None,
-             checkpoint: Path | None, submission: Path | None, device: str, run: StageRun) -> dict:
+             checkpoint: Path | None, submission: Path | None, device: str, run: StageRun,
+             overwrite: bool = False) -> dict:
     """``sfcli eval``: a head checkpoint on a costvolume store, or any submission file, against ingest GT."""
     from pipelines.evaluate import run_eval, split_samples
     from pipelines.phase2 import HeadModel, VolumeDataset, predict
@@ -342,6 +343,7 @@ def evaluate(ingest_url: str, out_dir: Path, split: str | None, costvolume_url: 
     if (submission is None) == (checkpoint is None):
         raise StageError("pass either --checkpoint (with --costvolume) or --submission")
     out_dir = Path(out_dir)
+    claim_output(out_dir, overwrite, False, True if (out_dir / "metrics_summary.json").is_file() else None)
     out_dir.mkdir(parents=True, exist_ok=True)
     if submission is not None:
         summary = run_eval(ingest_url, out_dir, split, run, submission=Path(submission))

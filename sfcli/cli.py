@@ -174,13 +174,15 @@ def eval_(
     out: Path = typer.Option(Path("work/eval"), help="Output folder."),
     split: Optional[str] = typer.Option(None, help="Evaluated split (default: the store's *val split)."),
     device: str = DeviceOpt,
+    overwrite: bool = OverwriteOpt,
     debug: bool = DebugOpt,
     quiet: bool = QuietOpt,
 ) -> None:
     """nuScenes detection metrics (mAP, TP errors, NDS) with plots and BEV renders."""
     from pipelines import stages
 
-    stages.evaluate(ingest, out, split, costvolume, checkpoint, submission, device, StageRun("eval", quiet))
+    stages.evaluate(ingest, out, split, costvolume, checkpoint, submission, device, StageRun("eval", quiet),
+                    overwrite)
 
 
 @app.command()

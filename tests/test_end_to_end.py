@@ -55,3 +55,18 @@ def test_eval_writes_the_submission_and_pictures(pipeline):
     assert sub["meta"]["use_camera"] is True and len(sub["results"]) == 2 * pipeline["cfg"].synth.frames
     assert any(p.suffix == ".png" for p in (out / "plots").iterdir())
     assert any(p.suffix == ".png" for p in (out / "renders").iterdir())
+
+
+def test_eval_refuses_to_replace_and_scores_its_own_submission_the_same(pipeline):
+    from pipelines.contract import StageError
+
+    w, split = pipeline["dir"], pipeline["cfg"].synth.train_split
+    with pytest.raises(StageError, match="--overwrite"):
+        stages.evaluate(str(w / "ingest.zarr"), w / "eval", split, str(w / "cv.zarr"), w / "head.pt", None, "cpu",
+                        StageRun("eval", quiet=True))
+    stages.evaluate(str(w / "ingest.zarr"), w / "again", split, None, None, w / "eval" / "results_nusc.json", "cpu",
+                    StageRun("eval", quiet=True))
+    first = json.loads((w / "eval" / "metrics_summary.json").read_text())
+    again = json.loads((w / "again" / "metrics_summary.json").read_text())
+    assert again["mean_ap"] == pytest.approx(first["mean_ap"], abs=1e-9)
+    assert again["nd_score"] == pytest.approx(first["nd_score"], abs=1e-9)
