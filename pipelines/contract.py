@@ -130,6 +130,7 @@ class StageRun:
     item_name: str = "items"
     bytes_written: int = 0
     extra: dict[str, str] = field(default_factory=dict)
+    status: str = ""                                   # shown beside the progress bar (e.g. the current loss)
     _t0: float = field(default_factory=time.perf_counter)
 
     @contextlib.contextmanager
@@ -142,19 +143,20 @@ class StageRun:
             self.phases[name] = self.phases.get(name, 0.0) + time.perf_counter() - t
 
     def track(self, items: Iterable[T], total: int | None, description: str) -> Iterator[T]:
-        """Iterate with a rich progress bar (silent when quiet or when stderr is not a terminal... still prints)."""
+        """Iterate with a rich progress bar (none when quiet); ``self.status`` is shown beside it."""
         if self.quiet:
             yield from items
             return
         columns = (TextColumn(f"[bold]{self.stage}[/] {description}"), BarColumn(), MofNCompleteColumn(),
-                   TextColumn("{task.fields[rate]}"), TimeElapsedColumn(), TimeRemainingColumn())
+                   TextColumn("{task.fields[rate]}"), TimeElapsedColumn(), TimeRemainingColumn(),
+                   TextColumn("{task.fields[status]}"))
         with Progress(*columns, console=console, transient=False) as bar:
-            task = bar.add_task(description, total=total, rate="")
+            task = bar.add_task(description, total=total, rate="", status="")
             t0 = time.perf_counter()
             for n, item in enumerate(items, 1):
                 yield item
                 dt = time.perf_counter() - t0
-                bar.update(task, advance=1, rate=f"{n / dt:.1f}/s" if dt > 0 else "")
+                bar.update(task, advance=1, rate=f"{n / dt:.1f}/s" if dt > 0 else "", status=self.status)
 
     def say(self, message: str) -> None:
         """One informational line (e.g. the size about to be written)."""

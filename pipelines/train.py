@@ -148,6 +148,7 @@ def fit(model: torch.nn.Module, dataset: torch.utils.data.Dataset, collate: Call
         n = plan.batch_size * (step + 1 - start)
         last = {"step": step + 1, "loss": loss.item(), "grad_norm": float(gnorm), **parts,
                 "samples_per_s": n / max(time.perf_counter() - t0, 1e-9)}
+        run.status = f"loss {last['loss']:.3f}  {last['samples_per_s']:.2f} samples/s"
         _append_log(log_path, last, (step + 1) % plan.log_every == 0 or step + 1 == plan.steps or step == start)
         if (step + 1) % plan.checkpoint_every == 0 and step + 1 < plan.steps:
             with run.phase("checkpoint"):
