@@ -10,7 +10,7 @@ from typing import Callable, Optional
 import typer
 
 from pipelines.config import load_config, replace_section
-from pipelines.contract import StageError, StageRun, fail
+from pipelines.contract import StageError, StageRun, fail, maybe_profile
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="SOLOFusion, staged: synth -> ingest -> train --stage encoder -> features -> costvolume -> "
@@ -22,6 +22,7 @@ OverwriteOpt = typer.Option(False, "--overwrite", help="Replace an existing outp
 ResumeOpt = typer.Option(False, "--resume", help="Continue an interrupted run.")
 DebugOpt = typer.Option(False, "--debug", help="Show tracebacks.")
 QuietOpt = typer.Option(False, "--quiet", "-q", help="No progress bars or summary.")
+ProfileOpt = typer.Option(False, "--profile", help="Write a torch profiler trace (chrome JSON) beside the output.")
 
 
 def stage_command(fn: Callable) -> Callable:
@@ -106,22 +107,25 @@ def train(
     device: str = DeviceOpt,
     overwrite: bool = OverwriteOpt,
     resume: bool = ResumeOpt,
+    profile: bool = ProfileOpt,
     debug: bool = DebugOpt,
     quiet: bool = QuietOpt,
 ) -> None:
     """Train phase 1 (--stage encoder) or phase 2 (--stage head, the default)."""
     from pipelines import stages
 
-    if stage == "encoder":
-        stages.train_encoder(ingest, out or Path("work/encoder.pt"), load_config(config), split, overwrite,
-                             resume, device, StageRun("train-encoder", quiet))
-    elif stage == "head":
-        if costvolume is None:
-            raise StageError("--costvolume is required for phase 2 (sfcli costvolume writes it)")
-        stages.train_head(costvolume, ingest, out or Path("work/head.pt"), init, load_config(config), split,
-                          overwrite, resume, device, StageRun("train", quiet))
-    else:
+    if stage not in ("encoder", "head"):
         raise StageError(f"--stage {stage}: expected 'encoder' or 'head'")
+    out = out or Path(f"work/{stage}.pt")
+    with maybe_profile(profile, str(out) + ".trace.json"):
+        if stage == "encoder":
+            stages.train_encoder(ingest, out, load_config(config), split, overwrite, resume, device,
+                                 StageRun("train-encoder", quiet))
+        elif costvolume is None:
+            raise StageError("--costvolume is required for phase 2 (sfcli costvolume writes it)")
+        else:
+            stages.train_head(costvolume, ingest, out, init, load_config(config), split, overwrite, resume, device,
+                              StageRun("train", quiet))
 
 
 @app.command()
@@ -134,13 +138,16 @@ def features(
     device: str = DeviceOpt,
     overwrite: bool = OverwriteOpt,
     resume: bool = ResumeOpt,
+    profile: bool = ProfileOpt,
     debug: bool = DebugOpt,
     quiet: bool = QuietOpt,
 ) -> None:
     """Encode every keyframe with the frozen phase-1 encoder into features.zarr."""
     from pipelines import stages
 
-    stages.features(ingest, checkpoint, out, depth_report, overwrite, resume, device, StageRun("features", quiet))
+    with maybe_profile(profile, out + ".trace.json"):
+        stages.features(ingest, checkpoint, out, depth_report, overwrite, resume, device,
+                        StageRun("features", quiet))
 
 
 @app.command()
@@ -154,14 +161,17 @@ def costvolume(
     device: str = DeviceOpt,
     overwrite: bool = OverwriteOpt,
     resume: bool = ResumeOpt,
+    profile: bool = ProfileOpt,
     debug: bool = DebugOpt,
     quiet: bool = QuietOpt,
 ) -> None:
     """Build per-sample BEV history volumes: the current map plus T previous maps warped into its frame."""
     from pipelines import stages
 
-    stages.costvolume(features, ingest, checkpoint, frames, out or f"work/costvolume-{frames}.zarr", overwrite,
-                      resume, device, StageRun("costvolume", quiet))
+    out = out or f"work/costvolume-{frames}.zarr"
+    with maybe_profile(profile, out + ".trace.json"):
+        stages.costvolume(features, ingest, checkpoint, frames, out, overwrite, resume, device,
+                          StageRun("costvolume", quiet))
 
 
 @app.command("eval")

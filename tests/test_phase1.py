@@ -113,3 +113,17 @@ def test_features_refuses_a_non_encoder_checkpoint(world, tmp_path):
     with pytest.raises(StageError, match="expected 'encoder'"):
         stages.features(world["ingest"], tmp_path / "head.pt", str(tmp_path / "f.zarr"), False, False, False,
                         "cpu", StageRun("f", quiet=True))
+
+
+def test_features_cli_with_profile_trace(world, encoder):
+    import subprocess
+    import sys
+
+    out = world["root"] / "features-cli.zarr"
+    proc = subprocess.run([sys.executable, "-m", "sfcli", "features", "--ingest", world["ingest"], "--checkpoint",
+                           str(encoder), "--out", str(out), "--device", "cpu", "--profile", "-q"],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert stores.state(str(out)) is True
+    trace = json.loads(Path(str(out) + ".trace.json").read_text())
+    assert trace["traceEvents"]
