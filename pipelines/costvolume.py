@@ -179,10 +179,22 @@ def scene_maps(lifter: FrameLifter, features: zarr.Group, ingest: zarr.Group, st
     for a in range(start, stop, FRAME_BATCH):
         b = min(a + FRAME_BATCH, stop)
         with run.phase("read"):
-            inputs = (f["context"][a:b], f["depth"][a:b], s["cam2bev"][a:b], s["cam_intrinsic"][a:b], f["ida"][a:b])
+            fr, ir = "sfcli features --overwrite", "sfcli ingest --overwrite"
+            inputs = (read_rows(f, "context", a, b, fr), read_rows(f, "depth", a, b, fr),
+                      read_rows(s, "cam2bev", a, b, ir), read_rows(s, "cam_intrinsic", a, b, ir),
+                      read_rows(f, "ida", a, b, fr))
         with run.phase("splat + bev layers"):
             maps = lifter(*inputs)
         yield from maps
+
+
+def read_rows(group: zarr.Group, name: str, start: int, stop: int, rerun: str) -> np.ndarray:
+    """Rows ``[start, stop)`` of ``group[name]``; a chunk that fails to decode (truncated, corrupt) is a StageError."""
+    try:
+        return group[name][start:stop]
+    except (RuntimeError, ValueError, OSError) as e:
+        raise StageError(f"{group[name].store_path}: rows {start}..{stop - 1} are unreadable ({type(e).__name__}: "
+                         f"{str(e).splitlines()[0] if str(e) else 'corrupt chunk'}); rerun `{rerun}`") from None
 
 
 # ----------------------------------------------------------------------------- volumes

@@ -344,7 +344,6 @@ def evaluate(ingest_url: str, out_dir: Path, split: str | None, costvolume_url: 
         raise StageError("pass either --checkpoint (with --costvolume) or --submission")
     out_dir = Path(out_dir)
     claim_output(out_dir, overwrite, False, True if (out_dir / "metrics_summary.json").is_file() else None)
-    out_dir.mkdir(parents=True, exist_ok=True)
     if submission is not None:
         summary = run_eval(ingest_url, out_dir, split, run, submission=Path(submission))
         return {"metrics": summary, **run.print_summary()}
@@ -354,7 +353,8 @@ def evaluate(ingest_url: str, out_dir: Path, split: str | None, costvolume_url: 
     ckpt = load_stage_checkpoint(Path(checkpoint), "head", "sfcli train --costvolume ...")
     if ckpt["frames"] != int(cv.attrs["frames"]):
         raise StageError(f"{checkpoint}: trained on {ckpt['frames']} history frames, {costvolume_url} has "
-                         f"{cv.attrs['frames']}; evaluate with the matching costvolume")
+                         f"{cv.attrs['frames']}; rerun `sfcli costvolume --frames {ckpt['frames']}` and evaluate "
+                         f"on that store")
     cfg = stored_config(ckpt["config"])
     dev = pick_device(device)
     model = HeadModel(cfg, ckpt["frames"]).to(dev)

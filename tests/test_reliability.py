@@ -1,0 +1,291 @@
+"""Reliability of the CLI on the tiny world: SIGKILL part-way then --resume, provenance refusals, hostile input.
+
+Every refusal must be exit code 2 with one line (no traceback without --debug) and must leave what is already
+written intact.
+"""
+import dataclasses
+import json
+import os
+import pickle
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from pipelines import stages, stores
+from pipelines.checkpoint import load_checkpoint, save_checkpoint
+from pipelines.config import config_to_toml, load_config
+from pipelines.contract import StageRun
+
+REPO = Path(__file__).resolve().parents[1]
+Q = dict(quiet=True)
+
+
+def sfcli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "sfcli", *args], capture_output=True, text=True, timeout=300)
+
+
+def one_line_error(proc: subprocess.CompletedProcess, *needles: str) -> str:
+    assert proc.returncode == 2, proc.stderr
+    assert "Traceback" not in proc.stderr
+    lines = [ln for ln in proc.stderr.strip().splitlines() if ln.strip()]
+    assert len(lines) == 1, proc.stderr
+    for needle in needles:
+        assert needle in lines[0], lines[0]
+    return lines[0]
+
+
+def small_config(base):
+    """tiny.toml with small images, a coarser BEV grid and short trainings (phase 1 checkpoints every 2 steps)."""
+    return dataclasses.replace(
+        base, data=dataclasses.replace(base.data, image_size=(32, 96)), grid=dataclasses.replace(base.grid, cell=1.6),
+        train_encoder=dataclasses.replace(base.train_encoder, steps=4, batch_size=1, checkpoint_every=2),
+        train=dataclasses.replace(base.train, steps=2, batch_size=1))
+
+
+@pytest.fixture(scope="module")
+def w(tmp_path_factory) -> dict:
+    """synth -> ingest -> encoder -> features -> costvolume (T=2 and T=1) -> head; plus a second dataset."""
+    base = load_config(REPO / "configs" / "tiny.toml")
+    cfg = small_config(base)
+    root = tmp_path_factory.mktemp("reliability")
+    p = {"root": root, "cfg": cfg, "config": root / "small.toml", "ingest": str(root / "ingest.zarr"),
+         "ingest2": str(root / "ingest2.zarr"), "encoder": root / "encoder.pt", "features": str(root / "features.zarr"),
+         "cv": str(root / "cv.zarr"), "cv1": str(root / "cv1.zarr"), "head": root / "head.pt"}
+    p["config"].write_text(config_to_toml(cfg))
+    other = dataclasses.replace(cfg, synth=dataclasses.replace(cfg.synth, seed=cfg.synth.seed + 1, scenes=1))
+    for data, ingest, c in ((root / "data", p["ingest"], cfg), (root / "data2", p["ingest2"], other)):
+        stages.synth(data, c, False, False, False, StageRun("synth", **Q))
+        stages.ingest(data, None, None, ingest, c, False, False, StageRun("ingest", **Q))
+    stages.train_encoder(p["ingest"], p["encoder"], cfg, None, False, False, "cpu", StageRun("t", **Q))
+    stages.features(p["ingest"], p["encoder"], p["features"], False, False, False, "cpu", StageRun("f", **Q))
+    for frames, out in ((2, p["cv"]), (1, p["cv1"])):
+        stages.costvolume(p["features"], p["ingest"], p["encoder"], frames, out, False, False, "cpu",
+                          StageRun("cv", **Q))
+    stages.train_head(p["cv"], p["ingest"], p["head"], None, cfg, None, False, False, "cpu", StageRun("h", **Q))
+    return p
+
+
+def assert_same_stores(a: str, b: str) -> None:
+    """Every array of store ``a`` (top level and ``frames/``) equals the same array of store ``b``."""
+    ga, gb = stores.open_store(a), stores.open_store(b)
+    names = [n for n, _ in ga.arrays()]
+    if "frames" in ga:
+        names += [f"frames/{n}" for n, _ in ga["frames"].arrays()]
+    assert len(names) >= 4
+    for name in names:
+        assert np.array_equal(np.asarray(ga[name][:]), np.asarray(gb[name][:])), name
+
+
+def rows_done_now(out: str) -> np.ndarray | None:
+    """The ``done`` flags of a store being written by another process (None while it is not readable yet)."""
+    try:
+        return stores.rows_done(stores.open_store(out))
+    except Exception:  # noqa: BLE001 - the writer may be half-way through creating the store
+        return None
+
+
+def kill_when(args: list[str], ready) -> None:
+    """Start ``sfcli ARGS`` and SIGKILL it as soon as ``ready()``; fail if it ends first."""
+    proc = subprocess.Popen([sys.executable, "-m", "sfcli", *args], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 300
+    while proc.poll() is None and time.monotonic() < deadline:
+        if ready():
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait()
+            return
+        time.sleep(0.002)
+    proc.kill()
+    pytest.fail(f"sfcli {args[0]} ended (rc {proc.returncode}) before it could be killed: {proc.stderr.read()}")
+
+
+def part_way(out: str):
+    def ready() -> bool:
+        done = rows_done_now(out)
+        return done is not None and len(done) > 0 and 2 <= done.sum() < len(done)
+    return ready
+
+
+# ----------------------------------------------------------------------------- 1. SIGKILL, then --resume
+def test_features_sigkill_then_resume_equals_uninterrupted(w):
+    out = str(w["root"] / "features-killed.zarr")
+    args = ["features", "--ingest", w["ingest"], "--checkpoint", str(w["encoder"]), "--out", out, "--device", "cpu",
+            "-q"]
+    kill_when(args, part_way(out))
+    assert stores.state(out) is False
+    done = stores.rows_done(stores.open_store(out))
+    assert 2 <= done.sum() < len(done)
+    assert json.loads(sfcli("inspect", out, "--json").stdout)["complete"] is False
+    one_line_error(sfcli("costvolume", "--frames", "2", "--features", out, "--ingest", w["ingest"], "--checkpoint",
+                         str(w["encoder"]), "--out", str(w["root"] / "cv-from-killed.zarr"), "--device", "cpu"),
+                   "incomplete", "sfcli features")
+    assert not (w["root"] / "cv-from-killed.zarr").exists()
+    proc = sfcli(*args, "--resume")
+    assert proc.returncode == 0, proc.stderr
+    assert stores.state(out) is True
+    assert_same_stores(w["features"], out)
+
+
+def test_costvolume_sigkill_then_resume_equals_uninterrupted(w):
+    out = str(w["root"] / "cv-killed.zarr")
+    args = ["costvolume", "--frames", "2", "--features", w["features"], "--ingest", w["ingest"], "--checkpoint",
+            str(w["encoder"]), "--out", out, "--device", "cpu", "-q"]
+    kill_when(args, part_way(out))
+    assert stores.state(out) is False
+    assert json.loads(sfcli("inspect", out, "--json").stdout)["complete"] is False
+    one_line_error(sfcli("train", "--costvolume", out, "--ingest", w["ingest"], "--out", str(w["root"] / "h.pt"),
+                         "-c", str(w["config"]), "--device", "cpu"), "incomplete", "sfcli costvolume")
+    assert not (w["root"] / "h.pt").exists()
+    proc = sfcli(*args, "--resume")
+    assert proc.returncode == 0, proc.stderr
+    assert stores.state(out) is True
+    assert_same_stores(w["cv"], out)
+
+
+def test_train_encoder_sigkill_then_resume_equals_uninterrupted(w):
+    """The fixture's encoder is the uninterrupted run of the same config ([train_encoder] checkpoint_every = 2)."""
+    assert w["cfg"].train_encoder.checkpoint_every == 2 and w["cfg"].train_encoder.steps == 4
+    ref, out = w["encoder"], w["root"] / "enc-killed.pt"
+    args = ["train", "--stage", "encoder", "--ingest", w["ingest"], "--out", str(out), "-c", str(w["config"]),
+            "--device", "cpu", "-q"]
+    resume = out.with_name(out.name + ".resume")
+    kill_when(args, resume.is_file)
+    assert not out.exists() and resume.is_file() and load_checkpoint(resume)["complete"] is False
+    one_line_error(sfcli(*args), "--resume")
+    proc = sfcli(*args, "--resume")
+    assert proc.returncode == 0, proc.stderr
+    a, b = load_checkpoint(ref), load_checkpoint(out)
+    assert b["complete"] is True and b["step"] == 4 and not resume.exists()
+    assert a["model"].keys() == b["model"].keys()
+    for k in a["model"]:
+        assert torch.equal(a["model"][k], b["model"][k]), k
+
+
+# ----------------------------------------------------------------------------- 2. provenance, each edge
+def test_features_refuses_a_head_checkpoint(w):
+    out = w["root"] / "f-head.zarr"
+    one_line_error(sfcli("features", "--ingest", w["ingest"], "--checkpoint", str(w["head"]), "--out", str(out),
+                         "--device", "cpu"), "expected 'encoder'", "sfcli train --stage encoder")
+    assert not out.exists()
+
+
+def test_costvolume_refuses_features_of_another_encoder(w):
+    other = load_checkpoint(w["encoder"])
+    other["fingerprint"] = "another-encoder"
+    save_checkpoint(w["root"] / "other-encoder.pt", other)
+    out = w["root"] / "cv-other.zarr"
+    one_line_error(sfcli("costvolume", "--frames", "2", "--features", w["features"], "--ingest", w["ingest"],
+                         "--checkpoint", str(w["root"] / "other-encoder.pt"), "--out", str(out), "--device", "cpu"),
+                   "encoder fingerprint", "sfcli features")
+    assert not out.exists()
+
+
+def test_costvolume_refuses_features_of_another_ingest(w):
+    one_line_error(sfcli("costvolume", "--frames", "2", "--features", w["features"], "--ingest", w["ingest2"],
+                         "--checkpoint", str(w["encoder"]), "--out", str(w["root"] / "cv-i2.zarr"),
+                         "--device", "cpu"), "ingest fingerprint", "sfcli features")
+
+
+def test_train_refuses_a_costvolume_of_another_ingest(w):
+    out = w["root"] / "head-i2.pt"
+    one_line_error(sfcli("train", "--costvolume", w["cv"], "--ingest", w["ingest2"], "--out", str(out),
+                         "-c", str(w["config"]), "--device", "cpu"), "another ingest", "sfcli costvolume")
+    assert not out.exists()
+
+
+def test_eval_refuses_a_costvolume_with_other_frames(w):
+    out = w["root"] / "eval-t1"
+    one_line_error(sfcli("eval", "--costvolume", w["cv1"], "--ingest", w["ingest"], "--checkpoint", str(w["head"]),
+                         "--out", str(out), "--split", "synth_val", "--device", "cpu"),
+                   "2 history frames", "sfcli costvolume --frames 2")
+    assert not (out / "metrics_summary.json").exists()
+
+
+# ----------------------------------------------------------------------------- 3. hostile input
+def test_bad_flags_are_usage_errors(w):
+    for args in (["costvolume", "--frames", "abc"], ["features", "--no-such-flag"], ["eval", "--device"]):
+        proc = sfcli(*args)
+        assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+    one_line_error(sfcli("train", "--stage", "decoder"), "--stage decoder")
+
+
+@pytest.mark.parametrize("text, needle", [("[train]\nstepz = 3\n", "stepz"), ("[train]\nsteps = 'many'\n", "steps"),
+                                          ("[train\n", "bad.toml")])
+def test_bad_train_config_is_one_line_and_writes_nothing(w, text, needle):
+    bad = w["root"] / "bad.toml"
+    bad.write_text(text)
+    out = w["root"] / "head-bad.pt"
+    one_line_error(sfcli("train", "--costvolume", w["cv"], "--ingest", w["ingest"], "--out", str(out), "-c", str(bad),
+                         "--device", "cpu"), needle)
+    assert not out.exists()
+
+
+def test_missing_upstream_stores(w):
+    missing = str(w["root"] / "absent.zarr")
+    one_line_error(sfcli("features", "--ingest", missing, "--checkpoint", str(w["encoder"]), "--out",
+                         str(w["root"] / "f-missing.zarr"), "--device", "cpu"), missing, "sfcli ingest")
+    one_line_error(sfcli("costvolume", "--frames", "2", "--features", missing, "--ingest", w["ingest"], "--checkpoint",
+                         str(w["encoder"]), "--out", str(w["root"] / "cv-missing.zarr"), "--device", "cpu"),
+                   missing, "sfcli features")
+    one_line_error(sfcli("eval", "--costvolume", missing, "--ingest", w["ingest"], "--checkpoint", str(w["head"]),
+                         "--out", str(w["root"] / "eval-missing"), "--device", "cpu"), missing, "sfcli costvolume")
+    one_line_error(sfcli("features", "--ingest", w["ingest"], "--checkpoint", str(w["root"] / "absent.pt"), "--out",
+                         str(w["root"] / "f-missing.zarr"), "--device", "cpu"), "absent.pt")
+    assert not (w["root"] / "f-missing.zarr").exists()
+
+
+def test_truncated_feature_chunk_is_refused_naming_the_store(w):
+    bad = w["root"] / "features-truncated.zarr"
+    shutil.copytree(w["features"], bad)
+    chunk = sorted((bad / "frames" / "context" / "c").rglob("*"))
+    chunk = next(f for f in chunk if f.is_file())
+    chunk.write_bytes(chunk.read_bytes()[: chunk.stat().st_size // 2])
+    one_line_error(sfcli("costvolume", "--frames", "2", "--features", str(bad), "--ingest", w["ingest"],
+                         "--checkpoint", str(w["encoder"]), "--out", str(w["root"] / "cv-trunc.zarr"), "-q",
+                         "--device", "cpu"), "features-truncated.zarr/frames/context", "unreadable", "sfcli features")
+    assert stores.state(str(w["root"] / "cv-trunc.zarr")) is not True
+
+
+class Evil:
+    def __reduce__(self):
+        return (print, ("pwned",))
+
+
+def test_checkpoints_with_pickled_objects_are_refused(w):
+    evil = w["root"] / "evil.pt"
+    evil.write_bytes(pickle.dumps({"stage": "encoder", "complete": True, "x": Evil()}))
+    r = w["root"]
+    for args in (["features", "--ingest", w["ingest"], "--checkpoint", str(evil), "--out", str(r / "f-evil.zarr")],
+                 ["costvolume", "--frames", "2", "--features", w["features"], "--ingest", w["ingest"],
+                  "--checkpoint", str(evil), "--out", str(r / "cv-evil.zarr")],
+                 ["train", "--costvolume", w["cv"], "--ingest", w["ingest"], "--init", str(evil), "-c",
+                  str(w["config"]), "--out", str(r / "head-evil.pt")],
+                 ["eval", "--costvolume", w["cv"], "--ingest", w["ingest"], "--checkpoint", str(evil),
+                  "--out", str(r / "eval-evil")]):
+        proc = sfcli(*args, "--device", "cpu")
+        one_line_error(proc, "weights-only")
+        assert "pwned" not in proc.stdout + proc.stderr
+    assert not (r / "f-evil.zarr").exists() and not (r / "cv-evil.zarr").exists()
+    assert not (r / "head-evil.pt").exists() and not (r / "eval-evil" / "metrics_summary.json").exists()
+
+
+def test_negative_frames_is_refused(w):
+    out = w["root"] / "cv-neg.zarr"
+    one_line_error(sfcli("costvolume", "--frames", "-1", "--features", w["features"], "--ingest", w["ingest"],
+                         "--checkpoint", str(w["encoder"]), "--out", str(out), "--device", "cpu"), "--frames -1")
+    assert not out.exists()
+
+
+def test_nothing_written_was_damaged(w):
+    """Runs last in this module: every fixture output is still complete and loads."""
+    for key in ("ingest", "ingest2", "features", "cv", "cv1"):
+        assert stores.state(w[key]) is True, key
+    for key in ("encoder", "head"):
+        assert load_checkpoint(w[key])["complete"] is True
