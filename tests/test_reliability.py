@@ -188,9 +188,11 @@ def test_costvolume_refuses_features_of_another_encoder(w):
 
 
 def test_costvolume_refuses_features_of_another_ingest(w):
+    out = w["root"] / "cv-i2.zarr"
     one_line_error(sfcli("costvolume", "--frames", "2", "--features", w["features"], "--ingest", w["ingest2"],
-                         "--checkpoint", str(w["encoder"]), "--out", str(w["root"] / "cv-i2.zarr"),
-                         "--device", "cpu"), "ingest fingerprint", "sfcli features")
+                         "--checkpoint", str(w["encoder"]), "--out", str(out), "--device", "cpu"),
+                   "ingest fingerprint", "sfcli features")
+    assert not out.exists()
 
 
 def test_train_refuses_a_costvolume_of_another_ingest(w):
