@@ -19,7 +19,7 @@ from pipelines.config import Config, DataConfig
 from pipelines.decode import decode
 from pipelines.encoder import bev_grid
 from pipelines.head import CenterPointHead, build_targets, centerpoint_loss
-from pipelines.data import BOX_KEYS
+from pipelines.data import IngestReader
 
 
 class HistoryFusion(nn.Module):
@@ -85,6 +85,7 @@ class VolumeDataset(torch.utils.data.Dataset):
         self.costvolume, self.ingest, self.rows = costvolume, ingest, rows
         self.data_cfg: DataConfig = cfg.data
         self.grid, self.train, self.seed = bev_grid(cfg), train, seed
+        self.reader = IngestReader(ingest)  # GT boxes, opened lazily per process
         self._pid = -1
 
     def __len__(self) -> int:
@@ -92,22 +93,16 @@ class VolumeDataset(torch.utils.data.Dataset):
 
     def _open(self) -> None:
         if self._pid != os.getpid():  # zarr's event loop does not survive fork: open in each worker
-            self._cv, self._ing = stores.open_store(self.costvolume), stores.open_store(self.ingest)
+            self._cv = stores.open_store(self.costvolume)
             self._ages = np.asarray(self._cv["ages"][:], np.float32)
-            self._off = stores.ragged_offsets(self._ing, "boxes/center")
             self._pid = os.getpid()
-
-    def boxes(self, row: int) -> dict[str, np.ndarray]:
-        """GT boxes of one ingest row (BEV frame)."""
-        a, b = int(self._off[row]), int(self._off[row + 1])
-        return {k: np.asarray(self._ing[f"boxes/{k}/values"][a:b]) for k in BOX_KEYS}
 
     def __getitem__(self, key: tuple[int, int]) -> dict:
         self._open()
         index, epoch = key
         row = int(self.rows[index])
         volume = torch.from_numpy(np.asarray(self._cv["volume"][row], np.float32))  # (T+1) x C x H x W
-        boxes = self.boxes(row)
+        boxes = self.reader.boxes(row)
         if self.train:
             m = self._bev_aug(np.random.default_rng([self.seed, epoch, row]))
             volume, boxes = augment_bev(volume, m, self.grid), augment_boxes(boxes, m)
