@@ -12,6 +12,7 @@ import json
 import tomllib
 import types
 import typing
+from typing import Literal
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -85,6 +86,7 @@ class TrainConfig:
     depth_weight: float = 3.0           # BCE depth loss weight (phase 1)
     velocity_weight: float = 1.0        # velocity channels of the L1 regression loss
     ema: float = 0.0                    # EMA decay of the weights (0: off)
+    precision: Literal["float32", "float64"] = "float32"  # float64: exactness checks (DDP vs one process)
 
 
 @dataclass(frozen=True)
@@ -173,6 +175,11 @@ def _coerce(value: object, tp: object, where: str) -> object:
                 raise StageError(f"{where}: expected {len(args)} values, got {len(value)}")
             return tuple(_coerce(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
         return [_coerce(v, args[0], f"{where}[{i}]") for i, v in enumerate(value)]
+    if origin is typing.Literal:
+        if value not in typing.get_args(tp):
+            choices = ", ".join(repr(a) for a in typing.get_args(tp))
+            raise StageError(f"{where}: {value!r} is not one of {choices}")
+        return value
     if origin in (typing.Union, types.UnionType):
         for arg in typing.get_args(tp):
             try:

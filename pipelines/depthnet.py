@@ -17,6 +17,7 @@ from torch import Tensor, nn
 
 from pipelines.backbone import BasicBlock, Neck, ResNet, conv_bn_relu, load_backbone_weights
 from pipelines.config import ModelConfig
+from pipelines.precision import at_least_float32
 from pipelines.splat import depth_bin_centres
 from pipelines.stereo import PrevFrame, TemporalStereo, self_curr2prev
 
@@ -29,7 +30,8 @@ def camera_params(intrinsics: Tensor, sensor2ego: Tensor, img_aug: Tensor) -> Te
     fx, fy, cx, cy, then sensor2ego's top 3 rows, then img_aug's top 2 rows (row-major).
     """
     k = torch.stack([intrinsics[..., 0, 0], intrinsics[..., 1, 1], intrinsics[..., 0, 2], intrinsics[..., 1, 2]], -1)
-    return torch.cat([k, sensor2ego[..., :3, :].flatten(-2), img_aug[..., :2, :].flatten(-2)], -1).float()
+    params = torch.cat([k, sensor2ego[..., :3, :].flatten(-2), img_aug[..., :2, :].flatten(-2)], -1)
+    return at_least_float32(params)
 
 
 class CameraGate(nn.Module):

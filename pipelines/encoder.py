@@ -14,8 +14,10 @@ from torch import Tensor, nn
 from pipelines.bev import BevEncoder, FrameBevLayers
 from pipelines.config import Config
 from pipelines.depthnet import DepthEncoder, EncoderOutput
+from pipelines.distributed import mean_denominator
 from pipelines.geometry import BevGrid
 from pipelines.head import CenterPointHead, build_targets, centerpoint_loss
+from pipelines.precision import at_least_float32
 from pipelines.splat import depth_bin_index, plan_splat, splat
 from pipelines.stereo import PrevFrame
 
@@ -76,19 +78,22 @@ class EncoderModel(nn.Module):
 
 
 def depth_loss(depth_logits: Tensor, depth_target: Tensor, depths_cfg: tuple[float, float, float]) -> Tensor:
-    """BCE of softmax depth against one-hot LiDAR bins over cells with a target.
+    """BCE of softmax depth against one-hot LiDAR bins, averaged over cells with a target (the whole batch's,
+    under several ranks).
 
     depth_logits ``B x N x D x h x w``, depth_target ``B x N x h x w`` metres (0 = no LiDAR point).
     """
     idx = depth_bin_index(depth_target, *depths_cfg)  # B x N x h x w, -1 outside
     valid = idx >= 0
+    denominator = mean_denominator(valid.sum(), minimum=1.0)  # every rank reduces, with targets or not
     if not valid.any():
         return depth_logits.sum() * 0.0
     probs = depth_logits.softmax(2).permute(0, 1, 3, 4, 2)[valid]  # V x D
     onehot = F.one_hot(idx[valid], probs.shape[-1]).float()
     with torch.autocast(device_type=probs.device.type, enabled=False):
-        bce = F.binary_cross_entropy(probs.float().clamp(1e-6, 1 - 1e-6), onehot, reduction="none").sum(-1)
-    return bce.mean()
+        probs = at_least_float32(probs)
+        bce = F.binary_cross_entropy(probs.clamp(1e-6, 1 - 1e-6), onehot.to(probs.dtype), reduction="none").sum(-1)
+    return bce.sum() / denominator
 
 
 def phase1_loss(model: EncoderModel, batch: dict) -> tuple[Tensor, dict[str, float]]:

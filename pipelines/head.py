@@ -20,8 +20,10 @@ import torch
 from torch import nn
 
 from pipelines.bev import conv_bn_relu
+from pipelines.distributed import mean_denominator
 from pipelines.geometry import BevGrid
 from pipelines.nusc import CLASS_INDEX, DETECTION_CLASSES, TASK_GROUPS
+from pipelines.precision import at_least_float32
 
 HEADS: tuple[tuple[str, int], ...] = (("reg", 2), ("height", 1), ("dim", 3), ("rot", 2), ("vel", 2))
 CODE_NAMES: tuple[str, ...] = ("du", "dv", "z", "log_w", "log_l", "log_h", "sin", "cos", "vx", "vy")
@@ -194,9 +196,9 @@ def _task_targets(flat: Mapping[str, torch.Tensor], enc: Mapping[str, torch.Tens
            "weight": torch.zeros(batch, max_objs, CODE_SIZE, device=dev)}
     out["ind"][b, slot] = row * w + col
     out["mask"][b, slot] = True
-    out["target"][b, slot] = enc["code"][sel].float()
+    out["target"][b, slot] = enc["code"][sel].to(out["target"].dtype)
     out["weight"][b, slot] = torch.cat([torch.ones(len(sel), 8, device=dev),
-                                        enc["vel_ok"][sel, None].float().expand(-1, 2)], 1)
+                                        enc["vel_ok"][sel, None].to(out["weight"].dtype).expand(-1, 2)], 1)
     return out
 
 
@@ -208,12 +210,15 @@ def clip_sigmoid(logits: torch.Tensor, eps: float = 1e-4) -> torch.Tensor:
 
 def gaussian_focal_loss(logits: torch.Tensor, target: torch.Tensor, alpha: float = 2.0,
                         gamma: float = 4.0) -> torch.Tensor:
-    """CenterNet focal loss on ``B x K x H x W`` heatmap logits vs gaussian targets, / max(#(target == 1), 1)."""
-    p = clip_sigmoid(logits.float())
+    """CenterNet focal loss on ``B x K x H x W`` heatmap logits vs gaussian targets, / max(#(target == 1), 1).
+
+    Under several ranks the count is the whole batch's (:func:`pipelines.distributed.mean_denominator`).
+    """
+    p = clip_sigmoid(at_least_float32(logits))
     pos = target.eq(1).float()
     pos_loss = -torch.log(p) * (1 - p) ** alpha * pos
     neg_loss = -torch.log(1 - p) * p ** alpha * (1 - target) ** gamma
-    return (pos_loss + neg_loss).sum() / pos.sum().clamp_min(1.0)
+    return (pos_loss + neg_loss).sum() / mean_denominator(pos.sum(), minimum=1.0)
 
 
 def gather_code(pred: Mapping[str, torch.Tensor], ind: torch.Tensor) -> torch.Tensor:
@@ -240,8 +245,8 @@ def centerpoint_loss(preds: Sequence[Mapping[str, torch.Tensor]], targets: Seque
     for i, (pred, tgt) in enumerate(zip(preds, targets)):
         out[f"task{i}.heatmap"] = gaussian_focal_loss(pred["heatmap"], tgt["heatmap"])
         cw = torch.tensor(code_weights(vel_weight), device=tgt["weight"].device)
-        l1 = (gather_code(pred, tgt["ind"]).float() - tgt["target"]).abs() * tgt["weight"] * cw
-        out[f"task{i}.bbox"] = l1.sum() / (tgt["mask"].sum() + 1e-4)
+        l1 = (at_least_float32(gather_code(pred, tgt["ind"])) - tgt["target"]).abs() * tgt["weight"] * cw
+        out[f"task{i}.bbox"] = l1.sum() / mean_denominator(tgt["mask"].sum(), eps=1e-4)
     out["heatmap"] = sum(out[f"task{i}.heatmap"] for i in range(len(preds)))
     out["bbox"] = sum(out[f"task{i}.bbox"] for i in range(len(preds)))
     out["total"] = out["heatmap"] + reg_weight * out["bbox"]

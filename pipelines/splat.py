@@ -26,6 +26,7 @@ import torch
 from torch import Tensor
 
 from pipelines.geometry import BevGrid
+from pipelines.precision import at_least_float32
 
 
 # ----------------------------------------------------------------------------- depth bins
@@ -45,10 +46,10 @@ def depth_bin_index(depth: Tensor, depth_min: float, depth_max: float, step: flo
 # ----------------------------------------------------------------------------- lift
 def feature_pixels(image_size: tuple[int, int], feat_size: tuple[int, int],
                    device: torch.device | None = None) -> Tensor:
-    """Image-pixel coordinates ``[h * w, 2]`` (u, v; row-major) of a feature map's pixel centres."""
+    """Image-pixel coordinates ``[h * w, 2]`` (u, v; row-major) of a feature map's pixel centres (default dtype)."""
     (img_h, img_w), (h, w) = image_size, feat_size
-    u = (torch.arange(w, device=device, dtype=torch.float32) + 0.5) * (img_w / w) - 0.5
-    v = (torch.arange(h, device=device, dtype=torch.float32) + 0.5) * (img_h / h) - 0.5
+    u = (torch.arange(w, device=device, dtype=torch.get_default_dtype()) + 0.5) * (img_w / w) - 0.5
+    v = (torch.arange(h, device=device, dtype=torch.get_default_dtype()) + 0.5) * (img_h / h) - 0.5
     vv, uu = torch.meshgrid(v, u, indexing="ij")
     return torch.stack([uu, vv], -1).reshape(-1, 2)
 
@@ -57,10 +58,10 @@ def pixel_rays(uv: Tensor, intrinsics: Tensor, img_aug: Tensor) -> Tensor:
     """Augmented-image pixels ``[P, 2]`` -> camera-frame rays with z = 1, ``[B, N, P, 3]``.
 
     ``ray = K^-1 A^-1 [u, v, 1]`` with ``K`` = intrinsics ``[B, N, 3, 3]`` and ``A`` = img_aug ``[B, N, 3, 3]``;
-    a point at depth ``d`` on the pixel is ``d * ray``.
+    a point at depth ``d`` on the pixel is ``d * ray``. Computed in float64, returned in the default dtype.
     """
     homog = torch.cat([uv, torch.ones_like(uv[:, :1])], -1)  # P x 3
-    back = torch.linalg.inv(img_aug.double() @ intrinsics.double()).float()  # B x N x 3 x 3, (A K)^-1
+    back = torch.linalg.inv(img_aug.double() @ intrinsics.double()).to(torch.get_default_dtype())  # B x N x 3 x 3
     return torch.einsum("bnij,pj->bnpi", back, homog.to(back))
 
 
@@ -71,7 +72,7 @@ def frustum_points(cam2bev: Tensor, intrinsics: Tensor, img_aug: Tensor, image_s
     Only 3 floats per point: this is the geometry, not the C-channel frustum.
     """
     rays = pixel_rays(feature_pixels(image_size, feat_size, cam2bev.device), intrinsics, img_aug)  # B x N x P x 3
-    rot, trans = cam2bev[..., :3, :3].float(), cam2bev[..., :3, 3].float()
+    rot, trans = cam2bev[..., :3, :3].to(rays), cam2bev[..., :3, 3].to(rays)
     rays_bev = torch.einsum("bnij,bnpj->bnpi", rot, rays)  # B x N x P x 3
     pts = depths.to(rays)[None, None, :, None, None] * rays_bev[:, :, None] + trans[:, :, None, None]  # B N D P 3
     return pts.view(*pts.shape[:3], *feat_size, 3)
@@ -181,8 +182,8 @@ def splat(depth_probs: Tensor, context: Tensor, plan: SplatPlan) -> Tensor:
     """
     b, ny, nx = plan.bev_shape
     c = context.shape[2]
-    context_flat = context.float().permute(0, 1, 3, 4, 2).reshape(-1, c)  # (B N h w) x C
-    bev = _SparseSplat.apply(depth_probs.float().reshape(-1), context_flat, plan)  # (B ny nx) x C
+    context_flat = at_least_float32(context).permute(0, 1, 3, 4, 2).reshape(-1, c)  # (B N h w) x C
+    bev = _SparseSplat.apply(depth_probs.to(context_flat.dtype).reshape(-1), context_flat, plan)  # (B ny nx) x C
     return bev.view(b, ny, nx, c).permute(0, 3, 1, 2).contiguous()
 
 
@@ -194,6 +195,6 @@ def splat_naive(depth_probs: Tensor, context: Tensor, cam2bev: Tensor, intrinsic
     pts = frustum_points(cam2bev, intrinsics, img_aug, image_size, (h, w), depths)
     cell, kept = bev_cells(pts, grid, z_range)  # B x N x D x h x w
     cell = cell + torch.arange(b, device=cell.device).view(b, 1, 1, 1, 1) * (grid.ny * grid.nx)
-    frustum = depth_probs.float()[..., None] * context.float().permute(0, 1, 3, 4, 2)[:, :, None]  # B N D h w C
+    frustum = at_least_float32(depth_probs)[..., None] * at_least_float32(context).permute(0, 1, 3, 4, 2)[:, :, None]  # B N D h w C
     bev = frustum.new_zeros(b * grid.ny * grid.nx, c).index_add(0, cell[kept], frustum[kept])
     return bev.view(b, grid.ny, grid.nx, c).permute(0, 3, 1, 2).contiguous()

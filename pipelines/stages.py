@@ -20,6 +20,7 @@ if TYPE_CHECKING:
     import torch
     import zarr
 
+    from pipelines.distributed import World
     from pipelines.train import TrainPlan
 
 SYNTH_RECORD = "sfcli-synth.json"
@@ -141,15 +142,29 @@ def demo(workdir: Path, cfg: Config, quiet: bool = False, frames: int = 16) -> d
 
 
 # ----------------------------------------------------------------------------- phase 1
-def pick_device(name: str) -> "torch.device":
-    """``auto`` -> CUDA when present, else CPU; ``cpu`` / ``cuda`` / ``cuda:1`` as given."""
+def pick_device(name: str, local_rank: int = 0) -> "torch.device":
+    """``auto`` -> CUDA when present, else CPU; ``cpu`` / ``cuda`` / ``cuda:1`` as given. Under torchrun, ``auto``
+    and ``cuda`` mean the GPU of the process's ``local_rank``."""
     import torch
 
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name.startswith("cuda") and not torch.cuda.is_available():
         raise StageError(f"--device {name}: CUDA is not available on this machine; use --device cpu")
+    if name in ("auto", "cuda"):
+        return torch.device(f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu")
     return torch.device(name)
+
+
+def join_world(device: str, run: StageRun) -> tuple["World", "torch.device"]:
+    """The torchrun ranks of this process (one when not under torchrun), its device, the group started;
+    ranks other than 0 run quietly."""
+    from pipelines.distributed import join, world_from_env
+
+    world = world_from_env()
+    dev = pick_device(device, world.local_rank)
+    join(world, dev)
+    if not world.main:
+        run.quiet = True
+    return world, dev
 
 
 def checkpoint_state(out: Path) -> bool | None:
@@ -181,7 +196,7 @@ def train_plan(t) -> "TrainPlan":
     from pipelines.train import TrainPlan
 
     return TrainPlan(t.steps, t.batch_size, t.lr, t.weight_decay, t.grad_clip, t.seed, t.log_every,
-                     t.checkpoint_every, t.ema)
+                     t.checkpoint_every, t.ema, t.precision)
 
 
 def train_encoder(ingest_url: str, out: Path, cfg: Config, split: str | None, overwrite: bool, resume: bool,
@@ -193,7 +208,7 @@ def train_encoder(ingest_url: str, out: Path, cfg: Config, split: str | None, ov
 
     out = Path(out)
     mode = claim_output(out, overwrite, resume, checkpoint_state(out))
-    dev = pick_device(device)
+    world, dev = join_world(device, run)
     reader = IngestReader(ingest_url)
     rows = split_rows(reader.column("split"), reader.splits, split, "train")
     t = cfg.train_encoder
@@ -203,15 +218,21 @@ def train_encoder(ingest_url: str, out: Path, cfg: Config, split: str | None, ov
     meta = {"stage": "encoder", "config": config_to_dict(cfg), "upstream": {"ingest": ingest_prov},
             "fingerprint": fingerprint({"stage": "encoder", "config": config_to_dict(cfg), "ingest": ingest_prov,
                                         "rows": int(len(rows))})}
-    run.say(f"phase 1 on {len(rows)} samples, {t.steps} steps of {t.batch_size} on {dev}")
+    run.say(f"phase 1 on {len(rows)} samples, {t.steps} steps of {ranks_times(world)}{t.batch_size} on {dev}")
     ds = PairDataset(reader, rows, cfg.data, STRIDE, train=True, seed=t.seed)
     result = fit(model, ds, collate_pairs, phase1_loss, train_plan(t), out, mode == "resume", run, meta,
-                 cfg.data.workers, dev)
-    save_config_beside(str(out), cfg)
+                 cfg.data.workers, dev, world, reader.column("scene")[rows])
+    if world.main:
+        save_config_beside(str(out), cfg)
     run.bytes_written = out.stat().st_size
     run.extra.update({"checkpoint": str(out), "final loss": f"{result['final_loss']:.4f}",
                       "loss curve": str(out.with_name(out.stem + ".loss.png"))})
     return run.print_summary()
+
+
+def ranks_times(world: "World") -> str:
+    """``"2 ranks x "`` under torchrun, else nothing (for the training banner)."""
+    return f"{world.size} ranks x " if world.size > 1 else ""
 
 
 def torch_seed(seed: int) -> None:
@@ -303,7 +324,8 @@ def train_head(costvolume_url: str, ingest_url: str, out: Path, init: Path | Non
     cv = open_costvolume(costvolume_url, ingest_url)
     mode = claim_output(out, overwrite, resume, checkpoint_state(out))
     cfg = _with_model_of(cfg, cv)
-    frames, dev = int(cv.attrs["frames"]), pick_device(device)
+    frames = int(cv.attrs["frames"])
+    world, dev = join_world(device, run)
     ing = stores.open_store(ingest_url)
     rows = split_rows(np.asarray(ing["samples/split"][:]), list(ing.attrs["splits"]), split, "train")
     torch_seed(cfg.train.seed)
@@ -315,11 +337,12 @@ def train_head(costvolume_url: str, ingest_url: str, out: Path, init: Path | Non
     meta = {"stage": "head", "frames": frames, "config": config_to_dict(cfg), "upstream": up,
             "fingerprint": fingerprint({"stage": "head", "config": config_to_dict(cfg), "upstream": up})}
     run.say(f"phase 2 on {len(rows)} samples x {frames + 1} frames, {cfg.train.steps} steps of "
-            f"{cfg.train.batch_size} on {dev}")
+            f"{ranks_times(world)}{cfg.train.batch_size} on {dev}")
     ds = VolumeDataset(costvolume_url, ingest_url, rows, cfg, train=True, seed=cfg.train.seed)
     result = fit(model, ds, collate_volumes, phase2_loss, train_plan(cfg.train), out, mode == "resume", run, meta,
-                 cfg.data.workers, dev)
-    save_config_beside(str(out), cfg)
+                 cfg.data.workers, dev, world, np.asarray(ing["samples/scene"][:])[rows])
+    if world.main:
+        save_config_beside(str(out), cfg)
     run.bytes_written = out.stat().st_size
     run.extra.update({"checkpoint": str(out), "final loss": f"{result['final_loss']:.4f}"})
     return run.print_summary()

@@ -25,6 +25,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from pipelines.backbone import StereoNeck
+from pipelines.precision import at_least_float32
 from pipelines.splat import feature_pixels, pixel_rays
 
 MIN_Z = 0.1  # metres: projections closer than this to the previous camera count as unseen
@@ -93,11 +94,12 @@ def curr2prev_transforms(ego2global_curr: Tensor, sensor2ego_curr: Tensor,
                          ego2global_prev: Tensor, sensor2ego_prev: Tensor) -> Tensor:
     """``cam_curr n -> cam_prev m`` for every pair ``[B, N, M, 4, 4]`` from per-camera ego poses ``[B, N|M, 4, 4]``.
 
-    ``inv(ego2global_prev[m] @ sensor2ego_prev[m]) @ ego2global_curr[n] @ sensor2ego_curr[n]``, in float64.
+    ``inv(ego2global_prev[m] @ sensor2ego_prev[m]) @ ego2global_curr[n] @ sensor2ego_curr[n]``, computed in
+    float64, returned in the default dtype.
     """
     curr2global = ego2global_curr.double() @ sensor2ego_curr.double()  # B x N x 4 x 4
     global2prev = torch.linalg.inv(ego2global_prev.double() @ sensor2ego_prev.double())  # B x M x 4 x 4
-    return (global2prev[:, None] @ curr2global[:, :, None]).float()
+    return (global2prev[:, None] @ curr2global[:, :, None]).to(torch.get_default_dtype())
 
 
 def self_curr2prev(sensor2ego: Tensor) -> Tensor:
@@ -209,7 +211,7 @@ class TemporalStereo(nn.Module):
             raise ValueError(f"stereo: need channels % groups == 0 and 2 <= k <= D, got {channels}, {groups}, {k}")
         self.neck = StereoNeck(in_channels, channels)
         self.head = CostHead(groups, head_channels)
-        self.register_buffer("depths", depths.float(), persistent=False)
+        self.register_buffer("depths", at_least_float32(depths), persistent=False)
         self.groups, self.k, self.sigma, self.uniform = groups, k, sigma, uniform
 
     def features(self, feats: list[Tensor]) -> Tensor:

@@ -4,6 +4,11 @@ Determinism: batch order is a permutation drawn from ``(seed, epoch)`` and every
 ``(seed, epoch, index)``, so a resumed run replays the same batches; model/optimizer state and the torch RNG
 are checkpointed. While training, state goes to ``OUT.resume``; ``OUT`` itself is written once, at the end,
 with ``complete = True``.
+
+Under ``torchrun`` (a :class:`~pipelines.distributed.World` of W ranks) the model runs in
+DistributedDataParallel with batch statistics and loss normalisers over every rank; each rank draws its batches
+(``batch_size`` each, so W x ``batch_size`` per step) from its own whole scenes
+(:func:`~pipelines.distributed.scene_partition`), and only rank 0 writes checkpoints, the log and the curve.
 """
 from __future__ import annotations
 
@@ -18,8 +23,11 @@ import cv2
 import numpy as np
 import torch
 
+from pipelines import distributed
 from pipelines.checkpoint import load_checkpoint, save_checkpoint
 from pipelines.contract import StageError, StageRun
+from pipelines.distributed import World
+from pipelines.precision import DTYPES, cast_batch, default_dtype
 
 LossFn = Callable[[torch.nn.Module, dict], tuple[torch.Tensor, dict[str, float]]]
 
@@ -37,6 +45,7 @@ class TrainPlan:
     log_every: int
     checkpoint_every: int
     ema: float = 0.0
+    precision: str = "float32"
 
 
 class Ema:
@@ -98,67 +107,129 @@ def _save(path: Path, model, opt, ema: Ema, step: int, meta: dict, complete: boo
 
 
 class _Batches(torch.utils.data.Sampler):
-    """Batch sampler replaying :func:`schedule`: each batch is a list of ``(index, epoch)`` pairs."""
+    """Batch sampler replaying :func:`schedule` over ``items`` (dataset indices): each batch is a list of
+    ``(index, epoch)`` pairs."""
 
-    def __init__(self, plan: TrainPlan, num_items: int, start: int) -> None:
-        self.plan, self.num_items, self.start = plan, num_items, start
+    def __init__(self, plan: TrainPlan, items: np.ndarray, start: int) -> None:
+        self.plan, self.items, self.start = plan, items, start
 
     def __iter__(self):
-        for _, epoch, idx in schedule(self.plan, self.num_items, self.start):
-            yield [(int(i), epoch) for i in idx]
+        for _, epoch, idx in schedule(self.plan, len(self.items), self.start):
+            yield [(int(self.items[i]), epoch) for i in idx]
 
     def __len__(self) -> int:
         return self.plan.steps - self.start
 
 
+def rank_items(num_items: int, scenes: np.ndarray | None, world: World, batch_size: int) -> np.ndarray:
+    """Dataset indices this rank draws from: all of them in one process, else its whole scenes."""
+    if world.size == 1:
+        return np.arange(num_items)
+    if scenes is None or len(scenes) != num_items:
+        raise StageError("training on several ranks needs the scene of every sample")
+    items = distributed.scene_partition(scenes, world.size)[world.rank]
+    if len(items) < batch_size:
+        raise StageError(f"rank {world.rank} of {world.size} holds {len(items)} samples (whole scenes), fewer than "
+                         f"batch_size {batch_size}; use fewer ranks or a smaller batch_size")
+    return items
+
+
+class _Ddp(torch.nn.parallel.DistributedDataParallel):
+    """DistributedDataParallel that also answers the wrapped model's attributes (``cfg``, ``grid``)."""
+
+    def __getattr__(self, name: str):
+        try:
+            return super().__getattr__(name)
+        except AttributeError:
+            return getattr(self.module, name)
+
+
+def make_optimizer(model: torch.nn.Module, plan: TrainPlan) -> torch.optim.Optimizer:
+    """AdamW over the trainable parameters."""
+    return torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=plan.lr,
+                             weight_decay=plan.weight_decay)
+
+
+def train_step(model: torch.nn.Module, opt: torch.optim.Optimizer, batch: dict, loss_fn: LossFn,
+               plan: TrainPlan) -> tuple[torch.Tensor, dict[str, float], float]:
+    """One optimisation step on a batch (already on the device): loss, its named parts (means over ranks) and
+    the clipped gradient norm. ``model`` may be the DDP wrapper."""
+    loss, parts = loss_fn(model, batch)
+    logged = distributed.mean_scalars({"loss": float(loss.detach()), **parts})
+    if not math.isfinite(logged["loss"]):
+        raise StageError(f"loss became {logged['loss']}; lower the learning rate")
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    gnorm = torch.nn.utils.clip_grad_norm_(model.parameters(), plan.grad_clip)
+    opt.step()
+    return loss, logged, float(gnorm)
+
+
 def fit(model: torch.nn.Module, dataset: torch.utils.data.Dataset, collate: Callable, loss_fn: LossFn,
         plan: TrainPlan, out: Path, resume: bool, run: StageRun, meta: dict, workers: int = 0,
-        device: torch.device = torch.device("cpu")) -> dict:
+        device: torch.device = torch.device("cpu"), world: World = World(),
+        scenes: np.ndarray | None = None) -> dict:
     """Train ``model`` for ``plan.steps`` steps. ``dataset[(index, epoch)]`` gives one sample; ``collate`` a batch.
 
     Batches are loaded by ``workers`` processes ahead of the step (overlapping compute); ``loss_fn(model, batch)``
     returns the loss and a dict of named parts to log. Writes ``out`` (checkpoint), ``<stem>.log.jsonl`` and
-    ``<stem>.loss.png``.
+    ``<stem>.loss.png`` (rank 0). ``scenes`` ``[len(dataset)]``: each sample's scene (needed when ``world`` has
+    several ranks).
     """
     torch.manual_seed(plan.seed)
-    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=plan.lr,
-                            weight_decay=plan.weight_decay)
+    items = rank_items(len(dataset), scenes, world, plan.batch_size)
+    dtype = DTYPES[plan.precision]
+    model.to(dtype)
+    if world.size > 1:
+        model = distributed.sync_batchnorm(model)
+    opt = make_optimizer(model, plan)
     ema = Ema(model, plan.ema)
     start = _restore(model, opt, ema, out, resume)
     log_path = out.with_name(out.stem + ".log.jsonl")
-    _truncate_log(log_path, start)
-    loader = torch.utils.data.DataLoader(dataset, batch_sampler=_Batches(plan, len(dataset), start),
+    if world.main:
+        _truncate_log(log_path, start)
+    trained = _Ddp(model, device_ids=[device] if device.type == "cuda" else None) if world.size > 1 else model
+    loader = torch.utils.data.DataLoader(dataset, batch_sampler=_Batches(plan, items, start),
                                          collate_fn=collate, num_workers=workers,
                                          persistent_workers=False, prefetch_factor=2 if workers else None)
     model.train()
+    with default_dtype(dtype):
+        last = _loop(trained, model, opt, ema, loader, loss_fn, plan, start, out, run, meta, world, device, dtype)
+    run.items, run.item_name = world.size * plan.batch_size * (plan.steps - start), "samples"
+    if world.main:
+        _save(out, model, opt, ema, plan.steps, meta, complete=True)
+        resume_path(out).unlink(missing_ok=True)
+        plot_losses(log_path, out.with_name(out.stem + ".loss.png"))
+    distributed.barrier()
+    return {"final_loss": last.get("loss", math.nan), "log": str(log_path)}
+
+
+def _loop(trained, model, opt, ema, loader, loss_fn, plan, start, out, run, meta, world, device, dtype) -> dict:
+    """The steps of :func:`fit` (``trained``: the model or its DDP wrapper); returns the last log record."""
+    log_path = out.with_name(out.stem + ".log.jsonl")
     t0, last = time.perf_counter(), {}
     data_t = time.perf_counter()
     for step, batch in enumerate(run.track(loader, plan.steps - start, "steps"), start):
         run.phases["data"] = run.phases.get("data", 0.0) + time.perf_counter() - data_t
         with run.phase("step"):
-            batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
-            loss, parts = loss_fn(model, batch)
-            if not torch.isfinite(loss):
-                raise StageError(f"{out}: loss became {loss.item()} at step {step}; lower the learning rate")
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            gnorm = torch.nn.utils.clip_grad_norm_(model.parameters(), plan.grad_clip)
-            opt.step()
+            batch = cast_batch(batch, device, dtype)
+            try:
+                _, logged, gnorm = train_step(trained, opt, batch, loss_fn, plan)
+            except StageError as e:
+                raise StageError(f"{out}: {e} (step {step})") from None
             ema.update(model)
-        n = plan.batch_size * (step + 1 - start)
-        last = {"step": step + 1, "loss": loss.item(), "grad_norm": float(gnorm), **parts,
+        n = world.size * plan.batch_size * (step + 1 - start)
+        last = {"step": step + 1, **logged, "grad_norm": gnorm,
                 "samples_per_s": n / max(time.perf_counter() - t0, 1e-9)}
         run.status = f"loss {last['loss']:.3f}  {last['samples_per_s']:.2f} samples/s"
-        _append_log(log_path, last, (step + 1) % plan.log_every == 0 or step + 1 == plan.steps or step == start)
-        if (step + 1) % plan.checkpoint_every == 0 and step + 1 < plan.steps:
+        keep = (step + 1) % plan.log_every == 0 or step + 1 == plan.steps or step == start
+        if world.main:
+            _append_log(log_path, last, keep)
+        if (step + 1) % plan.checkpoint_every == 0 and step + 1 < plan.steps and world.main:
             with run.phase("checkpoint"):
                 _save(resume_path(out), model, opt, ema, step + 1, meta, complete=False)
         data_t = time.perf_counter()
-    run.items, run.item_name = plan.batch_size * (plan.steps - start), "samples"
-    _save(out, model, opt, ema, plan.steps, meta, complete=True)
-    resume_path(out).unlink(missing_ok=True)
-    plot_losses(log_path, out.with_name(out.stem + ".loss.png"))
-    return {"final_loss": last.get("loss", math.nan), "log": str(log_path)}
+    return last
 
 
 def _truncate_log(path: Path, start: int) -> None:

@@ -46,7 +46,15 @@ def stage_command(fn: Callable) -> Callable:
             fail(f"internal error: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''} "
                  f"(rerun with --debug for the traceback)")
             raise typer.Exit(1) from None
+        finally:
+            leave_process_group()
     return wrapper
+
+
+def leave_process_group() -> None:
+    """End the torchrun process group a stage started (nothing when none was)."""
+    if "pipelines.distributed" in sys.modules:
+        sys.modules["pipelines.distributed"].leave()
 
 
 @app.command()

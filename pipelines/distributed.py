@@ -1,0 +1,183 @@
+"""Running on several processes: ``torchrun`` ranks for training, ``--shard i/n`` (or ranks) for data stages.
+
+- :class:`World` reads the ranks ``torchrun`` sets (``RANK``, ``WORLD_SIZE``, ``LOCAL_RANK``); one process is a
+  world of size 1 and every function here is then a no-op or the identity.
+- Training: :func:`join` starts the process group (gloo on CPU, nccl on CUDA); :func:`mean_denominator` makes a
+  loss normaliser global, and :class:`SyncBatchNorm` takes batch statistics over every rank, so that one step
+  of W ranks with batch b is one step of one process with batch W * b (gradients are averaged by DDP).
+- :func:`scene_partition` gives each rank whole scenes; :func:`parse_shard` reads ``--shard i/n``.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.distributed as dist
+import torch.distributed.nn.functional as dist_fn
+from torch import Tensor, nn
+
+from pipelines.contract import StageError
+
+
+@dataclass(frozen=True)
+class World:
+    """This process's place among the ranks of one job."""
+
+    rank: int = 0
+    size: int = 1
+    local_rank: int = 0
+
+    @property
+    def main(self) -> bool:
+        """Rank 0: the one that writes checkpoints, logs and summaries."""
+        return self.rank == 0
+
+
+def world_from_env() -> World:
+    """The ranks set by ``torchrun`` (a world of one when they are absent)."""
+    env = os.environ
+    try:
+        world = World(int(env.get("RANK", 0)), int(env.get("WORLD_SIZE", 1)), int(env.get("LOCAL_RANK", 0)))
+    except ValueError:
+        raise StageError("RANK / WORLD_SIZE / LOCAL_RANK must be integers (torchrun sets them)") from None
+    if not 0 <= world.rank < world.size:
+        raise StageError(f"RANK={world.rank} with WORLD_SIZE={world.size}: needs 0 <= RANK < WORLD_SIZE")
+    return world
+
+
+def active() -> bool:
+    """True inside a started process group of more than one rank."""
+    return dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1
+
+
+def join(world: World, device: torch.device) -> None:
+    """Start the process group of a multi-rank ``world`` (nccl for CUDA devices, gloo otherwise)."""
+    if world.size == 1 or dist.is_initialized():
+        return
+    backend = "nccl" if device.type == "cuda" else "gloo"
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
+    dist.init_process_group(backend, rank=world.rank, world_size=world.size)
+
+
+def leave() -> None:
+    """End the process group, if one was started."""
+    if dist.is_available() and dist.is_initialized():
+        dist.destroy_process_group()
+
+
+def barrier() -> None:
+    """Wait for every rank (no-op in one process)."""
+    if active():
+        dist.barrier()
+
+
+def global_sum(value: Tensor) -> Tensor:
+    """``value`` summed over ranks (no gradient; any shape)."""
+    total = value.detach().clone()
+    if active():
+        dist.all_reduce(total)
+    return total
+
+
+def mean_denominator(count: Tensor, minimum: float = 0.0, eps: float = 0.0) -> Tensor:
+    """This rank's share of a loss normaliser taken over the whole batch: ``max(sum_r count_r + eps, minimum) / W``.
+
+    A rank dividing its loss sum by this, with gradients averaged over W ranks, gives the loss of one process
+    dividing the sum over the whole batch by ``max(count + eps, minimum)``.
+    """
+    total = (global_sum(count.float()) + eps).clamp_min(minimum)
+    return total / (dist.get_world_size() if active() else 1)
+
+
+def mean_scalars(values: dict[str, float]) -> dict[str, float]:
+    """Per-rank numbers (losses to log) averaged over ranks."""
+    if not active() or not values:
+        return values
+    t = global_sum(torch.tensor(list(values.values()), dtype=torch.float64)) / dist.get_world_size()
+    return dict(zip(values, t.tolist()))
+
+
+def all_true(flag: bool) -> bool:
+    """True when ``flag`` holds on every rank."""
+    return bool(global_sum(torch.tensor([0.0 if flag else 1.0])).item() == 0)
+
+
+# ----------------------------------------------------------------------------- batch statistics over ranks
+class SyncBatchNorm(nn.modules.batchnorm._BatchNorm):
+    """BatchNorm (1d, 2d or 3d) whose training statistics span every rank (gloo and nccl); the same state dict.
+
+    Input ``B x C [x ...]`` (``B x C``, ``B x C x H x W``, ``B x C x D x H x W``). The mean and biased variance normalise; the unbiased variance updates
+    the running estimate, exactly as BatchNorm on the concatenated batch. Gradients flow through the all-reduces.
+    """
+
+    def _check_input_dim(self, x: Tensor) -> None:
+        if not 2 <= x.dim() <= 5:
+            raise ValueError(f"SyncBatchNorm: expected a 2D to 5D input, got {x.dim()}D")
+
+    def forward(self, x: Tensor) -> Tensor:
+        if not (self.training and active()):
+            return super().forward(x)
+        dims, shape = (0,) + tuple(range(2, x.dim())), (1, -1) + (1,) * (x.dim() - 2)
+        count = global_sum(torch.tensor([float(x.numel() // x.shape[1])], device=x.device, dtype=x.dtype))  # 1
+        mean = dist_fn.all_reduce(x.sum(dims)) / count  # C
+        centred = x - mean.view(shape)
+        var = dist_fn.all_reduce((centred * centred).sum(dims)) / count  # C (biased)
+        self._update_running(mean.detach(), var.detach(), count)
+        y = centred * torch.rsqrt(var + self.eps).view(shape)
+        return y * self.weight.view(shape) + self.bias.view(shape) if self.affine else y
+
+    @torch.no_grad()
+    def _update_running(self, mean: Tensor, var: Tensor, count: Tensor) -> None:
+        if not self.track_running_stats:
+            return
+        self.num_batches_tracked += 1
+        m = self.momentum if self.momentum is not None else 1.0 / float(self.num_batches_tracked)
+        self.running_mean.mul_(1 - m).add_(mean, alpha=m)
+        self.running_var.mul_(1 - m).add_(var * count / (count - 1).clamp_min(1), alpha=m)
+
+
+def sync_batchnorm(module: nn.Module) -> nn.Module:
+    """``module`` with every BatchNorm1d / 2d / 3d replaced in place by a :class:`SyncBatchNorm` with the same state."""
+    for name, child in module.named_children():
+        if type(child) in (nn.BatchNorm1d, nn.BatchNorm2d, nn.BatchNorm3d):
+            sync = SyncBatchNorm(child.num_features, child.eps, child.momentum, child.affine,
+                                   child.track_running_stats).to(child.weight.device if child.affine else "cpu")
+            sync.load_state_dict(child.state_dict())
+            sync.train(child.training)
+            setattr(module, name, sync)
+        else:
+            sync_batchnorm(child)
+    return module
+
+
+# ----------------------------------------------------------------------------- who does what
+def scene_partition(scenes: np.ndarray, parts: int) -> list[np.ndarray]:
+    """Item indices ``[n_r]`` of each of ``parts`` ranks, whole scenes each, balanced by item count.
+
+    ``scenes`` ``[N]`` is each item's scene id. Scenes go, largest first (ties: first seen), to the rank holding
+    the fewest items so far (ties: lowest rank); each rank's items keep their order.
+    """
+    ids, first, counts = np.unique(np.asarray(scenes), return_index=True, return_counts=True)
+    order = sorted(range(len(ids)), key=lambda s: (-counts[s], first[s]))
+    owner, load = np.zeros(len(ids), dtype=np.int64), np.zeros(parts, dtype=np.int64)
+    for s in order:
+        owner[s] = int(np.argmin(load))
+        load[owner[s]] += counts[s]
+    item_owner = owner[np.searchsorted(ids, scenes)]
+    return [np.flatnonzero(item_owner == r) for r in range(parts)]
+
+
+def parse_shard(text: str | None) -> tuple[int, int] | None:
+    """``"i/n"`` -> ``(i, n)`` with ``0 <= i < n``; None stays None."""
+    if text is None:
+        return None
+    try:
+        i, n = (int(p) for p in text.split("/"))
+    except ValueError:
+        raise StageError(f"--shard {text}: expected i/n, e.g. 0/4") from None
+    if not 0 <= i < n:
+        raise StageError(f"--shard {text}: needs 0 <= i < n")
+    return i, n

@@ -1,0 +1,231 @@
+"""Scale-out: torchrun DDP training equals one process on the union batch; shards of a data stage equal one run.
+
+The tiny world has 3 training scenes, so two ranks each hold whole scenes. Ranks run on CPU with gloo.
+"""
+import copy
+import dataclasses
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from pipelines import distributed, stages, stores
+from pipelines.checkpoint import load_checkpoint
+from pipelines.config import config_to_toml, load_config
+from pipelines.contract import StageRun
+from pipelines.distributed import SyncBatchNorm, World, scene_partition, sync_batchnorm
+
+REPO = Path(__file__).resolve().parents[1]
+Q = dict(quiet=True)
+B = 2  # batch per rank
+
+
+def small_config(base, steps: int):
+    """tiny.toml with small images, a coarse grid, 4 scenes (1 val) and ``steps`` steps of B in both phases."""
+    return dataclasses.replace(
+        base, synth=dataclasses.replace(base.synth, scenes=4, frames=3),
+        data=dataclasses.replace(base.data, image_size=(32, 96)), grid=dataclasses.replace(base.grid, cell=1.6),
+        train_encoder=dataclasses.replace(base.train_encoder, steps=steps, batch_size=B, checkpoint_every=100,
+                                          precision="float64"),
+        train=dataclasses.replace(base.train, steps=steps, batch_size=B, checkpoint_every=100, precision="float64"))
+
+
+def run_cli(*args: str, ranks: int = 1, env: dict | None = None) -> subprocess.CompletedProcess:
+    launcher = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc-per-node={ranks}",
+                "-m", "sfcli"] if ranks > 1 else [sys.executable, "-m", "sfcli"]
+    proc = subprocess.run([*launcher, *args], capture_output=True, text=True, timeout=600,
+                          env={**os.environ, "OMP_NUM_THREADS": "1", **(env or {})})
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return proc
+
+
+@pytest.fixture(scope="module")
+def w(tmp_path_factory) -> dict:
+    """synth -> ingest -> encoder -> features -> costvolume (T=1), all in one process."""
+    cfg = small_config(load_config(REPO / "configs" / "tiny.toml"), steps=2)
+    root = tmp_path_factory.mktemp("distributed")
+    p = {"root": root, "cfg": cfg, "config": root / "small.toml", "ingest": str(root / "ingest.zarr"),
+         "encoder": root / "encoder.pt", "features": str(root / "features.zarr"), "cv": str(root / "cv.zarr")}
+    p["config"].write_text(config_to_toml(cfg))
+    stages.synth(root / "data", cfg, False, False, False, StageRun("synth", **Q))
+    stages.ingest(root / "data", None, None, p["ingest"], cfg, False, False, StageRun("ingest", **Q))
+    stages.train_encoder(p["ingest"], p["encoder"], cfg, None, False, False, "cpu", StageRun("t", **Q))
+    stages.features(p["ingest"], p["encoder"], p["features"], False, False, False, "cpu", StageRun("f", **Q))
+    stages.costvolume(p["features"], p["ingest"], p["encoder"], 1, p["cv"], False, False, "cpu", StageRun("c", **Q))
+    return p
+
+
+# ----------------------------------------------------------------------------- pieces
+def test_scene_partition_keeps_scenes_whole_and_balances():
+    scenes = np.array([0, 0, 0, 1, 1, 2, 2, 2, 2, 3])
+    parts = scene_partition(scenes, 2)
+    assert [p.tolist() for p in parts] == [[5, 6, 7, 8, 9], [0, 1, 2, 3, 4]]
+    for p in parts:
+        for s in np.unique(scenes[p]):
+            assert set(np.flatnonzero(scenes == s)) <= set(p.tolist())
+    assert [p.tolist() for p in scene_partition(scenes, 1)] == [list(range(10))]
+    assert sorted(np.concatenate(scene_partition(scenes, 3)).tolist()) == list(range(10))
+
+
+def test_parse_shard_and_world_errors(monkeypatch):
+    assert distributed.parse_shard("1/4") == (1, 4)
+    assert distributed.parse_shard(None) is None
+    for bad in ("4/4", "x", "1/0", "-1/2"):
+        with pytest.raises(distributed.StageError):
+            distributed.parse_shard(bad)
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    monkeypatch.setenv("RANK", "2")
+    with pytest.raises(distributed.StageError):
+        distributed.world_from_env()
+
+
+def test_sync_batchnorm_in_one_process_is_batchnorm_forward_and_backward():
+    torch.manual_seed(0)
+    bn = torch.nn.Sequential(torch.nn.Conv2d(3, 4, 1), torch.nn.BatchNorm2d(4)).train()
+    with torch.no_grad():
+        bn[1].weight.uniform_(0.5, 1.5)
+        bn[1].bias.uniform_(-1, 1)
+    sync = sync_batchnorm(copy.deepcopy(bn))
+    assert type(sync[1]) is SyncBatchNorm and sync.state_dict().keys() == bn.state_dict().keys()
+    x = torch.randn(3, 3, 5, 6)
+    a, b = bn(x), sync(x)
+    assert torch.equal(a, b)  # one process: the BatchNorm2d path itself
+    a.square().sum().backward()
+    b.square().sum().backward()
+    assert torch.equal(bn[1].weight.grad, sync[1].weight.grad)
+    assert torch.equal(bn[1].running_var, sync[1].running_var)
+
+
+SYNC_BN_RANK = """
+import sys, torch
+from pipelines.distributed import SyncBatchNorm
+torch.distributed.init_process_group("gloo")
+rank = torch.distributed.get_rank()
+x = torch.load(sys.argv[1])
+layer = SyncBatchNorm(4).train()
+with torch.no_grad():
+    layer.weight.copy_(torch.linspace(0.5, 1.5, 4))
+    layer.bias.copy_(torch.linspace(-1, 1, 4))
+xr = x[rank * 2:(rank + 1) * 2].clone().requires_grad_(True)
+y = layer(xr)
+(y * torch.arange(y.numel()).reshape(y.shape).float().sin()).sum().backward()
+for p in (layer.weight, layer.bias):
+    torch.distributed.all_reduce(p.grad)
+torch.save({"y": y.detach(), "gx": xr.grad, "gw": layer.weight.grad, "gb": layer.bias.grad,
+            "rm": layer.running_mean, "rv": layer.running_var}, sys.argv[2] + str(rank))
+torch.distributed.destroy_process_group()
+"""
+
+
+def test_sync_batchnorm_over_two_ranks_equals_batchnorm_on_the_whole_batch(tmp_path):
+    """Naive oracle: BatchNorm2d on the concatenated batch, forward, backward and running statistics."""
+    torch.manual_seed(1)
+    x = torch.randn(4, 4, 3, 5) * 3 + 1
+    torch.save(x, tmp_path / "x.pt")
+    (tmp_path / "rank.py").write_text(SYNC_BN_RANK)
+    proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node=2",
+                           str(tmp_path / "rank.py"), str(tmp_path / "x.pt"), str(tmp_path / "out")],
+                          capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = [torch.load(tmp_path / f"out{r}") for r in (0, 1)]
+    ref = torch.nn.BatchNorm2d(4).train()
+    with torch.no_grad():
+        ref.weight.copy_(torch.linspace(0.5, 1.5, 4))
+        ref.bias.copy_(torch.linspace(-1, 1, 4))
+    xa = x.clone().requires_grad_(True)
+    y = ref(xa)
+    halves = [y[r * 2:(r + 1) * 2] for r in (0, 1)]
+    sum((h * torch.arange(h.numel()).reshape(h.shape).float().sin()).sum() for h in halves).backward()
+    close = dict(atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(torch.cat([o["y"] for o in out]), y.detach(), **close)
+    torch.testing.assert_close(torch.cat([o["gx"] for o in out]), xa.grad, **close)
+    torch.testing.assert_close(out[0]["gw"], ref.weight.grad, **close)
+    torch.testing.assert_close(out[1]["gb"], ref.bias.grad, **close)
+    torch.testing.assert_close(out[1]["rm"], ref.running_mean, **close)
+    torch.testing.assert_close(out[1]["rv"], ref.running_var, **close)
+
+
+# ----------------------------------------------------------------------------- torchrun training
+def reference_steps(model, dataset, collate, loss_fn, plan, scenes: np.ndarray, steps: int):
+    """``steps`` steps of one process on the union of the two ranks' batches (rank 0's then rank 1's)."""
+    from pipelines.precision import DTYPES, cast_batch, default_dtype
+    from pipelines.train import _Batches, make_optimizer, rank_items, train_step
+
+    torch.manual_seed(plan.seed)
+    per_rank = [iter(_Batches(plan, rank_items(len(dataset), scenes, World(r, 2), plan.batch_size), 0))
+                for r in (0, 1)]
+    dtype = DTYPES[plan.precision]
+    model.to(dtype).train()
+    opt = make_optimizer(model, plan)
+    for _ in range(steps):
+        union = next(per_rank[0]) + next(per_rank[1])
+        assert len(union) == 2 * plan.batch_size
+        batch = cast_batch(collate([dataset[k] for k in union]), torch.device("cpu"), dtype)
+        with default_dtype(dtype):
+            train_step(model, opt, batch, loss_fn, plan)
+    return model
+
+
+def assert_state_close(got: dict, want: dict) -> None:
+    """Every tensor within 1e-5 (absolute); integer ones (step counters) equal."""
+    assert got.keys() == want.keys()
+    far = {k: float((got[k].double() - want[k].double()).abs().max()) for k in want if want[k].numel()}
+    bad = {k: d for k, d in far.items() if d > 1e-5}
+    assert not bad, f"{len(bad)} of {len(far)} tensors differ by more than 1e-5: {dict(list(bad.items())[:5])}"
+
+
+def test_torchrun_encoder_two_ranks_equals_one_process_on_twice_the_batch(w):
+    from pipelines.data import IngestReader, PairDataset, collate_pairs
+    from pipelines.encoder import STRIDE, EncoderModel, phase1_loss
+
+    out = w["root"] / "encoder-ddp.pt"
+    proc = run_cli("train", "--stage", "encoder", "--ingest", w["ingest"], "--out", str(out), "--config",
+                   str(w["config"]), "--device", "cpu", ranks=2)
+    assert "2 ranks x 2" in proc.stderr
+    ckpt = load_checkpoint(out)
+    assert ckpt["complete"] and ckpt["step"] == 2
+    cfg = w["cfg"]
+    reader = IngestReader(w["ingest"])
+    rows = stages.split_rows(reader.column("split"), reader.splits, None, "train")
+    torch.manual_seed(cfg.train_encoder.seed)
+    model = EncoderModel(cfg)
+    ds = PairDataset(reader, rows, cfg.data, STRIDE, train=True, seed=cfg.train_encoder.seed)
+    reference_steps(model, ds, collate_pairs, phase1_loss, stages.train_plan(cfg.train_encoder),
+                    reader.column("scene")[rows], steps=2)
+    assert_state_close(ckpt["model"], model.state_dict())
+    log = (out.with_name(out.stem + ".log.jsonl")).read_text().splitlines()
+    assert len(log) == 2  # rank 0 alone writes the log
+
+
+def test_torchrun_head_two_ranks_equals_one_process_on_twice_the_batch(w):
+    from pipelines.phase2 import HeadModel, VolumeDataset, collate_volumes, phase2_loss
+
+    out = w["root"] / "head-ddp.pt"
+    run_cli("train", "--costvolume", w["cv"], "--ingest", w["ingest"], "--out", str(out), "--config",
+            str(w["config"]), "--device", "cpu", ranks=2)
+    ckpt = load_checkpoint(out)
+    cfg = stages._with_model_of(w["cfg"], stores.open_store(w["cv"]))
+    ing = stores.open_store(w["ingest"])
+    rows = stages.split_rows(np.asarray(ing["samples/split"][:]), list(ing.attrs["splits"]), None, "train")
+    torch.manual_seed(cfg.train.seed)
+    model = HeadModel(cfg, 1)
+    ds = VolumeDataset(w["cv"], w["ingest"], rows, cfg, train=True, seed=cfg.train.seed)
+    reference_steps(model, ds, collate_volumes, phase2_loss, stages.train_plan(cfg.train),
+                    np.asarray(ing["samples/scene"][:])[rows], steps=2)
+    assert_state_close(ckpt["model"], model.state_dict())
+
+
+def test_sync_batchnorm_converts_every_batchnorm_of_both_models(w):
+    from pipelines.encoder import EncoderModel
+    from pipelines.phase2 import HeadModel
+
+    for model in (EncoderModel(w["cfg"]), HeadModel(w["cfg"], 1)):
+        before = model.state_dict()
+        sync_batchnorm(model)
+        norms = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+        assert norms and all(type(m) is SyncBatchNorm for m in norms)
+        assert model.state_dict().keys() == before.keys()

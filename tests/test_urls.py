@@ -1,0 +1,295 @@
+"""Stores given as fsspec URLs (``file://`` and ``memory://``) through every stage, in-process.
+
+The tiny world of ``tests/test_reliability.py`` is built once with plain local paths (the reference); then, per URL
+kind, ingest -> train --stage encoder -> features -> costvolume -> train -> eval run with every *store* (ingest,
+features, costvolume) given as a URL, while checkpoints and the eval folder stay local paths (they are files, not
+stores). ``memory://`` is process-local, so everything here runs in this process (stage functions, and the CLI
+through typer's CliRunner). Each URL store must complete and equal, array for array, the one built from local paths
+with the same encoder checkpoint.
+"""
+import dataclasses
+import json
+import uuid
+from pathlib import Path
+
+import fsspec
+import numpy as np
+import pytest
+import torch
+import zarr
+from typer.testing import CliRunner
+
+from pipelines import stages, stores
+from pipelines.checkpoint import load_checkpoint
+from pipelines.config import load_config
+from pipelines.contract import StageRun
+from sfcli.cli import app
+
+REPO = Path(__file__).resolve().parents[1]
+FRAMES = 2                      # history frames of the costvolume stores
+STORES = ("ingest", "features", "cv")
+KINDS = ("file", "memory")
+ORDER = ["ingest", "train-encoder", "features", "costvolume", "train", "eval"]
+
+
+def run(name: str) -> StageRun:
+    return StageRun(name, quiet=True)
+
+
+def small_config(base):
+    """tiny.toml with small images, a coarser BEV grid and short trainings (as in tests/test_reliability.py)."""
+    return dataclasses.replace(
+        base, data=dataclasses.replace(base.data, image_size=(32, 96)), grid=dataclasses.replace(base.grid, cell=1.6),
+        train_encoder=dataclasses.replace(base.train_encoder, steps=4, batch_size=1, checkpoint_every=2),
+        train=dataclasses.replace(base.train, steps=2, batch_size=1))
+
+
+def all_arrays(group: zarr.Group, prefix: str = "") -> dict[str, np.ndarray]:
+    """Every array of a store, nested groups included, by path."""
+    out = {prefix + name: np.asarray(arr[...]) for name, arr in group.arrays()}
+    for name, sub in group.groups():
+        out.update(all_arrays(sub, f"{prefix}{name}/"))
+    return out
+
+
+def assert_same_store(url: str, ref: str, min_arrays: int) -> None:
+    """Store ``url`` holds exactly the arrays of store ``ref``, value for value, and the same provenance."""
+    got, want = stores.open_store(url), stores.open_store(ref)
+    a, b = all_arrays(got), all_arrays(want)
+    assert sorted(a) == sorted(b)
+    assert len(b) >= min_arrays
+    for name in b:
+        assert a[name].dtype == b[name].dtype and a[name].shape == b[name].shape, name
+        np.testing.assert_array_equal(a[name], b[name], err_msg=f"{url}: {name}")
+    # the fingerprint is of content and provenance, never of the location
+    for key in ("stage", "fingerprint", "upstream", "config"):
+        assert got.attrs[key] == want.attrs[key], key
+
+
+def one_line_error(result, *needles: str) -> str:
+    """A refusal: exit code 2, one line on stderr naming ``needles``, no traceback."""
+    assert result.exit_code == 2, (result.exit_code, result.output, result.exception)
+    err = result.stderr
+    assert "Traceback" not in err
+    lines = [ln for ln in err.strip().splitlines() if ln.strip()]
+    assert len(lines) == 1, err
+    for needle in needles:
+        assert needle in lines[0], lines[0]
+    return lines[0]
+
+
+@pytest.fixture(scope="module")
+def ref(tmp_path_factory) -> dict:
+    """The plain-path world: synth, ingest, encoder, features, costvolume (T = FRAMES), head, eval."""
+    cfg = small_config(load_config(REPO / "configs" / "tiny.toml"))
+    root = tmp_path_factory.mktemp("urls")
+    p = {"root": root, "cfg": cfg, "data": root / "data", "ingest": str(root / "ingest.zarr"),
+         "encoder": root / "encoder.pt", "features": str(root / "features.zarr"), "cv": str(root / "cv.zarr"),
+         "head": root / "head.pt", "eval": root / "eval"}
+    stages.synth(p["data"], cfg, False, False, False, run("synth"))
+    stages.ingest(p["data"], None, None, p["ingest"], cfg, False, False, run("ingest"))
+    stages.train_encoder(p["ingest"], p["encoder"], cfg, None, False, False, "cpu", run("train-encoder"))
+    stages.features(p["ingest"], p["encoder"], p["features"], False, False, False, "cpu", run("features"))
+    stages.costvolume(p["features"], p["ingest"], p["encoder"], FRAMES, p["cv"], False, False, "cpu",
+                      run("costvolume"))
+    stages.train_head(p["cv"], p["ingest"], p["head"], None, cfg, None, False, False, "cpu", run("train"))
+    stages.evaluate(p["ingest"], p["eval"], "synth_val", p["cv"], p["head"], None, "cpu", run("eval"))
+    for key in STORES:
+        assert stores.state(p[key]) is True, key
+    return p
+
+
+def base_url(kind: str, root: Path) -> str:
+    """Where one URL kind's stores go: ``file://<abs path>`` or a fresh ``memory://`` name."""
+    if kind == "file":
+        return f"file://{(root / 'file-stores').resolve()}"
+    return f"memory://sfcli-test-urls-{uuid.uuid4().hex}"
+
+
+@pytest.fixture(scope="module", params=KINDS)
+def url_world(request, ref) -> dict:
+    """Every stage with its stores at URLs of one kind; checkpoints and the eval folder stay local.
+
+    The stages are run here, not asserted: a stage that raises leaves ``errors[stage]`` and the stages after it
+    are skipped, so each test names the first stage that failed.
+    """
+    kind = request.param
+    base = base_url(kind, ref["root"])
+    local = ref["root"] / f"{kind}-local"
+    local.mkdir()
+    p = {"kind": kind, "base": base, "ingest": f"{base}/ingest.zarr", "features": f"{base}/features.zarr",
+         "cv": f"{base}/cv.zarr", "encoder": local / "encoder.pt", "head": local / "head.pt", "eval": local / "eval",
+         "errors": {}, "summaries": {}}
+    cfg = ref["cfg"]
+    steps = [
+        ("ingest", lambda: stages.ingest(ref["data"], None, None, p["ingest"], cfg, False, False, run("ingest"))),
+        ("train-encoder", lambda: stages.train_encoder(p["ingest"], p["encoder"], cfg, None, False, False, "cpu",
+                                                       run("train-encoder"))),
+        # the shared encoder (ref["encoder"]) from here on, so the stores compare with the plain-path ones
+        ("features", lambda: stages.features(p["ingest"], ref["encoder"], p["features"], False, False, False, "cpu",
+                                             run("features"))),
+        ("costvolume", lambda: stages.costvolume(p["features"], p["ingest"], ref["encoder"], FRAMES, p["cv"], False,
+                                                 False, "cpu", run("costvolume"))),
+        ("train", lambda: stages.train_head(p["cv"], p["ingest"], p["head"], None, cfg, None, False, False, "cpu",
+                                            run("train"))),
+        ("eval", lambda: stages.evaluate(p["ingest"], p["eval"], "synth_val", p["cv"], p["head"], None, "cpu",
+                                         run("eval"))),
+    ]
+    for name, step in steps:
+        try:
+            p["summaries"][name] = step()
+        except Exception as e:  # noqa: BLE001 - recorded, raised again by the test of that stage
+            p["errors"][name] = e
+            break
+    yield p
+    if kind == "memory":  # free this module's in-memory stores
+        fs = fsspec.filesystem("memory")
+        path = base[len("memory://"):]
+        if fs.exists(path):
+            fs.rm(path, recursive=True)
+
+
+def require_stage(p: dict, name: str) -> None:
+    """Raise the error of stage ``name`` or of the earlier stage that stopped the chain (naming the URL kind)."""
+    for stage, err in p["errors"].items():  # at most one: the chain stops at its first failure
+        if ORDER.index(stage) <= ORDER.index(name):
+            what = "itself" if stage == name else f"before {name!r} could run"
+            raise AssertionError(f"{p['kind']}:// stores: stage {stage!r} failed ({what}): "
+                                 f"{type(err).__name__}: {err}") from err
+
+
+# ----------------------------------------------------------------------------- the stages, store by store
+def test_ingest_to_url_equals_local(url_world, ref):
+    require_stage(url_world, "ingest")
+    assert stores.exists(url_world["ingest"]) and stores.state(url_world["ingest"]) is True
+    assert_same_store(url_world["ingest"], ref["ingest"], min_arrays=20)
+    if url_world["kind"] == "file":  # a file:// store is a plain zarr folder at that path
+        assert (Path(url_world["ingest"][len("file://"):]) / "zarr.json").is_file()
+    else:  # a memory:// store lives in fsspec's process-wide memory filesystem, not on disk
+        assert fsspec.filesystem("memory").exists(url_world["ingest"][len("memory://"):] + "/zarr.json")
+        assert not Path(url_world["ingest"]).exists()
+
+
+def test_train_encoder_from_url_ingest_equals_local(url_world, ref):
+    require_stage(url_world, "train-encoder")
+    a, b = load_checkpoint(url_world["encoder"]), load_checkpoint(ref["encoder"])
+    assert a["complete"] is True and a["stage"] == "encoder" and a["step"] == ref["cfg"].train_encoder.steps
+    assert a["fingerprint"] == b["fingerprint"]
+    assert a["model"].keys() == b["model"].keys()
+    for k in b["model"]:
+        assert torch.equal(a["model"][k], b["model"][k]), k
+
+
+def test_features_at_url_equals_local(url_world, ref):
+    require_stage(url_world, "features")
+    assert stores.state(url_world["features"]) is True
+    assert_same_store(url_world["features"], ref["features"], min_arrays=4)
+    assert stores.rows_done(stores.open_store(url_world["features"])).all()
+
+
+def test_costvolume_at_url_equals_local(url_world, ref):
+    require_stage(url_world, "costvolume")
+    assert stores.state(url_world["cv"]) is True
+    g = stores.open_store(url_world["cv"])
+    assert g.attrs["frames"] == FRAMES and g["volume"].shape[1] == FRAMES + 1
+    assert float(np.abs(np.asarray(g["volume"][...], np.float32)).max()) > 0  # not an all-fill store
+    assert_same_store(url_world["cv"], ref["cv"], min_arrays=5)
+
+
+def test_train_head_on_url_stores_equals_local(url_world, ref):
+    require_stage(url_world, "train")
+    a, b = load_checkpoint(url_world["head"]), load_checkpoint(ref["head"])
+    assert a["complete"] is True and a["stage"] == "head" and a["frames"] == FRAMES
+    assert a["fingerprint"] == b["fingerprint"]
+    for k in b["model"]:
+        assert torch.equal(a["model"][k], b["model"][k]), k
+
+
+def test_eval_on_url_stores_writes_metrics(url_world, ref):
+    require_stage(url_world, "eval")
+    path = url_world["eval"] / "metrics_summary.json"
+    assert path.is_file()
+    got = json.loads(path.read_text())
+    want = json.loads((ref["eval"] / "metrics_summary.json").read_text())
+    for key in ("mean_ap", "nd_score", "tp_errors", "label_aps"):
+        assert got[key] == want[key], key
+    assert url_world["summaries"]["eval"]["metrics"]["nd_score"] == want["nd_score"]
+
+
+def test_every_url_store_is_complete(url_world):
+    require_stage(url_world, "eval")
+    for key in STORES:
+        assert stores.state(url_world[key]) is True, key
+
+
+# ----------------------------------------------------------------------------- the CLI, in-process
+@pytest.fixture(scope="module")
+def cli() -> CliRunner:
+    return CliRunner()
+
+
+@pytest.mark.parametrize("key, stage", [("ingest", "ingest"), ("features", "features"), ("cv", "costvolume")])
+def test_cli_inspect_describes_url_store(cli, url_world, key, stage):
+    require_stage(url_world, "costvolume")
+    result = cli.invoke(app, ["inspect", url_world[key], "--json"])
+    assert result.exit_code == 0, (result.output, result.exception)
+    info = json.loads(result.stdout)
+    assert info["kind"] == "store" and info["path"] == url_world[key]
+    assert info["stage"] == stage and info["complete"] is True
+    assert info["fingerprint"] == stores.open_store(url_world[key]).attrs["fingerprint"]
+    assert info["arrays"] and info["stored_bytes"] > 0
+
+
+def test_cli_missing_url_store_is_one_line_exit_2(cli, url_world, ref):
+    require_stage(url_world, "ingest")
+    base = url_world["base"]
+    missing, out = f"{base}/absent-features.zarr", f"{base}/cv-from-absent.zarr"
+    result = cli.invoke(app, ["costvolume", "--frames", str(FRAMES), "--features", missing, "--ingest",
+                              url_world["ingest"], "--checkpoint", str(ref["encoder"]), "--out", out, "--device",
+                              "cpu", "-q"])
+    one_line_error(result, missing, "sfcli features")
+    assert stores.state(out) is None  # nothing written
+    missing_ingest = f"{base}/absent-ingest.zarr"
+    result = cli.invoke(app, ["features", "--ingest", missing_ingest, "--checkpoint", str(ref["encoder"]), "--out",
+                              f"{base}/features-from-absent.zarr", "--device", "cpu", "-q"])
+    one_line_error(result, missing_ingest, "sfcli ingest")
+    assert stores.state(f"{base}/features-from-absent.zarr") is None
+    missing_cv = f"{base}/absent-cv.zarr"
+    for args in (["train", "--costvolume", missing_cv, "--ingest", url_world["ingest"], "--out",
+                  str(ref["root"] / "head-from-absent.pt")],
+                 ["eval", "--costvolume", missing_cv, "--ingest", url_world["ingest"], "--checkpoint",
+                  str(ref["head"]), "--out", str(ref["root"] / "eval-from-absent")]):
+        one_line_error(cli.invoke(app, [*args, "--device", "cpu", "-q"]), missing_cv, "sfcli costvolume")
+    assert not (ref["root"] / "head-from-absent.pt").exists()
+    assert not (ref["root"] / "eval-from-absent" / "metrics_summary.json").exists()
+
+
+def test_cli_inspect_missing_url_is_one_line_exit_2(cli, url_world):
+    missing = f"{url_world['base']}/nothing-here.zarr"
+    one_line_error(cli.invoke(app, ["inspect", missing, "--json"]), missing)
+
+
+@pytest.mark.xfail(strict=True, reason="BUG (sfcli/cli.py features/costvolume + pipelines/contract.py maybe_profile): "
+                   "--profile with a URL --out makes the trace path `<url>.trace.json`, whose Path(...).parent.mkdir "
+                   "creates ./file:/... or ./memory:/... in the working directory, and for memory:// the torch trace "
+                   "export then fails (exit 1) after the store was completed. Remove this mark once fixed.")
+def test_cli_profile_with_url_out_writes_nothing_stray(cli, url_world, ref, tmp_path, monkeypatch):
+    """``sfcli features --profile --out URL``: a real result (exit 0, trace beside a file:// store) or a one-line
+    refusal that writes nothing; never a half-done exit 1 or ``file:`` / ``memory:`` folders in the cwd."""
+    require_stage(url_world, "ingest")
+    monkeypatch.chdir(tmp_path)
+    out = f"{url_world['base']}/features-profiled.zarr"
+    result = cli.invoke(app, ["features", "--ingest", url_world["ingest"], "--checkpoint", str(ref["encoder"]),
+                              "--out", out, "--device", "cpu", "-q", "--profile"])
+    stray = sorted(p.name for p in tmp_path.iterdir() if p.name.endswith(":"))
+    assert not stray, f"--profile --out {out} created {stray} in the working directory"
+    if url_world["kind"] == "file":
+        assert result.exit_code == 0, result.stderr
+        assert Path(out[len("file://"):] + ".trace.json").is_file()
+    else:
+        assert result.exit_code in (0, 2), result.stderr
+        if result.exit_code == 2:
+            one_line_error(result, "--profile")
+            assert stores.state(out) is None
+    if result.exit_code == 0:
+        assert stores.state(out) is True
