@@ -351,9 +351,9 @@ def run_costvolume(features: str, ingest: str, checkpoint: Path, frames: int, ou
                    mode: str, shard: tuple[int, int] | None = None, device: str | None = None) -> dict:
     """Write ``out``: per ingest row, the ``[T+1, C, H, W]`` history volume (T = ``frames``) and its ages.
 
-    ``mode`` is ``"new"`` / ``"overwrite"`` / ``"resume"`` (:func:`pipelines.contract.claim_output`).
-    ``shard = (i, n)`` processes only the scenes with ordinal ``% n == i`` and never marks the store complete
-    unless ``n == 1`` (:func:`finalize_costvolume` does, when every row is done). Returns counts and speeds.
+    ``mode`` is a :func:`pipelines.stores.open_output` mode. ``shard = (i, n)`` processes only the scenes with
+    ordinal ``% n == i``; the store is marked complete by whichever process finds every row done after its own
+    (:func:`finalize_costvolume`). Returns counts and speeds.
     """
     if frames < 0:
         raise StageError(f"--frames {frames}: must be 0 or more")
@@ -363,17 +363,19 @@ def run_costvolume(features: str, ingest: str, checkpoint: Path, frames: int, ou
     scene_start, timestamp = np.asarray(s["scene_start"][:]), np.asarray(s["timestamp"][:])
     n, upstream = len(scene_start), upstream_record(feat, ing, enc_fp)
     mine = shard_rows(bounds, n, shard)
-    group = reopen_volume_store(out, frames, cfg, upstream) if mode == "resume" else \
-        create_volume_store(out, n, frames, cfg, upstream, scene_start, timestamp)
+    group = stores.open_output(out, mode, lambda loc: create_volume_store(loc, n, frames, cfg, upstream, scene_start,
+                                                                        timestamp),
+                               lambda: reopen_volume_store(out, frames, cfg, upstream))
     todo = mine & ~stores.rows_done(group)
     say_size(run, n, frames, cfg, int(todo.sum()))
     lifter = make_lifter(layers, cfg, feat, torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu")))
     t0 = time.perf_counter()
     written = write_volumes(group, volumes(lifter, feat, ing, bounds, todo, frames, run), int(todo.sum()), run)
     wall = time.perf_counter() - t0
-    if shard is None or shard[1] == 1:
-        finalize_costvolume(out)
-    return report(run, group, written, frames, wall)
+    if not stores.close_output(out, mode, lambda: finalize_costvolume(out), sharded=bool(shard and shard[1] > 1)):
+        run.say(f"shard {shard[0]}/{shard[1]} written; {int((~stores.rows_done(group)).sum())} samples are left to "
+                f"other shards (the last one marks the store complete)")
+    return report(run, stores.open_store(out), written, frames, wall)
 
 
 def shard_rows(bounds: np.ndarray, n: int, shard: tuple[int, int] | None) -> np.ndarray:
@@ -381,6 +383,8 @@ def shard_rows(bounds: np.ndarray, n: int, shard: tuple[int, int] | None) -> np.
     i, count = shard or (0, 1)
     if not 0 <= i < count:
         raise StageError(f"--shard {i}/{count}: needs 0 <= i < n")
+    if count > len(bounds):
+        raise StageError(f"--shard {i}/{count}: only {len(bounds)} scenes to split; use at most {len(bounds)} shards")
     mine = np.zeros(n, dtype=bool)
     for start, stop in bounds[i::count]:
         mine[start:stop] = True

@@ -62,8 +62,22 @@ def create_features_store(out: str, reader: IngestReader, ckpt: dict, cfg: Confi
     stores.empty(g, "frames/context", (n, 6, m.context_channels, h, w), np.float16)
     stores.empty(g, "frames/depth", (n, 6, m.depth_bins, h, w), np.float16)
     stores.empty(g, "frames/ida", (n, 6, 3, 3), np.float32)
-    stores.empty(g, "done", (n,), bool, chunk_rows=n, fill_value=False)
+    stores.empty(g, "done", (n,), bool, fill_value=False)  # one chunk per row: shards flag rows concurrently
     return g
+
+
+def reopen_features_store(out: str, ckpt: dict, ingest_prov: dict) -> zarr.Group:
+    """The interrupted (or shared, for shards) store, refused unless started from this ingest store and encoder."""
+    group = stores.open_store(out, "r+")
+    a = group.attrs
+    same = {"stage": (a.get("stage"), "features"), "encoder": (a["upstream"]["encoder"]["fingerprint"],
+                                                               ckpt["fingerprint"]),
+            "ingest": (a["upstream"]["ingest"]["fingerprint"], ingest_prov["fingerprint"])}
+    for key, (have, want) in same.items():
+        if have != want:
+            raise StageError(f"{out}: was started with another {key} ({have}, this run: {want}); "
+                             f"rerun `sfcli features` with --overwrite")
+    return group
 
 
 def features_bytes(cfg: Config, n: int) -> int:
@@ -74,8 +88,12 @@ def features_bytes(cfg: Config, n: int) -> int:
 
 @torch.no_grad()
 def run_features(ingest: str, ckpt: dict, out: str, mode: str, run: StageRun,
-                 device: torch.device = torch.device("cpu")) -> dict:
-    """Encode every keyframe of ``ingest`` with the checkpoint's encoder into ``out`` (resumable)."""
+                 device: torch.device = torch.device("cpu"), shard: tuple[int, int] = (0, 1)) -> dict:
+    """Encode every keyframe of ``ingest`` with the checkpoint's encoder into ``out`` (resumable).
+
+    ``mode``: a :func:`pipelines.stores.open_output` mode; ``shard = (i, n)``: only scenes ``i, i + n, ...``.
+    Whichever process finds every row done after its own marks the store complete.
+    """
     from pipelines.config import config_from_dict
 
     cfg = config_from_dict(ckpt["config"], "checkpoint config")
@@ -87,21 +105,32 @@ def run_features(ingest: str, ckpt: dict, out: str, mode: str, run: StageRun,
     n = reader.num_samples
     run.say(f"features: {n} frames x {features_bytes(cfg, 1) / 1e6:.1f} MB = "
             f"{human_bytes(features_bytes(cfg, n))} (float16, before compression)")
-    if mode == "resume":
-        group = stores.open_store(out, "r+")
-        if group.attrs["upstream"]["encoder"]["fingerprint"] != ckpt["fingerprint"]:
-            raise StageError(f"{out}: was started with another encoder checkpoint; rerun with --overwrite")
-    else:
-        group = create_features_store(out, reader, ckpt, cfg, ingest_prov)
+    group = stores.open_output(out, mode, lambda loc: create_features_store(loc, reader, ckpt, cfg, ingest_prov),
+                               lambda: reopen_features_store(out, ckpt, ingest_prov))
     done = stores.rows_done(group)
     ds = PairDataset(reader, np.arange(n), cfg.data, STRIDE, train=False, pairs=False)
-    todo = [rows for rows in scene_runs(reader.column("scene")) if not done[rows].all()]
-    it = run.track((r for rows in todo for r in _scene_rows(rows, done)), int((~done).sum()), "frames")
+    todo = [rows for rows in shard_scenes(scene_runs(reader.column("scene")), shard) if not done[rows].all()]
+    count = sum(int((~done[rows]).sum()) for rows in todo)
+    it = run.track((r for rows in todo for r in _scene_rows(rows, done)), count, "frames")
     with run.phase("encode"):
         _encode_rows(it, ds, model, group, device)
-    run.items, run.item_name = int((~done).sum()), "frames"
-    fp = stores.finalize(group, {"ingest": ingest_prov["fingerprint"], "encoder": ckpt["fingerprint"]})
-    return {"fingerprint": fp}
+    run.items, run.item_name = count, "frames"
+    identity = {"ingest": ingest_prov["fingerprint"], "encoder": ckpt["fingerprint"]}
+    complete = stores.close_output(out, mode, lambda: stores.finalize(stores.open_store(out, "r+"), identity),
+                                   sharded=shard[1] > 1)
+    if not complete and mode != "join":
+        left = int((~stores.rows_done(stores.open_store(out))).sum())
+        run.say(f"shard {shard[0]}/{shard[1]} written; {left} frames are left to other shards (the last one marks "
+                f"the store complete)")
+    return {"complete": complete}
+
+
+def shard_scenes(runs: list[np.ndarray], shard: tuple[int, int]) -> list[np.ndarray]:
+    """The scenes (row arrays, in order) of shard ``(i, n)``: ordinals ``i, i + n, ...``."""
+    i, n = shard
+    if n > len(runs):
+        raise StageError(f"--shard {i}/{n}: only {len(runs)} scenes to split; use at most {len(runs)} shards")
+    return runs[i::n]
 
 
 def _scene_rows(rows: np.ndarray, done: np.ndarray):

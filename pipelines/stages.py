@@ -230,6 +230,33 @@ def train_encoder(ingest_url: str, out: Path, cfg: Config, split: str | None, ov
     return run.print_summary()
 
 
+def data_shard(shard: str | None, device: str, run: StageRun) -> tuple[tuple[int, int], "World", "torch.device"]:
+    """Which scenes this process writes: ``(i, n)`` from ``--shard i/n``, or this torchrun rank's; plus the
+    world and the device."""
+    from pipelines.distributed import parse_shard
+
+    world, dev = join_world(device, run)
+    part = parse_shard(shard)
+    if part and world.size > 1:
+        raise StageError(f"--shard {shard}: not under torchrun (its ranks already split the scenes)")
+    return (part or (world.rank, world.size)), world, dev
+
+
+def claim_shared_output(out: str, overwrite: bool, resume: bool, shard: tuple[int, int], world: "World") -> str:
+    """The :func:`pipelines.stores.open_output` mode of this process: one process or torchrun's rank 0 claims
+    the output (``--overwrite`` / ``--resume``); other ranks join it; independent shards create or join it."""
+    if shard[1] == 1 or world.main:
+        if shard[1] > 1 and world.size == 1:
+            if overwrite:
+                raise StageError(f"--overwrite with --shard: shards never delete each other's rows; remove {out} "
+                                 f"first, then start every shard")
+            if stores.state(out):
+                raise StageError(f"{out}: output already exists and is complete; remove it to rebuild it")
+            return "shard"
+        return claim_output(out, overwrite, resume, stores.state(out))
+    return "join"
+
+
 def ranks_times(world: "World") -> str:
     """``"2 ranks x "`` under torchrun, else nothing (for the training banner)."""
     return f"{world.size} ranks x " if world.size > 1 else ""
@@ -255,22 +282,25 @@ def load_stage_checkpoint(path: Path, stage: str, rerun: str) -> dict:
 
 
 def features(ingest_url: str, checkpoint: Path, out: str, report: bool, overwrite: bool, resume: bool,
-             device: str, run: StageRun) -> dict:
+             device: str, run: StageRun, shard: str | None = None) -> dict:
     """``sfcli features``: per-frame context and depth of every keyframe into features.zarr (+ depth report).
 
-    With ``report`` and a complete ``out``, only the depth report runs.
+    With ``report`` and a complete ``out``, only the depth report runs. ``shard`` ``"i/n"``: only scenes
+    ``i, i + n, ...`` (torchrun ranks split the scenes by themselves); the process finishing last marks the store
+    complete and writes the report.
     """
     from pipelines.features import depth_report, run_features
 
     ckpt = load_stage_checkpoint(Path(checkpoint), "encoder", "sfcli train --stage encoder")
     stores.require_complete(ingest_url, "ingest", "sfcli ingest DATAROOT --out " + ingest_url)
-    dev = pick_device(device)
+    part, world, dev = data_shard(shard, device, run)
     if not (report and stores.state(out) and not overwrite):
-        mode = claim_output(out, overwrite, resume, stores.state(out))
-        run_features(ingest_url, ckpt, out, mode, run, dev)
-        save_config_beside(out, stored_config(ckpt["config"]))
+        mode = claim_shared_output(out, overwrite, resume, part, world)
+        run_features(ingest_url, ckpt, out, mode, run, dev, part)
+        if world.main:
+            save_config_beside(out, stored_config(ckpt["config"]))
         run.bytes_written = stores.stored_bytes(stores.open_store(out))
-    if report:
+    if report and world.main and stores.state(out):
         with run.phase("depth report"):
             table = depth_report(ingest_url, ckpt, dev, run)
         path = Path(str(out) + ".depth-report.json") if not is_url(out) else None
@@ -289,16 +319,21 @@ def stored_config(data: dict) -> Config:
 
 # ----------------------------------------------------------------------------- history
 def costvolume(features_url: str, ingest_url: str, checkpoint: Path, frames: int, out: str, overwrite: bool,
-               resume: bool, device: str, run: StageRun) -> dict:
-    """``sfcli costvolume --frames T``: per sample the current BEV map plus T warped previous ones."""
+               resume: bool, device: str, run: StageRun, shard: str | None = None) -> dict:
+    """``sfcli costvolume --frames T``: per sample the current BEV map plus T warped previous ones.
+
+    ``shard`` ``"i/n"``: only scenes ``i, i + n, ...`` (torchrun ranks split the scenes by themselves); the process
+    finishing last marks the store complete.
+    """
     from pipelines.costvolume import run_costvolume
 
     ckpt = load_stage_checkpoint(Path(checkpoint), "encoder", "sfcli train --stage encoder")
     cfg = stored_config(ckpt["config"])
-    mode = claim_output(out, overwrite, resume, stores.state(out))
-    run_costvolume(features_url, ingest_url, Path(checkpoint), frames, out, cfg, run, mode,
-                   device=str(pick_device(device)))
-    save_config_beside(out, cfg)
+    part, world, dev = data_shard(shard, device, run)
+    mode = claim_shared_output(out, overwrite, resume, part, world)
+    run_costvolume(features_url, ingest_url, Path(checkpoint), frames, out, cfg, run, mode, part, str(dev))
+    if world.main:
+        save_config_beside(out, cfg)
     return run.print_summary()
 
 

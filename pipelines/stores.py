@@ -11,7 +11,7 @@ from __future__ import annotations
 import os
 import warnings
 from pathlib import Path
-from typing import Iterable
+from typing import Callable, Iterable
 
 import numpy as np
 import zarr
@@ -19,7 +19,7 @@ import zarr.codecs
 
 from pipelines import __version__
 from pipelines.config import fingerprint
-from pipelines.contract import StageError, is_url
+from pipelines.contract import StageError, is_url, remove_path
 
 STRING = np.dtypes.StringDType()
 _COMPRESSOR = zarr.codecs.ZstdCodec(level=3)
@@ -99,6 +99,61 @@ def require_complete(url: str | os.PathLike, stage: str, rerun: str) -> zarr.Gro
     if not st:
         raise StageError(f"{url}: {stage} store is incomplete (interrupted run); run `{rerun} --resume`")
     return group
+
+
+# ----------------------------------------------------------------------------- several writers
+def open_output(url: str, mode: str, create: Callable[[str], zarr.Group],
+                reopen: Callable[[], zarr.Group]) -> zarr.Group:
+    """The output store of a (possibly sharded) data stage, opened for writing.
+
+    ``mode``: ``"new"`` / ``"overwrite"`` -> ``create(url)``; ``"resume"`` -> ``reopen()``; under torchrun rank 0
+    does one of these while the other ranks (``"join"``) wait for it, then ``reopen()``. ``"shard"`` (one of
+    several independent ``--shard i/n`` jobs): the first shard to get there creates the store, the others open it.
+    """
+    if mode == "join":
+        _barrier()
+        return reopen()
+    if mode == "shard":
+        if not exists(url):
+            _create_once(url, create)
+        return reopen()
+    group = reopen() if mode == "resume" else create(url)
+    _barrier()
+    return group
+
+
+def _barrier() -> None:
+    """Wait for the other torchrun ranks (torch is imported only here, so reading stores stays light)."""
+    from pipelines.distributed import barrier
+
+    barrier()
+
+
+def _create_once(url: str, create: Callable[[str], zarr.Group]) -> None:
+    """Create the store at ``url`` unless another process does first (local paths: build aside, then rename)."""
+    loc = _location(url)
+    if is_url(loc):  # object stores have no atomic rename: the shards' identical metadata writes may overlap
+        create(url)
+        return
+    tmp = f"{loc.rstrip('/')}.creating-{os.getpid()}"
+    create(tmp)
+    try:
+        os.rename(tmp, loc)
+    except OSError:  # another shard created it meanwhile
+        remove_path(tmp)
+
+
+def close_output(url: str, mode: str, finalize: Callable[[], str], sharded: bool) -> bool:
+    """After this process's rows: mark the store complete when every row is done (one process: always, which
+    fails when rows are missing). Returns whether it is complete. Under torchrun, rank 0 does it once every
+    rank is done."""
+    _barrier()
+    if mode == "join":
+        return False
+    if sharded and not rows_done(open_store(url)).all():
+        return False
+    finalize()
+    return True
 
 
 # ----------------------------------------------------------------------------- arrays

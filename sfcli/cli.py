@@ -23,6 +23,19 @@ ResumeOpt = typer.Option(False, "--resume", help="Continue an interrupted run.")
 DebugOpt = typer.Option(False, "--debug", help="Show tracebacks.")
 QuietOpt = typer.Option(False, "--quiet", "-q", help="No progress bars or summary.")
 ProfileOpt = typer.Option(False, "--profile", help="Write a torch profiler trace (chrome JSON) beside the output.")
+ShardOpt = typer.Option(None, "--shard", help="i/n: write only scenes i, i+n, ... (job arrays; every shard shares "
+                                              "OUT, the last to finish marks it complete). Under torchrun each "
+                                              "rank takes its own.")
+
+
+def trace_path(out: str | Path) -> str:
+    """Where ``--profile`` writes its trace: beside a local (or file://) output; refused for other URLs."""
+    s = str(out)
+    s = s[len("file://"):] if s.startswith("file://") else s
+    if "://" in s:
+        raise StageError(f"--profile: {out} is not a local path; the trace is written beside the output, so use a "
+                         f"local --out to profile")
+    return s + ".trace.json"
 
 
 def stage_command(fn: Callable) -> Callable:
@@ -125,7 +138,7 @@ def train(
     if stage not in ("encoder", "head"):
         raise StageError(f"--stage {stage}: expected 'encoder' or 'head'")
     out = out or Path(f"work/{stage}.pt")
-    with maybe_profile(profile, str(out) + ".trace.json"):
+    with maybe_profile(profile, trace_path(out) if profile else ""):
         if stage == "encoder":
             stages.train_encoder(ingest, out, load_config(config), split, overwrite, resume, device,
                                  StageRun("train-encoder", quiet))
@@ -146,6 +159,7 @@ def features(
     device: str = DeviceOpt,
     overwrite: bool = OverwriteOpt,
     resume: bool = ResumeOpt,
+    shard: Optional[str] = ShardOpt,
     profile: bool = ProfileOpt,
     debug: bool = DebugOpt,
     quiet: bool = QuietOpt,
@@ -153,9 +167,9 @@ def features(
     """Encode every keyframe with the frozen phase-1 encoder into features.zarr."""
     from pipelines import stages
 
-    with maybe_profile(profile, out + ".trace.json"):
+    with maybe_profile(profile, trace_path(out) if profile else ""):
         stages.features(ingest, checkpoint, out, depth_report, overwrite, resume, device,
-                        StageRun("features", quiet))
+                        StageRun("features", quiet), shard)
 
 
 @app.command()
@@ -169,6 +183,7 @@ def costvolume(
     device: str = DeviceOpt,
     overwrite: bool = OverwriteOpt,
     resume: bool = ResumeOpt,
+    shard: Optional[str] = ShardOpt,
     profile: bool = ProfileOpt,
     debug: bool = DebugOpt,
     quiet: bool = QuietOpt,
@@ -177,9 +192,9 @@ def costvolume(
     from pipelines import stages
 
     out = out or f"work/costvolume-{frames}.zarr"
-    with maybe_profile(profile, out + ".trace.json"):
+    with maybe_profile(profile, trace_path(out) if profile else ""):
         stages.costvolume(features, ingest, checkpoint, frames, out, overwrite, resume, device,
-                          StageRun("costvolume", quiet))
+                          StageRun("costvolume", quiet), shard)
 
 
 @app.command("eval")

@@ -285,11 +285,11 @@ def test_shards_write_disjoint_scenes_and_finalise(upstream: dict, volumes: dict
     assert state(out) is False and open_store(out)["done"][:].tolist() == [False] * 6 + [True] * 6
     with pytest.raises(StageError, match="6 of 12 samples"):
         cv.finalize_costvolume(str(out))
-    build(upstream, out, 2, mode="resume", shard=(0, 2))
-    assert state(out) is False
-    cv.finalize_costvolume(str(out))
+    build(upstream, out, 2, mode="shard", shard=(0, 2))
+    assert state(out) is True  # the shard finishing last marks the store complete
+    fp = open_store(out).attrs["fingerprint"]
+    assert cv.finalize_costvolume(str(out)) == fp  # idempotent: two shards finishing together both finalise
     np.testing.assert_array_equal(open_store(out)["volume"][:], volumes[2][1]["volume"][:])
-    assert state(out) is True
     with pytest.raises(StageError, match="--shard 2/2"):
         build(upstream, tmp_path / "bad.zarr", 2, shard=(2, 2))
     assert state(tmp_path / "bad.zarr") is None

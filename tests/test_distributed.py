@@ -229,3 +229,75 @@ def test_sync_batchnorm_converts_every_batchnorm_of_both_models(w):
         norms = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
         assert norms and all(type(m) is SyncBatchNorm for m in norms)
         assert model.state_dict().keys() == before.keys()
+
+
+# ----------------------------------------------------------------------------- sharded data stages
+def assert_same_stores(a: str, b: str) -> None:
+    """Every array (top level and ``frames/``) and the fingerprint of store ``a`` equal those of ``b``."""
+    ga, gb = stores.open_store(a), stores.open_store(b)
+    names = [n for n, _ in ga.arrays()] + ([f"frames/{n}" for n, _ in ga["frames"].arrays()] if "frames" in ga else [])
+    assert len(names) >= 4
+    for name in names:
+        np.testing.assert_array_equal(np.asarray(ga[name][:]), np.asarray(gb[name][:]), err_msg=name)
+    assert ga.attrs["fingerprint"] == gb.attrs["fingerprint"]
+
+
+def features_args(w, out: str) -> list[str]:
+    return ["features", "--ingest", w["ingest"], "--checkpoint", str(w["encoder"]), "--out", out, "--device", "cpu",
+            "-q"]
+
+
+def costvolume_args(w, out: str) -> list[str]:
+    return ["costvolume", "--frames", "1", "--features", w["features"], "--ingest", w["ingest"], "--checkpoint",
+            str(w["encoder"]), "--out", out, "--device", "cpu", "-q"]
+
+
+def test_features_two_shards_one_after_the_other_equal_one_process(w):
+    out = str(w["root"] / "features-shards.zarr")
+    stages.features(w["ingest"], w["encoder"], out, False, False, False, "cpu", StageRun("f", **Q), shard="1/2")
+    assert stores.state(out) is False  # the other shard's scenes are still missing
+    done = stores.rows_done(stores.open_store(out))
+    assert 0 < done.sum() < len(done)
+    stages.features(w["ingest"], w["encoder"], out, False, False, False, "cpu", StageRun("f", **Q), shard="0/2")
+    assert stores.state(out) is True
+    assert_same_stores(w["features"], out)
+
+
+def test_costvolume_shards_started_together_equal_one_process(w):
+    """A job array: both shards start at once, race to create the store, and the last one completes it."""
+    out = str(w["root"] / "cv-shards.zarr")
+    procs = [subprocess.Popen([sys.executable, "-m", "sfcli", *costvolume_args(w, out), "--shard", f"{i}/2"],
+                              stderr=subprocess.PIPE, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+             for i in (0, 1)]
+    for p in procs:
+        assert p.wait(300) == 0, p.stderr.read()
+    assert stores.state(out) is True
+    assert not list(w["root"].glob("cv-shards.zarr.creating-*"))
+    assert_same_stores(w["cv"], out)
+
+
+@pytest.mark.parametrize("stage", ["features", "costvolume"])
+def test_torchrun_data_stage_two_ranks_equal_one_process(w, stage):
+    out = str(w["root"] / f"{stage}-torchrun.zarr")
+    args = features_args(w, out) if stage == "features" else costvolume_args(w, out)
+    run_cli(*args, ranks=2)
+    assert stores.state(out) is True
+    assert_same_stores(w["features"] if stage == "features" else w["cv"], out)
+    run_cli(*args, "--overwrite", ranks=2)  # rank 0 alone replaces the store, the other rank joins it
+    assert_same_stores(w["features"] if stage == "features" else w["cv"], out)
+
+
+def test_shard_refusals_are_one_line(w):
+    out = str(w["root"] / "cv-refused.zarr")
+    for extra, needle in ((["--shard", "2/2"], "0 <= i < n"), (["--shard", "a/b"], "expected i/n"),
+                          (["--shard", "0/9"], "only 4 scenes"), (["--shard", "0/2", "--overwrite"], "--overwrite")):
+        proc = subprocess.run([sys.executable, "-m", "sfcli", *costvolume_args(w, out), *extra], capture_output=True,
+                              text=True, timeout=300)
+        assert proc.returncode == 2, proc.stderr
+        lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+        assert len(lines) == 1 and needle in lines[0] and "Traceback" not in proc.stderr, proc.stderr
+    assert stores.state(out) is None
+    done = str(w["cv"])
+    proc = subprocess.run([sys.executable, "-m", "sfcli", *costvolume_args(w, done), "--shard", "0/2"],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2 and "complete" in proc.stderr

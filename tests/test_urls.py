@@ -269,10 +269,6 @@ def test_cli_inspect_missing_url_is_one_line_exit_2(cli, url_world):
     one_line_error(cli.invoke(app, ["inspect", missing, "--json"]), missing)
 
 
-@pytest.mark.xfail(strict=True, reason="BUG (sfcli/cli.py features/costvolume + pipelines/contract.py maybe_profile): "
-                   "--profile with a URL --out makes the trace path `<url>.trace.json`, whose Path(...).parent.mkdir "
-                   "creates ./file:/... or ./memory:/... in the working directory, and for memory:// the torch trace "
-                   "export then fails (exit 1) after the store was completed. Remove this mark once fixed.")
 def test_cli_profile_with_url_out_writes_nothing_stray(cli, url_world, ref, tmp_path, monkeypatch):
     """``sfcli features --profile --out URL``: a real result (exit 0, trace beside a file:// store) or a one-line
     refusal that writes nothing; never a half-done exit 1 or ``file:`` / ``memory:`` folders in the cwd."""
