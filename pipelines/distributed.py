@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 import torch.distributed as dist
-import torch.distributed.nn.functional as dist_fn
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from pipelines.contract import StageError
@@ -106,11 +106,52 @@ def all_true(flag: bool) -> bool:
 
 
 # ----------------------------------------------------------------------------- batch statistics over ranks
+class _SyncBatchNormFn(torch.autograd.Function):
+    """Batch norm with statistics over every rank: forward and its closed-form backward, one all-reduce each.
+
+    ``x`` ``B x C x ...``; ``shift`` ``[C]`` is any per-channel value equal on every rank (the running mean), which
+    keeps the combined variance free of cancellation. Returns ``y``, and the global mean, biased variance and
+    count (no gradient) for the running statistics.
+    """
+
+    @staticmethod
+    def forward(ctx, x: Tensor, weight: Tensor, bias: Tensor, shift: Tensor, eps: float):
+        c, dims = x.shape[1], (0,) + tuple(range(2, x.dim()))
+        var_r, mean_r = torch.var_mean(x, dims, correction=0)  # C, C (this rank)
+        n_r = x.numel() // c
+        off = mean_r - shift
+        total = torch.cat([n_r * off, n_r * (var_r + off * off), off.new_tensor([n_r])])  # 2C + 1
+        dist.all_reduce(total)
+        count = total[-1]
+        mean_off = total[:c] / count
+        var = (total[c:2 * c] / count - mean_off * mean_off).clamp_min(0)
+        mean = shift + mean_off
+        invstd = torch.rsqrt(var + eps)
+        y = F.batch_norm(x, mean, var, weight, bias, False, 0.0, eps)  # (x - mean) * invstd * weight + bias
+        ctx.save_for_backward(x, weight, mean, invstd, count)
+        ctx.mark_non_differentiable(mean, var, count)
+        return y, mean, var, count
+
+    @staticmethod
+    def backward(ctx, g: Tensor, *_):
+        x, weight, mean, invstd, count = ctx.saved_tensors
+        dims, shape = (0,) + tuple(range(2, x.dim())), (1, -1) + (1,) * (x.dim() - 2)
+        xhat = (x - mean.view(shape)) * invstd.view(shape)
+        sum_g, sum_gx = g.sum(dims), (g * xhat).sum(dims)  # C, C (this rank: the gradients of bias, weight)
+        total = torch.cat([sum_g, sum_gx])
+        dist.all_reduce(total)  # every rank's loss depends on every rank's inputs through the statistics
+        c = x.shape[1]
+        dx = (g - (total[:c] / count).view(shape) - xhat * (total[c:] / count).view(shape)) \
+            * (weight * invstd).view(shape)
+        return dx, sum_gx, sum_g, None, None
+
+
 class SyncBatchNorm(nn.modules.batchnorm._BatchNorm):
     """BatchNorm (1d, 2d or 3d) whose training statistics span every rank (gloo and nccl); the same state dict.
 
-    Input ``B x C [x ...]`` (``B x C``, ``B x C x H x W``, ``B x C x D x H x W``). The mean and biased variance normalise; the unbiased variance updates
-    the running estimate, exactly as BatchNorm on the concatenated batch. Gradients flow through the all-reduces.
+    Input ``B x C [x ...]`` (``B x C``, ``B x C x H x W``, ``B x C x D x H x W``). The mean and biased variance
+    normalise; the unbiased variance updates the running estimate, exactly as BatchNorm on the concatenated
+    batch. Needs ``affine`` and ``track_running_stats`` (the defaults, and what every model here uses).
     """
 
     def _check_input_dim(self, x: Tensor) -> None:
@@ -120,19 +161,13 @@ class SyncBatchNorm(nn.modules.batchnorm._BatchNorm):
     def forward(self, x: Tensor) -> Tensor:
         if not (self.training and active()):
             return super().forward(x)
-        dims, shape = (0,) + tuple(range(2, x.dim())), (1, -1) + (1,) * (x.dim() - 2)
-        count = global_sum(torch.tensor([float(x.numel() // x.shape[1])], device=x.device, dtype=x.dtype))  # 1
-        mean = dist_fn.all_reduce(x.sum(dims)) / count  # C
-        centred = x - mean.view(shape)
-        var = dist_fn.all_reduce((centred * centred).sum(dims)) / count  # C (biased)
-        self._update_running(mean.detach(), var.detach(), count)
-        y = centred * torch.rsqrt(var + self.eps).view(shape)
-        return y * self.weight.view(shape) + self.bias.view(shape) if self.affine else y
+        y, mean, var, count = _SyncBatchNormFn.apply(x, self.weight, self.bias, self.running_mean.detach().clone(),
+                                                     self.eps)
+        self._update_running(mean, var, count)
+        return y
 
     @torch.no_grad()
     def _update_running(self, mean: Tensor, var: Tensor, count: Tensor) -> None:
-        if not self.track_running_stats:
-            return
         self.num_batches_tracked += 1
         m = self.momentum if self.momentum is not None else 1.0 / float(self.num_batches_tracked)
         self.running_mean.mul_(1 - m).add_(mean, alpha=m)
@@ -143,8 +178,10 @@ def sync_batchnorm(module: nn.Module) -> nn.Module:
     """``module`` with every BatchNorm1d / 2d / 3d replaced in place by a :class:`SyncBatchNorm` with the same state."""
     for name, child in module.named_children():
         if type(child) in (nn.BatchNorm1d, nn.BatchNorm2d, nn.BatchNorm3d):
-            sync = SyncBatchNorm(child.num_features, child.eps, child.momentum, child.affine,
-                                   child.track_running_stats).to(child.weight.device if child.affine else "cpu")
+            if not (child.affine and child.track_running_stats):
+                raise ValueError(f"{name}: SyncBatchNorm needs affine=True and track_running_stats=True")
+            sync = SyncBatchNorm(child.num_features, child.eps, child.momentum).to(child.weight.device,
+                                                                                  child.weight.dtype)
             sync.load_state_dict(child.state_dict())
             sync.train(child.training)
             setattr(module, name, sync)

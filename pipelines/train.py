@@ -165,6 +165,26 @@ def train_step(model: torch.nn.Module, opt: torch.optim.Optimizer, batch: dict, 
     return loss, logged, float(gnorm)
 
 
+@dataclass
+class _Session:
+    """What the steps of one :func:`fit` share."""
+
+    model: torch.nn.Module          # the model itself (what is saved)
+    trained: torch.nn.Module        # the model or its DDP wrapper (what is called)
+    opt: torch.optim.Optimizer
+    ema: Ema
+    plan: TrainPlan
+    out: Path
+    meta: dict
+    world: World
+    device: torch.device
+    dtype: torch.dtype
+
+    @property
+    def log_path(self) -> Path:
+        return self.out.with_name(self.out.stem + ".log.jsonl")
+
+
 def fit(model: torch.nn.Module, dataset: torch.utils.data.Dataset, collate: Callable, loss_fn: LossFn,
         plan: TrainPlan, out: Path, resume: bool, run: StageRun, meta: dict, workers: int = 0,
         device: torch.device = torch.device("cpu"), world: World = World(),
@@ -179,55 +199,50 @@ def fit(model: torch.nn.Module, dataset: torch.utils.data.Dataset, collate: Call
     torch.manual_seed(plan.seed)
     items = rank_items(len(dataset), scenes, world, plan.batch_size)
     dtype = DTYPES[plan.precision]
-    model.to(dtype)
-    if world.size > 1:
-        model = distributed.sync_batchnorm(model)
+    model = distributed.sync_batchnorm(model.to(dtype)) if world.size > 1 else model.to(dtype)
     opt = make_optimizer(model, plan)
     ema = Ema(model, plan.ema)
     start = _restore(model, opt, ema, out, resume)
-    log_path = out.with_name(out.stem + ".log.jsonl")
-    if world.main:
-        _truncate_log(log_path, start)
     trained = _Ddp(model, device_ids=[device] if device.type == "cuda" else None) if world.size > 1 else model
+    s = _Session(model, trained, opt, ema, plan, out, meta, world, device, dtype)
+    if world.main:
+        _truncate_log(s.log_path, start)
     loader = torch.utils.data.DataLoader(dataset, batch_sampler=_Batches(plan, items, start),
                                          collate_fn=collate, num_workers=workers,
                                          persistent_workers=False, prefetch_factor=2 if workers else None)
     model.train()
     with default_dtype(dtype):
-        last = _loop(trained, model, opt, ema, loader, loss_fn, plan, start, out, run, meta, world, device, dtype)
+        last = _steps(s, loader, loss_fn, start, run)
     run.items, run.item_name = world.size * plan.batch_size * (plan.steps - start), "samples"
     if world.main:
         _save(out, model, opt, ema, plan.steps, meta, complete=True)
         resume_path(out).unlink(missing_ok=True)
-        plot_losses(log_path, out.with_name(out.stem + ".loss.png"))
+        plot_losses(s.log_path, out.with_name(out.stem + ".loss.png"))
     distributed.barrier()
-    return {"final_loss": last.get("loss", math.nan), "log": str(log_path)}
+    return {"final_loss": last.get("loss", math.nan), "log": str(s.log_path)}
 
 
-def _loop(trained, model, opt, ema, loader, loss_fn, plan, start, out, run, meta, world, device, dtype) -> dict:
-    """The steps of :func:`fit` (``trained``: the model or its DDP wrapper); returns the last log record."""
-    log_path = out.with_name(out.stem + ".log.jsonl")
-    t0, last = time.perf_counter(), {}
-    data_t = time.perf_counter()
-    for step, batch in enumerate(run.track(loader, plan.steps - start, "steps"), start):
+def _steps(s: _Session, loader, loss_fn: LossFn, start: int, run: StageRun) -> dict:
+    """Steps ``start .. plan.steps`` of :func:`fit`, logging and checkpointing on rank 0; the last log record."""
+    t0, last, data_t = time.perf_counter(), {}, time.perf_counter()
+    for step, batch in enumerate(run.track(loader, s.plan.steps - start, "steps"), start):
         run.phases["data"] = run.phases.get("data", 0.0) + time.perf_counter() - data_t
         with run.phase("step"):
-            batch = cast_batch(batch, device, dtype)
             try:
-                _, logged, gnorm = train_step(trained, opt, batch, loss_fn, plan)
+                _, logged, gnorm = train_step(s.trained, s.opt, cast_batch(batch, s.device, s.dtype), loss_fn, s.plan)
             except StageError as e:
-                raise StageError(f"{out}: {e} (step {step})") from None
-            ema.update(model)
-        n = world.size * plan.batch_size * (step + 1 - start)
+                raise StageError(f"{s.out}: {e} (step {step})") from None
+            s.ema.update(s.model)
+        n = s.world.size * s.plan.batch_size * (step + 1 - start)
         last = {"step": step + 1, **logged, "grad_norm": gnorm,
                 "samples_per_s": n / max(time.perf_counter() - t0, 1e-9)}
         run.status = f"loss {last['loss']:.3f}  {last['samples_per_s']:.2f} samples/s"
-        keep = (step + 1) % plan.log_every == 0 or step + 1 == plan.steps or step == start
-        if world.main:
-            _append_log(log_path, last, keep)
-        if (step + 1) % plan.checkpoint_every == 0 and step + 1 < plan.steps and world.main:
-            with run.phase("checkpoint"):
-                _save(resume_path(out), model, opt, ema, step + 1, meta, complete=False)
+        if s.world.main:
+            _append_log(s.log_path, last, (step + 1) % s.plan.log_every == 0 or step + 1 == s.plan.steps
+                        or step == start)
+            if (step + 1) % s.plan.checkpoint_every == 0 and step + 1 < s.plan.steps:
+                with run.phase("checkpoint"):
+                    _save(resume_path(s.out), s.model, s.opt, s.ema, step + 1, s.meta, complete=False)
         data_t = time.perf_counter()
     return last
 

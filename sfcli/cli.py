@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import functools
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Callable, Optional
@@ -29,13 +30,15 @@ ShardOpt = typer.Option(None, "--shard", help="i/n: write only scenes i, i+n, ..
 
 
 def trace_path(out: str | Path) -> str:
-    """Where ``--profile`` writes its trace: beside a local (or file://) output; refused for other URLs."""
+    """Where ``--profile`` writes its trace: beside a local (or file://) output, one per torchrun rank; refused for
+    other URLs."""
     s = str(out)
     s = s[len("file://"):] if s.startswith("file://") else s
     if "://" in s:
         raise StageError(f"--profile: {out} is not a local path; the trace is written beside the output, so use a "
                          f"local --out to profile")
-    return s + ".trace.json"
+    rank = os.environ.get("RANK") if int(os.environ.get("WORLD_SIZE", "1")) > 1 else None
+    return s + (f".rank{rank}" if rank is not None else "") + ".trace.json"
 
 
 def stage_command(fn: Callable) -> Callable:

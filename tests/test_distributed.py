@@ -4,6 +4,7 @@ The tiny world has 3 training scenes, so two ranks each hold whole scenes. Ranks
 """
 import copy
 import dataclasses
+import json
 import os
 import subprocess
 import sys
@@ -51,6 +52,8 @@ def w(tmp_path_factory) -> dict:
     p = {"root": root, "cfg": cfg, "config": root / "small.toml", "ingest": str(root / "ingest.zarr"),
          "encoder": root / "encoder.pt", "features": str(root / "features.zarr"), "cv": str(root / "cv.zarr")}
     p["config"].write_text(config_to_toml(cfg))
+    p["one_step"] = root / "one-step.toml"
+    p["one_step"].write_text(config_to_toml(small_config(load_config(REPO / "configs" / "tiny.toml"), steps=1)))
     stages.synth(root / "data", cfg, False, False, False, StageRun("synth", **Q))
     stages.ingest(root / "data", None, None, p["ingest"], cfg, False, False, StageRun("ingest", **Q))
     stages.train_encoder(p["ingest"], p["encoder"], cfg, None, False, False, "cpu", StageRun("t", **Q))
@@ -150,8 +153,8 @@ def test_sync_batchnorm_over_two_ranks_equals_batchnorm_on_the_whole_batch(tmp_p
 
 
 # ----------------------------------------------------------------------------- torchrun training
-def reference_steps(model, dataset, collate, loss_fn, plan, scenes: np.ndarray, steps: int):
-    """``steps`` steps of one process on the union of the two ranks' batches (rank 0's then rank 1's)."""
+def reference_steps(model, dataset, collate, loss_fn, plan, scenes: np.ndarray, steps: int) -> list[float]:
+    """``steps`` steps of one process on the union of the two ranks' batches (rank 0's then rank 1's); the losses."""
     from pipelines.precision import DTYPES, cast_batch, default_dtype
     from pipelines.train import _Batches, make_optimizer, rank_items, train_step
 
@@ -161,44 +164,65 @@ def reference_steps(model, dataset, collate, loss_fn, plan, scenes: np.ndarray, 
     dtype = DTYPES[plan.precision]
     model.to(dtype).train()
     opt = make_optimizer(model, plan)
+    losses = []
     for _ in range(steps):
         union = next(per_rank[0]) + next(per_rank[1])
         assert len(union) == 2 * plan.batch_size
         batch = cast_batch(collate([dataset[k] for k in union]), torch.device("cpu"), dtype)
         with default_dtype(dtype):
-            train_step(model, opt, batch, loss_fn, plan)
-    return model
+            losses.append(train_step(model, opt, batch, loss_fn, plan)[1]["loss"])
+    return losses
+
+
+def logged_losses(checkpoint: Path) -> list[float]:
+    return [json.loads(line)["loss"] for line in checkpoint.with_name(checkpoint.stem + ".log.jsonl").read_text()
+            .splitlines()]
 
 
 def assert_state_close(got: dict, want: dict) -> None:
-    """Every tensor within 1e-5 (absolute); integer ones (step counters) equal."""
+    """Every tensor within 1e-5 (absolute); integer ones (step counters) equal.
+
+    Compared after one step: Adam turns the last-bit differences of near-zero gradients into visible ones, so
+    later steps are compared by their losses instead."""
     assert got.keys() == want.keys()
     far = {k: float((got[k].double() - want[k].double()).abs().max()) for k in want if want[k].numel()}
     bad = {k: d for k, d in far.items() if d > 1e-5}
     assert not bad, f"{len(bad)} of {len(far)} tensors differ by more than 1e-5: {dict(list(bad.items())[:5])}"
 
 
-def test_torchrun_encoder_two_ranks_equals_one_process_on_twice_the_batch(w):
+def encoder_reference(w, steps: int) -> tuple[torch.nn.Module, list[float]]:
     from pipelines.data import IngestReader, PairDataset, collate_pairs
     from pipelines.encoder import STRIDE, EncoderModel, phase1_loss
 
-    out = w["root"] / "encoder-ddp.pt"
-    proc = run_cli("train", "--stage", "encoder", "--ingest", w["ingest"], "--out", str(out), "--config",
-                   str(w["config"]), "--device", "cpu", ranks=2)
-    assert "2 ranks x 2" in proc.stderr
-    ckpt = load_checkpoint(out)
-    assert ckpt["complete"] and ckpt["step"] == 2
     cfg = w["cfg"]
     reader = IngestReader(w["ingest"])
     rows = stages.split_rows(reader.column("split"), reader.splits, None, "train")
     torch.manual_seed(cfg.train_encoder.seed)
     model = EncoderModel(cfg)
     ds = PairDataset(reader, rows, cfg.data, STRIDE, train=True, seed=cfg.train_encoder.seed)
-    reference_steps(model, ds, collate_pairs, phase1_loss, stages.train_plan(cfg.train_encoder),
-                    reader.column("scene")[rows], steps=2)
+    plan = dataclasses.replace(stages.train_plan(cfg.train_encoder), steps=steps)
+    return model, reference_steps(model, ds, collate_pairs, phase1_loss, plan, reader.column("scene")[rows], steps)
+
+
+def test_torchrun_encoder_two_ranks_equals_one_process_on_twice_the_batch(w):
+    out = w["root"] / "encoder-ddp.pt"
+    proc = run_cli("train", "--stage", "encoder", "--ingest", w["ingest"], "--out", str(out), "--config",
+                   str(w["one_step"]), "--device", "cpu", ranks=2)
+    assert "2 ranks x 2" in proc.stderr
+    ckpt = load_checkpoint(out)
+    assert ckpt["complete"] and ckpt["step"] == 1
+    model, losses = encoder_reference(w, steps=1)
     assert_state_close(ckpt["model"], model.state_dict())
-    log = (out.with_name(out.stem + ".log.jsonl")).read_text().splitlines()
-    assert len(log) == 2  # rank 0 alone writes the log
+    np.testing.assert_allclose(logged_losses(out), losses, rtol=1e-9)  # rank 0 writes the mean over ranks
+
+
+def test_torchrun_encoder_later_steps_have_the_losses_of_one_process(w):
+    out = w["root"] / "encoder-ddp-2.pt"
+    run_cli("train", "--stage", "encoder", "--ingest", w["ingest"], "--out", str(out), "--config", str(w["config"]),
+            "--device", "cpu", ranks=2)
+    _, losses = encoder_reference(w, steps=2)
+    assert len(logged_losses(out)) == 2  # rank 0 alone writes the log
+    np.testing.assert_allclose(logged_losses(out), losses, rtol=1e-7)
 
 
 def test_torchrun_head_two_ranks_equals_one_process_on_twice_the_batch(w):
@@ -206,7 +230,7 @@ def test_torchrun_head_two_ranks_equals_one_process_on_twice_the_batch(w):
 
     out = w["root"] / "head-ddp.pt"
     run_cli("train", "--costvolume", w["cv"], "--ingest", w["ingest"], "--out", str(out), "--config",
-            str(w["config"]), "--device", "cpu", ranks=2)
+            str(w["one_step"]), "--device", "cpu", ranks=2)
     ckpt = load_checkpoint(out)
     cfg = stages._with_model_of(w["cfg"], stores.open_store(w["cv"]))
     ing = stores.open_store(w["ingest"])
@@ -214,9 +238,11 @@ def test_torchrun_head_two_ranks_equals_one_process_on_twice_the_batch(w):
     torch.manual_seed(cfg.train.seed)
     model = HeadModel(cfg, 1)
     ds = VolumeDataset(w["cv"], w["ingest"], rows, cfg, train=True, seed=cfg.train.seed)
-    reference_steps(model, ds, collate_volumes, phase2_loss, stages.train_plan(cfg.train),
-                    np.asarray(ing["samples/scene"][:])[rows], steps=2)
+    losses = reference_steps(model, ds, collate_volumes, phase2_loss,
+                             dataclasses.replace(stages.train_plan(cfg.train), steps=1),
+                             np.asarray(ing["samples/scene"][:])[rows], steps=1)
     assert_state_close(ckpt["model"], model.state_dict())
+    np.testing.assert_allclose(logged_losses(out), losses, rtol=1e-9)
 
 
 def test_sync_batchnorm_converts_every_batchnorm_of_both_models(w):

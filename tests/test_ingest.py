@@ -383,6 +383,14 @@ def _file(rel: str, action: str):
     return mutate
 
 
+def _add_empty_scene(root: Path) -> None:
+    """A scene record with no samples at all."""
+    records = load_table(root, "scene")
+    records.append({**records[0], "token": "scene-empty", "name": "scene-empty", "nbr_samples": 0,
+                    "first_sample_token": "", "last_sample_token": ""})
+    save_table(root, "scene", records)
+
+
 def _delete_table(name: str):
     return lambda root: (root / "v1.0-mini" / f"{name}.json").unlink()
 
@@ -455,6 +463,7 @@ BAD_CASES = {
     "intrinsic last row": (_edit("calibrated_sensor", "cs-CAM_BACK", {"camera_intrinsic": [[1, 0, 0]] * 3}),
                            "calibrated_sensor.json", "'camera_intrinsic'"),
     "duplicate token": (_edit("sample", "sample-0-1", {"token": "sample-0-0"}), "sample.json", "more than one"),
+    "empty scene": (_add_empty_scene, "scene.json", "'first_sample_token'"),
 }
 
 

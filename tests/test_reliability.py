@@ -285,6 +285,37 @@ def test_negative_frames_is_refused(w):
     assert not out.exists()
 
 
+def test_scenes_of_one_frame_run_through_every_stage(w, tmp_path):
+    """A one-keyframe scene is valid nuScenes-format data, not an error: stereo matches the frame against itself
+    and every history slot holds the frame itself at age 0."""
+    cfg = dataclasses.replace(w["cfg"], synth=dataclasses.replace(w["cfg"].synth, frames=1))
+    config = tmp_path / "one.toml"
+    config.write_text(config_to_toml(cfg))
+    p = {k: str(tmp_path / v) for k, v in (("data", "data"), ("ingest", "ingest.zarr"), ("encoder", "encoder.pt"),
+                                            ("features", "features.zarr"), ("cv", "cv.zarr"), ("head", "head.pt"),
+                                            ("eval", "eval"))}
+    for args in (["synth", p["data"], "--config", str(config)],
+                 ["ingest", p["data"], "--out", p["ingest"], "--config", str(config)],
+                 ["train", "--stage", "encoder", "--ingest", p["ingest"], "--out", p["encoder"], "--config",
+                  str(config), "--device", "cpu"],
+                 ["features", "--ingest", p["ingest"], "--checkpoint", p["encoder"], "--out", p["features"],
+                  "--device", "cpu"],
+                 ["costvolume", "--frames", "2", "--features", p["features"], "--ingest", p["ingest"],
+                  "--checkpoint", p["encoder"], "--out", p["cv"], "--device", "cpu"],
+                 ["train", "--costvolume", p["cv"], "--ingest", p["ingest"], "--out", p["head"], "--config",
+                  str(config), "--device", "cpu"],
+                 ["eval", "--costvolume", p["cv"], "--ingest", p["ingest"], "--checkpoint", p["head"], "--out",
+                  p["eval"], "--device", "cpu"]):
+        proc = sfcli(*args, "-q")
+        assert proc.returncode == 0, (args[0], proc.stderr)
+    cv = stores.open_store(p["cv"])
+    assert cv["history"][:].tolist() == [0, 0] and not cv["ages"][:].any()
+    volume = np.asarray(cv["volume"][:])
+    for slot in (1, 2):  # the frame itself, through the identity warp (float16)
+        np.testing.assert_allclose(volume[:, slot], volume[:, 0], atol=2e-3)
+    assert (Path(p["eval"]) / "metrics_summary.json").is_file()
+
+
 def test_nothing_written_was_damaged(w):
     """Runs last in this module: every fixture output is still complete and loads."""
     for key in ("ingest", "ingest2", "features", "cv", "cv1"):
