@@ -327,3 +327,56 @@ def test_shard_refusals_are_one_line(w):
     proc = subprocess.run([sys.executable, "-m", "sfcli", *costvolume_args(w, done), "--shard", "0/2"],
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 2 and "complete" in proc.stderr
+
+
+def descendants(pid: int) -> list[int]:
+    """Every live process below ``pid`` (read from /proc)."""
+    children: dict[int, list[int]] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        children.setdefault(int(fields[1]), []).append(int(stat.parent.name))
+    out, todo = [], [pid]
+    while todo:
+        kids = children.get(todo.pop(), [])
+        out += kids
+        todo += kids
+    return out
+
+
+def test_torchrun_training_killed_then_resumed_equals_uninterrupted(w):
+    """SIGKILL the whole torchrun job once rank 0 has saved its resume state, rerun with --resume under torchrun:
+    the checkpoint equals an uninterrupted torchrun run's (same ranks, same arithmetic)."""
+    import signal
+    import time
+
+    cfg = dataclasses.replace(w["cfg"], train_encoder=dataclasses.replace(w["cfg"].train_encoder, steps=4,
+                                                                          checkpoint_every=2))
+    config = w["root"] / "four-steps.toml"
+    config.write_text(config_to_toml(cfg))
+    args = lambda out: ["train", "--stage", "encoder", "--ingest", w["ingest"], "--out", str(out), "--config",  # noqa: E731
+                        str(config), "--device", "cpu"]
+    whole, killed = w["root"] / "enc-whole.pt", w["root"] / "enc-killed.pt"
+    run_cli(*args(whole), ranks=2)
+    launcher = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node=2", "-m", "sfcli"]
+    proc = subprocess.Popen([*launcher, *args(killed), "-q"], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    resume = killed.with_name(killed.name + ".resume")
+    deadline = time.monotonic() + 300
+    while not resume.exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    for pid in [*descendants(proc.pid), proc.pid]:  # the ranks run in sessions of their own
+        os.kill(pid, signal.SIGKILL)
+    proc.wait()
+    assert resume.exists() and not killed.exists(), "the job ended before it could be killed part-way"
+    assert load_checkpoint(resume)["step"] == 2
+    run_cli(*args(killed), "--resume", ranks=2)
+    a, b = load_checkpoint(whole), load_checkpoint(killed)
+    assert b["step"] == 4 and not resume.exists()
+    for k in a["model"]:
+        assert torch.equal(a["model"][k], b["model"][k]), k
+    by_step = [{r["step"]: r["loss"] for r in map(json.loads, ckpt.with_name(ckpt.stem + ".log.jsonl").read_text()
+                                                  .splitlines())} for ckpt in (whole, killed)]
+    assert by_step[0][1] == by_step[1][1] and by_step[0][4] == by_step[1][4]  # the resumed run also logs step 3
