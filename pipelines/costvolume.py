@@ -331,8 +331,8 @@ def reopen_volume_store(out: str, frames: int, cfg: Config, upstream: dict) -> z
             "config": (a.get("config"), config_to_dict(cfg)), "upstream": (a.get("upstream"), upstream)}
     for key, (have, want) in same.items():
         if have != want:
-            raise StageError(f"{out}: cannot resume: its {key} differs from this run's; rerun "
-                             f"`sfcli costvolume --frames {frames} --overwrite`")
+            raise StageError(f"{out}: cannot resume or join: its {key} differs from this run's; rerun "
+                             f"`sfcli costvolume --frames {frames} --overwrite` (shards: remove the store first)")
     return group
 
 

@@ -76,7 +76,7 @@ def reopen_features_store(out: str, ckpt: dict, ingest_prov: dict) -> zarr.Group
     for key, (have, want) in same.items():
         if have != want:
             raise StageError(f"{out}: was started with another {key} ({have}, this run: {want}); "
-                             f"rerun `sfcli features` with --overwrite")
+                             f"rerun `sfcli features` with --overwrite (shards: remove the store first)")
     return group
 
 

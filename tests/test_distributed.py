@@ -380,3 +380,21 @@ def test_torchrun_training_killed_then_resumed_equals_uninterrupted(w):
     by_step = [{r["step"]: r["loss"] for r in map(json.loads, ckpt.with_name(ckpt.stem + ".log.jsonl").read_text()
                                                   .splitlines())} for ckpt in (whole, killed)]
     assert by_step[0][1] == by_step[1][1] and by_step[0][4] == by_step[1][4]  # the resumed run also logs step 3
+
+
+def test_a_shard_of_another_encoder_or_frames_is_refused(w):
+    out = str(w["root"] / "features-mixed.zarr")
+    stages.features(w["ingest"], w["encoder"], out, False, False, False, "cpu", StageRun("f", **Q), shard="0/2")
+    other = w["root"] / "encoder-other.pt"
+    stages.train_encoder(w["ingest"], other, dataclasses.replace(w["cfg"], train_encoder=dataclasses.replace(
+        w["cfg"].train_encoder, steps=1)), None, False, False, "cpu", StageRun("t", **Q))
+    with pytest.raises(distributed.StageError, match="another encoder"):
+        stages.features(w["ingest"], other, out, False, False, False, "cpu", StageRun("f", **Q), shard="1/2")
+    assert stores.state(out) is False
+    cv = str(w["root"] / "cv-mixed.zarr")
+    stages.costvolume(w["features"], w["ingest"], w["encoder"], 1, cv, False, False, "cpu", StageRun("c", **Q),
+                      shard="0/2")
+    with pytest.raises(distributed.StageError, match="frames differs"):
+        stages.costvolume(w["features"], w["ingest"], w["encoder"], 2, cv, False, False, "cpu", StageRun("c", **Q),
+                          shard="1/2")
+    assert stores.state(cv) is False
