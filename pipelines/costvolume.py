@@ -365,7 +365,7 @@ def run_costvolume(features: str, ingest: str, checkpoint: Path, frames: int, ou
     mine = shard_rows(bounds, n, shard)
     group = stores.open_output(out, mode, lambda loc: create_volume_store(loc, n, frames, cfg, upstream, scene_start,
                                                                         timestamp),
-                               lambda: reopen_volume_store(out, frames, cfg, upstream))
+                               lambda: reopen_volume_store(out, frames, cfg, upstream), (shard or (0, 1))[0])
     todo = mine & ~stores.rows_done(group)
     say_size(run, n, frames, cfg, int(todo.sum()))
     lifter = make_lifter(layers, cfg, feat, torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu")))

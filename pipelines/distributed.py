@@ -92,17 +92,19 @@ def mean_denominator(count: Tensor, minimum: float = 0.0, eps: float = 0.0) -> T
     return total / (dist.get_world_size() if active() else 1)
 
 
+def collective_device() -> torch.device:
+    """Where tensors made for a collective must live: this rank's GPU under nccl, else the CPU."""
+    if dist.get_backend() == "nccl":
+        return torch.device("cuda", torch.cuda.current_device())
+    return torch.device("cpu")
+
+
 def mean_scalars(values: dict[str, float]) -> dict[str, float]:
     """Per-rank numbers (losses to log) averaged over ranks."""
     if not active() or not values:
         return values
-    t = global_sum(torch.tensor(list(values.values()), dtype=torch.float64)) / dist.get_world_size()
-    return dict(zip(values, t.tolist()))
-
-
-def all_true(flag: bool) -> bool:
-    """True when ``flag`` holds on every rank."""
-    return bool(global_sum(torch.tensor([0.0 if flag else 1.0])).item() == 0)
+    t = torch.tensor(list(values.values()), dtype=torch.float64, device=collective_device())
+    return dict(zip(values, (global_sum(t) / dist.get_world_size()).tolist()))
 
 
 # ----------------------------------------------------------------------------- batch statistics over ranks

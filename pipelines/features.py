@@ -106,7 +106,7 @@ def run_features(ingest: str, ckpt: dict, out: str, mode: str, run: StageRun,
     run.say(f"features: {n} frames x {features_bytes(cfg, 1) / 1e6:.1f} MB = "
             f"{human_bytes(features_bytes(cfg, n))} (float16, before compression)")
     group = stores.open_output(out, mode, lambda loc: create_features_store(loc, reader, ckpt, cfg, ingest_prov),
-                               lambda: reopen_features_store(out, ckpt, ingest_prov))
+                               lambda: reopen_features_store(out, ckpt, ingest_prov), shard[0])
     done = stores.rows_done(group)
     ds = PairDataset(reader, np.arange(n), cfg.data, STRIDE, train=False, pairs=False)
     todo = [rows for rows in shard_scenes(scene_runs(reader.column("scene")), shard) if not done[rows].all()]

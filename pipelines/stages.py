@@ -294,7 +294,7 @@ def features(ingest_url: str, checkpoint: Path, out: str, report: bool, overwrit
     ckpt = load_stage_checkpoint(Path(checkpoint), "encoder", "sfcli train --stage encoder")
     stores.require_complete(ingest_url, "ingest", "sfcli ingest DATAROOT --out " + ingest_url)
     part, world, dev = data_shard(shard, device, run)
-    if not (report and stores.state(out) and not overwrite):
+    if not (report and not overwrite and stores.state(out)):  # (under --overwrite rank 0 may be deleting out)
         mode = claim_shared_output(out, overwrite, resume, part, world)
         run_features(ingest_url, ckpt, out, mode, run, dev, part)
         if world.main:

@@ -9,6 +9,7 @@ Paths may be local paths or fsspec URLs (``file://``, ``memory://``, ``s3://`` .
 from __future__ import annotations
 
 import os
+import time
 import warnings
 from pathlib import Path
 from typing import Callable, Iterable
@@ -103,19 +104,20 @@ def require_complete(url: str | os.PathLike, stage: str, rerun: str) -> zarr.Gro
 
 # ----------------------------------------------------------------------------- several writers
 def open_output(url: str, mode: str, create: Callable[[str], zarr.Group],
-                reopen: Callable[[], zarr.Group]) -> zarr.Group:
+                reopen: Callable[[], zarr.Group], shard: int = 0) -> zarr.Group:
     """The output store of a (possibly sharded) data stage, opened for writing.
 
     ``mode``: ``"new"`` / ``"overwrite"`` -> ``create(url)``; ``"resume"`` -> ``reopen()``; under torchrun rank 0
     does one of these while the other ranks (``"join"``) wait for it, then ``reopen()``. ``"shard"`` (one of
-    several independent ``--shard i/n`` jobs): the first shard to get there creates the store, the others open it.
+    several independent ``--shard i/n`` jobs, this is shard ``shard``): on a local path the first shard to get
+    there creates the store and the others open it; at a URL shard 0 creates it and the others wait for it.
     """
     if mode == "join":
         _barrier()
         return reopen()
     if mode == "shard":
         if not exists(url):
-            _create_once(url, create)
+            _create_once(url, create, shard)
         return reopen()
     group = reopen() if mode == "resume" else create(url)
     _barrier()
@@ -129,11 +131,23 @@ def _barrier() -> None:
     barrier()
 
 
-def _create_once(url: str, create: Callable[[str], zarr.Group]) -> None:
-    """Create the store at ``url`` unless another process does first (local paths: build aside, then rename)."""
+def _create_once(url: str, create: Callable[[str], zarr.Group], shard: int, wait_s: float = 600.0) -> None:
+    """Create the store at ``url`` unless another process does first.
+
+    Local paths: built aside, then renamed into place (atomic). URLs (object stores have no atomic rename, and
+    creating deletes what is there): shard 0 creates, the others wait up to ``wait_s`` for it.
+    """
     loc = _location(url)
-    if is_url(loc):  # object stores have no atomic rename: the shards' identical metadata writes may overlap
-        create(url)
+    if is_url(loc):
+        if shard == 0:
+            create(url)
+            return
+        deadline = time.monotonic() + wait_s
+        while not exists(url):
+            if time.monotonic() > deadline:
+                raise StageError(f"{url}: shard 0 has not created the store in {wait_s:.0f} s; start shard 0 "
+                                 f"(it creates stores at URLs), then rerun this shard")
+            time.sleep(1.0)
         return
     tmp = f"{loc.rstrip('/')}.creating-{os.getpid()}"
     create(tmp)

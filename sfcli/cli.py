@@ -29,16 +29,17 @@ ShardOpt = typer.Option(None, "--shard", help="i/n: write only scenes i, i+n, ..
                                               "rank takes its own.")
 
 
-def trace_path(out: str | Path) -> str:
-    """Where ``--profile`` writes its trace: beside a local (or file://) output, one per torchrun rank; refused for
-    other URLs."""
+def trace_path(out: str | Path, shard: str | None = None) -> str:
+    """Where ``--profile`` writes its trace: beside a local (or file://) output, one per torchrun rank or
+    ``--shard``; refused for other URLs."""
     s = str(out)
     s = s[len("file://"):] if s.startswith("file://") else s
     if "://" in s:
         raise StageError(f"--profile: {out} is not a local path; the trace is written beside the output, so use a "
                          f"local --out to profile")
     rank = os.environ.get("RANK") if int(os.environ.get("WORLD_SIZE", "1")) > 1 else None
-    return s + (f".rank{rank}" if rank is not None else "") + ".trace.json"
+    part = f".rank{rank}" if rank is not None else f".shard{shard.replace('/', 'of')}" if shard else ""
+    return s + part + ".trace.json"
 
 
 def stage_command(fn: Callable) -> Callable:
@@ -170,7 +171,7 @@ def features(
     """Encode every keyframe with the frozen phase-1 encoder into features.zarr."""
     from pipelines import stages
 
-    with maybe_profile(profile, trace_path(out) if profile else ""):
+    with maybe_profile(profile, trace_path(out, shard) if profile else ""):
         stages.features(ingest, checkpoint, out, depth_report, overwrite, resume, device,
                         StageRun("features", quiet), shard)
 
@@ -195,7 +196,7 @@ def costvolume(
     from pipelines import stages
 
     out = out or f"work/costvolume-{frames}.zarr"
-    with maybe_profile(profile, trace_path(out) if profile else ""):
+    with maybe_profile(profile, trace_path(out, shard) if profile else ""):
         stages.costvolume(features, ingest, checkpoint, frames, out, overwrite, resume, device,
                           StageRun("costvolume", quiet), shard)
 

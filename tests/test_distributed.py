@@ -398,3 +398,17 @@ def test_a_shard_of_another_encoder_or_frames_is_refused(w):
         stages.costvolume(w["features"], w["ingest"], w["encoder"], 2, cv, False, False, "cpu", StageRun("c", **Q),
                           shard="1/2")
     assert stores.state(cv) is False
+
+
+def test_shards_at_a_url_wait_for_shard_0_to_create_the_store(w):
+    """Object stores have no atomic rename: at a URL only shard 0 creates; the others wait (or say why)."""
+    url = f"memory://shards-{w['root'].name}/cv.zarr"
+    created = []
+    with pytest.raises(distributed.StageError, match="shard 0 has not created"):
+        stores._create_once(url, lambda loc: created.append(loc), shard=1, wait_s=0.2)
+    assert not created and stores.state(url) is None
+    for i in (0, 1):
+        stages.costvolume(w["features"], w["ingest"], w["encoder"], 1, url, False, False, "cpu",
+                          StageRun("c", **Q), shard=f"{i}/2")
+    assert stores.state(url) is True
+    assert_same_stores(w["cv"], url)
