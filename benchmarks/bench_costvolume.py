@@ -33,7 +33,8 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from pipelines import costvolume as cv, rig_path  # noqa: E402
+from pipelines import costvolume as cv  # noqa: E402
+from pipelines.data import rig_inputs  # noqa: E402
 from pipelines.bev import FrameBevLayers  # noqa: E402
 from pipelines.checkpoint import save_checkpoint  # noqa: E402
 from pipelines.config import Config, config_to_dict  # noqa: E402
@@ -48,14 +49,10 @@ ENCODER_FP = "bench-encoder"
 
 # ----------------------------------------------------------------------------- inputs
 def rig() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Intrinsics ``[6, 3, 3]``, sensor2ego ``[6, 4, 4]`` and the test-time ida ``[6, 3, 3]`` (1600 x 900 resized
-    to width 704, bottom 256 rows kept)."""
-    cams = json.loads(Path(rig_path()).read_text())["cameras"]
-    k = np.stack([cams[c]["camera_intrinsic"] for c in CAMERAS])
-    s2e = np.stack([make_transform(cams[c]["translation"], cams[c]["rotation"]) for c in CAMERAS])
-    s = IMAGE[1] / 1600
-    ida = np.array([[s, 0, 0.5 * s - 0.5], [0, s, 0.5 * s - 0.5 - (900 * s - IMAGE[0])], [0, 0, 1]])
-    return k, s2e, np.broadcast_to(ida, (6, 3, 3)).astype(np.float32)
+    """Intrinsics ``[6, 3, 3]``, sensor2ego ``[6, 4, 4]`` and the test-time ida ``[6, 3, 3]`` float32 at 256 x 704
+    (:func:`pipelines.data.rig_inputs`)."""
+    k, s2e, ida = rig_inputs(IMAGE)
+    return k, s2e, ida.astype(np.float32)
 
 
 def write_ingest(out: Path, scenes: int, frames: int) -> str:

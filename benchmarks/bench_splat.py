@@ -24,12 +24,11 @@ import time
 from pathlib import Path
 from typing import Callable
 
-import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from pipelines import rig_path  # noqa: E402
-from pipelines.geometry import BevGrid, make_transform  # noqa: E402
+from pipelines.data import rig_inputs  # noqa: E402
+from pipelines.geometry import BevGrid  # noqa: E402
 from pipelines.splat import SplatPlan, depth_bin_centres, plan_splat, splat, splat_naive  # noqa: E402
 
 CAMERAS = ("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT")
@@ -37,16 +36,11 @@ IMAGE, FEAT, BINS, CHANNELS, Z_RANGE = (256, 704), (16, 44), (2.0, 58.0, 0.5), 8
 
 
 def nuscenes_rig(image_size: tuple[int, int], n: int = 6, device: str = "cpu") -> tuple[torch.Tensor, ...]:
-    """Rig intrinsics ``[1, n, 3, 3]``, sensor2ego ``[1, n, 4, 4]`` (= cam2bev for a static ego) and the image
-    aug ``[1, n, 3, 3]`` resizing 1600 x 900 to the target width and keeping the bottom rows."""
-    cams = json.loads(Path(rig_path()).read_text())["cameras"]
-    k = np.stack([cams[c]["camera_intrinsic"] for c in CAMERAS[:n]])
-    s2e = np.stack([make_transform(cams[c]["translation"], cams[c]["rotation"]) for c in CAMERAS[:n]])
-    h, w = image_size
-    s = w / 1600
-    aug = np.array([[s, 0, 0.5 * s - 0.5], [0, s, 0.5 * s - 0.5 - (900 * s - h)], [0, 0, 1]])
-    as_t = lambda x: torch.tensor(x, dtype=torch.float32, device=device)  # noqa: E731
-    return as_t(k)[None], as_t(s2e)[None], as_t(aug).expand(1, n, 3, 3).contiguous()
+    """:func:`pipelines.data.rig_inputs` of the first ``n`` cameras as float32 tensors with a batch of one:
+    intrinsics ``[1, n, 3, 3]``, sensor2ego ``[1, n, 4, 4]`` (= cam2bev for a static ego), image aug
+    ``[1, n, 3, 3]``."""
+    arrays = rig_inputs(image_size, CAMERAS[:n])
+    return tuple(torch.tensor(a, dtype=torch.float32, device=device)[None] for a in arrays)
 
 
 def make_inputs(device: str) -> dict:

@@ -41,6 +41,7 @@ from pipelines.bev import FrameBevLayers
 from pipelines.checkpoint import load_checkpoint
 from pipelines.config import Config, config_from_dict, config_to_dict
 from pipelines.contract import StageError, StageRun
+from pipelines.distributed import shard_scenes
 from pipelines.geometry import BevGrid, invert_transform
 from pipelines.splat import depth_bin_centres, plan_splat, splat
 
@@ -348,7 +349,7 @@ def finalize_costvolume(out: str) -> str:
 
 # ----------------------------------------------------------------------------- the stage
 def run_costvolume(features: str, ingest: str, checkpoint: Path, frames: int, out: str, cfg: Config, run: StageRun,
-                   mode: str, shard: tuple[int, int] | None = None, device: str | None = None) -> dict:
+                   mode: str, shard: tuple[int, int] = (0, 1), device: str | None = None) -> dict:
     """Write ``out``: per ingest row, the ``[T+1, C, H, W]`` history volume (T = ``frames``) and its ages.
 
     ``mode`` is a :func:`pipelines.stores.open_output` mode. ``shard = (i, n)`` processes only the scenes with
@@ -365,28 +366,22 @@ def run_costvolume(features: str, ingest: str, checkpoint: Path, frames: int, ou
     mine = shard_rows(bounds, n, shard)
     group = stores.open_output(out, mode, lambda loc: create_volume_store(loc, n, frames, cfg, upstream, scene_start,
                                                                         timestamp),
-                               lambda: reopen_volume_store(out, frames, cfg, upstream), (shard or (0, 1))[0])
+                               lambda: reopen_volume_store(out, frames, cfg, upstream), shard[0])
     todo = mine & ~stores.rows_done(group)
     say_size(run, n, frames, cfg, int(todo.sum()))
     lifter = make_lifter(layers, cfg, feat, torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu")))
     t0 = time.perf_counter()
     written = write_volumes(group, volumes(lifter, feat, ing, bounds, todo, frames, run), int(todo.sum()), run)
     wall = time.perf_counter() - t0
-    if not stores.close_output(out, mode, lambda: finalize_costvolume(out), sharded=bool(shard and shard[1] > 1)):
-        run.say(f"shard {shard[0]}/{shard[1]} written; {int((~stores.rows_done(group)).sum())} samples are left to "
-                f"other shards (the last one marks the store complete)")
+    stores.close_output(out, mode, lambda: finalize_costvolume(out), shard, run.say)
     return report(run, stores.open_store(out), written, frames, wall)
 
 
-def shard_rows(bounds: np.ndarray, n: int, shard: tuple[int, int] | None) -> np.ndarray:
-    """``[N]`` bool: the rows of the scenes (ordinals into ``bounds`` ``[S, 2]``) with ``ordinal % n == i``."""
-    i, count = shard or (0, 1)
-    if not 0 <= i < count:
-        raise StageError(f"--shard {i}/{count}: needs 0 <= i < n")
-    if count > len(bounds):
-        raise StageError(f"--shard {i}/{count}: only {len(bounds)} scenes to split; use at most {len(bounds)} shards")
+def shard_rows(bounds: np.ndarray, n: int, shard: tuple[int, int]) -> np.ndarray:
+    """``[N]`` bool: the rows of shard ``shard``'s scenes (:func:`pipelines.distributed.shard_scenes` of ``bounds``
+    ``[S, 2]``)."""
     mine = np.zeros(n, dtype=bool)
-    for start, stop in bounds[i::count]:
+    for start, stop in shard_scenes(bounds, shard):
         mine[start:stop] = True
     return mine
 

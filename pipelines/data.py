@@ -18,6 +18,7 @@ import torch
 from pipelines import stores
 from pipelines.config import DataConfig
 from pipelines.contract import StageError
+from pipelines.nusc import CAMERAS
 from pipelines.bev_aug import augment_boxes, random_bev_augment
 from pipelines.stereo import curr2prev_transforms
 
@@ -65,6 +66,20 @@ def image_aug_matrix(aug: ImageAug, out_hw: tuple[int, int]) -> np.ndarray:
         r = cv2.getRotationMatrix2D((float(c[0]), float(c[1])), aug.rotate_deg, 1.0)
         m = np.vstack([r, [0, 0, 1]]) @ m
     return m
+
+
+def rig_inputs(image_size: tuple[int, int], cameras: tuple[str, ...] = CAMERAS) -> tuple[np.ndarray, ...]:
+    """The embedded nuScenes rig as network inputs of ``image_size`` (H, W), for benchmarks and tests: intrinsics
+    (1600 x 900) ``[n, 3, 3]``, sensor2ego ``[n, 4, 4]`` and the test-time image transform ``[n, 3, 3]``."""
+    from pipelines.synth.world import load_rig
+
+    by_name = {c.name: c for c in load_rig(1.0).cameras}
+    cams = [by_name[c] for c in cameras]
+    aug = sample_image_aug((cams[0].height, cams[0].width), DataConfig(image_size=tuple(image_size)), False,
+                           np.random.default_rng(0))
+    ida = image_aug_matrix(aug, tuple(image_size))
+    return (np.stack([c.intrinsic for c in cams]), np.stack([c.sensor2ego for c in cams]),
+            np.broadcast_to(ida, (len(cams), 3, 3)).copy())
 
 
 def warp_image(img: np.ndarray, ida: np.ndarray, out_hw: tuple[int, int]) -> np.ndarray:

@@ -5,12 +5,15 @@
 - Training: :func:`join` starts the process group (gloo on CPU, nccl on CUDA); :func:`mean_denominator` makes a
   loss normaliser global, and :class:`SyncBatchNorm` takes batch statistics over every rank, so that one step
   of W ranks with batch b is one step of one process with batch W * b (gradients are averaged by DDP).
-- :func:`scene_partition` gives each rank whole scenes; :func:`parse_shard` reads ``--shard i/n``.
+- :func:`scene_partition` gives each training rank whole scenes; :func:`parse_shard` reads ``--shard i/n`` and
+  :func:`shard_scenes` picks a data stage's scenes.
 """
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TypeVar
 
 import numpy as np
 import torch
@@ -19,6 +22,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from pipelines.contract import StageError
+
+T = TypeVar("T")
 
 
 @dataclass(frozen=True)
@@ -217,6 +222,20 @@ def parse_shard(text: str | None) -> tuple[int, int] | None:
         i, n = (int(p) for p in text.split("/"))
     except ValueError:
         raise StageError(f"--shard {text}: expected i/n, e.g. 0/4") from None
+    return check_shard((i, n))
+
+
+def check_shard(shard: tuple[int, int]) -> tuple[int, int]:
+    """``shard`` if ``0 <= i < n``, else a StageError."""
+    i, n = shard
     if not 0 <= i < n:
-        raise StageError(f"--shard {text}: needs 0 <= i < n")
-    return i, n
+        raise StageError(f"--shard {i}/{n}: needs 0 <= i < n")
+    return shard
+
+
+def shard_scenes(scenes: Sequence[T], shard: tuple[int, int]) -> Sequence[T]:
+    """The scenes (one entry each, in order) of shard ``(i, n)``: ordinals ``i, i + n, ...``."""
+    i, n = check_shard(shard)
+    if n > len(scenes):
+        raise StageError(f"--shard {i}/{n}: only {len(scenes)} scenes to split; use at most {len(scenes)} shards")
+    return scenes[i::n]

@@ -23,6 +23,7 @@ from pipelines import stores
 from pipelines.config import Config, config_to_dict
 from pipelines.contract import StageError, StageRun, human_bytes
 from pipelines.data import IngestReader, PairDataset
+from pipelines.distributed import shard_scenes
 from pipelines.encoder import STRIDE, EncoderModel
 from pipelines.stereo import PrevFrame
 
@@ -116,21 +117,9 @@ def run_features(ingest: str, ckpt: dict, out: str, mode: str, run: StageRun,
         _encode_rows(it, ds, model, group, device)
     run.items, run.item_name = count, "frames"
     identity = {"ingest": ingest_prov["fingerprint"], "encoder": ckpt["fingerprint"]}
-    complete = stores.close_output(out, mode, lambda: stores.finalize(stores.open_store(out, "r+"), identity),
-                                   sharded=shard[1] > 1)
-    if not complete and mode != "join":
-        left = int((~stores.rows_done(stores.open_store(out))).sum())
-        run.say(f"shard {shard[0]}/{shard[1]} written; {left} frames are left to other shards (the last one marks "
-                f"the store complete)")
+    complete = stores.close_output(out, mode, lambda: stores.finalize(stores.open_store(out, "r+"), identity), shard,
+                                   run.say)
     return {"complete": complete}
-
-
-def shard_scenes(runs: list[np.ndarray], shard: tuple[int, int]) -> list[np.ndarray]:
-    """The scenes (row arrays, in order) of shard ``(i, n)``: ordinals ``i, i + n, ...``."""
-    i, n = shard
-    if n > len(runs):
-        raise StageError(f"--shard {i}/{n}: only {len(runs)} scenes to split; use at most {len(runs)} shards")
-    return runs[i::n]
 
 
 def _scene_rows(rows: np.ndarray, done: np.ndarray):

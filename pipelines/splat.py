@@ -195,6 +195,7 @@ def splat_naive(depth_probs: Tensor, context: Tensor, cam2bev: Tensor, intrinsic
     pts = frustum_points(cam2bev, intrinsics, img_aug, image_size, (h, w), depths)
     cell, kept = bev_cells(pts, grid, z_range)  # B x N x D x h x w
     cell = cell + torch.arange(b, device=cell.device).view(b, 1, 1, 1, 1) * (grid.ny * grid.nx)
-    frustum = at_least_float32(depth_probs)[..., None] * at_least_float32(context).permute(0, 1, 3, 4, 2)[:, :, None]  # B N D h w C
+    ctx = at_least_float32(context).permute(0, 1, 3, 4, 2)[:, :, None]  # B x N x 1 x h x w x C
+    frustum = at_least_float32(depth_probs)[..., None] * ctx  # B N D h w C
     bev = frustum.new_zeros(b * grid.ny * grid.nx, c).index_add(0, cell[kept], frustum[kept])
     return bev.view(b, grid.ny, grid.nx, c).permute(0, 3, 1, 2).contiguous()

@@ -245,16 +245,16 @@ def data_shard(shard: str | None, device: str, run: StageRun) -> tuple[tuple[int
 def claim_shared_output(out: str, overwrite: bool, resume: bool, shard: tuple[int, int], world: "World") -> str:
     """The :func:`pipelines.stores.open_output` mode of this process: one process or torchrun's rank 0 claims
     the output (``--overwrite`` / ``--resume``); other ranks join it; independent shards create or join it."""
-    if shard[1] == 1 or world.main:
-        if shard[1] > 1 and world.size == 1:
-            if overwrite:
-                raise StageError(f"--overwrite with --shard: shards never delete each other's rows; remove {out} "
-                                 f"first, then start every shard")
-            if stores.state(out):
-                raise StageError(f"{out}: output already exists and is complete; remove it to rebuild it")
-            return "shard"
-        return claim_output(out, overwrite, resume, stores.state(out))
-    return "join"
+    if not world.main:
+        return "join"
+    if shard[1] > 1 and world.size == 1:  # one of several independent --shard jobs
+        if overwrite:
+            raise StageError(f"--overwrite with --shard: shards never delete each other's rows; remove {out} "
+                             f"first, then start every shard")
+        if stores.state(out):
+            raise StageError(f"{out}: output already exists and is complete; remove it to rebuild it")
+        return "shard"
+    return claim_output(out, overwrite, resume, stores.state(out))
 
 
 def ranks_times(world: "World") -> str:

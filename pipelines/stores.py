@@ -157,14 +157,18 @@ def _create_once(url: str, create: Callable[[str], zarr.Group], shard: int, wait
         remove_path(tmp)
 
 
-def close_output(url: str, mode: str, finalize: Callable[[], str], sharded: bool) -> bool:
-    """After this process's rows: mark the store complete when every row is done (one process: always, which
-    fails when rows are missing). Returns whether it is complete. Under torchrun, rank 0 does it once every
-    rank is done."""
+def close_output(url: str, mode: str, finalize: Callable[[], str], shard: tuple[int, int],
+                 say: Callable[[str], None]) -> bool:
+    """After this process's rows of shard ``(i, n)``: mark the store complete when every row is done (one
+    process: always, which fails when rows are missing), else ``say`` how many rows other shards still owe.
+    Returns whether it is complete. Under torchrun, rank 0 does it once every rank is done."""
     _barrier()
     if mode == "join":
         return False
-    if sharded and not rows_done(open_store(url)).all():
+    left = int((~rows_done(open_store(url))).sum()) if shard[1] > 1 else 0
+    if left:
+        say(f"shard {shard[0]}/{shard[1]} written; {left} rows are left to other shards (the last one marks the "
+            f"store complete)")
         return False
     finalize()
     return True

@@ -356,8 +356,9 @@ def test_torchrun_training_killed_then_resumed_equals_uninterrupted(w):
                                                                           checkpoint_every=2))
     config = w["root"] / "four-steps.toml"
     config.write_text(config_to_toml(cfg))
-    args = lambda out: ["train", "--stage", "encoder", "--ingest", w["ingest"], "--out", str(out), "--config",  # noqa: E731
-                        str(config), "--device", "cpu"]
+    def args(out: Path) -> list[str]:
+        return ["train", "--stage", "encoder", "--ingest", w["ingest"], "--out", str(out), "--config", str(config),
+                "--device", "cpu"]
     whole, killed = w["root"] / "enc-whole.pt", w["root"] / "enc-killed.pt"
     run_cli(*args(whole), ranks=2)
     launcher = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node=2", "-m", "sfcli"]

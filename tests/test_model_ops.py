@@ -2,16 +2,15 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 
 import numpy as np
 import pytest
 import torch
 
-from pipelines import rig_path
 from pipelines.backbone import ResNet, load_backbone_weights
 from pipelines.config import ModelConfig
 from pipelines.contract import StageError
+from pipelines.data import rig_inputs
 from pipelines.depthnet import DepthEncoder
 from pipelines.geometry import BevGrid, apply_transform, invert_transform, make_transform, project_points, rot_z
 from pipelines.splat import (bev_cells, depth_bin_centres, depth_bin_index, feature_pixels, frustum_points,
@@ -23,16 +22,9 @@ CAMERAS = ("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "C
 
 
 def rig(image_size: tuple[int, int], n: int = 6) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """nuScenes rig: intrinsics (1600 x 900) ``[1, n, 3, 3]``, sensor2ego ``[1, n, 4, 4]`` and the image aug
-    ``[1, n, 3, 3]`` that resizes to the target width and crops the bottom ``image_size`` rows."""
-    cams = json.loads(open(rig_path()).read())["cameras"]
-    k = np.stack([cams[c]["camera_intrinsic"] for c in CAMERAS[:n]])
-    s2e = np.stack([make_transform(cams[c]["translation"], cams[c]["rotation"]) for c in CAMERAS[:n]])
-    h, w = image_size
-    s = w / 1600
-    aug = np.array([[s, 0, 0.5 * s - 0.5], [0, s, 0.5 * s - 0.5 - (900 * s - h)], [0, 0, 1]])
-    return (torch.tensor(k, dtype=torch.float32)[None], torch.tensor(s2e, dtype=torch.float32)[None],
-            torch.tensor(aug, dtype=torch.float32).expand(1, n, 3, 3))
+    """:func:`pipelines.data.rig_inputs` of the first ``n`` cameras, float32 with a batch of one: intrinsics
+    ``[1, n, 3, 3]``, sensor2ego ``[1, n, 4, 4]`` and the test-time image aug ``[1, n, 3, 3]``."""
+    return tuple(torch.tensor(a, dtype=torch.float32)[None] for a in rig_inputs(image_size, CAMERAS[:n]))
 
 
 # ----------------------------------------------------------------------------- whole path, paper sizes

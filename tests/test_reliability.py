@@ -114,39 +114,40 @@ def part_way(out: str):
 
 
 # ----------------------------------------------------------------------------- 1. SIGKILL, then --resume
-def test_features_sigkill_then_resume_equals_uninterrupted(w):
-    out = str(w["root"] / "features-killed.zarr")
-    args = ["features", "--ingest", w["ingest"], "--checkpoint", str(w["encoder"]), "--out", out, "--device", "cpu",
-            "-q"]
+def kill_refuse_resume(args: list[str], out: str, downstream: list[str], downstream_out: Path, rerun: str,
+                       reference: str) -> None:
+    """SIGKILL ``sfcli ARGS`` part-way; the store at ``out`` is incomplete (``inspect`` says so), the ``downstream``
+    stage refuses it naming ``rerun`` and writes nothing at ``downstream_out``; ``--resume`` then completes it
+    equal to ``reference``."""
     kill_when(args, part_way(out))
     assert stores.state(out) is False
     done = stores.rows_done(stores.open_store(out))
     assert 2 <= done.sum() < len(done)
     assert json.loads(sfcli("inspect", out, "--json").stdout)["complete"] is False
-    one_line_error(sfcli("costvolume", "--frames", "2", "--features", out, "--ingest", w["ingest"], "--checkpoint",
-                         str(w["encoder"]), "--out", str(w["root"] / "cv-from-killed.zarr"), "--device", "cpu"),
-                   "incomplete", "sfcli features")
-    assert not (w["root"] / "cv-from-killed.zarr").exists()
+    one_line_error(sfcli(*downstream), "incomplete", rerun)
+    assert not downstream_out.exists()
     proc = sfcli(*args, "--resume")
     assert proc.returncode == 0, proc.stderr
     assert stores.state(out) is True
-    assert_same_stores(w["features"], out)
+    assert_same_stores(reference, out)
+
+
+def test_features_sigkill_then_resume_equals_uninterrupted(w):
+    out, cv = str(w["root"] / "features-killed.zarr"), w["root"] / "cv-from-killed.zarr"
+    args = ["features", "--ingest", w["ingest"], "--checkpoint", str(w["encoder"]), "--out", out, "--device", "cpu",
+            "-q"]
+    downstream = ["costvolume", "--frames", "2", "--features", out, "--ingest", w["ingest"], "--checkpoint",
+                  str(w["encoder"]), "--out", str(cv), "--device", "cpu"]
+    kill_refuse_resume(args, out, downstream, cv, "sfcli features", w["features"])
 
 
 def test_costvolume_sigkill_then_resume_equals_uninterrupted(w):
-    out = str(w["root"] / "cv-killed.zarr")
+    out, head = str(w["root"] / "cv-killed.zarr"), w["root"] / "h.pt"
     args = ["costvolume", "--frames", "2", "--features", w["features"], "--ingest", w["ingest"], "--checkpoint",
             str(w["encoder"]), "--out", out, "--device", "cpu", "-q"]
-    kill_when(args, part_way(out))
-    assert stores.state(out) is False
-    assert json.loads(sfcli("inspect", out, "--json").stdout)["complete"] is False
-    one_line_error(sfcli("train", "--costvolume", out, "--ingest", w["ingest"], "--out", str(w["root"] / "h.pt"),
-                         "-c", str(w["config"]), "--device", "cpu"), "incomplete", "sfcli costvolume")
-    assert not (w["root"] / "h.pt").exists()
-    proc = sfcli(*args, "--resume")
-    assert proc.returncode == 0, proc.stderr
-    assert stores.state(out) is True
-    assert_same_stores(w["cv"], out)
+    downstream = ["train", "--costvolume", out, "--ingest", w["ingest"], "--out", str(head), "-c", str(w["config"]),
+                  "--device", "cpu"]
+    kill_refuse_resume(args, out, downstream, head, "sfcli costvolume", w["cv"])
 
 
 def test_train_encoder_sigkill_then_resume_equals_uninterrupted(w):

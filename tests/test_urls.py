@@ -266,7 +266,9 @@ def test_cli_missing_url_store_is_one_line_exit_2(cli, url_world, ref):
 
 def test_cli_inspect_missing_url_is_one_line_exit_2(cli, url_world):
     missing = f"{url_world['base']}/nothing-here.zarr"
-    one_line_error(cli.invoke(app, ["inspect", missing, "--json"]), missing)
+    line = one_line_error(cli.invoke(app, ["inspect", missing, "--json"]), missing)
+    assert line.startswith("error:") and "{" not in line  # a refusal, not a JSON description
+    assert stores.state(missing) is None  # inspecting creates nothing
 
 
 def test_cli_profile_with_url_out_writes_nothing_stray(cli, url_world, ref, tmp_path, monkeypatch):
