@@ -8,7 +8,7 @@ initialised per-frame BEV layers. Then:
 - ``stage``: one full ``run_costvolume`` at ``--frames`` (samples/s, MB/s stored and uncompressed, phases);
 - ``disk``: the raw sequential write speed of the same folder in the same run (incompressible 8 MB blocks,
   with and without a final fsync; the stage does not fsync);
-- ``warp``: the per-sample cost of :func:`pipelines.costvolume.assemble_volume` (warps + float16 cast) for T = 16
+- ``warp``: the per-sample cost of :func:`pipelines.stages.costvolume.assemble_volume` (warps + float16 cast) for T = 16
   vs T = 1 at 80 x 128 x 128, median over ``--repeats``, interleaved;
 - ``rss``: peak RSS (VmHWM) of the stage in a fresh subprocess for 2 vs 8 scenes (should be flat; the first
   few samples still grow the allocator's per-thread arenas, so 2 scenes of 4 keyframes read a little lower).
@@ -33,15 +33,15 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from pipelines import costvolume as cv  # noqa: E402
-from pipelines.data import rig_inputs  # noqa: E402
-from pipelines.bev import FrameBevLayers  # noqa: E402
-from pipelines.checkpoint import save_checkpoint  # noqa: E402
-from pipelines.config import Config, config_to_dict  # noqa: E402
-from pipelines.contract import StageRun, peak_rss_bytes  # noqa: E402
-from pipelines.geometry import BevGrid, make_transform, yaw_to_quat  # noqa: E402
-from pipelines.nusc import CAMERAS  # noqa: E402
-from pipelines.stores import create_store, empty, finalize, open_store, provenance, put  # noqa: E402
+from pipelines.stages import costvolume as cv  # noqa: E402
+from pipelines.data.pairs import rig_inputs  # noqa: E402
+from pipelines.model.bev import FrameBevLayers  # noqa: E402
+from pipelines.core.checkpoint import save_checkpoint  # noqa: E402
+from pipelines.core.config import Config, config_to_dict  # noqa: E402
+from pipelines.core.contract import StageRun, peak_rss_bytes  # noqa: E402
+from pipelines.core.geometry import BevGrid, make_transform, yaw_to_quat  # noqa: E402
+from pipelines.data.vocabulary import CAMERAS  # noqa: E402
+from pipelines.core.stores import create_store, empty, finalize, open_store, provenance, put  # noqa: E402
 
 IMAGE, FEAT = (256, 704), (16, 44)
 ENCODER_FP = "bench-encoder"
@@ -50,7 +50,7 @@ ENCODER_FP = "bench-encoder"
 # ----------------------------------------------------------------------------- inputs
 def rig() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Intrinsics ``[6, 3, 3]``, sensor2ego ``[6, 4, 4]`` and the test-time ida ``[6, 3, 3]`` float32 at 256 x 704
-    (:func:`pipelines.data.rig_inputs`)."""
+    (:func:`pipelines.data.pairs.rig_inputs`)."""
     k, s2e, ida = rig_inputs(IMAGE)
     return k, s2e, ida.astype(np.float32)
 

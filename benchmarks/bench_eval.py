@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipelines import metrics as M
+from pipelines.evaluation import metrics as M
 
 
 def load_test_helpers():

@@ -31,8 +31,8 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-from pipelines import stores  # noqa: E402
-from pipelines.config import config_to_toml, load_config  # noqa: E402
+from pipelines.core import stores  # noqa: E402
+from pipelines.core.config import config_to_toml, load_config  # noqa: E402
 
 CORES = os.cpu_count() or 2
 

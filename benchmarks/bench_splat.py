@@ -27,16 +27,16 @@ from typing import Callable
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from pipelines.data import rig_inputs  # noqa: E402
-from pipelines.geometry import BevGrid  # noqa: E402
-from pipelines.splat import SplatPlan, depth_bin_centres, plan_splat, splat, splat_naive  # noqa: E402
+from pipelines.data.pairs import rig_inputs  # noqa: E402
+from pipelines.core.geometry import BevGrid  # noqa: E402
+from pipelines.model.splat import SplatPlan, depth_bin_centres, plan_splat, splat, splat_naive  # noqa: E402
 
 CAMERAS = ("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT")
 IMAGE, FEAT, BINS, CHANNELS, Z_RANGE = (256, 704), (16, 44), (2.0, 58.0, 0.5), 80, (-5.0, 3.0)
 
 
 def nuscenes_rig(image_size: tuple[int, int], n: int = 6, device: str = "cpu") -> tuple[torch.Tensor, ...]:
-    """:func:`pipelines.data.rig_inputs` of the first ``n`` cameras as float32 tensors with a batch of one:
+    """:func:`pipelines.data.pairs.rig_inputs` of the first ``n`` cameras as float32 tensors with a batch of one:
     intrinsics ``[1, n, 3, 3]``, sensor2ego ``[1, n, 4, 4]`` (= cam2bev for a static ego), image aug
     ``[1, n, 3, 3]``."""
     arrays = rig_inputs(image_size, CAMERAS[:n])

@@ -16,12 +16,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from pipelines import stores
-from pipelines.config import load_config
-from pipelines.contract import StageRun
-from pipelines.phase2 import HeadModel, VolumeDataset, collate_volumes, phase2_loss
-from pipelines.stages import _with_model_of, train_plan
-from pipelines.train import fit
+from pipelines.core import stores
+from pipelines.core.config import load_config
+from pipelines.core.contract import StageRun
+from pipelines.model.fusion import HeadModel, VolumeDataset, collate_volumes, phase2_loss
+from pipelines.stages.common import _with_model_of, train_plan
+from pipelines.core.trainer import fit
 
 
 class InMemory(torch.utils.data.Dataset):

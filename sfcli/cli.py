@@ -10,8 +10,8 @@ from typing import Callable, Optional
 
 import typer
 
-from pipelines.config import load_config, replace_section
-from pipelines.contract import StageError, StageRun, fail, maybe_profile
+from pipelines.core.config import load_config, replace_section
+from pipelines.core.contract import StageError, StageRun, fail, maybe_profile
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="SOLOFusion, staged: synth -> ingest -> train --stage encoder -> features -> costvolume -> "
@@ -70,8 +70,8 @@ def stage_command(fn: Callable) -> Callable:
 
 def leave_process_group() -> None:
     """End the torchrun process group a stage started (nothing when none was)."""
-    if "pipelines.distributed" in sys.modules:
-        sys.modules["pipelines.distributed"].leave()
+    if "pipelines.core.distributed" in sys.modules:
+        sys.modules["pipelines.core.distributed"].leave()
 
 
 @app.command()
@@ -90,7 +90,7 @@ def synth(
     quiet: bool = QuietOpt,
 ) -> None:
     """Render a synthetic nuScenes-format world into OUT."""
-    from pipelines import stages
+    from pipelines.stages import common as stages
 
     cfg = replace_section(load_config(config), "synth", scenes=scenes, frames=frames, seed=seed, image_scale=image_scale)
     stages.synth(out, cfg, preview=preview, overwrite=overwrite, resume=resume, run=StageRun("synth", quiet))
@@ -110,7 +110,7 @@ def ingest(
     quiet: bool = QuietOpt,
 ) -> None:
     """Index a nuScenes-format dataset into ingest.zarr (frames, calibration, poses, GT, LiDAR depth)."""
-    from pipelines import stages
+    from pipelines.stages import common as stages
 
     stages.ingest(dataroot, version, split, out, load_config(config), overwrite=overwrite, resume=resume,
                   run=StageRun("ingest", quiet))
@@ -137,7 +137,7 @@ def train(
     quiet: bool = QuietOpt,
 ) -> None:
     """Train phase 1 (--stage encoder) or phase 2 (--stage head, the default)."""
-    from pipelines import stages
+    from pipelines.stages import common as stages
 
     if stage not in ("encoder", "head"):
         raise StageError(f"--stage {stage}: expected 'encoder' or 'head'")
@@ -169,7 +169,7 @@ def features(
     quiet: bool = QuietOpt,
 ) -> None:
     """Encode every keyframe with the frozen phase-1 encoder into features.zarr."""
-    from pipelines import stages
+    from pipelines.stages import common as stages
 
     with maybe_profile(profile, trace_path(out, shard) if profile else ""):
         stages.features(ingest, checkpoint, out, depth_report, overwrite, resume, device,
@@ -193,7 +193,7 @@ def costvolume(
     quiet: bool = QuietOpt,
 ) -> None:
     """Build per-sample BEV history volumes: the current map plus T previous maps warped into its frame."""
-    from pipelines import stages
+    from pipelines.stages import common as stages
 
     out = out or f"work/costvolume-{frames}.zarr"
     with maybe_profile(profile, trace_path(out, shard) if profile else ""):
@@ -216,7 +216,7 @@ def eval_(
     quiet: bool = QuietOpt,
 ) -> None:
     """nuScenes detection metrics (mAP, TP errors, NDS) with plots and BEV renders."""
-    from pipelines import stages
+    from pipelines.stages import common as stages
 
     stages.evaluate(ingest, out, split, costvolume, checkpoint, submission, device, StageRun("eval", quiet),
                     overwrite)
@@ -230,7 +230,7 @@ def inspect(
     debug: bool = DebugOpt,
 ) -> None:
     """Describe what is in a store, checkpoint or dataset."""
-    from pipelines import inspect as inspect_mod
+    from pipelines.stages import inspection as inspect_mod
 
     info = inspect_mod.describe(path)
     if as_json:
@@ -248,7 +248,7 @@ def demo(
     quiet: bool = QuietOpt,
 ) -> None:
     """Everything, end to end, on the embedded default config."""
-    from pipelines import stages
+    from pipelines.stages import common as stages
 
     stages.demo(workdir, load_config(config), quiet=quiet)
 

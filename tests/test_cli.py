@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipelines import stores
+from pipelines.core import stores
 
 
 def sfcli(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
@@ -86,7 +86,7 @@ def test_inspect_refuses_unknown_things_and_pickles(tmp_path):
 def test_inspect_checkpoint(tmp_path):
     import torch
 
-    from pipelines.checkpoint import save_checkpoint
+    from pipelines.core.checkpoint import save_checkpoint
 
     save_checkpoint(tmp_path / "e.pt", {"stage": "encoder", "model": {"w": torch.zeros(3, 2)}, "complete": True,
                                         "step": 7, "fingerprint": "abc", "config": {"model": {}},

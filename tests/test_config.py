@@ -4,8 +4,8 @@ from pathlib import Path
 
 import pytest
 
-from pipelines.config import Config, config_to_toml, fingerprint, load_config, replace_section, shipped_config
-from pipelines.contract import StageError
+from pipelines.core.config import Config, config_to_toml, fingerprint, load_config, replace_section, shipped_config
+from pipelines.core.contract import StageError
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 

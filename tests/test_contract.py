@@ -4,8 +4,8 @@ import json
 import numpy as np
 import pytest
 
-from pipelines import stores
-from pipelines.contract import StageError, StageRun, atomic_dir, atomic_file, claim_output, human_bytes
+from pipelines.core import stores
+from pipelines.core.contract import StageError, StageRun, atomic_dir, atomic_file, claim_output, human_bytes
 
 
 def test_claim_output_rules(tmp_path):

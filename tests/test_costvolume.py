@@ -7,14 +7,14 @@ import numpy as np
 import pytest
 import torch
 
-from pipelines import costvolume as cv
-from pipelines.bev import FrameBevLayers
-from pipelines.checkpoint import save_checkpoint
-from pipelines.config import Config, config_to_dict, load_config, replace_section
-from pipelines.contract import StageError, StageRun
-from pipelines.geometry import BevGrid, apply_transform, invert_transform, make_transform, yaw_to_quat
-from pipelines.splat import depth_bin_centres, plan_splat, splat
-from pipelines.stores import create_store, finalize, open_store, provenance, put, state
+from pipelines.stages import costvolume as cv
+from pipelines.model.bev import FrameBevLayers
+from pipelines.core.checkpoint import save_checkpoint
+from pipelines.core.config import Config, config_to_dict, load_config, replace_section
+from pipelines.core.contract import StageError, StageRun
+from pipelines.core.geometry import BevGrid, apply_transform, invert_transform, make_transform, yaw_to_quat
+from pipelines.model.splat import depth_bin_centres, plan_splat, splat
+from pipelines.core.stores import create_store, finalize, open_store, provenance, put, state
 
 REPO = Path(__file__).resolve().parents[1]
 IMAGE, FEAT = (64, 128), (4, 8)     # network input and stride-16 feature map
@@ -152,7 +152,7 @@ def write_checkpoint(path: Path, cfg: Config, stage: str = "encoder") -> Path:
 
 @pytest.fixture(scope="module")
 def upstream(tmp_path_factory: pytest.TempPathFactory) -> dict:
-    from pipelines.ingest import run_ingest
+    from pipelines.stages.ingest import run_ingest
     from pipelines.synth import generate
 
     cfg = small_config()

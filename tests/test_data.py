@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from pipelines.config import DataConfig
-from pipelines.data import ImageAug, depth_targets, image_aug_matrix, sample_image_aug, warp_image
+from pipelines.core.config import DataConfig
+from pipelines.data.pairs import ImageAug, depth_targets, image_aug_matrix, sample_image_aug, warp_image
 
 
 @pytest.mark.parametrize("aug", [

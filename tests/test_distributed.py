@@ -14,11 +14,15 @@ import numpy as np
 import pytest
 import torch
 
-from pipelines import distributed, stages, stores
-from pipelines.checkpoint import load_checkpoint
-from pipelines.config import config_to_toml, load_config
-from pipelines.contract import StageRun
-from pipelines.distributed import SyncBatchNorm, World, scene_partition, sync_batchnorm
+from pipelines.core import distributed
+
+from pipelines.stages import common as stages
+
+from pipelines.core import stores
+from pipelines.core.checkpoint import load_checkpoint
+from pipelines.core.config import config_to_toml, load_config
+from pipelines.core.contract import StageRun
+from pipelines.core.distributed import SyncBatchNorm, World, scene_partition, sync_batchnorm
 
 REPO = Path(__file__).resolve().parents[1]
 Q = dict(quiet=True)
@@ -105,7 +109,7 @@ def test_sync_batchnorm_in_one_process_is_batchnorm_forward_and_backward():
 
 SYNC_BN_RANK = """
 import sys, torch
-from pipelines.distributed import SyncBatchNorm
+from pipelines.core.distributed import SyncBatchNorm
 torch.distributed.init_process_group("gloo")
 rank = torch.distributed.get_rank()
 x = torch.load(sys.argv[1])
@@ -155,8 +159,8 @@ def test_sync_batchnorm_over_two_ranks_equals_batchnorm_on_the_whole_batch(tmp_p
 # ----------------------------------------------------------------------------- torchrun training
 def reference_steps(model, dataset, collate, loss_fn, plan, scenes: np.ndarray, steps: int) -> list[float]:
     """``steps`` steps of one process on the union of the two ranks' batches (rank 0's then rank 1's); the losses."""
-    from pipelines.precision import DTYPES, cast_batch, default_dtype
-    from pipelines.train import _Batches, make_optimizer, rank_items, train_step
+    from pipelines.core.precision import DTYPES, cast_batch, default_dtype
+    from pipelines.core.trainer import _Batches, make_optimizer, rank_items, train_step
 
     torch.manual_seed(plan.seed)
     per_rank = [iter(_Batches(plan, rank_items(len(dataset), scenes, World(r, 2), plan.batch_size), 0))
@@ -191,8 +195,8 @@ def assert_state_close(got: dict, want: dict) -> None:
 
 
 def encoder_reference(w, steps: int) -> tuple[torch.nn.Module, list[float]]:
-    from pipelines.data import IngestReader, PairDataset, collate_pairs
-    from pipelines.encoder import STRIDE, EncoderModel, phase1_loss
+    from pipelines.data.pairs import IngestReader, PairDataset, collate_pairs
+    from pipelines.model.encoder import STRIDE, EncoderModel, phase1_loss
 
     cfg = w["cfg"]
     reader = IngestReader(w["ingest"])
@@ -226,7 +230,7 @@ def test_torchrun_encoder_later_steps_have_the_losses_of_one_process(w):
 
 
 def test_torchrun_head_two_ranks_equals_one_process_on_twice_the_batch(w):
-    from pipelines.phase2 import HeadModel, VolumeDataset, collate_volumes, phase2_loss
+    from pipelines.model.fusion import HeadModel, VolumeDataset, collate_volumes, phase2_loss
 
     out = w["root"] / "head-ddp.pt"
     run_cli("train", "--costvolume", w["cv"], "--ingest", w["ingest"], "--out", str(out), "--config",
@@ -246,8 +250,8 @@ def test_torchrun_head_two_ranks_equals_one_process_on_twice_the_batch(w):
 
 
 def test_sync_batchnorm_converts_every_batchnorm_of_both_models(w):
-    from pipelines.encoder import EncoderModel
-    from pipelines.phase2 import HeadModel
+    from pipelines.model.encoder import EncoderModel
+    from pipelines.model.fusion import HeadModel
 
     for model in (EncoderModel(w["cfg"]), HeadModel(w["cfg"], 1)):
         before = model.state_dict()

@@ -8,9 +8,9 @@ from pathlib import Path
 
 import pytest
 
-from pipelines import stages
-from pipelines.config import load_config
-from pipelines.contract import StageRun
+from pipelines.stages import common as stages
+from pipelines.core.config import load_config
+from pipelines.core.contract import StageRun
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -58,7 +58,7 @@ def test_eval_writes_the_submission_and_pictures(pipeline):
 
 
 def test_eval_refuses_to_replace_and_scores_its_own_submission_the_same(pipeline):
-    from pipelines.contract import StageError
+    from pipelines.core.contract import StageError
 
     w, split = pipeline["dir"], pipeline["cfg"].synth.train_split
     with pytest.raises(StageError, match="--overwrite"):

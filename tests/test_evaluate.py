@@ -21,16 +21,16 @@ from nuscenes.eval.common.loaders import load_prediction
 from nuscenes.eval.detection.data_classes import DetectionBox
 from nuscenes.eval.detection.evaluate import DetectionEval
 
-from pipelines.config import load_config
-from pipelines.contract import StageError, StageRun
-from pipelines.evaluate import devkit_box_order, gt_from_ingest, run_eval, split_samples
-from pipelines.geometry import matrix_to_quat, quat_to_matrix, rot_z
-from pipelines.ingest import run_ingest
-from pipelines.metrics import CYCLES, EvalBoxes
-from pipelines.nusc import ATTRIBUTE_NAMES, DETECTION_CLASSES
-from pipelines.plots import GT_COLOUR
-from pipelines.stores import open_store, read_ragged
-from pipelines.submission import submission_dict
+from pipelines.core.config import load_config
+from pipelines.core.contract import StageError, StageRun
+from pipelines.stages.evaluate import devkit_box_order, gt_from_ingest, run_eval, split_samples
+from pipelines.core.geometry import matrix_to_quat, quat_to_matrix, rot_z
+from pipelines.stages.ingest import run_ingest
+from pipelines.evaluation.metrics import CYCLES, EvalBoxes
+from pipelines.data.vocabulary import ATTRIBUTE_NAMES, DETECTION_CLASSES
+from pipelines.evaluation.plots import GT_COLOUR
+from pipelines.core.stores import open_store, read_ragged
+from pipelines.evaluation.submission import submission_dict
 from pipelines.synth import generate
 
 REPO = Path(__file__).resolve().parents[1]

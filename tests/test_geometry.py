@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from pipelines import geometry as g
+from pipelines.core import geometry as g
 
 pyquaternion = pytest.importorskip("pyquaternion")
 

@@ -5,14 +5,14 @@ import numpy as np
 import pytest
 import torch
 
-from pipelines import geometry as g
-from pipelines.bev import BevEncoder, FrameBevLayers
-from pipelines.bev_aug import augment_bev, augment_boxes, bev_augment_matrix
-from pipelines.decode import (bev_rectangles, circle_nms, decode, greedy_keep, rotated_iou_matrix, rotated_iou_pairs,
+from pipelines.core import geometry as g
+from pipelines.model.bev import BevEncoder, FrameBevLayers
+from pipelines.data.augment import augment_bev, augment_boxes, bev_augment_matrix
+from pipelines.evaluation.decode import (bev_rectangles, circle_nms, decode, greedy_keep, rotated_iou_matrix, rotated_iou_pairs,
                               rotated_nms, to_global)
-from pipelines.head import (HEADS, CenterPointHead, build_targets, centerpoint_loss, gaussian_focal_loss,
+from pipelines.model.head import (HEADS, CenterPointHead, build_targets, centerpoint_loss, gaussian_focal_loss,
                             gaussian_radius)
-from pipelines.nusc import CLASS_INDEX, TASK_GROUPS
+from pipelines.data.vocabulary import CLASS_INDEX, TASK_GROUPS
 
 GRID = g.BevGrid()
 

@@ -12,12 +12,12 @@ import pytest
 from pyquaternion import Quaternion
 
 from pipelines import rig_path
-from pipelines.config import Config, IngestConfig
-from pipelines.contract import StageError, StageRun
-from pipelines.geometry import scale_intrinsic, yaw_to_quat
-from pipelines.ingest import run_ingest
-from pipelines.nusc import ATTRIBUTES, CAMERAS, CATEGORIES, LIDAR, VISIBILITY
-from pipelines.stores import open_store, read_ragged, state
+from pipelines.core.config import Config, IngestConfig
+from pipelines.core.contract import StageError, StageRun
+from pipelines.core.geometry import scale_intrinsic, yaw_to_quat
+from pipelines.stages.ingest import run_ingest
+from pipelines.data.vocabulary import ATTRIBUTES, CAMERAS, CATEGORIES, LIDAR, VISIBILITY
+from pipelines.core.stores import open_store, read_ragged, state
 
 SCALE = 0.02                     # 32 x 18 images
 HW = (18, 32)
@@ -332,7 +332,7 @@ def test_test_version_without_annotations(tmp_path: Path) -> None:
 def test_output_url_and_never_complete_early(dataset: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     ingest(dataset, "memory://ingest-test.zarr")
     assert state("memory://ingest-test.zarr") is True
-    import pipelines.ingest as mod
+    import pipelines.stages.ingest as mod
 
     def broken(*args: object) -> int:
         raise RuntimeError("interrupted")
@@ -343,8 +343,8 @@ def test_output_url_and_never_complete_early(dataset: Path, tmp_path: Path, monk
 
 
 def test_ragged_appender_flushes_whole_chunks(tmp_path: Path) -> None:
-    from pipelines.ingest import RaggedAppender
-    from pipelines.stores import create_store
+    from pipelines.stages.ingest import RaggedAppender
+    from pipelines.core.stores import create_store
 
     g = create_store(tmp_path / "r.zarr", "test", {}, {})
     pieces = [np.full((n, 3), i, np.float32) for i, n in enumerate([3, 0, 5, 9, 2])]
@@ -486,7 +486,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def synth(tmp_path_factory: pytest.TempPathFactory):
-    from pipelines.config import load_config
+    from pipelines.core.config import load_config
     from pipelines.synth import generate
 
     cfg = load_config(REPO / "configs" / "tiny.toml")

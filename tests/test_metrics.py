@@ -1,4 +1,4 @@
-"""Parity of pipelines.metrics with nuscenes-devkit 1.2.0 (test-time reference), hand-checked numbers, loader errors.
+"""Parity of pipelines.evaluation.metrics with nuscenes-devkit 1.2.0 (test-time reference), hand-checked numbers, loader errors.
 
 The devkit runs on the same synthetic boxes without a NuScenes database: a tiny fake ``nusc`` serves the
 ``sample`` / ``sample_data`` / ``ego_pose`` / ``sample_annotation`` records that ``add_center_dist`` and
@@ -21,11 +21,11 @@ from nuscenes.utils.data_classes import Box
 from nuscenes.utils.geometry_utils import points_in_box
 from pyquaternion import Quaternion
 
-from pipelines import metrics as M
-from pipelines.contract import StageError
-from pipelines.geometry import yaw_to_quat
-from pipelines.nusc import ATTRIBUTE_NAMES, BICYCLE_RACK, CLASS_INDEX, DETECTION_CLASSES
-from pipelines.submission import load_submission, submission_dict, write_metrics, write_submission
+from pipelines.evaluation import metrics as M
+from pipelines.core.contract import StageError
+from pipelines.core.geometry import yaw_to_quat
+from pipelines.data.vocabulary import ATTRIBUTE_NAMES, BICYCLE_RACK, CLASS_INDEX, DETECTION_CLASSES
+from pipelines.evaluation.submission import load_submission, submission_dict, write_metrics, write_submission
 
 CFG = M.DetectionConfig.cvpr_2019()
 ATTRS = ATTRIBUTE_NAMES + ("",)

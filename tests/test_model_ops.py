@@ -7,22 +7,22 @@ import numpy as np
 import pytest
 import torch
 
-from pipelines.backbone import ResNet, load_backbone_weights
-from pipelines.config import ModelConfig
-from pipelines.contract import StageError
-from pipelines.data import rig_inputs
-from pipelines.depthnet import DepthEncoder
-from pipelines.geometry import BevGrid, apply_transform, invert_transform, make_transform, project_points, rot_z
-from pipelines.splat import (bev_cells, depth_bin_centres, depth_bin_index, feature_pixels, frustum_points,
+from pipelines.model.backbone import ResNet, load_backbone_weights
+from pipelines.core.config import ModelConfig
+from pipelines.core.contract import StageError
+from pipelines.data.pairs import rig_inputs
+from pipelines.model.depthnet import DepthEncoder
+from pipelines.core.geometry import BevGrid, apply_transform, invert_transform, make_transform, project_points, rot_z
+from pipelines.model.splat import (bev_cells, depth_bin_centres, depth_bin_index, feature_pixels, frustum_points,
                              pixel_rays, plan_splat, splat, splat_naive)
-from pipelines.stereo import (PrevFrame, curr2prev_transforms, gaussian_topk, hypotheses_to_bins, self_curr2prev,
+from pipelines.model.stereo import (PrevFrame, curr2prev_transforms, gaussian_topk, hypotheses_to_bins, self_curr2prev,
                               stereo_correlation, uniform_hypotheses, warp_to_prev)
 
 CAMERAS = ("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT")
 
 
 def rig(image_size: tuple[int, int], n: int = 6) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """:func:`pipelines.data.rig_inputs` of the first ``n`` cameras, float32 with a batch of one: intrinsics
+    """:func:`pipelines.data.pairs.rig_inputs` of the first ``n`` cameras, float32 with a batch of one: intrinsics
     ``[1, n, 3, 3]``, sensor2ego ``[1, n, 4, 4]`` and the test-time image aug ``[1, n, 3, 3]``."""
     return tuple(torch.tensor(a, dtype=torch.float32)[None] for a in rig_inputs(image_size, CAMERAS[:n]))
 

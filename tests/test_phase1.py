@@ -6,10 +6,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipelines import stages, stores
-from pipelines.checkpoint import load_checkpoint
-from pipelines.config import load_config
-from pipelines.contract import StageError, StageRun
+from pipelines.stages import common as stages
+
+from pipelines.core import stores
+from pipelines.core.checkpoint import load_checkpoint
+from pipelines.core.config import load_config
+from pipelines.core.contract import StageError, StageRun
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -72,7 +74,7 @@ def test_features_store_layout(world, features):
 
 
 def test_features_resume_equals_an_uninterrupted_run(world, encoder, features, monkeypatch):
-    import pipelines.features as feat
+    import pipelines.stages.features as feat
 
     calls = {"n": 0}
     real = feat.encode_frame
@@ -107,7 +109,7 @@ def test_depth_report_has_every_band(world, encoder, features):
 
 
 def test_features_refuses_a_non_encoder_checkpoint(world, tmp_path):
-    from pipelines.checkpoint import save_checkpoint
+    from pipelines.core.checkpoint import save_checkpoint
 
     save_checkpoint(tmp_path / "head.pt", {"stage": "head", "complete": True})
     with pytest.raises(StageError, match="expected 'encoder'"):

@@ -18,10 +18,12 @@ import numpy as np
 import pytest
 import torch
 
-from pipelines import stages, stores
-from pipelines.checkpoint import load_checkpoint, save_checkpoint
-from pipelines.config import config_to_toml, load_config
-from pipelines.contract import StageRun
+from pipelines.stages import common as stages
+
+from pipelines.core import stores
+from pipelines.core.checkpoint import load_checkpoint, save_checkpoint
+from pipelines.core.config import config_to_toml, load_config
+from pipelines.core.contract import StageRun
 
 REPO = Path(__file__).resolve().parents[1]
 Q = dict(quiet=True)

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 from pipelines import rig_path
-from pipelines.config import SynthConfig
-from pipelines.contract import StageError, StageRun
-from pipelines.geometry import (apply_transform, box_corners, invert_transform, make_transform, points_in_boxes,
+from pipelines.core.config import SynthConfig
+from pipelines.core.contract import StageError, StageRun
+from pipelines.core.geometry import (apply_transform, box_corners, invert_transform, make_transform, points_in_boxes,
                                 project_points, quat_to_yaw, scale_intrinsic)
-from pipelines.nusc import CAMERAS, CATEGORY_TO_DETECTION, DETECTION_CLASSES
+from pipelines.data.vocabulary import CAMERAS, CATEGORY_TO_DETECTION, DETECTION_CLASSES
 from pipelines.synth import build_world, generate, render_depth, write_preview
 from pipelines.synth.preview import preview_size
 from pipelines.synth.shapes import SIZE_PRIOR, SIZE_VARIATION, TEMPLATES, rider_parts, template_parts

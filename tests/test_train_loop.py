@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 import torch
 
-from pipelines.checkpoint import load_checkpoint
-from pipelines.contract import StageRun
-from pipelines.train import TrainPlan, batch_order, fit, resume_path, schedule
+from pipelines.core.checkpoint import load_checkpoint
+from pipelines.core.contract import StageRun
+from pipelines.core.trainer import TrainPlan, batch_order, fit, resume_path, schedule
 
 
 class Toy(torch.utils.data.Dataset):

@@ -19,10 +19,12 @@ import torch
 import zarr
 from typer.testing import CliRunner
 
-from pipelines import stages, stores
-from pipelines.checkpoint import load_checkpoint
-from pipelines.config import load_config
-from pipelines.contract import StageRun
+from pipelines.stages import common as stages
+
+from pipelines.core import stores
+from pipelines.core.checkpoint import load_checkpoint
+from pipelines.core.config import load_config
+from pipelines.core.contract import StageRun
 from sfcli.cli import app
 
 REPO = Path(__file__).resolve().parents[1]

@@ -13,9 +13,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipelines.contract import StageError
-from pipelines.geometry import apply_transform, box_corners, invert_transform, make_transform, quat_to_yaw
-from pipelines.nusc import CATEGORY_TO_DETECTION, LIDAR
+from pipelines.core.contract import StageError
+from pipelines.core.geometry import apply_transform, box_corners, invert_transform, make_transform, quat_to_yaw
+from pipelines.data.vocabulary import CATEGORY_TO_DETECTION, LIDAR
 
 TILE = (480, 270)                 # camera tile width, height (px)
 BEV_SIZE = 540                    # BEV panel side (px)

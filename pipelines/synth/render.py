@@ -15,9 +15,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from pipelines.config import SynthConfig
-from pipelines.geometry import rot_z
-from pipelines.nusc import CAMERAS
+from pipelines.core.config import SynthConfig
+from pipelines.core.geometry import rot_z
+from pipelines.data.vocabulary import CAMERAS
 from pipelines.synth import ground, shapes
 from pipelines.synth.world import Camera, World, build_world, load_rig, scene_time, sensor_timestamps
 

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipelines.config import SynthConfig
+from pipelines.core.config import SynthConfig
 
 KEYFRAME_DT = 0.5  # s between keyframes (2 Hz)
 DS = 0.5          # centreline sampling step (m)

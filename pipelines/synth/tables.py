@@ -20,10 +20,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipelines.config import SynthConfig
-from pipelines.contract import StageError, StageRun
-from pipelines.geometry import apply_transform, make_transform, points_in_boxes, quat_to_yaw, yaw_to_quat
-from pipelines.nusc import ATTRIBUTES, CAMERAS, CATEGORIES, LIDAR, VISIBILITY
+from pipelines.core.config import SynthConfig
+from pipelines.core.contract import StageError, StageRun
+from pipelines.core.geometry import apply_transform, make_transform, points_in_boxes, quat_to_yaw, yaw_to_quat
+from pipelines.data.vocabulary import ATTRIBUTES, CAMERAS, CATEGORIES, LIDAR, VISIBILITY
 from pipelines.synth import ground
 from pipelines.synth.render import render_camera, render_lidar
 from pipelines.synth.world import Rig, Thing, World, build_world, load_rig, scene_time, sensor_timestamps

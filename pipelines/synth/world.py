@@ -16,9 +16,9 @@ import cv2
 import numpy as np
 
 from pipelines import rig_path
-from pipelines.config import SynthConfig
-from pipelines.geometry import make_transform, quat_to_matrix, rot_z, scale_intrinsic
-from pipelines.nusc import CAMERAS, CATEGORY_TO_DETECTION
+from pipelines.core.config import SynthConfig
+from pipelines.core.geometry import make_transform, quat_to_matrix, rot_z, scale_intrinsic
+from pipelines.data.vocabulary import CAMERAS, CATEGORY_TO_DETECTION
 from pipelines.synth import ground, layout, shapes
 from pipelines.synth.layout import Thing
 from pipelines.synth.road import KEYFRAME_DT, CrossSection, Path, Plan, SpeedProfile, plan_route, scene_rng

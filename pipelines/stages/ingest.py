@@ -1,6 +1,6 @@
 """``sfcli ingest``: a nuScenes-format dataroot -> ``ingest.zarr`` (frames, calibration, poses, GT, depth targets).
 
-The tables are loaded and validated once (:mod:`pipelines.nusc_tables`, which documents every check and how
+The tables are loaded and validated once (:mod:`pipelines.data.tables`, which documents every check and how
 splits are found); every referenced file is checked before anything is written; the store is marked complete
 as its last write, so an interrupted (or resumed, which simply redoes everything) run never looks finished.
 
@@ -11,7 +11,7 @@ devkit's 850-scene lists are not embedded (it pins numpy<2 and cannot be importe
 a ``splits.json`` to use them. ``--split NAME`` keeps only that split's scenes; an unknown name lists the others.
 
 Store layout (zarr v3; ``N`` samples, ``M`` boxes, ``R`` bicycle racks, ``S`` = ``[ingest] cam_sweeps``;
-cameras in ``pipelines.nusc.CAMERAS`` order; "BEV frame" = the ego frame at the sample's LIDAR_TOP key frame)
+cameras in ``pipelines.data.vocabulary.CAMERAS`` order; "BEV frame" = the ego frame at the sample's LIDAR_TOP key frame)
 
 attributes: ``stage`` = "ingest", ``package_version``, ``config`` (resolved), ``upstream`` =
   {"dataset": {"dataroot", "version", "tables_sha256"}}, ``complete``, ``fingerprint``, ``identity``,
@@ -61,13 +61,13 @@ from pathlib import Path
 import numpy as np
 import zarr
 
-from pipelines.config import Config, config_to_dict
-from pipelines.contract import StageRun, human_bytes
-from pipelines.geometry import apply_transform, cam2bev, invert_transform, quat_to_matrix, yaw_of_matrix
-from pipelines.nusc import ATTRIBUTE_NAMES, CAMERAS, CATEGORY_TO_DETECTION, CLASS_INDEX, DETECTION_CLASSES
-from pipelines.nusc_tables import Annotations, Dataset, Frames, annotations, check_files, is_rack, key_frames, \
+from pipelines.core.config import Config, config_to_dict
+from pipelines.core.contract import StageRun, human_bytes
+from pipelines.core.geometry import apply_transform, cam2bev, invert_transform, quat_to_matrix, yaw_of_matrix
+from pipelines.data.vocabulary import ATTRIBUTE_NAMES, CAMERAS, CATEGORY_TO_DETECTION, CLASS_INDEX, DETECTION_CLASSES
+from pipelines.data.tables import Annotations, Dataset, Frames, annotations, check_files, is_rack, key_frames, \
     load_dataset, read_points, select_scenes
-from pipelines.stores import STRING, RaggedAppender, create_store, finalize, put, put_ragged, stored_bytes
+from pipelines.core.stores import STRING, RaggedAppender, create_store, finalize, put, put_ragged, stored_bytes
 
 
 

@@ -13,7 +13,7 @@ Per current-camera pixel (stride 4):
 
 A scene's first frame matches against itself: pass the current frame as previous with
 :func:`curr2prev_transforms` of identical ego poses (:func:`self_curr2prev`).
-Pixel, image-aug and depth-bin conventions are those of :mod:`pipelines.splat`.
+Pixel, image-aug and depth-bin conventions are those of :mod:`pipelines.model.splat`.
 """
 from __future__ import annotations
 
@@ -24,9 +24,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from pipelines.backbone import StereoNeck
-from pipelines.precision import at_least_float32
-from pipelines.splat import feature_pixels, pixel_rays
+from pipelines.model.backbone import StereoNeck
+from pipelines.core.precision import at_least_float32
+from pipelines.model.splat import feature_pixels, pixel_rays
 
 MIN_Z = 0.1  # metres: projections closer than this to the previous camera count as unseen
 LOG_FLOOR = -1e4  # log-probability floor: log(0) stays comparable, picked bins go to -inf

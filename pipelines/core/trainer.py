@@ -5,10 +5,10 @@ Determinism: batch order is a permutation drawn from ``(seed, epoch)`` and every
 are checkpointed. While training, state goes to ``OUT.resume``; ``OUT`` itself is written once, at the end,
 with ``complete = True``.
 
-Under ``torchrun`` (a :class:`~pipelines.distributed.World` of W ranks) the model runs in
+Under ``torchrun`` (a :class:`~pipelines.core.distributed.World` of W ranks) the model runs in
 DistributedDataParallel with batch statistics and loss normalisers over every rank; each rank draws its batches
 (``batch_size`` each, so W x ``batch_size`` per step) from its own whole scenes
-(:func:`~pipelines.distributed.scene_partition`), and only rank 0 writes checkpoints, the log and the curve.
+(:func:`~pipelines.core.distributed.scene_partition`), and only rank 0 writes checkpoints, the log and the curve.
 """
 from __future__ import annotations
 
@@ -23,11 +23,11 @@ import cv2
 import numpy as np
 import torch
 
-from pipelines import distributed
-from pipelines.checkpoint import load_checkpoint, save_checkpoint
-from pipelines.contract import StageError, StageRun
-from pipelines.distributed import World
-from pipelines.precision import DTYPES, cast_batch, default_dtype
+from pipelines.core import distributed
+from pipelines.core.checkpoint import load_checkpoint, save_checkpoint
+from pipelines.core.contract import StageError, StageRun
+from pipelines.core.distributed import World
+from pipelines.core.precision import DTYPES, cast_batch, default_dtype
 
 LossFn = Callable[[torch.nn.Module, dict], tuple[torch.Tensor, dict[str, float]]]
 

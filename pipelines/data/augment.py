@@ -5,7 +5,7 @@
 
 - phase 1 (images): ``cam2bev_aug = M @ cam2bev`` before lift-splat;
 - phase 2 (cached BEV volumes): :func:`augment_bev` resamples ``... x C x H x W`` maps so that the feature at
-  BEV point ``p`` moves to ``M p`` (bilinear, zeros outside, in the :class:`~pipelines.geometry.BevGrid` layout);
+  BEV point ``p`` moves to ``M p`` (bilinear, zeros outside, in the :class:`~pipelines.core.geometry.BevGrid` layout);
 - GT boxes: :func:`augment_boxes` moves centres, headings, sizes and velocities.
 """
 from __future__ import annotations
@@ -16,7 +16,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from pipelines.geometry import BevGrid, rot_z
+from pipelines.core.geometry import BevGrid, rot_z
 
 
 def bev_augment_matrix(flip_x: bool, flip_y: bool, rot: float, scale: float) -> np.ndarray:

@@ -1,6 +1,6 @@
 """BEV-side networks: per-frame BEV layers (phase 1) and the BEV encoder + neck (phase 2 and single-frame model).
 
-All maps are ``B x C x H x W`` in the :class:`pipelines.geometry.BevGrid` layout (rows along +y, columns along +x).
+All maps are ``B x C x H x W`` in the :class:`pipelines.core.geometry.BevGrid` layout (rows along +y, columns along +x).
 
 - :class:`FrameBevLayers` -- the per-frame "pre-process" blocks and 1x1 embed applied to every splatted BEV map
   before it is cached or fused (part of the encoder checkpoint, DESIGN section 3).

@@ -12,14 +12,14 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from pipelines import stores
-from pipelines.bev import BevEncoder
-from pipelines.bev_aug import augment_bev, augment_boxes, random_bev_augment
-from pipelines.config import Config, DataConfig
-from pipelines.decode import decode
-from pipelines.encoder import bev_grid
-from pipelines.head import CenterPointHead, build_targets, centerpoint_loss
-from pipelines.data import IngestReader
+from pipelines.core import stores
+from pipelines.model.bev import BevEncoder
+from pipelines.data.augment import augment_bev, augment_boxes, random_bev_augment
+from pipelines.core.config import Config, DataConfig
+from pipelines.evaluation.decode import decode
+from pipelines.model.encoder import bev_grid
+from pipelines.model.head import CenterPointHead, build_targets, centerpoint_loss
+from pipelines.data.pairs import IngestReader
 
 
 class HistoryFusion(nn.Module):

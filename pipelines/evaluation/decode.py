@@ -2,7 +2,7 @@
 
 Per task group: sigmoid heatmap, 3x3 max-pool peaks, the ``topk`` best (class, cell) peaks, score >= 0.1, then
 NMS and at most ``post_max_size`` (83) boxes; the tasks' boxes are merged and the ``max_boxes`` (500) best kept.
-A box's centre is ``(col + du, row + dv)`` cells -> metres by the :class:`~pipelines.geometry.BevGrid` map
+A box's centre is ``(col + du, row + dv)`` cells -> metres by the :class:`~pipelines.core.geometry.BevGrid` map
 (``x = u * cell + x_min``), ``z`` = height, size = ``exp(dim)`` (w, l, h), yaw = ``atan2(sin, cos)``.
 
 NMS choice (documented deviation). CenterPoint's nuScenes config uses circle NMS on every task with radii
@@ -23,9 +23,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from pipelines.geometry import BevGrid, apply_transform, matrix_to_quat, rot_z
-from pipelines.head import gather_code
-from pipelines.nusc import CLASS_INDEX, DEFAULT_ATTRIBUTE, DETECTION_CLASSES, MOVING_ATTRIBUTE, TASK_GROUPS
+from pipelines.core.geometry import BevGrid, apply_transform, matrix_to_quat, rot_z
+from pipelines.model.head import gather_code
+from pipelines.data.vocabulary import CLASS_INDEX, DEFAULT_ATTRIBUTE, DETECTION_CLASSES, MOVING_ATTRIBUTE, TASK_GROUPS
 
 NMS_RADIUS: tuple[float | None, ...] = (None, None, None, 1.0, None, None)  # per TASK_GROUPS entry
 MOVING_SPEED = 0.2  # m/s: above it a detection gets MOVING_ATTRIBUTE

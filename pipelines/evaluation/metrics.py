@@ -14,7 +14,7 @@ Devkit behaviour reproduced exactly (``eval/common/loaders.py``, ``eval/detectio
   ``calc_ap`` / ``calc_tp`` with ``min_recall`` / ``min_precision``, and the NaN rules for cones and barriers.
 
 Box order matters for ties: rows of a container are in the devkit's ``EvalBoxes.all`` order, i.e. grouped
-by sample in order of the sample's first row (a submission file's order, see ``pipelines.submission``).
+by sample in order of the sample's first row (a submission file's order, see ``pipelines.evaluation.submission``).
 """
 from __future__ import annotations
 
@@ -23,9 +23,9 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from pipelines.contract import StageError
-from pipelines.geometry import quat_to_matrix, quat_to_yaw
-from pipelines.nusc import ATTRIBUTE_NAMES, CLASS_INDEX, CLASS_RANGE, DETECTION_CLASSES
+from pipelines.core.contract import StageError
+from pipelines.core.geometry import quat_to_matrix, quat_to_yaw
+from pipelines.data.vocabulary import ATTRIBUTE_NAMES, CLASS_INDEX, CLASS_RANGE, DETECTION_CLASSES
 
 NELEM = 101  # recall operating points 0, 0.01, ..., 1
 TP_METRICS: tuple[str, ...] = ("trans_err", "scale_err", "orient_err", "vel_err", "attr_err")
@@ -110,9 +110,9 @@ class EvalBoxes:
     translation: np.ndarray              # N x 3 float64, box centre (global, m)
     size: np.ndarray                     # N x 3 float64, w, l, h (m)
     rotation: np.ndarray                 # N x 4 float64, quaternion w, x, y, z (global)
-    label: np.ndarray                    # N int64, index into pipelines.nusc.DETECTION_CLASSES
+    label: np.ndarray                    # N int64, index into pipelines.data.vocabulary.DETECTION_CLASSES
     velocity: np.ndarray | None = None   # N x 2 float64, vx, vy (global, m/s); NaN allowed (unknown GT velocity)
-    attribute: np.ndarray | None = None  # N int64, index into pipelines.nusc.ATTRIBUTE_NAMES, -1 = none
+    attribute: np.ndarray | None = None  # N int64, index into pipelines.data.vocabulary.ATTRIBUTE_NAMES, -1 = none
     score: np.ndarray | None = None      # N float64, detection score (-1 for GT)
     num_pts: np.ndarray | None = None    # N int64, LiDAR + radar points in the GT box (-1 for predictions)
     ego_dist: np.ndarray | None = None   # N float64, xy distance to the sample's LIDAR_TOP ego (NaN until set)

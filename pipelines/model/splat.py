@@ -5,10 +5,10 @@ Conventions:
   original camera image to the augmented one (resize / crop / flip / rotate); ``intrinsics`` are the
   original camera's;
 - pixel centres sit at integer coordinates; feature pixel ``j`` of a stride-``s`` map is image pixel
-  ``(j + 0.5) * s - 0.5`` (the convention of :func:`pipelines.geometry.scale_intrinsic`);
+  ``(j + 0.5) * s - 0.5`` (the convention of :func:`pipelines.core.geometry.scale_intrinsic`);
 - depth is the camera z coordinate; bin ``i`` covers ``[min + i step, min + (i + 1) step)``, centre
   ``min + (i + 0.5) step`` (:func:`depth_bin_centres`);
-- BEV cells follow :class:`pipelines.geometry.BevGrid`: column ``floor((x - x_min) / cell)``, row
+- BEV cells follow :class:`pipelines.core.geometry.BevGrid`: column ``floor((x - x_min) / cell)``, row
   ``floor((y - y_min) / cell)``, output ``[B, C, ny, nx]``.
 
 The fast path (BEVPool-v2 idea) precomputes, once per camera geometry, the cell of every frustum point
@@ -25,8 +25,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from pipelines.geometry import BevGrid
-from pipelines.precision import at_least_float32
+from pipelines.core.geometry import BevGrid
+from pipelines.core.precision import at_least_float32
 
 
 # ----------------------------------------------------------------------------- depth bins

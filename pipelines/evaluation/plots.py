@@ -18,9 +18,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipelines.contract import atomic_file
-from pipelines.geometry import apply_transform, box_corners, invert_transform, quat_to_matrix, yaw_of_matrix
-from pipelines.metrics import TP_METRICS, MetricData
+from pipelines.core.contract import atomic_file
+from pipelines.core.geometry import apply_transform, box_corners, invert_transform, quat_to_matrix, yaw_of_matrix
+from pipelines.evaluation.metrics import TP_METRICS, MetricData
 
 FONT = cv2.FONT_HERSHEY_SIMPLEX
 SHIFT = 4                      # sub-pixel bits of polyline coordinates

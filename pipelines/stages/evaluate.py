@@ -1,9 +1,9 @@
 """``sfcli eval``: the nuScenes detection metric of decoded predictions or of any submission file (DESIGN section 5).
 
 Ground truth, bicycle racks and ego positions come from ``ingest.zarr`` (global frame, the stored values exactly);
-predictions are either per-sample BEV-frame boxes from :func:`pipelines.decode.decode` (moved to the global frame
-and given attributes by :func:`pipelines.decode.global_boxes`) or a devkit-format submission read by
-:func:`pipelines.submission.load_submission`. :func:`pipelines.metrics.evaluate` computes the metric.
+predictions are either per-sample BEV-frame boxes from :func:`pipelines.evaluation.decode.decode` (moved to the global frame
+and given attributes by :func:`pipelines.evaluation.decode.global_boxes`) or a devkit-format submission read by
+:func:`pipelines.evaluation.submission.load_submission`. :func:`pipelines.evaluation.metrics.evaluate` computes the metric.
 
 Outputs in ``out_dir``: ``results_nusc.json`` (decoded predictions only), ``metrics_summary.json`` and
 ``metrics_details.json`` (devkit keys), ``plots/pr_curves.png`` and ``plots/tp_errors.png``,
@@ -26,13 +26,13 @@ import torch
 import zarr
 from rich.table import Table
 
-from pipelines import plots
-from pipelines.contract import StageError, StageRun, console, dir_bytes
-from pipelines.decode import attribute_names, global_boxes
-from pipelines.metrics import (ATTRIBUTE_INDEX, TP_METRICS, DetectionConfig, DetectionMetrics, EvalBoxes, MetricData,
+from pipelines.evaluation import plots
+from pipelines.core.contract import StageError, StageRun, console, dir_bytes
+from pipelines.evaluation.decode import attribute_names, global_boxes
+from pipelines.evaluation.metrics import (ATTRIBUTE_INDEX, TP_METRICS, DetectionConfig, DetectionMetrics, EvalBoxes, MetricData,
                                RackBoxes, evaluate)
-from pipelines.stores import ragged_offsets, require_complete
-from pipelines.submission import DEFAULT_META, load_submission, write_metrics, write_submission
+from pipelines.core.stores import ragged_offsets, require_complete
+from pipelines.evaluation.submission import DEFAULT_META, load_submission, write_metrics, write_submission
 
 # Split names the devkit maps to its own scene lists (``nuscenes.utils.splits.create_splits_scenes``).
 PREDEFINED_SPLITS = ("train", "val", "test", "mini_train", "mini_val", "train_detect", "train_track")

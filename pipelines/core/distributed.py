@@ -21,7 +21,7 @@ import torch.distributed as dist
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from pipelines.contract import StageError
+from pipelines.core.contract import StageError
 
 T = TypeVar("T")
 

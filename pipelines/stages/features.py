@@ -19,13 +19,13 @@ import numpy as np
 import torch
 import zarr
 
-from pipelines import stores
-from pipelines.config import Config, config_to_dict
-from pipelines.contract import StageError, StageRun, human_bytes
-from pipelines.data import IngestReader, PairDataset
-from pipelines.distributed import shard_scenes
-from pipelines.encoder import STRIDE, EncoderModel
-from pipelines.stereo import PrevFrame
+from pipelines.core import stores
+from pipelines.core.config import Config, config_to_dict
+from pipelines.core.contract import StageError, StageRun, human_bytes
+from pipelines.data.pairs import IngestReader, PairDataset
+from pipelines.core.distributed import shard_scenes
+from pipelines.model.encoder import STRIDE, EncoderModel
+from pipelines.model.stereo import PrevFrame
 
 
 def feature_shape(cfg: Config) -> tuple[int, int]:
@@ -92,10 +92,10 @@ def run_features(ingest: str, ckpt: dict, out: str, mode: str, run: StageRun,
                  device: torch.device = torch.device("cpu"), shard: tuple[int, int] = (0, 1)) -> dict:
     """Encode every keyframe of ``ingest`` with the checkpoint's encoder into ``out`` (resumable).
 
-    ``mode``: a :func:`pipelines.stores.open_output` mode; ``shard = (i, n)``: only scenes ``i, i + n, ...``.
+    ``mode``: a :func:`pipelines.core.stores.open_output` mode; ``shard = (i, n)``: only scenes ``i, i + n, ...``.
     Whichever process finds every row done after its own marks the store complete.
     """
-    from pipelines.config import config_from_dict
+    from pipelines.core.config import config_from_dict
 
     cfg = config_from_dict(ckpt["config"], "checkpoint config")
     reader = IngestReader(ingest)
@@ -170,8 +170,8 @@ def depth_metrics(pred: np.ndarray, target: np.ndarray) -> dict[str, dict[str, f
 @torch.no_grad()
 def depth_report(ingest: str, ckpt: dict, device: torch.device, run: StageRun, split: str | None = None) -> dict:
     """Depth (centre of the most probable bin) vs LiDAR at stride 16, mono only and mono + stereo, same weights."""
-    from pipelines.config import config_from_dict
-    from pipelines.stages import split_rows
+    from pipelines.core.config import config_from_dict
+    from pipelines.stages.common import split_rows
 
     cfg = config_from_dict(ckpt["config"], "checkpoint config")
     reader = IngestReader(ingest)
@@ -200,7 +200,7 @@ def depth_report(ingest: str, ckpt: dict, device: torch.device, run: StageRun, s
 def _print_depth_report(report: dict, run: StageRun) -> None:
     from rich.table import Table
 
-    from pipelines.contract import console
+    from pipelines.core.contract import console
 
     if run.quiet:
         return

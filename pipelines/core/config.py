@@ -16,7 +16,7 @@ from typing import Literal
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from pipelines.contract import StageError
+from pipelines.core.contract import StageError
 
 
 @dataclass(frozen=True)
@@ -91,7 +91,7 @@ class TrainConfig:
 
 @dataclass(frozen=True)
 class GridConfig:
-    """The BEV grid (DESIGN section 2); see :class:`pipelines.geometry.BevGrid`."""
+    """The BEV grid (DESIGN section 2); see :class:`pipelines.core.geometry.BevGrid`."""
 
     x_min: float = -51.2
     x_max: float = 51.2
@@ -106,7 +106,7 @@ class ModelConfig:
 
     Defaults are the paper's; CPU configs shrink widths (``backbone_base``, channels), not the structure.
     Depth bin ``i`` covers ``[depth_min + i * depth_step, depth_min + (i + 1) * depth_step)`` and its
-    centre is ``depth_min + (i + 0.5) * depth_step`` (see :func:`pipelines.splat.depth_bin_centres`).
+    centre is ``depth_min + (i + 0.5) * depth_step`` (see :func:`pipelines.model.splat.depth_bin_centres`).
     """
 
     backbone_depth: int = 50            # ResNet 18, 34, 50 or 101
@@ -246,7 +246,7 @@ DEFAULT_CONFIG = "synthetic.toml"
 
 def shipped_config(name: str = DEFAULT_CONFIG) -> Path:
     """Path of a config shipped in ``configs/`` (installed as the package data ``pipelines.configs``)."""
-    source_tree = Path(__file__).resolve().parents[1] / "configs" / name  # running from a checkout
+    source_tree = Path(__file__).resolve().parents[2] / "configs" / name  # running from a checkout
     if source_tree.is_file():
         return source_tree
     from importlib.resources import files

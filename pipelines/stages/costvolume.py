@@ -4,8 +4,8 @@ Inputs: ``features.zarr`` (per frame and camera: context ``C x h x w`` and depth
 at stride 16, plus the test-time image transform ``ida``), ``ingest.zarr`` (LIDAR_TOP ego poses, camera
 calibration, scene boundaries) and the encoder checkpoint (the per-frame BEV layers, ``bev_layers.*``).
 
-- Per frame: lift-splat context x depth into the BEV grid (:mod:`pipelines.splat`) and apply the encoder's
-  :class:`pipelines.bev.FrameBevLayers` -> map ``C x H x W`` (float32), computed once per frame.
+- Per frame: lift-splat context x depth into the BEV grid (:mod:`pipelines.model.splat`) and apply the encoder's
+  :class:`pipelines.model.bev.FrameBevLayers` -> map ``C x H x W`` (float32), computed once per frame.
 - Per sample (row ``r`` of a scene starting at row ``s``): slot ``j`` (0..T) holds the map of row
   ``max(r - j, s)`` warped into ``r``'s BEV frame by ``bev_prev <- bev_curr = inv(ego2global_prev) @
   ego2global_curr`` (:func:`warp_bev`), with age ``(t_r - t_prev) / 1e6`` seconds. So at a scene start the
@@ -36,14 +36,14 @@ import torch.nn.functional as F
 import zarr
 from torch import Tensor
 
-from pipelines import stores
-from pipelines.bev import FrameBevLayers
-from pipelines.checkpoint import load_checkpoint
-from pipelines.config import Config, config_from_dict, config_to_dict
-from pipelines.contract import StageError, StageRun
-from pipelines.distributed import shard_scenes
-from pipelines.geometry import BevGrid, invert_transform
-from pipelines.splat import depth_bin_centres, plan_splat, splat
+from pipelines.core import stores
+from pipelines.model.bev import FrameBevLayers
+from pipelines.core.checkpoint import load_checkpoint
+from pipelines.core.config import Config, config_from_dict, config_to_dict
+from pipelines.core.contract import StageError, StageRun
+from pipelines.core.distributed import shard_scenes
+from pipelines.core.geometry import BevGrid, invert_transform
+from pipelines.model.splat import depth_bin_centres, plan_splat, splat
 
 STAGE = "costvolume"
 PREFIX = "bev_layers."
@@ -352,7 +352,7 @@ def run_costvolume(features: str, ingest: str, checkpoint: Path, frames: int, ou
                    mode: str, shard: tuple[int, int] = (0, 1), device: str | None = None) -> dict:
     """Write ``out``: per ingest row, the ``[T+1, C, H, W]`` history volume (T = ``frames``) and its ages.
 
-    ``mode`` is a :func:`pipelines.stores.open_output` mode. ``shard = (i, n)`` processes only the scenes with
+    ``mode`` is a :func:`pipelines.core.stores.open_output` mode. ``shard = (i, n)`` processes only the scenes with
     ordinal ``% n == i``; the store is marked complete by whichever process finds every row done after its own
     (:func:`finalize_costvolume`). Returns counts and speeds.
     """
@@ -378,7 +378,7 @@ def run_costvolume(features: str, ingest: str, checkpoint: Path, frames: int, ou
 
 
 def shard_rows(bounds: np.ndarray, n: int, shard: tuple[int, int]) -> np.ndarray:
-    """``[N]`` bool: the rows of shard ``shard``'s scenes (:func:`pipelines.distributed.shard_scenes` of ``bounds``
+    """``[N]`` bool: the rows of shard ``shard``'s scenes (:func:`pipelines.core.distributed.shard_scenes` of ``bounds``
     ``[S, 2]``)."""
     mine = np.zeros(n, dtype=bool)
     for start, stop in shard_scenes(bounds, shard):

@@ -47,9 +47,9 @@ from typing import BinaryIO, Callable, Iterable, Iterator
 
 import numpy as np
 
-from pipelines.contract import StageError
-from pipelines.geometry import make_transform
-from pipelines.nusc import ATTRIBUTE_NAMES, BICYCLE_RACK, CAMERAS, CATEGORY_TO_DETECTION, LIDAR, VISIBILITY
+from pipelines.core.contract import StageError
+from pipelines.core.geometry import make_transform
+from pipelines.data.vocabulary import ATTRIBUTE_NAMES, BICYCLE_RACK, CAMERAS, CATEGORY_TO_DETECTION, LIDAR, VISIBILITY
 
 TABLE_NAMES: tuple[str, ...] = (
     "category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log",

@@ -12,16 +12,18 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from pipelines import __version__, stores
-from pipelines.config import Config, config_to_dict, config_to_toml, fingerprint
-from pipelines.contract import StageError, StageRun, atomic_dir, claim_output, dir_bytes, is_url
+from pipelines import __version__
+
+from pipelines.core import stores
+from pipelines.core.config import Config, config_to_dict, config_to_toml, fingerprint
+from pipelines.core.contract import StageError, StageRun, atomic_dir, claim_output, dir_bytes, is_url
 
 if TYPE_CHECKING:
     import torch
     import zarr
 
-    from pipelines.distributed import World
-    from pipelines.train import TrainPlan
+    from pipelines.core.distributed import World
+    from pipelines.core.trainer import TrainPlan
 
 SYNTH_RECORD = "sfcli-synth.json"
 CONFIG_NAME = "sfcli-config.toml"
@@ -95,7 +97,7 @@ def ingest(dataroot: Path, version: str | None, split: str | None, out: str, cfg
     dataroot = Path(dataroot)
     version = version or detect_version(dataroot)
     claim_output(out, overwrite, resume, stores.state(out))
-    from pipelines.ingest import run_ingest
+    from pipelines.stages.ingest import run_ingest
 
     stats = run_ingest(dataroot, version, split, out, cfg, run)
     save_config_beside(out, cfg)
@@ -157,7 +159,7 @@ def pick_device(name: str, local_rank: int = 0) -> "torch.device":
 def join_world(device: str, run: StageRun) -> tuple["World", "torch.device"]:
     """The torchrun ranks of this process (one when not under torchrun), its device, the group started;
     ranks other than 0 run quietly."""
-    from pipelines.distributed import join, world_from_env
+    from pipelines.core.distributed import join, world_from_env
 
     world = world_from_env()
     dev = pick_device(device, world.local_rank)
@@ -169,7 +171,7 @@ def join_world(device: str, run: StageRun) -> tuple["World", "torch.device"]:
 
 def checkpoint_state(out: Path) -> bool | None:
     """None if no checkpoint and no resume state; True if ``out`` is complete; False if only ``out.resume`` is."""
-    from pipelines.train import resume_path
+    from pipelines.core.trainer import resume_path
 
     if out.is_file():
         return True
@@ -193,7 +195,7 @@ def split_rows(split_index: "np.ndarray", names: list[str], split: str | None, d
 
 def train_plan(t) -> "TrainPlan":
     """The loop settings of a ``TrainConfig`` section."""
-    from pipelines.train import TrainPlan
+    from pipelines.core.trainer import TrainPlan
 
     return TrainPlan(t.steps, t.batch_size, t.lr, t.weight_decay, t.grad_clip, t.seed, t.log_every,
                      t.checkpoint_every, t.ema, t.precision)
@@ -202,9 +204,9 @@ def train_plan(t) -> "TrainPlan":
 def train_encoder(ingest_url: str, out: Path, cfg: Config, split: str | None, overwrite: bool, resume: bool,
                   device: str, run: StageRun) -> dict:
     """``sfcli train --stage encoder``: phase 1, single-frame detection + depth + stereo on images."""
-    from pipelines.data import IngestReader, PairDataset, collate_pairs
-    from pipelines.encoder import STRIDE, EncoderModel, phase1_loss
-    from pipelines.train import fit
+    from pipelines.data.pairs import IngestReader, PairDataset, collate_pairs
+    from pipelines.model.encoder import STRIDE, EncoderModel, phase1_loss
+    from pipelines.core.trainer import fit
 
     out = Path(out)
     mode = claim_output(out, overwrite, resume, checkpoint_state(out))
@@ -233,7 +235,7 @@ def train_encoder(ingest_url: str, out: Path, cfg: Config, split: str | None, ov
 def data_shard(shard: str | None, device: str, run: StageRun) -> tuple[tuple[int, int], "World", "torch.device"]:
     """Which scenes this process writes: ``(i, n)`` from ``--shard i/n``, or this torchrun rank's; plus the
     world and the device."""
-    from pipelines.distributed import parse_shard
+    from pipelines.core.distributed import parse_shard
 
     world, dev = join_world(device, run)
     part = parse_shard(shard)
@@ -243,7 +245,7 @@ def data_shard(shard: str | None, device: str, run: StageRun) -> tuple[tuple[int
 
 
 def claim_shared_output(out: str, overwrite: bool, resume: bool, shard: tuple[int, int], world: "World") -> str:
-    """The :func:`pipelines.stores.open_output` mode of this process: one process or torchrun's rank 0 claims
+    """The :func:`pipelines.core.stores.open_output` mode of this process: one process or torchrun's rank 0 claims
     the output (``--overwrite`` / ``--resume``); other ranks join it; independent shards create or join it."""
     if not world.main:
         return "join"
@@ -271,7 +273,7 @@ def torch_seed(seed: int) -> None:
 
 def load_stage_checkpoint(path: Path, stage: str, rerun: str) -> dict:
     """A complete checkpoint written by ``stage``; anything else is refused naming ``rerun``."""
-    from pipelines.checkpoint import load_checkpoint
+    from pipelines.core.checkpoint import load_checkpoint
 
     ckpt = load_checkpoint(path)
     if ckpt.get("stage") != stage:
@@ -289,7 +291,7 @@ def features(ingest_url: str, checkpoint: Path, out: str, report: bool, overwrit
     ``i, i + n, ...`` (torchrun ranks split the scenes by themselves); the process finishing last marks the store
     complete and writes the report.
     """
-    from pipelines.features import depth_report, run_features
+    from pipelines.stages.features import depth_report, run_features
 
     ckpt = load_stage_checkpoint(Path(checkpoint), "encoder", "sfcli train --stage encoder")
     stores.require_complete(ingest_url, "ingest", "sfcli ingest DATAROOT --out " + ingest_url)
@@ -312,7 +314,7 @@ def features(ingest_url: str, checkpoint: Path, out: str, report: bool, overwrit
 
 def stored_config(data: dict) -> Config:
     """The resolved config recorded in a checkpoint or store."""
-    from pipelines.config import config_from_dict
+    from pipelines.core.config import config_from_dict
 
     return config_from_dict(data, "stored config")
 
@@ -325,7 +327,7 @@ def costvolume(features_url: str, ingest_url: str, checkpoint: Path, frames: int
     ``shard`` ``"i/n"``: only scenes ``i, i + n, ...`` (torchrun ranks split the scenes by themselves); the process
     finishing last marks the store complete.
     """
-    from pipelines.costvolume import run_costvolume
+    from pipelines.stages.costvolume import run_costvolume
 
     ckpt = load_stage_checkpoint(Path(checkpoint), "encoder", "sfcli train --stage encoder")
     cfg = stored_config(ckpt["config"])
@@ -351,9 +353,9 @@ def open_costvolume(url: str, ingest_url: str) -> "zarr.Group":
 def train_head(costvolume_url: str, ingest_url: str, out: Path, init: Path | None, cfg: Config,
                split: str | None, overwrite: bool, resume: bool, device: str, run: StageRun) -> dict:
     """``sfcli train``: phase 2 on cached volumes (history fusion + BEV encoder + head)."""
-    from pipelines.checkpoint import load_checkpoint
-    from pipelines.phase2 import HeadModel, VolumeDataset, collate_volumes, init_from, phase2_loss
-    from pipelines.train import fit
+    from pipelines.core.checkpoint import load_checkpoint
+    from pipelines.model.fusion import HeadModel, VolumeDataset, collate_volumes, init_from, phase2_loss
+    from pipelines.core.trainer import fit
 
     out = Path(out)
     cv = open_costvolume(costvolume_url, ingest_url)
@@ -395,8 +397,8 @@ def evaluate(ingest_url: str, out_dir: Path, split: str | None, costvolume_url: 
              checkpoint: Path | None, submission: Path | None, device: str, run: StageRun,
              overwrite: bool = False) -> dict:
     """``sfcli eval``: a head checkpoint on a costvolume store, or any submission file, against ingest GT."""
-    from pipelines.evaluate import run_eval, split_samples
-    from pipelines.phase2 import HeadModel, VolumeDataset, predict
+    from pipelines.stages.evaluate import run_eval, split_samples
+    from pipelines.model.fusion import HeadModel, VolumeDataset, predict
 
     if (submission is None) == (checkpoint is None):
         raise StageError("pass either --checkpoint (with --costvolume) or --submission")

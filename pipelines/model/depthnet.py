@@ -6,7 +6,7 @@
   residual blocks.
 - :class:`DepthEncoder`: backbone + neck + depth net (+ temporal stereo) for ``B x N`` camera images.
 
-Depth bin ``i`` has centre ``depth_min + (i + 0.5) * depth_step`` (:func:`pipelines.splat.depth_bin_centres`).
+Depth bin ``i`` has centre ``depth_min + (i + 0.5) * depth_step`` (:func:`pipelines.model.splat.depth_bin_centres`).
 """
 from __future__ import annotations
 
@@ -15,11 +15,11 @@ from typing import NamedTuple
 import torch
 from torch import Tensor, nn
 
-from pipelines.backbone import BasicBlock, Neck, ResNet, conv_bn_relu, load_backbone_weights
-from pipelines.config import ModelConfig
-from pipelines.precision import at_least_float32
-from pipelines.splat import depth_bin_centres
-from pipelines.stereo import PrevFrame, TemporalStereo, self_curr2prev
+from pipelines.model.backbone import BasicBlock, Neck, ResNet, conv_bn_relu, load_backbone_weights
+from pipelines.core.config import ModelConfig
+from pipelines.core.precision import at_least_float32
+from pipelines.model.splat import depth_bin_centres
+from pipelines.model.stereo import PrevFrame, TemporalStereo, self_curr2prev
 
 N_CAMERA_PARAMS = 22
 

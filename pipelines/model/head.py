@@ -8,7 +8,7 @@ Boxes are given in the BEV frame as a mapping of arrays (numpy or torch), the la
 
 Per object the regression code (:data:`CODE_NAMES`) is: sub-cell centre offset (du, dv) in cells, z, log w,
 log l, log h, sin yaw, cos yaw, vx, vy -- the head's ``reg (2), height (1), dim (3), rot (2), vel (2)`` maps, in
-that order. Heatmaps are drawn on the :class:`~pipelines.geometry.BevGrid`: an object lands in the cell containing
+that order. Heatmaps are drawn on the :class:`~pipelines.core.geometry.BevGrid`: an object lands in the cell containing
 its centre, ``u = (x - x_min) / cell`` (column), ``v = (y - y_min) / cell`` (row), offset = ``(u, v) - floor``.
 """
 from __future__ import annotations
@@ -19,11 +19,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from pipelines.bev import conv_bn_relu
-from pipelines.distributed import mean_denominator
-from pipelines.geometry import BevGrid
-from pipelines.nusc import CLASS_INDEX, DETECTION_CLASSES, TASK_GROUPS
-from pipelines.precision import at_least_float32
+from pipelines.model.bev import conv_bn_relu
+from pipelines.core.distributed import mean_denominator
+from pipelines.core.geometry import BevGrid
+from pipelines.data.vocabulary import CLASS_INDEX, DETECTION_CLASSES, TASK_GROUPS
+from pipelines.core.precision import at_least_float32
 
 HEADS: tuple[tuple[str, int], ...] = (("reg", 2), ("height", 1), ("dim", 3), ("rot", 2), ("vel", 2))
 CODE_NAMES: tuple[str, ...] = ("du", "dv", "z", "log_w", "log_l", "log_h", "sin", "cos", "vx", "vy")
@@ -212,7 +212,7 @@ def gaussian_focal_loss(logits: torch.Tensor, target: torch.Tensor, alpha: float
                         gamma: float = 4.0) -> torch.Tensor:
     """CenterNet focal loss on ``B x K x H x W`` heatmap logits vs gaussian targets, / max(#(target == 1), 1).
 
-    Under several ranks the count is the whole batch's (:func:`pipelines.distributed.mean_denominator`).
+    Under several ranks the count is the whole batch's (:func:`pipelines.core.distributed.mean_denominator`).
     """
     p = clip_sigmoid(at_least_float32(logits))
     pos = target.eq(1).float()

@@ -15,12 +15,12 @@ import cv2
 import numpy as np
 import torch
 
-from pipelines import stores
-from pipelines.config import DataConfig
-from pipelines.contract import StageError
-from pipelines.nusc import CAMERAS
-from pipelines.bev_aug import augment_boxes, random_bev_augment
-from pipelines.stereo import curr2prev_transforms
+from pipelines.core import stores
+from pipelines.core.config import DataConfig
+from pipelines.core.contract import StageError
+from pipelines.data.vocabulary import CAMERAS
+from pipelines.data.augment import augment_boxes, random_bev_augment
+from pipelines.model.stereo import curr2prev_transforms
 
 IMAGE_MEAN = np.array([123.675, 116.28, 103.53], dtype=np.float32)
 IMAGE_STD = np.array([58.395, 57.12, 57.375], dtype=np.float32)

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import torch
 
-from pipelines.contract import StageError, atomic_file
+from pipelines.core.contract import StageError, atomic_file
 
 
 def save_checkpoint(path: str | Path, payload: dict) -> None:

@@ -11,15 +11,15 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from pipelines.bev import BevEncoder, FrameBevLayers
-from pipelines.config import Config
-from pipelines.depthnet import DepthEncoder, EncoderOutput
-from pipelines.distributed import mean_denominator
-from pipelines.geometry import BevGrid
-from pipelines.head import CenterPointHead, build_targets, centerpoint_loss
-from pipelines.precision import at_least_float32
-from pipelines.splat import depth_bin_index, plan_splat, splat
-from pipelines.stereo import PrevFrame
+from pipelines.model.bev import BevEncoder, FrameBevLayers
+from pipelines.core.config import Config
+from pipelines.model.depthnet import DepthEncoder, EncoderOutput
+from pipelines.core.distributed import mean_denominator
+from pipelines.core.geometry import BevGrid
+from pipelines.model.head import CenterPointHead, build_targets, centerpoint_loss
+from pipelines.core.precision import at_least_float32
+from pipelines.model.splat import depth_bin_index, plan_splat, splat
+from pipelines.model.stereo import PrevFrame
 
 STRIDE = 16
 

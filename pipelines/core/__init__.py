@@ -1,0 +1,1 @@
+"""Core: config, stores, the stage contract, distributed runs, geometry, precision, checkpoints, the training loop."""

@@ -1,0 +1,1 @@
+"""Data: nuScenes vocabulary and tables, the ingest reader, datasets of both phases, augmentation, the rig."""

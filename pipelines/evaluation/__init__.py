@@ -1,0 +1,1 @@
+"""Evaluation: the nuScenes detection metric, decoding, submission files and plots."""

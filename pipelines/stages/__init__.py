@@ -1,0 +1,1 @@
+"""One module per CLI stage (its driver and its work), plus ``common`` for what stages share."""
