@@ -12,9 +12,9 @@ import json
 import time
 from pathlib import Path
 
-from pipelines.stages import common as stages
 from pipelines.core.config import load_config
 from pipelines.core.contract import StageRun
+from pipelines.stages import common as stages
 
 
 def ablate(workdir: Path, frames: list[int], steps: int | None, config: str | None) -> list[dict]:

@@ -33,15 +33,15 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from pipelines.stages import costvolume as cv  # noqa: E402
-from pipelines.data.pairs import rig_inputs  # noqa: E402
-from pipelines.model.bev import FrameBevLayers  # noqa: E402
 from pipelines.core.checkpoint import save_checkpoint  # noqa: E402
 from pipelines.core.config import Config, config_to_dict  # noqa: E402
 from pipelines.core.contract import StageRun, peak_rss_bytes  # noqa: E402
 from pipelines.core.geometry import BevGrid, make_transform, yaw_to_quat  # noqa: E402
-from pipelines.data.vocabulary import CAMERAS  # noqa: E402
 from pipelines.core.stores import create_store, empty, finalize, open_store, provenance, put  # noqa: E402
+from pipelines.data.pairs import rig_inputs  # noqa: E402
+from pipelines.data.vocabulary import CAMERAS  # noqa: E402
+from pipelines.model.bev import FrameBevLayers  # noqa: E402
+from pipelines.stages import costvolume as cv  # noqa: E402
 
 IMAGE, FEAT = (256, 704), (16, 44)
 ENCODER_FP = "bench-encoder"

@@ -20,8 +20,8 @@ from pipelines.evaluation import metrics as M
 
 
 def load_test_helpers():
-    """The devkit adapters and random splits of tests/test_metrics.py (one definition of both)."""
-    path = Path(__file__).resolve().parents[1] / "tests" / "test_metrics.py"
+    """The devkit adapters and random splits of tests/evaluation/test_metrics.py (one definition of both)."""
+    path = Path(__file__).resolve().parents[1] / "tests" / "evaluation" / "test_metrics.py"
     spec = importlib.util.spec_from_file_location("sfcli_test_metrics", path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)

@@ -27,8 +27,8 @@ from typing import Callable
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from pipelines.data.pairs import rig_inputs  # noqa: E402
 from pipelines.core.geometry import BevGrid  # noqa: E402
+from pipelines.data.pairs import rig_inputs  # noqa: E402
 from pipelines.model.splat import SplatPlan, depth_bin_centres, plan_splat, splat, splat_naive  # noqa: E402
 
 CAMERAS = ("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT")

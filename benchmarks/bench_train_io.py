@@ -19,9 +19,9 @@ import torch
 from pipelines.core import stores
 from pipelines.core.config import load_config
 from pipelines.core.contract import StageRun
+from pipelines.core.trainer import fit
 from pipelines.model.fusion import HeadModel, VolumeDataset, collate_volumes, phase2_loss
 from pipelines.stages.common import _with_model_of, train_plan
-from pipelines.core.trainer import fit
 
 
 class InMemory(torch.utils.data.Dataset):

@@ -1,25 +1,10 @@
 """The CLI's stage contract: exit code 2 with one line on bad input, no traceback without --debug; inspect."""
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 
+from conftest import one_line_error, sfcli
 from pipelines.core import stores
-
-
-def sfcli(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "sfcli", *args], capture_output=True, text=True, cwd=cwd,
-                          timeout=120)
-
-
-def _one_line_error(proc: subprocess.CompletedProcess) -> str:
-    assert proc.returncode == 2, proc.stderr
-    assert "Traceback" not in proc.stderr
-    lines = [ln for ln in proc.stderr.strip().splitlines() if ln.strip()]
-    assert len(lines) == 1, proc.stderr
-    return lines[0]
 
 
 def test_unknown_flag_is_a_usage_error():
@@ -30,7 +15,7 @@ def test_unknown_flag_is_a_usage_error():
 def test_bad_config_key_names_file_and_key(tmp_path):
     cfg = tmp_path / "bad.toml"
     cfg.write_text("[synth]\nscnes = 3\n")
-    line = _one_line_error(sfcli("synth", str(tmp_path / "out"), "--config", str(cfg)))
+    line = one_line_error(sfcli("synth", str(tmp_path / "out"), "--config", str(cfg)))
     assert "bad.toml" in line and "scnes" in line
     assert not (tmp_path / "out").exists()
 
@@ -43,14 +28,14 @@ def test_debug_shows_the_traceback(tmp_path):
 
 
 def test_missing_dataset_root(tmp_path):
-    line = _one_line_error(sfcli("ingest", str(tmp_path / "nothing"), "--out", str(tmp_path / "i.zarr")))
+    line = one_line_error(sfcli("ingest", str(tmp_path / "nothing"), "--out", str(tmp_path / "i.zarr")))
     assert "nothing" in line
 
 
 def test_synth_refuses_a_foreign_directory(tmp_path):
     (tmp_path / "mine").mkdir()
     (tmp_path / "mine" / "precious.txt").write_text("keep")
-    line = _one_line_error(sfcli("synth", str(tmp_path / "mine"), "--overwrite"))
+    line = one_line_error(sfcli("synth", str(tmp_path / "mine"), "--overwrite"))
     assert "refusing" in line and (tmp_path / "mine" / "precious.txt").read_text() == "keep"
 
 
@@ -70,7 +55,7 @@ def test_inspect_store_as_json(tmp_path):
 
 
 def test_inspect_refuses_unknown_things_and_pickles(tmp_path):
-    _one_line_error(sfcli("inspect", str(tmp_path / "absent")))
+    one_line_error(sfcli("inspect", str(tmp_path / "absent")))
     import pickle
 
     class Evil:
@@ -79,7 +64,7 @@ def test_inspect_refuses_unknown_things_and_pickles(tmp_path):
 
     ckpt = tmp_path / "evil.pt"
     ckpt.write_bytes(pickle.dumps({"x": Evil()}))
-    line = _one_line_error(sfcli("inspect", str(ckpt)))
+    line = one_line_error(sfcli("inspect", str(ckpt)))
     assert "weights-only" in line
 
 

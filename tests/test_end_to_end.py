@@ -4,15 +4,13 @@ It fails if any stage is broken: synth -> ingest -> train --stage encoder -> fea
 """
 import dataclasses
 import json
-from pathlib import Path
 
 import pytest
 
-from pipelines.stages import common as stages
+from conftest import REPO
 from pipelines.core.config import load_config
 from pipelines.core.contract import StageRun
-
-REPO = Path(__file__).resolve().parents[1]
+from pipelines.stages import common as stages
 
 
 @pytest.fixture(scope="module")

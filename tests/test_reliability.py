@@ -18,29 +18,14 @@ import numpy as np
 import pytest
 import torch
 
-from pipelines.stages import common as stages
-
+from conftest import REPO, assert_same_stores, one_line_error, sfcli
 from pipelines.core import stores
 from pipelines.core.checkpoint import load_checkpoint, save_checkpoint
 from pipelines.core.config import config_to_toml, load_config
 from pipelines.core.contract import StageRun
+from pipelines.stages import common as stages
 
-REPO = Path(__file__).resolve().parents[1]
 Q = dict(quiet=True)
-
-
-def sfcli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "sfcli", *args], capture_output=True, text=True, timeout=300)
-
-
-def one_line_error(proc: subprocess.CompletedProcess, *needles: str) -> str:
-    assert proc.returncode == 2, proc.stderr
-    assert "Traceback" not in proc.stderr
-    lines = [ln for ln in proc.stderr.strip().splitlines() if ln.strip()]
-    assert len(lines) == 1, proc.stderr
-    for needle in needles:
-        assert needle in lines[0], lines[0]
-    return lines[0]
 
 
 def small_config(base):
@@ -72,17 +57,6 @@ def w(tmp_path_factory) -> dict:
                           StageRun("cv", **Q))
     stages.train_head(p["cv"], p["ingest"], p["head"], None, cfg, None, False, False, "cpu", StageRun("h", **Q))
     return p
-
-
-def assert_same_stores(a: str, b: str) -> None:
-    """Every array of store ``a`` (top level and ``frames/``) equals the same array of store ``b``."""
-    ga, gb = stores.open_store(a), stores.open_store(b)
-    names = [n for n, _ in ga.arrays()]
-    if "frames" in ga:
-        names += [f"frames/{n}" for n, _ in ga["frames"].arrays()]
-    assert len(names) >= 4
-    for name in names:
-        assert np.array_equal(np.asarray(ga[name][:]), np.asarray(gb[name][:])), name
 
 
 def rows_done_now(out: str) -> np.ndarray | None:

@@ -19,15 +19,14 @@ import torch
 import zarr
 from typer.testing import CliRunner
 
-from pipelines.stages import common as stages
-
+from conftest import REPO, one_line_error
 from pipelines.core import stores
 from pipelines.core.checkpoint import load_checkpoint
 from pipelines.core.config import load_config
 from pipelines.core.contract import StageRun
+from pipelines.stages import common as stages
 from sfcli.cli import app
 
-REPO = Path(__file__).resolve().parents[1]
 FRAMES = 2                      # history frames of the costvolume stores
 STORES = ("ingest", "features", "cv")
 KINDS = ("file", "memory")
@@ -66,18 +65,6 @@ def assert_same_store(url: str, ref: str, min_arrays: int) -> None:
     # the fingerprint is of content and provenance, never of the location
     for key in ("stage", "fingerprint", "upstream", "config"):
         assert got.attrs[key] == want.attrs[key], key
-
-
-def one_line_error(result, *needles: str) -> str:
-    """A refusal: exit code 2, one line on stderr naming ``needles``, no traceback."""
-    assert result.exit_code == 2, (result.exit_code, result.output, result.exception)
-    err = result.stderr
-    assert "Traceback" not in err
-    lines = [ln for ln in err.strip().splitlines() if ln.strip()]
-    assert len(lines) == 1, err
-    for needle in needles:
-        assert needle in lines[0], lines[0]
-    return lines[0]
 
 
 @pytest.fixture(scope="module")

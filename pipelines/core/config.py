@@ -12,9 +12,9 @@ import json
 import tomllib
 import types
 import typing
-from typing import Literal
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 from pipelines.core.contract import StageError
 

@@ -18,8 +18,8 @@ import torch
 from pipelines.core import stores
 from pipelines.core.config import DataConfig
 from pipelines.core.contract import StageError
-from pipelines.data.vocabulary import CAMERAS
 from pipelines.data.augment import augment_boxes, random_bev_augment
+from pipelines.data.vocabulary import CAMERAS
 from pipelines.model.stereo import curr2prev_transforms
 
 IMAGE_MEAN = np.array([123.675, 116.28, 103.53], dtype=np.float32)

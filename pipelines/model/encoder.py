@@ -11,13 +11,13 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from pipelines.model.bev import BevEncoder, FrameBevLayers
 from pipelines.core.config import Config
-from pipelines.model.depthnet import DepthEncoder, EncoderOutput
 from pipelines.core.distributed import mean_denominator
 from pipelines.core.geometry import BevGrid
-from pipelines.model.head import CenterPointHead, build_targets, centerpoint_loss
 from pipelines.core.precision import at_least_float32
+from pipelines.model.bev import BevEncoder, FrameBevLayers
+from pipelines.model.depthnet import DepthEncoder, EncoderOutput
+from pipelines.model.head import CenterPointHead, build_targets, centerpoint_loss
 from pipelines.model.splat import depth_bin_index, plan_splat, splat
 from pipelines.model.stereo import PrevFrame
 

@@ -13,13 +13,13 @@ import torch
 from torch import Tensor, nn
 
 from pipelines.core import stores
-from pipelines.model.bev import BevEncoder
-from pipelines.data.augment import augment_bev, augment_boxes, random_bev_augment
 from pipelines.core.config import Config, DataConfig
+from pipelines.data.augment import augment_bev, augment_boxes, random_bev_augment
+from pipelines.data.pairs import IngestReader
 from pipelines.evaluation.decode import decode
+from pipelines.model.bev import BevEncoder
 from pipelines.model.encoder import bev_grid
 from pipelines.model.head import CenterPointHead, build_targets, centerpoint_loss
-from pipelines.data.pairs import IngestReader
 
 
 class HistoryFusion(nn.Module):

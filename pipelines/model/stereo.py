@@ -24,8 +24,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from pipelines.model.backbone import StereoNeck
 from pipelines.core.precision import at_least_float32
+from pipelines.model.backbone import StereoNeck
 from pipelines.model.splat import feature_pixels, pixel_rays
 
 MIN_Z = 0.1  # metres: projections closer than this to the previous camera count as unseen

@@ -13,7 +13,6 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from pipelines import __version__
-
 from pipelines.core import stores
 from pipelines.core.config import Config, config_to_dict, config_to_toml, fingerprint
 from pipelines.core.contract import StageError, StageRun, atomic_dir, claim_output, dir_bytes, is_url
@@ -204,9 +203,9 @@ def train_plan(t) -> "TrainPlan":
 def train_encoder(ingest_url: str, out: Path, cfg: Config, split: str | None, overwrite: bool, resume: bool,
                   device: str, run: StageRun) -> dict:
     """``sfcli train --stage encoder``: phase 1, single-frame detection + depth + stereo on images."""
+    from pipelines.core.trainer import fit
     from pipelines.data.pairs import IngestReader, PairDataset, collate_pairs
     from pipelines.model.encoder import STRIDE, EncoderModel, phase1_loss
-    from pipelines.core.trainer import fit
 
     out = Path(out)
     mode = claim_output(out, overwrite, resume, checkpoint_state(out))
@@ -354,8 +353,8 @@ def train_head(costvolume_url: str, ingest_url: str, out: Path, init: Path | Non
                split: str | None, overwrite: bool, resume: bool, device: str, run: StageRun) -> dict:
     """``sfcli train``: phase 2 on cached volumes (history fusion + BEV encoder + head)."""
     from pipelines.core.checkpoint import load_checkpoint
-    from pipelines.model.fusion import HeadModel, VolumeDataset, collate_volumes, init_from, phase2_loss
     from pipelines.core.trainer import fit
+    from pipelines.model.fusion import HeadModel, VolumeDataset, collate_volumes, init_from, phase2_loss
 
     out = Path(out)
     cv = open_costvolume(costvolume_url, ingest_url)
@@ -397,8 +396,8 @@ def evaluate(ingest_url: str, out_dir: Path, split: str | None, costvolume_url: 
              checkpoint: Path | None, submission: Path | None, device: str, run: StageRun,
              overwrite: bool = False) -> dict:
     """``sfcli eval``: a head checkpoint on a costvolume store, or any submission file, against ingest GT."""
-    from pipelines.stages.evaluate import run_eval, split_samples
     from pipelines.model.fusion import HeadModel, VolumeDataset, predict
+    from pipelines.stages.evaluate import run_eval, split_samples
 
     if (submission is None) == (checkpoint is None):
         raise StageError("pass either --checkpoint (with --costvolume) or --submission")

@@ -37,12 +37,12 @@ import zarr
 from torch import Tensor
 
 from pipelines.core import stores
-from pipelines.model.bev import FrameBevLayers
 from pipelines.core.checkpoint import load_checkpoint
 from pipelines.core.config import Config, config_from_dict, config_to_dict
 from pipelines.core.contract import StageError, StageRun
 from pipelines.core.distributed import shard_scenes
 from pipelines.core.geometry import BevGrid, invert_transform
+from pipelines.model.bev import FrameBevLayers
 from pipelines.model.splat import depth_bin_centres, plan_splat, splat
 
 STAGE = "costvolume"

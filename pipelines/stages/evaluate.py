@@ -26,12 +26,20 @@ import torch
 import zarr
 from rich.table import Table
 
-from pipelines.evaluation import plots
 from pipelines.core.contract import StageError, StageRun, console, dir_bytes
-from pipelines.evaluation.decode import attribute_names, global_boxes
-from pipelines.evaluation.metrics import (ATTRIBUTE_INDEX, TP_METRICS, DetectionConfig, DetectionMetrics, EvalBoxes, MetricData,
-                               RackBoxes, evaluate)
 from pipelines.core.stores import ragged_offsets, require_complete
+from pipelines.evaluation import plots
+from pipelines.evaluation.decode import attribute_names, global_boxes
+from pipelines.evaluation.metrics import (
+    ATTRIBUTE_INDEX,
+    TP_METRICS,
+    DetectionConfig,
+    DetectionMetrics,
+    EvalBoxes,
+    MetricData,
+    RackBoxes,
+    evaluate,
+)
 from pipelines.evaluation.submission import DEFAULT_META, load_submission, write_metrics, write_submission
 
 # Split names the devkit maps to its own scene lists (``nuscenes.utils.splits.create_splits_scenes``).

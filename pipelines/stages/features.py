@@ -22,8 +22,8 @@ import zarr
 from pipelines.core import stores
 from pipelines.core.config import Config, config_to_dict
 from pipelines.core.contract import StageError, StageRun, human_bytes
-from pipelines.data.pairs import IngestReader, PairDataset
 from pipelines.core.distributed import shard_scenes
+from pipelines.data.pairs import IngestReader, PairDataset
 from pipelines.model.encoder import STRIDE, EncoderModel
 from pipelines.model.stereo import PrevFrame
 

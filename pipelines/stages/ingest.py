@@ -64,11 +64,20 @@ import zarr
 from pipelines.core.config import Config, config_to_dict
 from pipelines.core.contract import StageRun, human_bytes
 from pipelines.core.geometry import apply_transform, cam2bev, invert_transform, quat_to_matrix, yaw_of_matrix
-from pipelines.data.vocabulary import ATTRIBUTE_NAMES, CAMERAS, CATEGORY_TO_DETECTION, CLASS_INDEX, DETECTION_CLASSES
-from pipelines.data.tables import Annotations, Dataset, Frames, annotations, check_files, is_rack, key_frames, \
-    load_dataset, read_points, select_scenes
 from pipelines.core.stores import STRING, RaggedAppender, create_store, finalize, put, put_ragged, stored_bytes
-
+from pipelines.data.tables import (
+    Annotations,
+    Dataset,
+    Frames,
+    annotations,
+    check_files,
+    is_rack,
+    key_frames,
+    load_dataset,
+    read_points,
+    select_scenes,
+)
+from pipelines.data.vocabulary import ATTRIBUTE_NAMES, CAMERAS, CATEGORY_TO_DETECTION, CLASS_INDEX, DETECTION_CLASSES
 
 
 def run_ingest(dataroot: Path, version: str, split: str | None, out: str, cfg: Config, run: StageRun) -> dict:

@@ -14,17 +14,14 @@ import numpy as np
 import pytest
 import torch
 
-from pipelines.core import distributed
-
-from pipelines.stages import common as stages
-
-from pipelines.core import stores
+from conftest import REPO, assert_same_stores
+from pipelines.core import distributed, stores
 from pipelines.core.checkpoint import load_checkpoint
 from pipelines.core.config import config_to_toml, load_config
 from pipelines.core.contract import StageRun
 from pipelines.core.distributed import SyncBatchNorm, World, scene_partition, sync_batchnorm
+from pipelines.stages import common as stages
 
-REPO = Path(__file__).resolve().parents[1]
 Q = dict(quiet=True)
 B = 2  # batch per rank
 
@@ -262,16 +259,6 @@ def test_sync_batchnorm_converts_every_batchnorm_of_both_models(w):
 
 
 # ----------------------------------------------------------------------------- sharded data stages
-def assert_same_stores(a: str, b: str) -> None:
-    """Every array (top level and ``frames/``) and the fingerprint of store ``a`` equal those of ``b``."""
-    ga, gb = stores.open_store(a), stores.open_store(b)
-    names = [n for n, _ in ga.arrays()] + ([f"frames/{n}" for n, _ in ga["frames"].arrays()] if "frames" in ga else [])
-    assert len(names) >= 4
-    for name in names:
-        np.testing.assert_array_equal(np.asarray(ga[name][:]), np.asarray(gb[name][:]), err_msg=name)
-    assert ga.attrs["fingerprint"] == gb.attrs["fingerprint"]
-
-
 def features_args(w, out: str) -> list[str]:
     return ["features", "--ingest", w["ingest"], "--checkpoint", str(w["encoder"]), "--out", out, "--device", "cpu",
             "-q"]

@@ -6,13 +6,27 @@ import pytest
 import torch
 
 from pipelines.core import geometry as g
-from pipelines.model.bev import BevEncoder, FrameBevLayers
 from pipelines.data.augment import augment_bev, augment_boxes, bev_augment_matrix
-from pipelines.evaluation.decode import (bev_rectangles, circle_nms, decode, greedy_keep, rotated_iou_matrix, rotated_iou_pairs,
-                              rotated_nms, to_global)
-from pipelines.model.head import (HEADS, CenterPointHead, build_targets, centerpoint_loss, gaussian_focal_loss,
-                            gaussian_radius)
 from pipelines.data.vocabulary import CLASS_INDEX, TASK_GROUPS
+from pipelines.evaluation.decode import (
+    bev_rectangles,
+    circle_nms,
+    decode,
+    greedy_keep,
+    rotated_iou_matrix,
+    rotated_iou_pairs,
+    rotated_nms,
+    to_global,
+)
+from pipelines.model.bev import BevEncoder, FrameBevLayers
+from pipelines.model.head import (
+    HEADS,
+    CenterPointHead,
+    build_targets,
+    centerpoint_loss,
+    gaussian_focal_loss,
+    gaussian_radius,
+)
 
 GRID = g.BevGrid()
 

@@ -7,16 +7,16 @@ import numpy as np
 import pytest
 import torch
 
-from pipelines.stages import costvolume as cv
-from pipelines.model.bev import FrameBevLayers
+from conftest import REPO
 from pipelines.core.checkpoint import save_checkpoint
 from pipelines.core.config import Config, config_to_dict, load_config, replace_section
 from pipelines.core.contract import StageError, StageRun
 from pipelines.core.geometry import BevGrid, apply_transform, invert_transform, make_transform, yaw_to_quat
-from pipelines.model.splat import depth_bin_centres, plan_splat, splat
 from pipelines.core.stores import create_store, finalize, open_store, provenance, put, state
+from pipelines.model.bev import FrameBevLayers
+from pipelines.model.splat import depth_bin_centres, plan_splat, splat
+from pipelines.stages import costvolume as cv
 
-REPO = Path(__file__).resolve().parents[1]
 IMAGE, FEAT = (64, 128), (4, 8)     # network input and stride-16 feature map
 ENCODER_FP = "enc-0123456789ab"
 

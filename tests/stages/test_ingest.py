@@ -11,13 +11,14 @@ import numpy as np
 import pytest
 from pyquaternion import Quaternion
 
+from conftest import REPO
 from pipelines import rig_path
 from pipelines.core.config import Config, IngestConfig
 from pipelines.core.contract import StageError, StageRun
 from pipelines.core.geometry import scale_intrinsic, yaw_to_quat
-from pipelines.stages.ingest import run_ingest
-from pipelines.data.vocabulary import ATTRIBUTES, CAMERAS, CATEGORIES, LIDAR, VISIBILITY
 from pipelines.core.stores import open_store, read_ragged, state
+from pipelines.data.vocabulary import ATTRIBUTES, CAMERAS, CATEGORIES, LIDAR, VISIBILITY
+from pipelines.stages.ingest import run_ingest
 
 SCALE = 0.02                     # 32 x 18 images
 HW = (18, 32)
@@ -343,8 +344,8 @@ def test_output_url_and_never_complete_early(dataset: Path, tmp_path: Path, monk
 
 
 def test_ragged_appender_flushes_whole_chunks(tmp_path: Path) -> None:
-    from pipelines.stages.ingest import RaggedAppender
     from pipelines.core.stores import create_store
+    from pipelines.stages.ingest import RaggedAppender
 
     g = create_store(tmp_path / "r.zarr", "test", {}, {})
     pieces = [np.full((n, 3), i, np.float32) for i, n in enumerate([3, 0, 5, 9, 2])]
@@ -481,7 +482,6 @@ def test_bad_input(case: str, dataset: Path, tmp_path: Path) -> None:
 
 
 # ----------------------------------------------------------------------------- the synthetic world
-REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")

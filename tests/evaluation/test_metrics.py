@@ -15,16 +15,17 @@ from nuscenes.eval.common import loaders as dk_loaders
 from nuscenes.eval.common.config import config_factory
 from nuscenes.eval.common.data_classes import EvalBoxes as DkEvalBoxes
 from nuscenes.eval.detection import algo as dk_algo
-from nuscenes.eval.detection.data_classes import DetectionBox, DetectionConfig as DkConfig
+from nuscenes.eval.detection.data_classes import DetectionBox
+from nuscenes.eval.detection.data_classes import DetectionConfig as DkConfig
 from nuscenes.eval.detection.evaluate import DetectionEval
 from nuscenes.utils.data_classes import Box
 from nuscenes.utils.geometry_utils import points_in_box
 from pyquaternion import Quaternion
 
-from pipelines.evaluation import metrics as M
 from pipelines.core.contract import StageError
 from pipelines.core.geometry import yaw_to_quat
 from pipelines.data.vocabulary import ATTRIBUTE_NAMES, BICYCLE_RACK, CLASS_INDEX, DETECTION_CLASSES
+from pipelines.evaluation import metrics as M
 from pipelines.evaluation.submission import load_submission, submission_dict, write_metrics, write_submission
 
 CFG = M.DetectionConfig.cvpr_2019()

@@ -12,8 +12,16 @@ import pytest
 from pipelines import rig_path
 from pipelines.core.config import SynthConfig
 from pipelines.core.contract import StageError, StageRun
-from pipelines.core.geometry import (apply_transform, box_corners, invert_transform, make_transform, points_in_boxes,
-                                project_points, quat_to_yaw, scale_intrinsic)
+from pipelines.core.geometry import (
+    apply_transform,
+    box_corners,
+    invert_transform,
+    make_transform,
+    points_in_boxes,
+    project_points,
+    quat_to_yaw,
+    scale_intrinsic,
+)
 from pipelines.data.vocabulary import CAMERAS, CATEGORY_TO_DETECTION, DETECTION_CLASSES
 from pipelines.synth import build_world, generate, render_depth, write_preview
 from pipelines.synth.preview import preview_size
@@ -72,8 +80,12 @@ def test_devkit_loads_and_a_gt_submission_scores_one(data, tables, tmp_path):
     pytest.importorskip("nuscenes.eval.detection.evaluate")
     from nuscenes import NuScenes
     from nuscenes.eval.common.config import config_factory
-    from nuscenes.eval.common.loaders import (add_center_dist, filter_eval_boxes, get_samples_of_custom_split,
-                                              load_gt_of_sample_tokens)
+    from nuscenes.eval.common.loaders import (
+        add_center_dist,
+        filter_eval_boxes,
+        get_samples_of_custom_split,
+        load_gt_of_sample_tokens,
+    )
     from nuscenes.eval.detection.data_classes import DetectionBox
     from nuscenes.eval.detection.evaluate import DetectionEval
 

@@ -4,10 +4,11 @@ from pathlib import Path
 
 import pytest
 
+from conftest import REPO
 from pipelines.core.config import Config, config_to_toml, fingerprint, load_config, replace_section, shipped_config
 from pipelines.core.contract import StageError
 
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+CONFIGS = REPO / "configs"
 
 
 def _write(tmp_path: Path, text: str) -> Path:

@@ -7,16 +7,33 @@ import numpy as np
 import pytest
 import torch
 
-from pipelines.model.backbone import ResNet, load_backbone_weights
 from pipelines.core.config import ModelConfig
 from pipelines.core.contract import StageError
-from pipelines.data.pairs import rig_inputs
-from pipelines.model.depthnet import DepthEncoder
 from pipelines.core.geometry import BevGrid, apply_transform, invert_transform, make_transform, project_points, rot_z
-from pipelines.model.splat import (bev_cells, depth_bin_centres, depth_bin_index, feature_pixels, frustum_points,
-                             pixel_rays, plan_splat, splat, splat_naive)
-from pipelines.model.stereo import (PrevFrame, curr2prev_transforms, gaussian_topk, hypotheses_to_bins, self_curr2prev,
-                              stereo_correlation, uniform_hypotheses, warp_to_prev)
+from pipelines.data.pairs import rig_inputs
+from pipelines.model.backbone import ResNet, load_backbone_weights
+from pipelines.model.depthnet import DepthEncoder
+from pipelines.model.splat import (
+    bev_cells,
+    depth_bin_centres,
+    depth_bin_index,
+    feature_pixels,
+    frustum_points,
+    pixel_rays,
+    plan_splat,
+    splat,
+    splat_naive,
+)
+from pipelines.model.stereo import (
+    PrevFrame,
+    curr2prev_transforms,
+    gaussian_topk,
+    hypotheses_to_bins,
+    self_curr2prev,
+    stereo_correlation,
+    uniform_hypotheses,
+    warp_to_prev,
+)
 
 CAMERAS = ("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT")
 

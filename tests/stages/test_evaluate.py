@@ -21,19 +21,19 @@ from nuscenes.eval.common.loaders import load_prediction
 from nuscenes.eval.detection.data_classes import DetectionBox
 from nuscenes.eval.detection.evaluate import DetectionEval
 
+from conftest import REPO
 from pipelines.core.config import load_config
 from pipelines.core.contract import StageError, StageRun
-from pipelines.stages.evaluate import devkit_box_order, gt_from_ingest, run_eval, split_samples
 from pipelines.core.geometry import matrix_to_quat, quat_to_matrix, rot_z
-from pipelines.stages.ingest import run_ingest
-from pipelines.evaluation.metrics import CYCLES, EvalBoxes
-from pipelines.data.vocabulary import ATTRIBUTE_NAMES, DETECTION_CLASSES
-from pipelines.evaluation.plots import GT_COLOUR
 from pipelines.core.stores import open_store, read_ragged
+from pipelines.data.vocabulary import ATTRIBUTE_NAMES, DETECTION_CLASSES
+from pipelines.evaluation.metrics import CYCLES, EvalBoxes
+from pipelines.evaluation.plots import GT_COLOUR
 from pipelines.evaluation.submission import submission_dict
+from pipelines.stages.evaluate import devkit_box_order, gt_from_ingest, run_eval, split_samples
+from pipelines.stages.ingest import run_ingest
 from pipelines.synth import generate
 
-REPO = Path(__file__).resolve().parents[1]
 TOL = 1e-6
 SUMMARY_KEYS = ("label_aps", "mean_dist_aps", "mean_ap", "label_tp_errors", "tp_errors", "tp_scores", "nd_score",
                 "cfg")

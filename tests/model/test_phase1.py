@@ -6,14 +6,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipelines.stages import common as stages
-
+from conftest import REPO
 from pipelines.core import stores
 from pipelines.core.checkpoint import load_checkpoint
 from pipelines.core.config import load_config
 from pipelines.core.contract import StageError, StageRun
-
-REPO = Path(__file__).resolve().parents[1]
+from pipelines.stages import common as stages
 
 
 @pytest.fixture(scope="module")

@@ -1,0 +1,42 @@
+"""Helpers shared by the test files (imported as ``from conftest import ...``; pytest puts ``tests/`` on the path)."""
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from pipelines.core import stores
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def sfcli(*args: str, cwd: Path | None = None, timeout: float = 300) -> subprocess.CompletedProcess:
+    """``python -m sfcli ARGS`` in a subprocess, output captured."""
+    return subprocess.run([sys.executable, "-m", "sfcli", *args], capture_output=True, text=True, cwd=cwd,
+                          timeout=timeout)
+
+
+def one_line_error(result, *needles: str) -> str:
+    """A refusal: exit code 2, one line on stderr naming every one of ``needles``, no traceback.
+
+    ``result`` is a ``subprocess.CompletedProcess`` or a typer ``CliRunner`` result."""
+    code = result.returncode if hasattr(result, "returncode") else result.exit_code
+    assert code == 2, (code, result.stderr)
+    assert "Traceback" not in result.stderr
+    lines = [ln for ln in result.stderr.strip().splitlines() if ln.strip()]
+    assert len(lines) == 1, result.stderr
+    for needle in needles:
+        assert needle in lines[0], lines[0]
+    return lines[0]
+
+
+def assert_same_stores(a: str, b: str) -> None:
+    """Every array (top level and ``frames/``) and the fingerprint of store ``a`` equal those of store ``b``."""
+    ga, gb = stores.open_store(a), stores.open_store(b)
+    names = [n for n, _ in ga.arrays()] + ([f"frames/{n}" for n, _ in ga["frames"].arrays()] if "frames" in ga else [])
+    assert len(names) >= 4
+    for name in names:
+        np.testing.assert_array_equal(np.asarray(ga[name][:]), np.asarray(gb[name][:]), err_msg=name)
+    assert ga.attrs["fingerprint"] == gb.attrs["fingerprint"]
