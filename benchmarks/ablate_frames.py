@@ -14,7 +14,9 @@ from pathlib import Path
 
 from pipelines.core.config import load_config
 from pipelines.core.contract import StageRun
-from pipelines.stages import common as stages
+from pipelines.stages.costvolume import costvolume
+from pipelines.stages.evaluate import evaluate
+from pipelines.stages.train import train_head
 
 
 def ablate(workdir: Path, frames: list[int], steps: int | None, config: str | None) -> list[dict]:
@@ -27,11 +29,11 @@ def ablate(workdir: Path, frames: list[int], steps: int | None, config: str | No
     for t in frames:
         cv, head, ev = str(out / f"costvolume-{t}.zarr"), out / f"head-{t}.pt", out / f"eval-{t}"
         t0 = time.perf_counter()
-        stages.costvolume(features, ingest, encoder, t, cv, True, False, "auto", StageRun("costvolume", True))
+        costvolume(features, ingest, encoder, t, cv, True, False, "auto", StageRun("costvolume", True))
         t1 = time.perf_counter()
-        stages.train_head(cv, ingest, head, encoder, cfg, None, True, False, "auto", StageRun("train", True))
+        train_head(cv, ingest, head, encoder, cfg, None, True, False, "auto", StageRun("train", True))
         t2 = time.perf_counter()
-        stages.evaluate(ingest, ev, None, cv, head, None, "auto", StageRun("eval", True), overwrite=True)
+        evaluate(ingest, ev, None, cv, head, None, "auto", StageRun("eval", True), overwrite=True)
         s = json.loads((ev / "metrics_summary.json").read_text())
         rows.append({"frames": t, "mAP": s["mean_ap"], "NDS": s["nd_score"], "mATE": s["tp_errors"]["trans_err"],
                      "mAVE": s["tp_errors"]["vel_err"], "costvolume_s": round(t1 - t0, 1),

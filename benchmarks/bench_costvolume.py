@@ -38,7 +38,7 @@ from pipelines.core.config import Config, config_to_dict  # noqa: E402
 from pipelines.core.contract import StageRun, peak_rss_bytes  # noqa: E402
 from pipelines.core.geometry import BevGrid, make_transform, yaw_to_quat  # noqa: E402
 from pipelines.core.stores import create_store, empty, finalize, open_store, provenance, put  # noqa: E402
-from pipelines.data.pairs import rig_inputs  # noqa: E402
+from pipelines.data.rig import rig_inputs  # noqa: E402
 from pipelines.data.vocabulary import CAMERAS  # noqa: E402
 from pipelines.model.bev import FrameBevLayers  # noqa: E402
 from pipelines.stages import costvolume as cv  # noqa: E402
@@ -50,7 +50,7 @@ ENCODER_FP = "bench-encoder"
 # ----------------------------------------------------------------------------- inputs
 def rig() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Intrinsics ``[6, 3, 3]``, sensor2ego ``[6, 4, 4]`` and the test-time ida ``[6, 3, 3]`` float32 at 256 x 704
-    (:func:`pipelines.data.pairs.rig_inputs`)."""
+    (:func:`pipelines.data.rig.rig_inputs`)."""
     k, s2e, ida = rig_inputs(IMAGE)
     return k, s2e, ida.astype(np.float32)
 

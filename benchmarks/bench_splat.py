@@ -28,7 +28,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from pipelines.core.geometry import BevGrid  # noqa: E402
-from pipelines.data.pairs import rig_inputs  # noqa: E402
+from pipelines.data.rig import rig_inputs  # noqa: E402
 from pipelines.model.splat import SplatPlan, depth_bin_centres, plan_splat, splat, splat_naive  # noqa: E402
 
 CAMERAS = ("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT")
@@ -36,7 +36,7 @@ IMAGE, FEAT, BINS, CHANNELS, Z_RANGE = (256, 704), (16, 44), (2.0, 58.0, 0.5), 8
 
 
 def nuscenes_rig(image_size: tuple[int, int], n: int = 6, device: str = "cpu") -> tuple[torch.Tensor, ...]:
-    """:func:`pipelines.data.pairs.rig_inputs` of the first ``n`` cameras as float32 tensors with a batch of one:
+    """:func:`pipelines.data.rig.rig_inputs` of the first ``n`` cameras as float32 tensors with a batch of one:
     intrinsics ``[1, n, 3, 3]``, sensor2ego ``[1, n, 4, 4]`` (= cam2bev for a static ego), image aug
     ``[1, n, 3, 3]``."""
     arrays = rig_inputs(image_size, CAMERAS[:n])

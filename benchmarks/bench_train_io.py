@@ -20,8 +20,9 @@ from pipelines.core import stores
 from pipelines.core.config import load_config
 from pipelines.core.contract import StageRun
 from pipelines.core.trainer import fit
-from pipelines.model.fusion import HeadModel, VolumeDataset, collate_volumes, phase2_loss
-from pipelines.stages.common import _with_model_of, train_plan
+from pipelines.data.volumes import VolumeDataset, collate_volumes
+from pipelines.model.fusion import HeadModel, phase2_loss
+from pipelines.stages.train import _with_model_of, train_plan
 
 
 class InMemory(torch.utils.data.Dataset):

@@ -10,6 +10,8 @@ from typing import Callable, Optional
 
 import typer
 
+# Each command imports its stage module inside its body: importing the stages (torch, zarr, cv2) takes 2.6 s
+# on the 2-core machine against 0.16 s for the CLI itself, so `sfcli --help` and refusals of bad flags stay fast.
 from pipelines.core.config import load_config, replace_section
 from pipelines.core.contract import StageError, StageRun, fail, maybe_profile
 
@@ -90,10 +92,10 @@ def synth(
     quiet: bool = QuietOpt,
 ) -> None:
     """Render a synthetic nuScenes-format world into OUT."""
-    from pipelines.stages import common as stages
+    from pipelines.stages import synth as stage
 
     cfg = replace_section(load_config(config), "synth", scenes=scenes, frames=frames, seed=seed, image_scale=image_scale)
-    stages.synth(out, cfg, preview=preview, overwrite=overwrite, resume=resume, run=StageRun("synth", quiet))
+    stage.synth(out, cfg, preview=preview, overwrite=overwrite, resume=resume, run=StageRun("synth", quiet))
 
 
 @app.command()
@@ -110,9 +112,9 @@ def ingest(
     quiet: bool = QuietOpt,
 ) -> None:
     """Index a nuScenes-format dataset into ingest.zarr (frames, calibration, poses, GT, LiDAR depth)."""
-    from pipelines.stages import common as stages
+    from pipelines.stages import ingest as stage
 
-    stages.ingest(dataroot, version, split, out, load_config(config), overwrite=overwrite, resume=resume,
+    stage.ingest(dataroot, version, split, out, load_config(config), overwrite=overwrite, resume=resume,
                   run=StageRun("ingest", quiet))
 
 
@@ -137,19 +139,19 @@ def train(
     quiet: bool = QuietOpt,
 ) -> None:
     """Train phase 1 (--stage encoder) or phase 2 (--stage head, the default)."""
-    from pipelines.stages import common as stages
+    from pipelines.stages import train as train_stage
 
     if stage not in ("encoder", "head"):
         raise StageError(f"--stage {stage}: expected 'encoder' or 'head'")
     out = out or Path(f"work/{stage}.pt")
     with maybe_profile(profile, trace_path(out) if profile else ""):
         if stage == "encoder":
-            stages.train_encoder(ingest, out, load_config(config), split, overwrite, resume, device,
+            train_stage.train_encoder(ingest, out, load_config(config), split, overwrite, resume, device,
                                  StageRun("train-encoder", quiet))
         elif costvolume is None:
             raise StageError("--costvolume is required for phase 2 (sfcli costvolume writes it)")
         else:
-            stages.train_head(costvolume, ingest, out, init, load_config(config), split, overwrite, resume, device,
+            train_stage.train_head(costvolume, ingest, out, init, load_config(config), split, overwrite, resume, device,
                               StageRun("train", quiet))
 
 
@@ -169,10 +171,10 @@ def features(
     quiet: bool = QuietOpt,
 ) -> None:
     """Encode every keyframe with the frozen phase-1 encoder into features.zarr."""
-    from pipelines.stages import common as stages
+    from pipelines.stages import features as stage
 
     with maybe_profile(profile, trace_path(out, shard) if profile else ""):
-        stages.features(ingest, checkpoint, out, depth_report, overwrite, resume, device,
+        stage.features(ingest, checkpoint, out, depth_report, overwrite, resume, device,
                         StageRun("features", quiet), shard)
 
 
@@ -193,11 +195,11 @@ def costvolume(
     quiet: bool = QuietOpt,
 ) -> None:
     """Build per-sample BEV history volumes: the current map plus T previous maps warped into its frame."""
-    from pipelines.stages import common as stages
+    from pipelines.stages import costvolume as stage
 
     out = out or f"work/costvolume-{frames}.zarr"
     with maybe_profile(profile, trace_path(out, shard) if profile else ""):
-        stages.costvolume(features, ingest, checkpoint, frames, out, overwrite, resume, device,
+        stage.costvolume(features, ingest, checkpoint, frames, out, overwrite, resume, device,
                           StageRun("costvolume", quiet), shard)
 
 
@@ -216,9 +218,9 @@ def eval_(
     quiet: bool = QuietOpt,
 ) -> None:
     """nuScenes detection metrics (mAP, TP errors, NDS) with plots and BEV renders."""
-    from pipelines.stages import common as stages
+    from pipelines.stages import evaluate as stage
 
-    stages.evaluate(ingest, out, split, costvolume, checkpoint, submission, device, StageRun("eval", quiet),
+    stage.evaluate(ingest, out, split, costvolume, checkpoint, submission, device, StageRun("eval", quiet),
                     overwrite)
 
 
@@ -248,9 +250,9 @@ def demo(
     quiet: bool = QuietOpt,
 ) -> None:
     """Everything, end to end, on the embedded default config."""
-    from pipelines.stages import common as stages
+    from pipelines.stages import demo as stage
 
-    stages.demo(workdir, load_config(config), quiet=quiet)
+    stage.demo(workdir, load_config(config), quiet=quiet)
 
 
 def main() -> None:

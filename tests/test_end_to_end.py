@@ -10,7 +10,12 @@ import pytest
 from conftest import REPO
 from pipelines.core.config import load_config
 from pipelines.core.contract import StageRun
-from pipelines.stages import common as stages
+from pipelines.stages.costvolume import costvolume
+from pipelines.stages.evaluate import evaluate
+from pipelines.stages.features import features
+from pipelines.stages.ingest import ingest
+from pipelines.stages.synth import synth
+from pipelines.stages.train import train_encoder, train_head
 
 
 @pytest.fixture(scope="module")
@@ -26,17 +31,17 @@ def pipeline(tmp_path_factory) -> dict:
         train=dataclasses.replace(base.train, steps=160, batch_size=2, lr=4e-3, checkpoint_every=1000))
     w = tmp_path_factory.mktemp("e2e")
     q = dict(quiet=True)
-    stages.synth(w / "data", cfg, False, False, False, StageRun("synth", **q))
-    stages.ingest(w / "data", None, None, str(w / "ingest.zarr"), cfg, False, False, StageRun("ingest", **q))
-    stages.train_encoder(str(w / "ingest.zarr"), w / "encoder.pt", cfg, None, False, False, "cpu", StageRun("t", **q))
-    stages.features(str(w / "ingest.zarr"), w / "encoder.pt", str(w / "features.zarr"), False, False, False, "cpu",
+    synth(w / "data", cfg, False, False, False, StageRun("synth", **q))
+    ingest(w / "data", None, None, str(w / "ingest.zarr"), cfg, False, False, StageRun("ingest", **q))
+    train_encoder(str(w / "ingest.zarr"), w / "encoder.pt", cfg, None, False, False, "cpu", StageRun("t", **q))
+    features(str(w / "ingest.zarr"), w / "encoder.pt", str(w / "features.zarr"), False, False, False, "cpu",
                     StageRun("f", **q))
-    stages.costvolume(str(w / "features.zarr"), str(w / "ingest.zarr"), w / "encoder.pt", 2, str(w / "cv.zarr"),
+    costvolume(str(w / "features.zarr"), str(w / "ingest.zarr"), w / "encoder.pt", 2, str(w / "cv.zarr"),
                       False, False, "cpu", StageRun("cv", **q))
     train_split = cfg.synth.train_split
-    stages.train_head(str(w / "cv.zarr"), str(w / "ingest.zarr"), w / "head.pt", w / "encoder.pt", cfg, train_split,
+    train_head(str(w / "cv.zarr"), str(w / "ingest.zarr"), w / "head.pt", w / "encoder.pt", cfg, train_split,
                       False, False, "cpu", StageRun("train", **q))
-    result = stages.evaluate(str(w / "ingest.zarr"), w / "eval", train_split, str(w / "cv.zarr"), w / "head.pt",
+    result = evaluate(str(w / "ingest.zarr"), w / "eval", train_split, str(w / "cv.zarr"), w / "head.pt",
                              None, "cpu", StageRun("eval", **q))
     return {"dir": w, "result": result, "cfg": cfg}
 
@@ -60,9 +65,9 @@ def test_eval_refuses_to_replace_and_scores_its_own_submission_the_same(pipeline
 
     w, split = pipeline["dir"], pipeline["cfg"].synth.train_split
     with pytest.raises(StageError, match="--overwrite"):
-        stages.evaluate(str(w / "ingest.zarr"), w / "eval", split, str(w / "cv.zarr"), w / "head.pt", None, "cpu",
+        evaluate(str(w / "ingest.zarr"), w / "eval", split, str(w / "cv.zarr"), w / "head.pt", None, "cpu",
                         StageRun("eval", quiet=True))
-    stages.evaluate(str(w / "ingest.zarr"), w / "again", split, None, None, w / "eval" / "results_nusc.json", "cpu",
+    evaluate(str(w / "ingest.zarr"), w / "again", split, None, None, w / "eval" / "results_nusc.json", "cpu",
                     StageRun("eval", quiet=True))
     first = json.loads((w / "eval" / "metrics_summary.json").read_text())
     again = json.loads((w / "again" / "metrics_summary.json").read_text())

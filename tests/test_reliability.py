@@ -23,7 +23,10 @@ from pipelines.core import stores
 from pipelines.core.checkpoint import load_checkpoint, save_checkpoint
 from pipelines.core.config import config_to_toml, load_config
 from pipelines.core.contract import StageRun
-from pipelines.stages import common as stages
+from pipelines.stages.costvolume import costvolume
+from pipelines.stages.features import features
+from pipelines.stages.synth import synth
+from pipelines.stages.train import train_encoder, train_head
 
 Q = dict(quiet=True)
 
@@ -48,14 +51,14 @@ def w(tmp_path_factory) -> dict:
     p["config"].write_text(config_to_toml(cfg))
     other = dataclasses.replace(cfg, synth=dataclasses.replace(cfg.synth, seed=cfg.synth.seed + 1, scenes=1))
     for data, ingest, c in ((root / "data", p["ingest"], cfg), (root / "data2", p["ingest2"], other)):
-        stages.synth(data, c, False, False, False, StageRun("synth", **Q))
-        stages.ingest(data, None, None, ingest, c, False, False, StageRun("ingest", **Q))
-    stages.train_encoder(p["ingest"], p["encoder"], cfg, None, False, False, "cpu", StageRun("t", **Q))
-    stages.features(p["ingest"], p["encoder"], p["features"], False, False, False, "cpu", StageRun("f", **Q))
+        synth(data, c, False, False, False, StageRun("synth", **Q))
+        ingest(data, None, None, ingest, c, False, False, StageRun("ingest", **Q))
+    train_encoder(p["ingest"], p["encoder"], cfg, None, False, False, "cpu", StageRun("t", **Q))
+    features(p["ingest"], p["encoder"], p["features"], False, False, False, "cpu", StageRun("f", **Q))
     for frames, out in ((2, p["cv"]), (1, p["cv1"])):
-        stages.costvolume(p["features"], p["ingest"], p["encoder"], frames, out, False, False, "cpu",
+        costvolume(p["features"], p["ingest"], p["encoder"], frames, out, False, False, "cpu",
                           StageRun("cv", **Q))
-    stages.train_head(p["cv"], p["ingest"], p["head"], None, cfg, None, False, False, "cpu", StageRun("h", **Q))
+    train_head(p["cv"], p["ingest"], p["head"], None, cfg, None, False, False, "cpu", StageRun("h", **Q))
     return p
 
 

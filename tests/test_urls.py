@@ -24,7 +24,12 @@ from pipelines.core import stores
 from pipelines.core.checkpoint import load_checkpoint
 from pipelines.core.config import load_config
 from pipelines.core.contract import StageRun
-from pipelines.stages import common as stages
+from pipelines.stages.costvolume import costvolume
+from pipelines.stages.evaluate import evaluate
+from pipelines.stages.features import features
+from pipelines.stages.ingest import ingest
+from pipelines.stages.synth import synth
+from pipelines.stages.train import train_encoder, train_head
 from sfcli.cli import app
 
 FRAMES = 2                      # history frames of the costvolume stores
@@ -75,14 +80,14 @@ def ref(tmp_path_factory) -> dict:
     p = {"root": root, "cfg": cfg, "data": root / "data", "ingest": str(root / "ingest.zarr"),
          "encoder": root / "encoder.pt", "features": str(root / "features.zarr"), "cv": str(root / "cv.zarr"),
          "head": root / "head.pt", "eval": root / "eval"}
-    stages.synth(p["data"], cfg, False, False, False, run("synth"))
-    stages.ingest(p["data"], None, None, p["ingest"], cfg, False, False, run("ingest"))
-    stages.train_encoder(p["ingest"], p["encoder"], cfg, None, False, False, "cpu", run("train-encoder"))
-    stages.features(p["ingest"], p["encoder"], p["features"], False, False, False, "cpu", run("features"))
-    stages.costvolume(p["features"], p["ingest"], p["encoder"], FRAMES, p["cv"], False, False, "cpu",
+    synth(p["data"], cfg, False, False, False, run("synth"))
+    ingest(p["data"], None, None, p["ingest"], cfg, False, False, run("ingest"))
+    train_encoder(p["ingest"], p["encoder"], cfg, None, False, False, "cpu", run("train-encoder"))
+    features(p["ingest"], p["encoder"], p["features"], False, False, False, "cpu", run("features"))
+    costvolume(p["features"], p["ingest"], p["encoder"], FRAMES, p["cv"], False, False, "cpu",
                       run("costvolume"))
-    stages.train_head(p["cv"], p["ingest"], p["head"], None, cfg, None, False, False, "cpu", run("train"))
-    stages.evaluate(p["ingest"], p["eval"], "synth_val", p["cv"], p["head"], None, "cpu", run("eval"))
+    train_head(p["cv"], p["ingest"], p["head"], None, cfg, None, False, False, "cpu", run("train"))
+    evaluate(p["ingest"], p["eval"], "synth_val", p["cv"], p["head"], None, "cpu", run("eval"))
     for key in STORES:
         assert stores.state(p[key]) is True, key
     return p
@@ -111,17 +116,17 @@ def url_world(request, ref) -> dict:
          "errors": {}, "summaries": {}}
     cfg = ref["cfg"]
     steps = [
-        ("ingest", lambda: stages.ingest(ref["data"], None, None, p["ingest"], cfg, False, False, run("ingest"))),
-        ("train-encoder", lambda: stages.train_encoder(p["ingest"], p["encoder"], cfg, None, False, False, "cpu",
+        ("ingest", lambda: ingest(ref["data"], None, None, p["ingest"], cfg, False, False, run("ingest"))),
+        ("train-encoder", lambda: train_encoder(p["ingest"], p["encoder"], cfg, None, False, False, "cpu",
                                                        run("train-encoder"))),
         # the shared encoder (ref["encoder"]) from here on, so the stores compare with the plain-path ones
-        ("features", lambda: stages.features(p["ingest"], ref["encoder"], p["features"], False, False, False, "cpu",
+        ("features", lambda: features(p["ingest"], ref["encoder"], p["features"], False, False, False, "cpu",
                                              run("features"))),
-        ("costvolume", lambda: stages.costvolume(p["features"], p["ingest"], ref["encoder"], FRAMES, p["cv"], False,
+        ("costvolume", lambda: costvolume(p["features"], p["ingest"], ref["encoder"], FRAMES, p["cv"], False,
                                                  False, "cpu", run("costvolume"))),
-        ("train", lambda: stages.train_head(p["cv"], p["ingest"], p["head"], None, cfg, None, False, False, "cpu",
+        ("train", lambda: train_head(p["cv"], p["ingest"], p["head"], None, cfg, None, False, False, "cpu",
                                             run("train"))),
-        ("eval", lambda: stages.evaluate(p["ingest"], p["eval"], "synth_val", p["cv"], p["head"], None, "cpu",
+        ("eval", lambda: evaluate(p["ingest"], p["eval"], "synth_val", p["cv"], p["head"], None, "cpu",
                                          run("eval"))),
     ]
     for name, step in steps:

@@ -13,6 +13,7 @@ import tomllib
 import types
 import typing
 from dataclasses import dataclass, field
+from importlib.resources import files
 from pathlib import Path
 from typing import Literal
 
@@ -249,7 +250,6 @@ def shipped_config(name: str = DEFAULT_CONFIG) -> Path:
     source_tree = Path(__file__).resolve().parents[2] / "configs" / name  # running from a checkout
     if source_tree.is_file():
         return source_tree
-    from importlib.resources import files
 
     return Path(str(files("pipelines.configs") / name))
 

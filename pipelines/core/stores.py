@@ -21,6 +21,7 @@ import zarr.codecs
 from pipelines import __version__
 from pipelines.core.config import fingerprint
 from pipelines.core.contract import StageError, is_url, remove_path
+from pipelines.core.distributed import barrier
 
 STRING = np.dtypes.StringDType()
 _COMPRESSOR = zarr.codecs.ZstdCodec(level=3)
@@ -126,7 +127,6 @@ def open_output(url: str, mode: str, create: Callable[[str], zarr.Group],
 
 def _barrier() -> None:
     """Wait for the other torchrun ranks (torch is imported only here, so reading stores stays light)."""
-    from pipelines.core.distributed import barrier
 
     barrier()
 

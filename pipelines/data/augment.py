@@ -11,11 +11,14 @@
 from __future__ import annotations
 
 from collections.abc import Mapping
+from dataclasses import dataclass
 
+import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
 
+from pipelines.core.config import DataConfig
 from pipelines.core.geometry import BevGrid, rot_z
 
 
@@ -90,3 +93,47 @@ def augment_bev(volume: torch.Tensor, m: np.ndarray | torch.Tensor, grid: BevGri
     coords = F.affine_grid(theta, list(flat.shape), align_corners=False)  # B' x H x W x 2
     out = F.grid_sample(flat, coords, mode="bilinear", padding_mode="zeros", align_corners=False)
     return out.reshape(shape).to(volume.dtype)
+
+
+@dataclass(frozen=True)
+class ImageAug:
+    """One image transform: resize by ``scale``, crop at ``(x0, y0)``, optional flip, rotate by ``rotate_deg``."""
+
+    scale: float
+    x0: float
+    y0: float
+    flip: bool
+    rotate_deg: float
+
+
+def sample_image_aug(orig_hw: tuple[int, int], cfg: DataConfig, train: bool, rng: np.random.Generator) -> ImageAug:
+    """Random (train) or centred deterministic (test) augmentation for an image of ``orig_hw``."""
+    h_out, w_out = cfg.image_size
+    base = w_out / orig_hw[1]
+    scale = base * (1 + rng.uniform(*cfg.resize_jitter)) if train else base
+    new_h, new_w = orig_hw[0] * scale, orig_hw[1] * scale
+    y0 = new_h * (1 - cfg.crop_bottom) - h_out
+    x0 = rng.uniform(0, max(new_w - w_out, 0)) if train else (new_w - w_out) / 2
+    flip = bool(train and cfg.flip and rng.random() < 0.5)
+    rot = float(rng.uniform(-cfg.rotate_deg, cfg.rotate_deg)) if train else 0.0
+    return ImageAug(float(scale), float(x0), float(y0), flip, rot)
+
+
+def image_aug_matrix(aug: ImageAug, out_hw: tuple[int, int]) -> np.ndarray:
+    """3x3 pixel transform (original -> network image) for ``aug``; pixel centres at integer coordinates."""
+    h, w = out_hw
+    m = np.array([[aug.scale, 0, 0.5 * aug.scale - 0.5 - aug.x0],
+                  [0, aug.scale, 0.5 * aug.scale - 0.5 - aug.y0], [0, 0, 1]])
+    if aug.flip:
+        m = np.array([[-1.0, 0, w - 1], [0, 1, 0], [0, 0, 1]]) @ m
+    if aug.rotate_deg:
+        c = np.array([(w - 1) / 2, (h - 1) / 2])
+        r = cv2.getRotationMatrix2D((float(c[0]), float(c[1])), aug.rotate_deg, 1.0)
+        m = np.vstack([r, [0, 0, 1]]) @ m
+    return m
+
+
+def warp_image(img: np.ndarray, ida: np.ndarray, out_hw: tuple[int, int]) -> np.ndarray:
+    """Original image ``H0 x W0 x 3`` -> network image ``H x W x 3`` through ``ida``."""
+    return cv2.warpAffine(img, ida[:2], (out_hw[1], out_hw[0]), flags=cv2.INTER_LINEAR,
+                          borderMode=cv2.BORDER_CONSTANT)

@@ -7,85 +7,19 @@ cam2bev``) and to the boxes. zarr is opened lazily in each process (DataLoader w
 """
 from __future__ import annotations
 
-import os
-from dataclasses import dataclass
-from pathlib import Path
-
-import cv2
 import numpy as np
 import torch
 
-from pipelines.core import stores
 from pipelines.core.config import DataConfig
-from pipelines.core.contract import StageError
-from pipelines.data.augment import augment_boxes, random_bev_augment
-from pipelines.data.vocabulary import CAMERAS
+from pipelines.data.augment import augment_boxes, image_aug_matrix, random_bev_augment, sample_image_aug, warp_image
+from pipelines.data.reader import IngestReader
 from pipelines.model.stereo import curr2prev_transforms
 
 IMAGE_MEAN = np.array([123.675, 116.28, 103.53], dtype=np.float32)
 IMAGE_STD = np.array([58.395, 57.12, 57.375], dtype=np.float32)
-SAMPLE_KEYS = ("scene", "frame", "scene_start", "prev", "timestamp", "split", "lidar_ego2global",
-               "cam_intrinsic", "cam_sensor2ego", "cam_ego2global", "cam2bev", "image_path", "image_hw")
-BOX_KEYS = ("center", "size", "yaw", "velocity", "label")
 
 
 # ----------------------------------------------------------------------------- image augmentation
-@dataclass(frozen=True)
-class ImageAug:
-    """One image transform: resize by ``scale``, crop at ``(x0, y0)``, optional flip, rotate by ``rotate_deg``."""
-
-    scale: float
-    x0: float
-    y0: float
-    flip: bool
-    rotate_deg: float
-
-
-def sample_image_aug(orig_hw: tuple[int, int], cfg: DataConfig, train: bool, rng: np.random.Generator) -> ImageAug:
-    """Random (train) or centred deterministic (test) augmentation for an image of ``orig_hw``."""
-    h_out, w_out = cfg.image_size
-    base = w_out / orig_hw[1]
-    scale = base * (1 + rng.uniform(*cfg.resize_jitter)) if train else base
-    new_h, new_w = orig_hw[0] * scale, orig_hw[1] * scale
-    y0 = new_h * (1 - cfg.crop_bottom) - h_out
-    x0 = rng.uniform(0, max(new_w - w_out, 0)) if train else (new_w - w_out) / 2
-    flip = bool(train and cfg.flip and rng.random() < 0.5)
-    rot = float(rng.uniform(-cfg.rotate_deg, cfg.rotate_deg)) if train else 0.0
-    return ImageAug(float(scale), float(x0), float(y0), flip, rot)
-
-
-def image_aug_matrix(aug: ImageAug, out_hw: tuple[int, int]) -> np.ndarray:
-    """3x3 pixel transform (original -> network image) for ``aug``; pixel centres at integer coordinates."""
-    h, w = out_hw
-    m = np.array([[aug.scale, 0, 0.5 * aug.scale - 0.5 - aug.x0],
-                  [0, aug.scale, 0.5 * aug.scale - 0.5 - aug.y0], [0, 0, 1]])
-    if aug.flip:
-        m = np.array([[-1.0, 0, w - 1], [0, 1, 0], [0, 0, 1]]) @ m
-    if aug.rotate_deg:
-        c = np.array([(w - 1) / 2, (h - 1) / 2])
-        r = cv2.getRotationMatrix2D((float(c[0]), float(c[1])), aug.rotate_deg, 1.0)
-        m = np.vstack([r, [0, 0, 1]]) @ m
-    return m
-
-
-def rig_inputs(image_size: tuple[int, int], cameras: tuple[str, ...] = CAMERAS) -> tuple[np.ndarray, ...]:
-    """The embedded nuScenes rig as network inputs of ``image_size`` (H, W), for benchmarks and tests: intrinsics
-    (1600 x 900) ``[n, 3, 3]``, sensor2ego ``[n, 4, 4]`` and the test-time image transform ``[n, 3, 3]``."""
-    from pipelines.synth.world import load_rig
-
-    by_name = {c.name: c for c in load_rig(1.0).cameras}
-    cams = [by_name[c] for c in cameras]
-    aug = sample_image_aug((cams[0].height, cams[0].width), DataConfig(image_size=tuple(image_size)), False,
-                           np.random.default_rng(0))
-    ida = image_aug_matrix(aug, tuple(image_size))
-    return (np.stack([c.intrinsic for c in cams]), np.stack([c.sensor2ego for c in cams]),
-            np.broadcast_to(ida, (len(cams), 3, 3)).copy())
-
-
-def warp_image(img: np.ndarray, ida: np.ndarray, out_hw: tuple[int, int]) -> np.ndarray:
-    """Original image ``H0 x W0 x 3`` -> network image ``H x W x 3`` through ``ida``."""
-    return cv2.warpAffine(img, ida[:2], (out_hw[1], out_hw[0]), flags=cv2.INTER_LINEAR,
-                          borderMode=cv2.BORDER_CONSTANT)
 
 
 def normalise_image(img: np.ndarray) -> np.ndarray:
@@ -107,52 +41,6 @@ def depth_targets(uvd: np.ndarray, ida: np.ndarray, out_hw: tuple[int, int], str
 
 
 # ----------------------------------------------------------------------------- store access
-class IngestReader:
-    """Row access to an ingest store, opened lazily per process (safe across DataLoader forks)."""
-
-    def __init__(self, url: str, dataroot: str | None = None) -> None:
-        self.url = url
-        group = stores.require_complete(url, "ingest", "sfcli ingest DATAROOT --out " + url)
-        self.num_samples = int(group.attrs["num_samples"])
-        self.dataroot = Path(dataroot or group.attrs["dataroot"])
-        self.fingerprint = group.attrs["fingerprint"]
-        self.splits = list(group.attrs.get("splits", []))
-        self._pid, self._group, self._cache = -1, None, {}
-
-    def _open(self):
-        if self._pid != os.getpid():
-            self._group, self._pid = stores.open_store(self.url), os.getpid()
-            self._cache = {k: stores.ragged_offsets(self._group, k) for k in ("boxes/center", "depth/uvd")}
-        return self._group
-
-    def column(self, key: str) -> np.ndarray:
-        """A whole ``samples/<key>`` column ``[N, ...]``."""
-        return np.asarray(self._open()[f"samples/{key}"][:])
-
-    def sample(self, row: int) -> dict[str, np.ndarray]:
-        """Calibration, poses and paths of one keyframe row."""
-        g = self._open()
-        return {k: np.asarray(g[f"samples/{k}"][row]) for k in SAMPLE_KEYS}
-
-    def boxes(self, row: int) -> dict[str, np.ndarray]:
-        """GT boxes (BEV frame) of one row: center [M,3], size [M,3], yaw [M], velocity [M,2], label [M]."""
-        g = self._open()
-        off = self._cache["boxes/center"]
-        return {k: np.asarray(g[f"boxes/{k}/values"][int(off[row]):int(off[row + 1])]) for k in BOX_KEYS}
-
-    def lidar_depth(self, row: int, cam: int, num_cams: int) -> np.ndarray:
-        """LiDAR depth targets ``[P, 3]`` (u, v, depth) of one camera of one row."""
-        g = self._open()
-        off, r = self._cache["depth/uvd"], row * num_cams + cam
-        return np.asarray(g["depth/uvd/values"][int(off[r]):int(off[r + 1])])
-
-    def image(self, rel_path: str) -> np.ndarray:
-        """RGB uint8 image ``H x W x 3`` at ``rel_path`` under the dataroot."""
-        path = self.dataroot / str(rel_path)
-        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if img is None:
-            raise StageError(f"{path}: missing or unreadable image; check the dataroot or rerun `sfcli ingest`")
-        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
 # ----------------------------------------------------------------------------- phase-1 pairs

@@ -6,17 +6,10 @@ resamples whole volumes and moves the boxes with the same 4x4.
 """
 from __future__ import annotations
 
-import os
-
-import numpy as np
 import torch
 from torch import Tensor, nn
 
-from pipelines.core import stores
-from pipelines.core.config import Config, DataConfig
-from pipelines.data.augment import augment_bev, augment_boxes, random_bev_augment
-from pipelines.data.pairs import IngestReader
-from pipelines.evaluation.decode import decode
+from pipelines.core.config import Config
 from pipelines.model.bev import BevEncoder
 from pipelines.model.encoder import bev_grid
 from pipelines.model.head import CenterPointHead, build_targets, centerpoint_loss
@@ -78,59 +71,3 @@ def phase2_loss(model: HeadModel, batch: dict) -> tuple[Tensor, dict[str, float]
     return det["total"], {"loss_heatmap": float(det["heatmap"].detach()), "loss_bbox": float(det["bbox"].detach())}
 
 
-class VolumeDataset(torch.utils.data.Dataset):
-    """``dataset[(index, epoch)]`` -> one cached volume, its ages and its (augmented) GT boxes."""
-
-    def __init__(self, costvolume: str, ingest: str, rows: np.ndarray, cfg: Config, train: bool, seed: int = 0):
-        self.costvolume, self.ingest, self.rows = costvolume, ingest, rows
-        self.data_cfg: DataConfig = cfg.data
-        self.grid, self.train, self.seed = bev_grid(cfg), train, seed
-        self.reader = IngestReader(ingest)  # GT boxes, opened lazily per process
-        self._pid = -1
-
-    def __len__(self) -> int:
-        return len(self.rows)
-
-    def _open(self) -> None:
-        if self._pid != os.getpid():  # zarr's event loop does not survive fork: open in each worker
-            self._cv = stores.open_store(self.costvolume)
-            self._ages = np.asarray(self._cv["ages"][:], np.float32)
-            self._pid = os.getpid()
-
-    def __getitem__(self, key: tuple[int, int]) -> dict:
-        self._open()
-        index, epoch = key
-        row = int(self.rows[index])
-        volume = torch.from_numpy(np.asarray(self._cv["volume"][row], np.float32))  # (T+1) x C x H x W
-        boxes = self.reader.boxes(row)
-        if self.train:
-            m = self._bev_aug(np.random.default_rng([self.seed, epoch, row]))
-            volume, boxes = augment_bev(volume, m, self.grid), augment_boxes(boxes, m)
-        return {"volume": volume, "ages": torch.from_numpy(self._ages[row]),
-                "boxes": {k: v[: self.data_cfg.max_boxes] for k, v in boxes.items()}, "row": row}
-
-    def _bev_aug(self, rng: np.random.Generator) -> np.ndarray:
-        c = self.data_cfg
-        rot = np.deg2rad(c.bev_rotate_deg)
-        flip = 0.5 if c.bev_flip else 0.0
-        return random_bev_augment(rng, (-rot, rot), c.bev_scale, flip, flip)
-
-
-def collate_volumes(items: list[dict]) -> dict:
-    """Stack volumes and ages; boxes stay a list of per-sample dicts."""
-    return {"volume": torch.stack([it["volume"] for it in items]), "ages": torch.stack([it["ages"] for it in items]),
-            "boxes": [it["boxes"] for it in items], "row": torch.tensor([it["row"] for it in items])}
-
-
-@torch.no_grad()
-def predict(model: HeadModel, dataset: VolumeDataset, batch_size: int, device: torch.device,
-            progress=lambda it, n: it) -> list[dict[str, np.ndarray]]:
-    """Decoded BEV-frame boxes (numpy dicts, best first) for every row of ``dataset``, in order."""
-    model.eval()
-    out: list[dict[str, np.ndarray]] = []
-    starts = range(0, len(dataset), batch_size)
-    for s in progress(starts, len(starts)):
-        batch = collate_volumes([dataset[(i, 0)] for i in range(s, min(s + batch_size, len(dataset)))])
-        preds = model({"volume": batch["volume"].to(device), "ages": batch["ages"].to(device)})
-        out += [{k: v.cpu().numpy() for k, v in d.items()} for d in decode(preds, model.grid)]
-    return out

@@ -44,6 +44,13 @@ from pipelines.core.distributed import shard_scenes
 from pipelines.core.geometry import BevGrid, invert_transform
 from pipelines.model.bev import FrameBevLayers
 from pipelines.model.splat import depth_bin_centres, plan_splat, splat
+from pipelines.stages.common import (
+    claim_shared_output,
+    data_shard,
+    load_stage_checkpoint,
+    save_config_beside,
+    stored_config,
+)
 
 STAGE = "costvolume"
 PREFIX = "bev_layers."
@@ -436,3 +443,21 @@ def report(run: StageRun, group: zarr.Group, written: int, frames: int, wall_s: 
             "bytes_stored": run.bytes_written, "wall_s": round(wall_s, 3),
             "samples_per_s": round(written / wall_s, 3) if wall_s > 0 else None,
             "phases_s": {k: round(v, 3) for k, v in run.phases.items()}}
+
+
+def costvolume(features_url: str, ingest_url: str, checkpoint: Path, frames: int, out: str, overwrite: bool,
+               resume: bool, device: str, run: StageRun, shard: str | None = None) -> dict:
+    """``sfcli costvolume --frames T``: per sample the current BEV map plus T warped previous ones.
+
+    ``shard`` ``"i/n"``: only scenes ``i, i + n, ...`` (torchrun ranks split the scenes by themselves); the process
+    finishing last marks the store complete.
+    """
+
+    ckpt = load_stage_checkpoint(Path(checkpoint), "encoder", "sfcli train --stage encoder")
+    cfg = stored_config(ckpt["config"])
+    part, world, dev = data_shard(shard, device, run)
+    mode = claim_shared_output(out, overwrite, resume, part, world)
+    run_costvolume(features_url, ingest_url, Path(checkpoint), frames, out, cfg, run, mode, part, str(dev))
+    if world.main:
+        save_config_beside(out, cfg)
+    return run.print_summary()

@@ -26,10 +26,12 @@ import torch
 import zarr
 from rich.table import Table
 
-from pipelines.core.contract import StageError, StageRun, console, dir_bytes
+from pipelines.core import stores
+from pipelines.core.contract import StageError, StageRun, claim_output, console, dir_bytes
 from pipelines.core.stores import ragged_offsets, require_complete
+from pipelines.data.volumes import VolumeDataset, collate_volumes
 from pipelines.evaluation import plots
-from pipelines.evaluation.decode import attribute_names, global_boxes
+from pipelines.evaluation.decode import attribute_names, decode, global_boxes
 from pipelines.evaluation.metrics import (
     ATTRIBUTE_INDEX,
     TP_METRICS,
@@ -38,9 +40,11 @@ from pipelines.evaluation.metrics import (
     EvalBoxes,
     MetricData,
     RackBoxes,
-    evaluate,
 )
+from pipelines.evaluation.metrics import evaluate as score_detections
 from pipelines.evaluation.submission import DEFAULT_META, load_submission, write_metrics, write_submission
+from pipelines.model.fusion import HeadModel
+from pipelines.stages.common import load_stage_checkpoint, open_costvolume, pick_device, stored_config
 
 # Split names the devkit maps to its own scene lists (``nuscenes.utils.splits.create_splits_scenes``).
 PREDEFINED_SPLITS = ("train", "val", "test", "mini_train", "mini_val", "train_detect", "train_track")
@@ -234,7 +238,7 @@ def run_eval(ingest_url: str, out_dir: Path, split: str | None, run: StageRun,
         pred = devkit_box_order(pred, name)
     run.say(f"{len(tokens)} samples of split {name}: {len(gt)} GT boxes, {len(pred)} predictions")
     with run.phase("metric"):
-        metrics, data = evaluate(gt, racks, pred, ego, cfg)
+        metrics, data = score_detections(gt, racks, pred, ego, cfg)
         write_metrics(out_dir, metrics, data, meta)
     with run.phase("plots"):
         write_plots(out_dir, metrics, data)
@@ -255,3 +259,51 @@ def _finish(run: StageRun, summary: dict, n: int, out_dir: Path) -> None:
     run.bytes_written = dir_bytes(out_dir)
     run.extra.update({"mAP": f"{summary['mean_ap']:.4f}", "NDS": f"{summary['nd_score']:.4f}",
                       "outputs": str(out_dir)})
+
+
+def evaluate(ingest_url: str, out_dir: Path, split: str | None, costvolume_url: str | None,
+             checkpoint: Path | None, submission: Path | None, device: str, run: StageRun,
+             overwrite: bool = False) -> dict:
+    """``sfcli eval``: a head checkpoint on a costvolume store, or any submission file, against ingest GT."""
+
+    if (submission is None) == (checkpoint is None):
+        raise StageError("pass either --checkpoint (with --costvolume) or --submission")
+    out_dir = Path(out_dir)
+    claim_output(out_dir, overwrite, False, True if (out_dir / "metrics_summary.json").is_file() else None)
+    if submission is not None:
+        summary = run_eval(ingest_url, out_dir, split, run, submission=Path(submission))
+        return {"metrics": summary, **run.print_summary()}
+    if costvolume_url is None:
+        raise StageError("--costvolume is required with --checkpoint")
+    cv = open_costvolume(costvolume_url, ingest_url)
+    ckpt = load_stage_checkpoint(Path(checkpoint), "head", "sfcli train --costvolume ...")
+    if ckpt["frames"] != int(cv.attrs["frames"]):
+        raise StageError(f"{checkpoint}: trained on {ckpt['frames']} history frames, {costvolume_url} has "
+                         f"{cv.attrs['frames']}; rerun `sfcli costvolume --frames {ckpt['frames']}` and evaluate "
+                         f"on that store")
+    cfg = stored_config(ckpt["config"])
+    dev = pick_device(device)
+    model = HeadModel(cfg, ckpt["frames"]).to(dev)
+    model.load_state_dict(ckpt["ema"] if ckpt.get("ema") else ckpt["model"])
+    rows = split_samples(stores.open_store(ingest_url), split)
+    ds = VolumeDataset(costvolume_url, ingest_url, rows, cfg, train=False)
+    with run.phase("predict"):
+        preds = predict(model, ds, cfg.train.batch_size, dev, lambda it, n: run.track(it, n, "batches"))
+    with run.phase("metric"):
+        summary = run_eval(ingest_url, out_dir, split, run, preds=preds)
+    run.items, run.item_name = len(rows), "samples"
+    return {"metrics": summary, **run.print_summary()}
+
+
+@torch.no_grad()
+def predict(model: HeadModel, dataset: VolumeDataset, batch_size: int, device: torch.device,
+            progress=lambda it, n: it) -> list[dict[str, np.ndarray]]:
+    """Decoded BEV-frame boxes (numpy dicts, best first) for every row of ``dataset``, in order."""
+    model.eval()
+    out: list[dict[str, np.ndarray]] = []
+    starts = range(0, len(dataset), batch_size)
+    for s in progress(starts, len(starts)):
+        batch = collate_volumes([dataset[(i, 0)] for i in range(s, min(s + batch_size, len(dataset)))])
+        preds = model({"volume": batch["volume"].to(device), "ages": batch["ages"].to(device)})
+        out += [{k: v.cpu().numpy() for k, v in d.items()} for d in decode(preds, model.grid)]
+    return out

@@ -15,17 +15,30 @@ features are kept from the previous step (a scene's first frame matches against 
 """
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 import torch
 import zarr
+from rich.table import Table
 
 from pipelines.core import stores
-from pipelines.core.config import Config, config_to_dict
-from pipelines.core.contract import StageError, StageRun, human_bytes
+from pipelines.core.config import Config, config_from_dict, config_to_dict
+from pipelines.core.contract import StageError, StageRun, console, human_bytes, is_url
 from pipelines.core.distributed import shard_scenes
-from pipelines.data.pairs import IngestReader, PairDataset
+from pipelines.data.pairs import PairDataset
+from pipelines.data.reader import IngestReader
 from pipelines.model.encoder import STRIDE, EncoderModel
 from pipelines.model.stereo import PrevFrame
+from pipelines.stages.common import (
+    claim_shared_output,
+    data_shard,
+    load_stage_checkpoint,
+    save_config_beside,
+    split_rows,
+    stored_config,
+)
 
 
 def feature_shape(cfg: Config) -> tuple[int, int]:
@@ -95,7 +108,6 @@ def run_features(ingest: str, ckpt: dict, out: str, mode: str, run: StageRun,
     ``mode``: a :func:`pipelines.core.stores.open_output` mode; ``shard = (i, n)``: only scenes ``i, i + n, ...``.
     Whichever process finds every row done after its own marks the store complete.
     """
-    from pipelines.core.config import config_from_dict
 
     cfg = config_from_dict(ckpt["config"], "checkpoint config")
     reader = IngestReader(ingest)
@@ -170,8 +182,6 @@ def depth_metrics(pred: np.ndarray, target: np.ndarray) -> dict[str, dict[str, f
 @torch.no_grad()
 def depth_report(ingest: str, ckpt: dict, device: torch.device, run: StageRun, split: str | None = None) -> dict:
     """Depth (centre of the most probable bin) vs LiDAR at stride 16, mono only and mono + stereo, same weights."""
-    from pipelines.core.config import config_from_dict
-    from pipelines.stages.common import split_rows
 
     cfg = config_from_dict(ckpt["config"], "checkpoint config")
     reader = IngestReader(ingest)
@@ -198,10 +208,6 @@ def depth_report(ingest: str, ckpt: dict, device: torch.device, run: StageRun, s
 
 
 def _print_depth_report(report: dict, run: StageRun) -> None:
-    from rich.table import Table
-
-    from pipelines.core.contract import console
-
     if run.quiet:
         return
     t = Table("model", "band", "abs-rel", "RMSE (m)", "δ<1.25", "points", title="depth vs LiDAR (stride 16)")
@@ -210,3 +216,31 @@ def _print_depth_report(report: dict, run: StageRun) -> None:
             t.add_row(name, band, f"{m['abs_rel']:.3f}", f"{m['rmse']:.2f}", f"{m['delta_1.25']:.3f}",
                       str(m["points"]))
     console.print(t)
+
+
+def features(ingest_url: str, checkpoint: Path, out: str, report: bool, overwrite: bool, resume: bool,
+             device: str, run: StageRun, shard: str | None = None) -> dict:
+    """``sfcli features``: per-frame context and depth of every keyframe into features.zarr (+ depth report).
+
+    With ``report`` and a complete ``out``, only the depth report runs. ``shard`` ``"i/n"``: only scenes
+    ``i, i + n, ...`` (torchrun ranks split the scenes by themselves); the process finishing last marks the store
+    complete and writes the report.
+    """
+
+    ckpt = load_stage_checkpoint(Path(checkpoint), "encoder", "sfcli train --stage encoder")
+    stores.require_complete(ingest_url, "ingest", "sfcli ingest DATAROOT --out " + ingest_url)
+    part, world, dev = data_shard(shard, device, run)
+    if not (report and not overwrite and stores.state(out)):  # (under --overwrite rank 0 may be deleting out)
+        mode = claim_shared_output(out, overwrite, resume, part, world)
+        run_features(ingest_url, ckpt, out, mode, run, dev, part)
+        if world.main:
+            save_config_beside(out, stored_config(ckpt["config"]))
+        run.bytes_written = stores.stored_bytes(stores.open_store(out))
+    if report and world.main and stores.state(out):
+        with run.phase("depth report"):
+            table = depth_report(ingest_url, ckpt, dev, run)
+        path = Path(str(out) + ".depth-report.json") if not is_url(out) else None
+        if path:
+            path.write_text(json.dumps(table, indent=2))
+            run.extra["depth report"] = str(path)
+    return run.print_summary()

@@ -61,8 +61,9 @@ from pathlib import Path
 import numpy as np
 import zarr
 
+from pipelines.core import stores
 from pipelines.core.config import Config, config_to_dict
-from pipelines.core.contract import StageRun, human_bytes
+from pipelines.core.contract import StageError, StageRun, claim_output, human_bytes
 from pipelines.core.geometry import apply_transform, cam2bev, invert_transform, quat_to_matrix, yaw_of_matrix
 from pipelines.core.stores import STRING, RaggedAppender, create_store, finalize, put, put_ragged, stored_bytes
 from pipelines.data.tables import (
@@ -78,6 +79,7 @@ from pipelines.data.tables import (
     select_scenes,
 )
 from pipelines.data.vocabulary import ATTRIBUTE_NAMES, CAMERAS, CATEGORY_TO_DETECTION, CLASS_INDEX, DETECTION_CLASSES
+from pipelines.stages.common import save_config_beside
 
 
 def run_ingest(dataroot: Path, version: str, split: str | None, out: str, cfg: Config, run: StageRun) -> dict:
@@ -254,3 +256,28 @@ def write_depth(group: zarr.Group, ds: Dataset, frames: Frames, cfg: Config, run
             writer.add(depth_targets(points, lidar2cam[n, c], frames.intrinsic[n, c], frames.hw[n, c],
                                      cfg.ingest.min_depth, cfg.ingest.max_depth))
     return writer.close()
+
+
+def detect_version(dataroot: Path) -> str:
+    """The one table version under ``dataroot`` (a folder holding scene.json); several or none is an error."""
+    if not dataroot.is_dir():
+        raise StageError(f"{dataroot}: dataset root not found")
+    found = sorted(p.name for p in dataroot.iterdir() if (p / "scene.json").is_file())
+    if len(found) != 1:
+        what = "no table folder (<version>/scene.json)" if not found else f"several versions {found}"
+        raise StageError(f"{dataroot}: {what}; pass --version")
+    return found[0]
+
+
+def ingest(dataroot: Path, version: str | None, split: str | None, out: str, cfg: Config, overwrite: bool,
+           resume: bool, run: StageRun) -> dict:
+    """``sfcli ingest``: index a nuScenes-format dataset into ``out`` (a zarr store)."""
+    dataroot = Path(dataroot)
+    version = version or detect_version(dataroot)
+    claim_output(out, overwrite, resume, stores.state(out))
+
+    stats = run_ingest(dataroot, version, split, out, cfg, run)
+    save_config_beside(out, cfg)
+    run.bytes_written = stores.stored_bytes(stores.open_store(out))
+    run.extra.update({k: v for k, v in stats.items() if isinstance(v, (int, float, str, dict))})
+    return run.print_summary()

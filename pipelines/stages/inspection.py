@@ -10,6 +10,7 @@ from rich.console import Console
 from rich.table import Table
 
 from pipelines.core import stores
+from pipelines.core.checkpoint import load_checkpoint
 from pipelines.core.contract import StageError, human_bytes, is_url
 
 _out = Console()
@@ -67,7 +68,6 @@ def describe_store(group: zarr.Group, path: str) -> dict:
 
 def describe_checkpoint(path: Path) -> dict:
     """Metadata of a checkpoint saved by this project (loaded with ``weights_only=True``)."""
-    from pipelines.core.checkpoint import load_checkpoint
 
     ckpt = load_checkpoint(path)
     state = ckpt.get("model", ckpt.get("state_dict", {}))

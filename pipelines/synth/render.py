@@ -17,9 +17,10 @@ import numpy as np
 
 from pipelines.core.config import SynthConfig
 from pipelines.core.geometry import rot_z
+from pipelines.data.rig import Camera, load_rig
 from pipelines.data.vocabulary import CAMERAS
 from pipelines.synth import ground, shapes
-from pipelines.synth.world import Camera, World, build_world, load_rig, scene_time, sensor_timestamps
+from pipelines.synth.world import World, build_world, scene_time, sensor_timestamps
 
 NEAR = 0.05                      # m, closest hit along a ray
 GROUND, SKY = -1, -2             # hit ids besides part indices

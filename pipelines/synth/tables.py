@@ -23,10 +23,11 @@ import numpy as np
 from pipelines.core.config import SynthConfig
 from pipelines.core.contract import StageError, StageRun
 from pipelines.core.geometry import apply_transform, make_transform, points_in_boxes, quat_to_yaw, yaw_to_quat
+from pipelines.data.rig import Rig, load_rig
 from pipelines.data.vocabulary import ATTRIBUTES, CAMERAS, CATEGORIES, LIDAR, VISIBILITY
 from pipelines.synth import ground
 from pipelines.synth.render import render_camera, render_lidar
-from pipelines.synth.world import Rig, Thing, World, build_world, load_rig, scene_time, sensor_timestamps
+from pipelines.synth.world import Thing, World, build_world, scene_time, sensor_timestamps
 
 TABLES = ("attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map", "sample",
           "sample_annotation", "sample_data", "scene", "sensor", "visibility")

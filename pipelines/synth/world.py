@@ -9,22 +9,18 @@ y to its left (width), z up, origin at the centre of its box.
 from __future__ import annotations
 
 import functools
-import json
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
-from pipelines import rig_path
 from pipelines.core.config import SynthConfig
-from pipelines.core.geometry import make_transform, quat_to_matrix, rot_z, scale_intrinsic
+from pipelines.core.geometry import make_transform, rot_z
 from pipelines.data.vocabulary import CAMERAS, CATEGORY_TO_DETECTION
 from pipelines.synth import ground, layout, shapes
 from pipelines.synth.layout import Thing
 from pipelines.synth.road import KEYFRAME_DT, CrossSection, Path, Plan, SpeedProfile, plan_route, scene_rng
 
-LIDAR_PERIOD = 0.05        # s per LIDAR_TOP revolution (20 Hz); its timestamp marks the end of the sweep
-SWEEP_START_YAW = np.pi / 2  # ego-frame azimuth where a sweep begins; it turns clockwise (like nuScenes)
 TIME_BASE_US = 1533081600000000   # 2018-08-01 00:00 UTC; scene s starts an hour after scene s - 1
 TIME_LEAD = 1.0                    # s between a scene's base timestamp and its first keyframe
 
@@ -43,59 +39,6 @@ def sensor_timestamps(scene: int, frame: int, time_offset: float, sweeps: int) -
     """Timestamps of a sensor at keyframe ``frame`` (first) and its ``sweeps`` sweeps before the next one."""
     t0 = frame * KEYFRAME_DT + time_offset
     return [timestamp_us(scene, t0 + j * KEYFRAME_DT / (sweeps + 1)) for j in range(sweeps + 1)]
-
-
-# ----------------------------------------------------------------------------- sensor rig
-@dataclass(frozen=True)
-class Camera:
-    name: str
-    translation: list[float]     # sensor -> ego, as in the rig file
-    rotation: list[float]        # [w, x, y, z]
-    intrinsic: np.ndarray        # 3 x 3 for the rendered size
-    width: int
-    height: int
-    time_offset: float           # s relative to the LIDAR_TOP timestamp of the same sweep
-
-    @property
-    def sensor2ego(self) -> np.ndarray:
-        return make_transform(np.array(self.translation), np.array(self.rotation))
-
-
-@dataclass(frozen=True)
-class Rig:
-    cameras: tuple[Camera, ...]
-    lidar_translation: list[float]
-    lidar_rotation: list[float]
-
-    @property
-    def lidar2ego(self) -> np.ndarray:
-        return make_transform(np.array(self.lidar_translation), np.array(self.lidar_rotation))
-
-    def camera(self, name: str) -> Camera:
-        return next(c for c in self.cameras if c.name == name)
-
-
-def camera_time_offset(rotation: list[float]) -> float:
-    """When the sweep passes the camera's optical axis, relative to the sweep's end (s, in (-0.05, 0])."""
-    axis = quat_to_matrix(np.array(rotation))[:, 2]
-    yaw = np.arctan2(axis[1], axis[0])
-    return float(-LIDAR_PERIOD + LIDAR_PERIOD * (np.mod(SWEEP_START_YAW - yaw, 2 * np.pi) / (2 * np.pi)))
-
-
-@functools.lru_cache(maxsize=8)
-def load_rig(image_scale: float) -> Rig:
-    """The nuScenes rig with intrinsics scaled to ``round(1600 s) x round(900 s)`` images."""
-    data = json.loads(open(rig_path()).read())
-    w0, h0 = data["image_size"]
-    width, height = int(round(w0 * image_scale)), int(round(h0 * image_scale))
-    cams = []
-    for name in CAMERAS:
-        c = data["cameras"][name]
-        k = scale_intrinsic(np.array(c["camera_intrinsic"]), width / w0, height / h0)
-        cams.append(Camera(name, c["translation"], c["rotation"], k, width, height,
-                           camera_time_offset(c["rotation"])))
-    lidar = data["lidar"]["LIDAR_TOP"]
-    return Rig(tuple(cams), lidar["translation"], lidar["rotation"])
 
 
 # ----------------------------------------------------------------------------- things

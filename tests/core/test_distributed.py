@@ -20,7 +20,12 @@ from pipelines.core.checkpoint import load_checkpoint
 from pipelines.core.config import config_to_toml, load_config
 from pipelines.core.contract import StageRun
 from pipelines.core.distributed import SyncBatchNorm, World, scene_partition, sync_batchnorm
-from pipelines.stages import common as stages
+from pipelines.stages.common import split_rows
+from pipelines.stages.costvolume import costvolume
+from pipelines.stages.features import features
+from pipelines.stages.ingest import ingest
+from pipelines.stages.synth import synth
+from pipelines.stages.train import _with_model_of, train_encoder, train_plan
 
 Q = dict(quiet=True)
 B = 2  # batch per rank
@@ -55,11 +60,11 @@ def w(tmp_path_factory) -> dict:
     p["config"].write_text(config_to_toml(cfg))
     p["one_step"] = root / "one-step.toml"
     p["one_step"].write_text(config_to_toml(small_config(load_config(REPO / "configs" / "tiny.toml"), steps=1)))
-    stages.synth(root / "data", cfg, False, False, False, StageRun("synth", **Q))
-    stages.ingest(root / "data", None, None, p["ingest"], cfg, False, False, StageRun("ingest", **Q))
-    stages.train_encoder(p["ingest"], p["encoder"], cfg, None, False, False, "cpu", StageRun("t", **Q))
-    stages.features(p["ingest"], p["encoder"], p["features"], False, False, False, "cpu", StageRun("f", **Q))
-    stages.costvolume(p["features"], p["ingest"], p["encoder"], 1, p["cv"], False, False, "cpu", StageRun("c", **Q))
+    synth(root / "data", cfg, False, False, False, StageRun("synth", **Q))
+    ingest(root / "data", None, None, p["ingest"], cfg, False, False, StageRun("ingest", **Q))
+    train_encoder(p["ingest"], p["encoder"], cfg, None, False, False, "cpu", StageRun("t", **Q))
+    features(p["ingest"], p["encoder"], p["features"], False, False, False, "cpu", StageRun("f", **Q))
+    costvolume(p["features"], p["ingest"], p["encoder"], 1, p["cv"], False, False, "cpu", StageRun("c", **Q))
     return p
 
 
@@ -192,16 +197,17 @@ def assert_state_close(got: dict, want: dict) -> None:
 
 
 def encoder_reference(w, steps: int) -> tuple[torch.nn.Module, list[float]]:
-    from pipelines.data.pairs import IngestReader, PairDataset, collate_pairs
+    from pipelines.data.pairs import PairDataset, collate_pairs
+    from pipelines.data.reader import IngestReader
     from pipelines.model.encoder import STRIDE, EncoderModel, phase1_loss
 
     cfg = w["cfg"]
     reader = IngestReader(w["ingest"])
-    rows = stages.split_rows(reader.column("split"), reader.splits, None, "train")
+    rows = split_rows(reader.column("split"), reader.splits, None, "train")
     torch.manual_seed(cfg.train_encoder.seed)
     model = EncoderModel(cfg)
     ds = PairDataset(reader, rows, cfg.data, STRIDE, train=True, seed=cfg.train_encoder.seed)
-    plan = dataclasses.replace(stages.train_plan(cfg.train_encoder), steps=steps)
+    plan = dataclasses.replace(train_plan(cfg.train_encoder), steps=steps)
     return model, reference_steps(model, ds, collate_pairs, phase1_loss, plan, reader.column("scene")[rows], steps)
 
 
@@ -227,20 +233,21 @@ def test_torchrun_encoder_later_steps_have_the_losses_of_one_process(w):
 
 
 def test_torchrun_head_two_ranks_equals_one_process_on_twice_the_batch(w):
-    from pipelines.model.fusion import HeadModel, VolumeDataset, collate_volumes, phase2_loss
+    from pipelines.data.volumes import VolumeDataset, collate_volumes
+    from pipelines.model.fusion import HeadModel, phase2_loss
 
     out = w["root"] / "head-ddp.pt"
     run_cli("train", "--costvolume", w["cv"], "--ingest", w["ingest"], "--out", str(out), "--config",
             str(w["one_step"]), "--device", "cpu", ranks=2)
     ckpt = load_checkpoint(out)
-    cfg = stages._with_model_of(w["cfg"], stores.open_store(w["cv"]))
+    cfg = _with_model_of(w["cfg"], stores.open_store(w["cv"]))
     ing = stores.open_store(w["ingest"])
-    rows = stages.split_rows(np.asarray(ing["samples/split"][:]), list(ing.attrs["splits"]), None, "train")
+    rows = split_rows(np.asarray(ing["samples/split"][:]), list(ing.attrs["splits"]), None, "train")
     torch.manual_seed(cfg.train.seed)
     model = HeadModel(cfg, 1)
     ds = VolumeDataset(w["cv"], w["ingest"], rows, cfg, train=True, seed=cfg.train.seed)
     losses = reference_steps(model, ds, collate_volumes, phase2_loss,
-                             dataclasses.replace(stages.train_plan(cfg.train), steps=1),
+                             dataclasses.replace(train_plan(cfg.train), steps=1),
                              np.asarray(ing["samples/scene"][:])[rows], steps=1)
     assert_state_close(ckpt["model"], model.state_dict())
     np.testing.assert_allclose(logged_losses(out), losses, rtol=1e-9)
@@ -271,11 +278,11 @@ def costvolume_args(w, out: str) -> list[str]:
 
 def test_features_two_shards_one_after_the_other_equal_one_process(w):
     out = str(w["root"] / "features-shards.zarr")
-    stages.features(w["ingest"], w["encoder"], out, False, False, False, "cpu", StageRun("f", **Q), shard="1/2")
+    features(w["ingest"], w["encoder"], out, False, False, False, "cpu", StageRun("f", **Q), shard="1/2")
     assert stores.state(out) is False  # the other shard's scenes are still missing
     done = stores.rows_done(stores.open_store(out))
     assert 0 < done.sum() < len(done)
-    stages.features(w["ingest"], w["encoder"], out, False, False, False, "cpu", StageRun("f", **Q), shard="0/2")
+    features(w["ingest"], w["encoder"], out, False, False, False, "cpu", StageRun("f", **Q), shard="0/2")
     assert stores.state(out) is True
     assert_same_stores(w["features"], out)
 
@@ -376,18 +383,18 @@ def test_torchrun_training_killed_then_resumed_equals_uninterrupted(w):
 
 def test_a_shard_of_another_encoder_or_frames_is_refused(w):
     out = str(w["root"] / "features-mixed.zarr")
-    stages.features(w["ingest"], w["encoder"], out, False, False, False, "cpu", StageRun("f", **Q), shard="0/2")
+    features(w["ingest"], w["encoder"], out, False, False, False, "cpu", StageRun("f", **Q), shard="0/2")
     other = w["root"] / "encoder-other.pt"
-    stages.train_encoder(w["ingest"], other, dataclasses.replace(w["cfg"], train_encoder=dataclasses.replace(
+    train_encoder(w["ingest"], other, dataclasses.replace(w["cfg"], train_encoder=dataclasses.replace(
         w["cfg"].train_encoder, steps=1)), None, False, False, "cpu", StageRun("t", **Q))
     with pytest.raises(distributed.StageError, match="another encoder"):
-        stages.features(w["ingest"], other, out, False, False, False, "cpu", StageRun("f", **Q), shard="1/2")
+        features(w["ingest"], other, out, False, False, False, "cpu", StageRun("f", **Q), shard="1/2")
     assert stores.state(out) is False
     cv = str(w["root"] / "cv-mixed.zarr")
-    stages.costvolume(w["features"], w["ingest"], w["encoder"], 1, cv, False, False, "cpu", StageRun("c", **Q),
+    costvolume(w["features"], w["ingest"], w["encoder"], 1, cv, False, False, "cpu", StageRun("c", **Q),
                       shard="0/2")
     with pytest.raises(distributed.StageError, match="frames differs"):
-        stages.costvolume(w["features"], w["ingest"], w["encoder"], 2, cv, False, False, "cpu", StageRun("c", **Q),
+        costvolume(w["features"], w["ingest"], w["encoder"], 2, cv, False, False, "cpu", StageRun("c", **Q),
                           shard="1/2")
     assert stores.state(cv) is False
 
@@ -400,7 +407,7 @@ def test_shards_at_a_url_wait_for_shard_0_to_create_the_store(w):
         stores._create_once(url, lambda loc: created.append(loc), shard=1, wait_s=0.2)
     assert not created and stores.state(url) is None
     for i in (0, 1):
-        stages.costvolume(w["features"], w["ingest"], w["encoder"], 1, url, False, False, "cpu",
+        costvolume(w["features"], w["ingest"], w["encoder"], 1, url, False, False, "cpu",
                           StageRun("c", **Q), shard=f"{i}/2")
     assert stores.state(url) is True
     assert_same_stores(w["cv"], url)

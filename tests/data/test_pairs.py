@@ -3,7 +3,8 @@ import numpy as np
 import pytest
 
 from pipelines.core.config import DataConfig
-from pipelines.data.pairs import ImageAug, depth_targets, image_aug_matrix, sample_image_aug, warp_image
+from pipelines.data.augment import ImageAug, image_aug_matrix, sample_image_aug, warp_image
+from pipelines.data.pairs import depth_targets
 
 
 @pytest.mark.parametrize("aug", [

@@ -10,7 +10,7 @@ import torch
 from pipelines.core.config import ModelConfig
 from pipelines.core.contract import StageError
 from pipelines.core.geometry import BevGrid, apply_transform, invert_transform, make_transform, project_points, rot_z
-from pipelines.data.pairs import rig_inputs
+from pipelines.data.rig import rig_inputs
 from pipelines.model.backbone import ResNet, load_backbone_weights
 from pipelines.model.depthnet import DepthEncoder
 from pipelines.model.splat import (
@@ -39,7 +39,7 @@ CAMERAS = ("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "C
 
 
 def rig(image_size: tuple[int, int], n: int = 6) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """:func:`pipelines.data.pairs.rig_inputs` of the first ``n`` cameras, float32 with a batch of one: intrinsics
+    """:func:`pipelines.data.rig.rig_inputs` of the first ``n`` cameras, float32 with a batch of one: intrinsics
     ``[1, n, 3, 3]``, sensor2ego ``[1, n, 4, 4]`` and the test-time image aug ``[1, n, 3, 3]``."""
     return tuple(torch.tensor(a, dtype=torch.float32)[None] for a in rig_inputs(image_size, CAMERAS[:n]))
 

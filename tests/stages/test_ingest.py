@@ -12,11 +12,11 @@ import pytest
 from pyquaternion import Quaternion
 
 from conftest import REPO
-from pipelines import rig_path
 from pipelines.core.config import Config, IngestConfig
 from pipelines.core.contract import StageError, StageRun
 from pipelines.core.geometry import scale_intrinsic, yaw_to_quat
 from pipelines.core.stores import open_store, read_ragged, state
+from pipelines.data.rig import rig_path
 from pipelines.data.vocabulary import ATTRIBUTES, CAMERAS, CATEGORIES, LIDAR, VISIBILITY
 from pipelines.stages.ingest import run_ingest
 

@@ -1,0 +1,105 @@
+"""``sfcli train``: phase 1 (``--stage encoder``, images) and phase 2 (cached history volumes), both through the
+one training loop :func:`pipelines.core.trainer.fit`."""
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import zarr
+
+from pipelines.core import stores
+from pipelines.core.checkpoint import load_checkpoint
+from pipelines.core.config import Config, config_to_dict, fingerprint
+from pipelines.core.contract import StageRun
+from pipelines.core.trainer import TrainPlan, fit
+from pipelines.data.pairs import PairDataset, collate_pairs
+from pipelines.data.reader import IngestReader
+from pipelines.data.volumes import VolumeDataset, collate_volumes
+from pipelines.model.encoder import STRIDE, EncoderModel, phase1_loss
+from pipelines.model.fusion import HeadModel, init_from, phase2_loss
+from pipelines.stages.common import (
+    checkpoint_state,
+    claim_output,
+    join_world,
+    open_costvolume,
+    ranks_times,
+    save_config_beside,
+    split_rows,
+    stored_config,
+    torch_seed,
+)
+
+
+def train_plan(t) -> TrainPlan:
+    """The loop settings of a ``TrainConfig`` section."""
+
+    return TrainPlan(t.steps, t.batch_size, t.lr, t.weight_decay, t.grad_clip, t.seed, t.log_every,
+                     t.checkpoint_every, t.ema, t.precision)
+
+
+def train_encoder(ingest_url: str, out: Path, cfg: Config, split: str | None, overwrite: bool, resume: bool,
+                  device: str, run: StageRun) -> dict:
+    """``sfcli train --stage encoder``: phase 1, single-frame detection + depth + stereo on images."""
+
+    out = Path(out)
+    mode = claim_output(out, overwrite, resume, checkpoint_state(out))
+    world, dev = join_world(device, run)
+    reader = IngestReader(ingest_url)
+    rows = split_rows(reader.column("split"), reader.splits, split, "train")
+    t = cfg.train_encoder
+    torch_seed(t.seed)
+    model = EncoderModel(cfg).to(dev)
+    ingest_prov = stores.provenance(stores.open_store(ingest_url))
+    meta = {"stage": "encoder", "config": config_to_dict(cfg), "upstream": {"ingest": ingest_prov},
+            "fingerprint": fingerprint({"stage": "encoder", "config": config_to_dict(cfg), "ingest": ingest_prov,
+                                        "rows": int(len(rows))})}
+    run.say(f"phase 1 on {len(rows)} samples, {t.steps} steps of {ranks_times(world)}{t.batch_size} on {dev}")
+    ds = PairDataset(reader, rows, cfg.data, STRIDE, train=True, seed=t.seed)
+    result = fit(model, ds, collate_pairs, phase1_loss, train_plan(t), out, mode == "resume", run, meta,
+                 cfg.data.workers, dev, world, reader.column("scene")[rows])
+    if world.main:
+        save_config_beside(str(out), cfg)
+    run.bytes_written = out.stat().st_size
+    run.extra.update({"checkpoint": str(out), "final loss": f"{result['final_loss']:.4f}",
+                      "loss curve": str(out.with_name(out.stem + ".loss.png"))})
+    return run.print_summary()
+
+
+def train_head(costvolume_url: str, ingest_url: str, out: Path, init: Path | None, cfg: Config,
+               split: str | None, overwrite: bool, resume: bool, device: str, run: StageRun) -> dict:
+    """``sfcli train``: phase 2 on cached volumes (history fusion + BEV encoder + head)."""
+
+    out = Path(out)
+    cv = open_costvolume(costvolume_url, ingest_url)
+    mode = claim_output(out, overwrite, resume, checkpoint_state(out))
+    cfg = _with_model_of(cfg, cv)
+    frames = int(cv.attrs["frames"])
+    world, dev = join_world(device, run)
+    ing = stores.open_store(ingest_url)
+    rows = split_rows(np.asarray(ing["samples/split"][:]), list(ing.attrs["splits"]), split, "train")
+    torch_seed(cfg.train.seed)
+    model = HeadModel(cfg, frames).to(dev)
+    if init is not None:
+        copied = init_from(model, load_checkpoint(init)["model"])
+        run.say(f"initialised {len(copied)} tensors from {init}")
+    up = {"costvolume": stores.provenance(cv), "ingest": stores.provenance(ing)}
+    meta = {"stage": "head", "frames": frames, "config": config_to_dict(cfg), "upstream": up,
+            "fingerprint": fingerprint({"stage": "head", "config": config_to_dict(cfg), "upstream": up})}
+    run.say(f"phase 2 on {len(rows)} samples x {frames + 1} frames, {cfg.train.steps} steps of "
+            f"{ranks_times(world)}{cfg.train.batch_size} on {dev}")
+    ds = VolumeDataset(costvolume_url, ingest_url, rows, cfg, train=True, seed=cfg.train.seed)
+    result = fit(model, ds, collate_volumes, phase2_loss, train_plan(cfg.train), out, mode == "resume", run, meta,
+                 cfg.data.workers, dev, world, np.asarray(ing["samples/scene"][:])[rows])
+    if world.main:
+        save_config_beside(str(out), cfg)
+    run.bytes_written = out.stat().st_size
+    run.extra.update({"checkpoint": str(out), "final loss": f"{result['final_loss']:.4f}"})
+    return run.print_summary()
+
+
+def _with_model_of(cfg: Config, cv: zarr.Group) -> Config:
+    """``cfg`` with the [model] and [grid] the costvolume was built with (they fix the volume's shape)."""
+
+    built = stored_config(cv.attrs["config"])
+    return dataclasses.replace(cfg, model=built.model, grid=built.grid)
