@@ -29,11 +29,14 @@ def ablate(workdir: Path, frames: list[int], steps: int | None, config: str | No
     for t in frames:
         cv, head, ev = str(out / f"costvolume-{t}.zarr"), out / f"head-{t}.pt", out / f"eval-{t}"
         t0 = time.perf_counter()
-        costvolume(features, ingest, encoder, t, cv, True, False, "auto", StageRun("costvolume", True))
+        costvolume(features, ingest, encoder, t, cv, overwrite=True, resume=False, device="auto",
+                   run=StageRun("costvolume", True))
         t1 = time.perf_counter()
-        train_head(cv, ingest, head, encoder, cfg, None, True, False, "auto", StageRun("train", True))
+        train_head(cv, ingest, head, init=encoder, cfg=cfg, split=None, overwrite=True, resume=False, device="auto",
+                   run=StageRun("train", True))
         t2 = time.perf_counter()
-        evaluate(ingest, ev, None, cv, head, None, "auto", StageRun("eval", True), overwrite=True)
+        evaluate(ingest, ev, split=None, costvolume_url=cv, checkpoint=head, submission=None, device="auto",
+                 run=StageRun("eval", True), overwrite=True)
         s = json.loads((ev / "metrics_summary.json").read_text())
         rows.append({"frames": t, "mAP": s["mean_ap"], "NDS": s["nd_score"], "mATE": s["tp_errors"]["trans_err"],
                      "mAVE": s["tp_errors"]["vel_err"], "costvolume_s": round(t1 - t0, 1),

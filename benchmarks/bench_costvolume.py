@@ -114,7 +114,7 @@ def run_stage(inputs: dict, out: Path, frames: int, device: str) -> dict:
     shutil.rmtree(out, ignore_errors=True)
     t0 = time.perf_counter()
     report = cv.run_costvolume(inputs["features"], inputs["ingest"], Path(inputs["checkpoint"]), frames, str(out),
-                               Config(), StageRun("costvolume", quiet=True), "new", device=device)
+                               cfg=Config(), run=StageRun("costvolume", quiet=True), mode="new", device=device)
     return {**report, "total_wall_s": round(time.perf_counter() - t0, 3)}
 
 

@@ -58,10 +58,12 @@ def step(variant: str, x: dict, plan: SplatPlan | None) -> None:
     """One forward + backward of a variant."""
     grid = BevGrid()
     if variant == "naive":
-        bev = splat_naive(x["depth"], x["context"], x["s2e"], x["k"], x["aug"], IMAGE, x["depths"], grid, Z_RANGE)
+        bev = splat_naive(x["depth"], x["context"], x["s2e"], x["k"], x["aug"], image_size=IMAGE, depths=x["depths"],
+                          grid=grid, z_range=Z_RANGE)
     else:
         if variant == "fast":
-            plan = plan_splat(x["s2e"], x["k"], x["aug"], IMAGE, FEAT, x["depths"], grid, Z_RANGE)
+            plan = plan_splat(x["s2e"], x["k"], x["aug"], image_size=IMAGE, feat_size=FEAT, depths=x["depths"],
+                              grid=grid, z_range=Z_RANGE)
         bev = splat(x["depth"], x["context"], plan)
     torch.autograd.grad((bev * x["upstream"]).sum(), (x["depth"], x["context"]))
 
@@ -109,7 +111,8 @@ def rss_peak_child(variant: str, device: str) -> None:
     """Subprocess body: build the inputs, return freed memory to the OS, reset the RSS high-water mark
     (Linux ``clear_refs`` 5), run one step, print the peak RSS growth (MB)."""
     x = make_inputs(device)
-    plan = plan_splat(x["s2e"], x["k"], x["aug"], IMAGE, FEAT, x["depths"], BevGrid(), Z_RANGE)
+    plan = plan_splat(x["s2e"], x["k"], x["aug"], image_size=IMAGE, feat_size=FEAT, depths=x["depths"], grid=BevGrid(),
+                      z_range=Z_RANGE)
     gc.collect()
     ctypes.CDLL("libc.so.6").malloc_trim(0)
     Path("/proc/self/clear_refs").write_text("5")
@@ -135,7 +138,8 @@ def main() -> None:
     if args.child:
         return rss_peak_child(args.child, args.device)
     x = make_inputs(args.device)
-    plan = plan_splat(x["s2e"], x["k"], x["aug"], IMAGE, FEAT, x["depths"], BevGrid(), Z_RANGE)
+    plan = plan_splat(x["s2e"], x["k"], x["aug"], image_size=IMAGE, feat_size=FEAT, depths=x["depths"], grid=BevGrid(),
+                      z_range=Z_RANGE)
     variants = ("naive", "fast", "fast_cached")
     report: dict = {"device": torch.cuda.get_device_name() if args.device.startswith("cuda") else "cpu",
                     "threads": torch.get_num_threads(), "cameras": 6, "bins": 112, "feat": FEAT, "channels": CHANNELS,

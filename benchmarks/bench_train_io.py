@@ -44,8 +44,9 @@ def timed_fit(dataset, cfg, frames: int, steps: int, workers: int) -> float:
     plan = dataclasses.replace(train_plan(cfg.train), steps=steps, checkpoint_every=10 ** 9, log_every=10 ** 9)
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        fit(model, dataset, collate_volumes, phase2_loss, plan, Path(tmp) / "h.pt", False, StageRun("b", True), {},
-            workers)
+        fit(model, dataset, collate_volumes, phase2_loss, plan,
+            Path(tmp) / "h.pt", resume=False, run=StageRun("b", True), meta={},
+            workers=workers)
         return (time.perf_counter() - t0) / steps
 
 

@@ -94,7 +94,8 @@ def synth(
     """Render a synthetic nuScenes-format world into OUT."""
     from pipelines.stages import synth as stage
 
-    cfg = replace_section(load_config(config), "synth", scenes=scenes, frames=frames, seed=seed, image_scale=image_scale)
+    cfg = replace_section(load_config(config), "synth", scenes=scenes, frames=frames, seed=seed,
+                          image_scale=image_scale)
     stage.synth(out, cfg, preview=preview, overwrite=overwrite, resume=resume, run=StageRun("synth", quiet))
 
 
@@ -114,7 +115,8 @@ def ingest(
     """Index a nuScenes-format dataset into ingest.zarr (frames, calibration, poses, GT, LiDAR depth)."""
     from pipelines.stages import ingest as stage
 
-    stage.ingest(dataroot, version, split, out, load_config(config), overwrite=overwrite, resume=resume,
+    stage.ingest(dataroot, version=version, split=split, out=out, cfg=load_config(config), overwrite=overwrite,
+                 resume=resume,
                   run=StageRun("ingest", quiet))
 
 
@@ -146,13 +148,15 @@ def train(
     out = out or Path(f"work/{stage}.pt")
     with maybe_profile(profile, trace_path(out) if profile else ""):
         if stage == "encoder":
-            train_stage.train_encoder(ingest, out, load_config(config), split, overwrite, resume, device,
-                                 StageRun("train-encoder", quiet))
+            train_stage.train_encoder(ingest, out, load_config(config), split=split, overwrite=overwrite,
+                                      resume=resume, device=device,
+                                 run=StageRun("train-encoder", quiet))
         elif costvolume is None:
             raise StageError("--costvolume is required for phase 2 (sfcli costvolume writes it)")
         else:
-            train_stage.train_head(costvolume, ingest, out, init, load_config(config), split, overwrite, resume, device,
-                              StageRun("train", quiet))
+            train_stage.train_head(costvolume, ingest, out, init=init, cfg=load_config(config), split=split,
+                                   overwrite=overwrite, resume=resume, device=device,
+                              run=StageRun("train", quiet))
 
 
 @app.command()
@@ -174,8 +178,8 @@ def features(
     from pipelines.stages import features as stage
 
     with maybe_profile(profile, trace_path(out, shard) if profile else ""):
-        stage.features(ingest, checkpoint, out, depth_report, overwrite, resume, device,
-                        StageRun("features", quiet), shard)
+        stage.features(ingest, checkpoint, out, report=depth_report, overwrite=overwrite, resume=resume, device=device,
+                        run=StageRun("features", quiet), shard=shard)
 
 
 @app.command()
@@ -199,8 +203,8 @@ def costvolume(
 
     out = out or f"work/costvolume-{frames}.zarr"
     with maybe_profile(profile, trace_path(out, shard) if profile else ""):
-        stage.costvolume(features, ingest, checkpoint, frames, out, overwrite, resume, device,
-                          StageRun("costvolume", quiet), shard)
+        stage.costvolume(features, ingest, checkpoint, frames, out, overwrite=overwrite, resume=resume, device=device,
+                          run=StageRun("costvolume", quiet), shard=shard)
 
 
 @app.command("eval")
@@ -220,8 +224,9 @@ def eval_(
     """nuScenes detection metrics (mAP, TP errors, NDS) with plots and BEV renders."""
     from pipelines.stages import evaluate as stage
 
-    stage.evaluate(ingest, out, split, costvolume, checkpoint, submission, device, StageRun("eval", quiet),
-                    overwrite)
+    stage.evaluate(ingest, out, split=split, costvolume_url=costvolume, checkpoint=checkpoint, submission=submission,
+                   device=device, run=StageRun("eval", quiet),
+                    overwrite=overwrite)
 
 
 @app.command()

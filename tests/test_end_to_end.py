@@ -31,18 +31,23 @@ def pipeline(tmp_path_factory) -> dict:
         train=dataclasses.replace(base.train, steps=160, batch_size=2, lr=4e-3, checkpoint_every=1000))
     w = tmp_path_factory.mktemp("e2e")
     q = dict(quiet=True)
-    synth(w / "data", cfg, False, False, False, StageRun("synth", **q))
-    ingest(w / "data", None, None, str(w / "ingest.zarr"), cfg, False, False, StageRun("ingest", **q))
-    train_encoder(str(w / "ingest.zarr"), w / "encoder.pt", cfg, None, False, False, "cpu", StageRun("t", **q))
-    features(str(w / "ingest.zarr"), w / "encoder.pt", str(w / "features.zarr"), False, False, False, "cpu",
-                    StageRun("f", **q))
+    synth(w / "data", cfg, preview=False, overwrite=False, resume=False, run=StageRun("synth", **q))
+    ingest(w / "data", version=None, split=None, out=str(w / "ingest.zarr"), cfg=cfg, overwrite=False, resume=False,
+           run=StageRun("ingest", **q))
+    train_encoder(str(w / "ingest.zarr"), w / "encoder.pt", cfg, split=None, overwrite=False, resume=False,
+                  device="cpu", run=StageRun("t", **q))
+    features(str(w / "ingest.zarr"), w / "encoder.pt", str(w / "features.zarr"), report=False, overwrite=False,
+             resume=False, device="cpu",
+                    run=StageRun("f", **q))
     costvolume(str(w / "features.zarr"), str(w / "ingest.zarr"), w / "encoder.pt", 2, str(w / "cv.zarr"),
-                      False, False, "cpu", StageRun("cv", **q))
+                      overwrite=False, resume=False, device="cpu", run=StageRun("cv", **q))
     train_split = cfg.synth.train_split
-    train_head(str(w / "cv.zarr"), str(w / "ingest.zarr"), w / "head.pt", w / "encoder.pt", cfg, train_split,
-                      False, False, "cpu", StageRun("train", **q))
-    result = evaluate(str(w / "ingest.zarr"), w / "eval", train_split, str(w / "cv.zarr"), w / "head.pt",
-                             None, "cpu", StageRun("eval", **q))
+    train_head(str(w / "cv.zarr"), str(w / "ingest.zarr"), w / "head.pt", init=w / "encoder.pt", cfg=cfg,
+               split=train_split,
+                      overwrite=False, resume=False, device="cpu", run=StageRun("train", **q))
+    result = evaluate(str(w / "ingest.zarr"), w / "eval", split=train_split, costvolume_url=str(w / "cv.zarr"),
+                      checkpoint=w / "head.pt",
+                             submission=None, device="cpu", run=StageRun("eval", **q))
     return {"dir": w, "result": result, "cfg": cfg}
 
 
@@ -65,10 +70,12 @@ def test_eval_refuses_to_replace_and_scores_its_own_submission_the_same(pipeline
 
     w, split = pipeline["dir"], pipeline["cfg"].synth.train_split
     with pytest.raises(StageError, match="--overwrite"):
-        evaluate(str(w / "ingest.zarr"), w / "eval", split, str(w / "cv.zarr"), w / "head.pt", None, "cpu",
-                        StageRun("eval", quiet=True))
-    evaluate(str(w / "ingest.zarr"), w / "again", split, None, None, w / "eval" / "results_nusc.json", "cpu",
-                    StageRun("eval", quiet=True))
+        evaluate(str(w / "ingest.zarr"), w / "eval", split=split, costvolume_url=str(w / "cv.zarr"),
+                 checkpoint=w / "head.pt", submission=None, device="cpu",
+                        run=StageRun("eval", quiet=True))
+    evaluate(str(w / "ingest.zarr"), w / "again", split=split, costvolume_url=None, checkpoint=None,
+             submission=w / "eval" / "results_nusc.json", device="cpu",
+                    run=StageRun("eval", quiet=True))
     first = json.loads((w / "eval" / "metrics_summary.json").read_text())
     again = json.loads((w / "again" / "metrics_summary.json").read_text())
     assert again["mean_ap"] == pytest.approx(first["mean_ap"], abs=1e-9)

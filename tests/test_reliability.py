@@ -51,14 +51,18 @@ def w(tmp_path_factory) -> dict:
     p["config"].write_text(config_to_toml(cfg))
     other = dataclasses.replace(cfg, synth=dataclasses.replace(cfg.synth, seed=cfg.synth.seed + 1, scenes=1))
     for data, ingest, c in ((root / "data", p["ingest"], cfg), (root / "data2", p["ingest2"], other)):
-        synth(data, c, False, False, False, StageRun("synth", **Q))
-        ingest(data, None, None, ingest, c, False, False, StageRun("ingest", **Q))
-    train_encoder(p["ingest"], p["encoder"], cfg, None, False, False, "cpu", StageRun("t", **Q))
-    features(p["ingest"], p["encoder"], p["features"], False, False, False, "cpu", StageRun("f", **Q))
+        synth(data, c, preview=False, overwrite=False, resume=False, run=StageRun("synth", **Q))
+        ingest(data, version=None, split=None, out=ingest, cfg=c, overwrite=False, resume=False,
+               run=StageRun("ingest", **Q))
+    train_encoder(p["ingest"], p["encoder"], cfg, split=None, overwrite=False, resume=False, device="cpu",
+                  run=StageRun("t", **Q))
+    features(p["ingest"], p["encoder"], p["features"], report=False, overwrite=False, resume=False, device="cpu",
+             run=StageRun("f", **Q))
     for frames, out in ((2, p["cv"]), (1, p["cv1"])):
-        costvolume(p["features"], p["ingest"], p["encoder"], frames, out, False, False, "cpu",
-                          StageRun("cv", **Q))
-    train_head(p["cv"], p["ingest"], p["head"], None, cfg, None, False, False, "cpu", StageRun("h", **Q))
+        costvolume(p["features"], p["ingest"], p["encoder"], frames, out, overwrite=False, resume=False, device="cpu",
+                          run=StageRun("cv", **Q))
+    train_head(p["cv"], p["ingest"], p["head"], init=None, cfg=cfg, split=None, overwrite=False, resume=False,
+               device="cpu", run=StageRun("h", **Q))
     return p
 
 

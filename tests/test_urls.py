@@ -80,14 +80,19 @@ def ref(tmp_path_factory) -> dict:
     p = {"root": root, "cfg": cfg, "data": root / "data", "ingest": str(root / "ingest.zarr"),
          "encoder": root / "encoder.pt", "features": str(root / "features.zarr"), "cv": str(root / "cv.zarr"),
          "head": root / "head.pt", "eval": root / "eval"}
-    synth(p["data"], cfg, False, False, False, run("synth"))
-    ingest(p["data"], None, None, p["ingest"], cfg, False, False, run("ingest"))
-    train_encoder(p["ingest"], p["encoder"], cfg, None, False, False, "cpu", run("train-encoder"))
-    features(p["ingest"], p["encoder"], p["features"], False, False, False, "cpu", run("features"))
-    costvolume(p["features"], p["ingest"], p["encoder"], FRAMES, p["cv"], False, False, "cpu",
-                      run("costvolume"))
-    train_head(p["cv"], p["ingest"], p["head"], None, cfg, None, False, False, "cpu", run("train"))
-    evaluate(p["ingest"], p["eval"], "synth_val", p["cv"], p["head"], None, "cpu", run("eval"))
+    synth(p["data"], cfg, preview=False, overwrite=False, resume=False, run=run("synth"))
+    ingest(p["data"], version=None, split=None, out=p["ingest"], cfg=cfg, overwrite=False, resume=False,
+           run=run("ingest"))
+    train_encoder(p["ingest"], p["encoder"], cfg, split=None, overwrite=False, resume=False, device="cpu",
+                  run=run("train-encoder"))
+    features(p["ingest"], p["encoder"], p["features"], report=False, overwrite=False, resume=False, device="cpu",
+             run=run("features"))
+    costvolume(p["features"], p["ingest"], p["encoder"], FRAMES, p["cv"], overwrite=False, resume=False, device="cpu",
+                      run=run("costvolume"))
+    train_head(p["cv"], p["ingest"], p["head"], init=None, cfg=cfg, split=None, overwrite=False, resume=False,
+               device="cpu", run=run("train"))
+    evaluate(p["ingest"], p["eval"], split="synth_val", costvolume_url=p["cv"], checkpoint=p["head"], submission=None,
+             device="cpu", run=run("eval"))
     for key in STORES:
         assert stores.state(p[key]) is True, key
     return p
@@ -116,18 +121,23 @@ def url_world(request, ref) -> dict:
          "errors": {}, "summaries": {}}
     cfg = ref["cfg"]
     steps = [
-        ("ingest", lambda: ingest(ref["data"], None, None, p["ingest"], cfg, False, False, run("ingest"))),
-        ("train-encoder", lambda: train_encoder(p["ingest"], p["encoder"], cfg, None, False, False, "cpu",
-                                                       run("train-encoder"))),
+        ("ingest", lambda: ingest(ref["data"], version=None, split=None, out=p["ingest"], cfg=cfg, overwrite=False,
+                                  resume=False, run=run("ingest"))),
+        ("train-encoder", lambda: train_encoder(p["ingest"], p["encoder"], cfg, split=None, overwrite=False,
+                                                resume=False, device="cpu",
+                                                       run=run("train-encoder"))),
         # the shared encoder (ref["encoder"]) from here on, so the stores compare with the plain-path ones
-        ("features", lambda: features(p["ingest"], ref["encoder"], p["features"], False, False, False, "cpu",
-                                             run("features"))),
-        ("costvolume", lambda: costvolume(p["features"], p["ingest"], ref["encoder"], FRAMES, p["cv"], False,
-                                                 False, "cpu", run("costvolume"))),
-        ("train", lambda: train_head(p["cv"], p["ingest"], p["head"], None, cfg, None, False, False, "cpu",
-                                            run("train"))),
-        ("eval", lambda: evaluate(p["ingest"], p["eval"], "synth_val", p["cv"], p["head"], None, "cpu",
-                                         run("eval"))),
+        ("features", lambda: features(p["ingest"], ref["encoder"], p["features"], report=False, overwrite=False,
+                                      resume=False, device="cpu",
+                                             run=run("features"))),
+        ("costvolume", lambda: costvolume(p["features"], p["ingest"], ref["encoder"], FRAMES, p["cv"], overwrite=False,
+                                                 resume=False, device="cpu", run=run("costvolume"))),
+        ("train", lambda: train_head(p["cv"], p["ingest"], p["head"], init=None, cfg=cfg, split=None, overwrite=False,
+                                     resume=False, device="cpu",
+                                            run=run("train"))),
+        ("eval", lambda: evaluate(p["ingest"], p["eval"], split="synth_val", costvolume_url=p["cv"],
+                                  checkpoint=p["head"], submission=None, device="cpu",
+                                         run=run("eval"))),
     ]
     for name, step in steps:
         try:

@@ -186,7 +186,7 @@ class _Session:
 
 
 def fit(model: torch.nn.Module, dataset: torch.utils.data.Dataset, collate: Callable, loss_fn: LossFn,
-        plan: TrainPlan, out: Path, resume: bool, run: StageRun, meta: dict, workers: int = 0,
+        plan: TrainPlan, out: Path, *, resume: bool, run: StageRun, meta: dict, workers: int = 0,
         device: torch.device = torch.device("cpu"), world: World = World(),
         scenes: np.ndarray | None = None) -> dict:
     """Train ``model`` for ``plan.steps`` steps. ``dataset[(index, epoch)]`` gives one sample; ``collate`` a batch.

@@ -28,12 +28,13 @@ and says what to do. What is checked:
   5-float32 points;
 - annotations of detection classes may carry at most one attribute (as the devkit's ``load_gt``).
 
-Splits. The devkit's split lists cannot be imported at run time (it pins numpy<2). ``splits.json`` (a JSON
-object ``{split name: [scene names]}``, the devkit's custom-split format) is read from
-``DATAROOT/VERSION/splits.json`` or else ``DATAROOT/splits.json``; scene names it lists that the dataset lacks
-are ignored. Without one, versions ending in ``mini`` use the official ``mini_train`` / ``mini_val`` scene
-lists (embedded below, ten names); any other version (v1.0-trainval, v1.0-test, ...) puts every scene in one
-split ``all`` -- the 850-scene official lists are not embedded; write them to a ``splits.json`` to use them.
+Splits. ``splits.json`` (a JSON object ``{split name: [scene names]}``, the devkit's custom-split format) is
+read from ``DATAROOT/VERSION/splits.json`` or else ``DATAROOT/splits.json`` and overrides everything. Without
+one, the devkit's official scene lists, embedded in ``pipelines/data/nuscenes_splits.json`` (written by
+``python -m pipelines.data.make_splits``; the devkit itself pins numpy<2 and is not imported at run time), give
+``v1.0-mini`` the splits ``mini_train`` / ``mini_val``, ``v1.0-trainval`` ``train`` / ``val`` and ``v1.0-test``
+``test``; an official split none of whose scenes the dataset has is dropped, and when none is left (or for any
+other version) every scene goes in one split ``all``. Either way scene names the dataset lacks are ignored.
 """
 from __future__ import annotations
 
@@ -42,6 +43,7 @@ import json
 import os
 import posixpath
 from dataclasses import dataclass
+from importlib.resources import files
 from pathlib import Path
 from typing import BinaryIO, Callable, Iterable, Iterator
 
@@ -56,10 +58,11 @@ TABLE_NAMES: tuple[str, ...] = (
     "scene", "sample", "sample_data", "sample_annotation", "map",
 )
 SENSORS: tuple[str, ...] = CAMERAS + (LIDAR,)  # key-frame channels: the six cameras, then LIDAR_TOP
-MINI_SPLITS: dict[str, tuple[str, ...]] = {  # official v1.0-mini split (nuscenes-devkit utils/splits.py)
-    "mini_train": ("scene-0061", "scene-0553", "scene-0655", "scene-0757", "scene-0796", "scene-1077",
-                   "scene-1094", "scene-1100"),
-    "mini_val": ("scene-0103", "scene-0916"),
+SPLITS_FILE = "nuscenes_splits.json"  # embedded official scene lists, see official_splits()
+VERSION_SPLITS: dict[str, tuple[str, ...]] = {  # version -> its official splits (without a splits.json)
+    "v1.0-mini": ("mini_train", "mini_val"),
+    "v1.0-trainval": ("train", "val"),
+    "v1.0-test": ("test",),
 }
 QUATERNION_TOL = 1e-3
 POINT_BYTES = 5 * 4  # .pcd.bin: x, y, z, intensity, ring index as float32
@@ -218,7 +221,7 @@ class Dataset:
     tables: dict[str, Table]
     sha256: str                         # over the 13 tables (and splits.json when used)
     splits: dict[str, tuple[str, ...]]  # split name -> scene names
-    splits_source: str                  # path of splits.json, "official v1.0-mini lists" or "all scenes"
+    splits_source: str                  # path of splits.json, "official v1.0-trainval lists", "all scenes (...)"
 
     def __getitem__(self, name: str) -> Table:
         return self.tables[name]
@@ -281,10 +284,24 @@ def _read_splits(root: Path, version: str, scene_names: list[str],
             blob = path.read_bytes()
             digest.update(b"splits" + hashlib.sha256(blob).digest())
             return _parse_splits(path, _parse_json(path, blob), present), str(path)
-    if version.endswith("mini"):
-        return ({k: tuple(n for n in v if n in present) for k, v in MINI_SPLITS.items()},
-                "official v1.0-mini lists")
-    return {"all": tuple(scene_names)}, "all scenes (no splits.json)"
+    return _official_splits(version, scene_names)
+
+
+def official_splits() -> dict[str, tuple[str, ...]]:
+    """The devkit's official scene lists embedded in the package: split name -> scene names."""
+    data = json.loads((files("pipelines.data") / SPLITS_FILE).read_text())
+    return {name: tuple(scenes) for name, scenes in data.items()}
+
+
+def _official_splits(version: str, scene_names: list[str]) -> tuple[dict[str, tuple[str, ...]], str]:
+    """The official splits of ``version`` restricted to ``scene_names`` (empty ones dropped), or ``all``."""
+    present, lists = set(scene_names), official_splits()
+    splits = {k: tuple(n for n in lists[k] if n in present) for k in VERSION_SPLITS.get(version, ())}
+    splits = {k: v for k, v in splits.items() if v}
+    if splits:
+        return splits, f"official {version} lists"
+    why = f"none in the official {version} lists" if version in VERSION_SPLITS else "no splits.json"
+    return {"all": tuple(scene_names)}, f"all scenes ({why})"
 
 
 def _parse_splits(path: Path, data: object, present: set[str]) -> dict[str, tuple[str, ...]]:

@@ -188,7 +188,7 @@ def _nms_boxes(boxes: Mapping[str, torch.Tensor], score_threshold: float, nms_io
     return _select(boxes, keep)
 
 
-def decode(preds: Sequence[Mapping[str, torch.Tensor]], grid: BevGrid, tasks: Sequence[Sequence[str]] = TASK_GROUPS,
+def decode(preds: Sequence[Mapping[str, torch.Tensor]], grid: BevGrid, *, tasks: Sequence[Sequence[str]] = TASK_GROUPS,
            score_threshold: float = 0.1, topk: int = 500, max_boxes: int = 500, nms_iou: float = 0.2,
            post_max_size: int = 83,
            nms_radius: Sequence[float | None] = NMS_RADIUS) -> list[dict[str, torch.Tensor]]:

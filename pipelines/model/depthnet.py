@@ -89,9 +89,10 @@ class DepthEncoder(nn.Module):
                                  cfg.depth_blocks)
         depths = depth_bin_centres(cfg.depth_min, cfg.depth_max, cfg.depth_step)
         self.register_buffer("depths", depths, persistent=False)
-        self.stereo = TemporalStereo(self.backbone.channels[:3], depths, cfg.stereo_channels, cfg.stereo_groups,
-                                     cfg.stereo_k, cfg.stereo_sigma, cfg.stereo_uniform,
-                                     cfg.stereo_head_channels) if cfg.stereo else None
+        self.stereo = TemporalStereo(self.backbone.channels[:3], depths, channels=cfg.stereo_channels,
+                                     groups=cfg.stereo_groups,
+                                     k=cfg.stereo_k, sigma=cfg.stereo_sigma, uniform=cfg.stereo_uniform,
+                                     head_channels=cfg.stereo_head_channels) if cfg.stereo else None
 
     def matching_features(self, images: Tensor) -> Tensor:
         """Matching features of a frame ``[B, N, 3, H, W]`` -> ``[B, N, C_match, H/4, W/4]`` (the previous keyframe's)."""

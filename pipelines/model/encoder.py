@@ -31,9 +31,10 @@ def bev_grid(cfg: Config) -> BevGrid:
 
 
 def bev_to_frame(depth_probs: Tensor, context: Tensor, cam2bev: Tensor, intrinsics: Tensor, ida: Tensor,
-                 image_size: tuple[int, int], depths: Tensor, grid: BevGrid, z_range: tuple[float, float]) -> Tensor:
+                 *, image_size: tuple[int, int], depths: Tensor, grid: BevGrid, z_range: tuple[float, float]) -> Tensor:
     """Lift-splat one frame per sample: probs ``B x N x D x h x w``, context ``B x N x C x h x w`` -> ``B x C x H x W``."""
-    plan = plan_splat(cam2bev, intrinsics, ida, image_size, depth_probs.shape[-2:], depths, grid, z_range)
+    plan = plan_splat(cam2bev, intrinsics, ida, image_size=image_size, feat_size=depth_probs.shape[-2:], depths=depths,
+                      grid=grid, z_range=z_range)
     return splat(depth_probs, context, plan)
 
 
@@ -68,7 +69,7 @@ class EncoderModel(nn.Module):
         """Per-frame BEV map after the BEV layers: ``B x C x H x W``."""
         probs = out.depth_logits.softmax(2)
         bev = bev_to_frame(probs, out.context, batch["cam2bev"], batch["intrinsics"], batch["ida"],
-                           tuple(batch["images"].shape[-2:]), self.depths, self.grid, self.z_range)
+                           image_size=tuple(batch["images"].shape[-2:]), depths=self.depths, grid=self.grid, z_range=self.z_range)
         return self.bev_layers(bev)
 
     def forward(self, batch: dict) -> tuple[list[dict[str, Tensor]], Tensor]:

@@ -164,7 +164,8 @@ def build_targets(boxes: Sequence[Mapping], grid: BevGrid, tasks: Sequence[Seque
     radius = gaussian_radius(flat["size"][:, 1] / grid.cell, flat["size"][:, 0] / grid.cell, gaussian_overlap)
     radius = torch.floor(radius).long().clamp_min(min_radius)
     usable = enc["inside"] & (flat["size"][:, 0] > 0) & (flat["size"][:, 1] > 0)
-    return [_task_targets(flat, enc, radius, usable, task, len(boxes), grid, max_objs) for task in tasks]
+    return [_task_targets(flat, enc, radius, usable, task=task, batch=len(boxes), grid=grid,
+                          max_objs=max_objs) for task in tasks]
 
 
 def _task_objects(flat: Mapping[str, torch.Tensor], usable: torch.Tensor, task: Sequence[str],
@@ -182,7 +183,7 @@ def _task_objects(flat: Mapping[str, torch.Tensor], usable: torch.Tensor, task: 
 
 
 def _task_targets(flat: Mapping[str, torch.Tensor], enc: Mapping[str, torch.Tensor], radius: torch.Tensor,
-                  usable: torch.Tensor, task: Sequence[str], batch: int, grid: BevGrid,
+                  usable: torch.Tensor, *, task: Sequence[str], batch: int, grid: BevGrid,
                   max_objs: int) -> dict[str, torch.Tensor]:
     """Targets of one task group from the encoded flat boxes (see :func:`build_targets`)."""
     sel, cls, slot = _task_objects(flat, usable, task, max_objs)

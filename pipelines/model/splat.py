@@ -117,7 +117,7 @@ def _csr_pointers(rows: Tensor, n_rows: int) -> Tensor:
     return torch.cat([counts.new_zeros(1), counts.cumsum(0)])
 
 
-def plan_splat(cam2bev: Tensor, intrinsics: Tensor, img_aug: Tensor, image_size: tuple[int, int],
+def plan_splat(cam2bev: Tensor, intrinsics: Tensor, img_aug: Tensor, *, image_size: tuple[int, int],
                feat_size: tuple[int, int], depths: Tensor, grid: BevGrid, z_range: tuple[float, float]) -> SplatPlan:
     """Ranks for :func:`splat` from the batch geometry (cam2bev / intrinsics / img_aug ``[B, N, ...]``)."""
     pts = frustum_points(cam2bev, intrinsics, img_aug, image_size, feat_size, depths)  # B x N x D x h x w x 3
@@ -188,7 +188,7 @@ def splat(depth_probs: Tensor, context: Tensor, plan: SplatPlan) -> Tensor:
 
 
 def splat_naive(depth_probs: Tensor, context: Tensor, cam2bev: Tensor, intrinsics: Tensor, img_aug: Tensor,
-                image_size: tuple[int, int], depths: Tensor, grid: BevGrid, z_range: tuple[float, float]) -> Tensor:
+                *, image_size: tuple[int, int], depths: Tensor, grid: BevGrid, z_range: tuple[float, float]) -> Tensor:
     """Oracle for :func:`splat`: materialise the ``B x N x D x h x w x C`` frustum and ``index_add_`` it."""
     b, n, d, h, w = depth_probs.shape
     c = context.shape[2]

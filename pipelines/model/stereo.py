@@ -131,7 +131,7 @@ def grid_matrix(image_size: tuple[int, int], device: torch.device | None = None)
 
 
 def stereo_correlation(curr: Tensor, prev: Tensor, depth: Tensor, intrinsics: Tensor, img_aug: Tensor,
-                       prev_intrinsics: Tensor, prev_img_aug: Tensor, curr2prev: Tensor,
+                       *, prev_intrinsics: Tensor, prev_img_aug: Tensor, curr2prev: Tensor,
                        image_size: tuple[int, int], groups: int = 8) -> Tensor:
     """Group-wise correlation of current features with warped previous ones ``[B, N, G, k, h, w]``.
 
@@ -204,7 +204,7 @@ class CostHead(nn.Module):
 class TemporalStereo(nn.Module):
     """Matching features, hypotheses, correlation, cost head and fusion into the mono depth logits."""
 
-    def __init__(self, in_channels: tuple[int, int, int], depths: Tensor, channels: int = 64, groups: int = 8,
+    def __init__(self, in_channels: tuple[int, int, int], depths: Tensor, *, channels: int = 64, groups: int = 8,
                  k: int = 7, sigma: float = 2.0, uniform: bool = False, head_channels: int = 16):
         super().__init__()
         if channels % groups or not 2 <= k <= depths.numel():
@@ -240,8 +240,9 @@ class TemporalStereo(nn.Module):
         b, n, d, h16, w16 = mono_logits.shape
         h4, w4 = curr.shape[-2:]
         idx = self.hypotheses(mono_logits, (h4, w4))  # B x N x k x h4 x w4
-        corr = stereo_correlation(curr, prev.match, self.depths[idx], intrinsics, img_aug, prev.intrinsics,
-                                  prev.img_aug, prev.curr2prev, image_size, self.groups)  # B x N x G x k x h4 x w4
+        corr = stereo_correlation(curr, prev.match, self.depths[idx], intrinsics, img_aug,
+                                  prev_intrinsics=prev.intrinsics,
+                                  prev_img_aug=prev.img_aug, curr2prev=prev.curr2prev, image_size=image_size, groups=self.groups)  # B x N x G x k x h4 x w4
         scores = self.head(corr.flatten(0, 1)).view(b, n, self.k, h4, w4)
         cost = hypotheses_to_bins(idx, scores, d)  # B x N x D x h4 x w4
         cost = F.adaptive_avg_pool2d(cost.flatten(0, 1), (h16, w16)).view(b, n, d, h16, w16)

@@ -163,8 +163,9 @@ class FrameLifter:
         """Context ``[B, N, C, h, w]``, depth probs ``[B, N, D, h, w]``, cam2bev ``[B, N, 4, 4]``, intrinsics and
         ida ``[B, N, 3, 3]`` -> BEV maps ``[B, C, H, W]`` float32 (on ``device``)."""
         as_t = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float32), device=self.device)  # noqa: E731
-        plan = plan_splat(as_t(cam2bev), as_t(intrinsic), as_t(ida), self.image_size, self.feature_hw, self.depths,
-                          self.grid, self.z_range)
+        plan = plan_splat(as_t(cam2bev), as_t(intrinsic), as_t(ida), image_size=self.image_size,
+                          feat_size=self.feature_hw, depths=self.depths,
+                          grid=self.grid, z_range=self.z_range)
         return self.layers(splat(as_t(depth), as_t(context), plan))
 
 
@@ -221,7 +222,7 @@ def assemble_volume(ring: deque, history: int, frames: int, transforms: np.ndarr
     return torch.cat([current[None], warped, warped[-1:].expand(frames - n, *warped.shape[1:])])
 
 
-def scene_volumes(maps: Iterator[Tensor], rows: range, todo: np.ndarray, slots: np.ndarray, history: np.ndarray,
+def scene_volumes(maps: Iterator[Tensor], rows: range, todo: np.ndarray, *, slots: np.ndarray, history: np.ndarray,
                   ego2global: np.ndarray, grid: BevGrid, run: StageRun) -> Iterator[tuple[int, np.ndarray]]:
     """``(row, volume [T+1, C, H, W] float16)`` for the rows of one scene (``rows``) flagged in ``todo`` ``[N]``.
 
@@ -355,7 +356,7 @@ def finalize_costvolume(out: str) -> str:
 
 
 # ----------------------------------------------------------------------------- the stage
-def run_costvolume(features: str, ingest: str, checkpoint: Path, frames: int, out: str, cfg: Config, run: StageRun,
+def run_costvolume(features: str, ingest: str, checkpoint: Path, frames: int, out: str, *, cfg: Config, run: StageRun,
                    mode: str, shard: tuple[int, int] = (0, 1), device: str | None = None) -> dict:
     """Write ``out``: per ingest row, the ``[T+1, C, H, W]`` history volume (T = ``frames``) and its ages.
 
@@ -413,7 +414,8 @@ def volumes(lifter: FrameLifter, features: zarr.Group, ingest: zarr.Group, bound
             continue
         ego2global = np.asarray(ingest["samples/lidar_ego2global"][start:stop])
         maps = scene_maps(lifter, features, ingest, start, stop, run)
-        yield from scene_volumes(maps, range(start, stop), todo, slots, history, ego2global, lifter.grid, run)
+        yield from scene_volumes(maps, range(start, stop), todo, slots=slots, history=history, ego2global=ego2global,
+                                 grid=lifter.grid, run=run)
 
 
 def write_volumes(group: zarr.Group, items: Iterator[tuple[int, np.ndarray]], total: int, run: StageRun) -> int:
@@ -445,7 +447,7 @@ def report(run: StageRun, group: zarr.Group, written: int, frames: int, wall_s: 
             "phases_s": {k: round(v, 3) for k, v in run.phases.items()}}
 
 
-def costvolume(features_url: str, ingest_url: str, checkpoint: Path, frames: int, out: str, overwrite: bool,
+def costvolume(features_url: str, ingest_url: str, checkpoint: Path, frames: int, out: str, *, overwrite: bool,
                resume: bool, device: str, run: StageRun, shard: str | None = None) -> dict:
     """``sfcli costvolume --frames T``: per sample the current BEV map plus T warped previous ones.
 
@@ -457,7 +459,8 @@ def costvolume(features_url: str, ingest_url: str, checkpoint: Path, frames: int
     cfg = stored_config(ckpt["config"])
     part, world, dev = data_shard(shard, device, run)
     mode = claim_shared_output(out, overwrite, resume, part, world)
-    run_costvolume(features_url, ingest_url, Path(checkpoint), frames, out, cfg, run, mode, part, str(dev))
+    run_costvolume(features_url, ingest_url, Path(checkpoint), frames, out, cfg=cfg, run=run, mode=mode, shard=part,
+                   device=str(dev))
     if world.main:
         save_config_beside(out, cfg)
     return run.print_summary()

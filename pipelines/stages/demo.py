@@ -23,19 +23,23 @@ def demo(workdir: Path, cfg: Config, quiet: bool = False, frames: int = 16) -> d
              "head": w / "head.pt", "eval": w / "eval"}
     steps = [
         ("synth", lambda: synth_state(paths["data"]),
-         lambda r, res: synth(paths["data"], cfg, True, False, res, r)),
+         lambda r, res: synth(paths["data"], cfg, preview=True, overwrite=False, resume=res, run=r)),
         ("ingest", lambda: stores.state(paths["ingest"]),
-         lambda r, res: ingest(paths["data"], cfg.synth.version, None, paths["ingest"], cfg, False, res, r)),
+         lambda r, res: ingest(paths["data"], version=cfg.synth.version, split=None, out=paths["ingest"], cfg=cfg,
+                               overwrite=False, resume=res, run=r)),
         ("train-encoder", lambda: checkpoint_state(paths["encoder"]),
-         lambda r, res: train_encoder(paths["ingest"], paths["encoder"], cfg, None, False, res, "auto", r)),
+         lambda r, res: train_encoder(paths["ingest"], paths["encoder"], cfg, split=None, overwrite=False, resume=res,
+                                      device="auto", run=r)),
         ("features", lambda: stores.state(paths["features"]),
-         lambda r, res: features(paths["ingest"], paths["encoder"], paths["features"], False, False, res, "auto", r)),
+         lambda r, res: features(paths["ingest"], paths["encoder"], paths["features"], report=False, overwrite=False,
+                                 resume=res, device="auto", run=r)),
         ("costvolume", lambda: stores.state(paths["costvolume"]),
          lambda r, res: costvolume(paths["features"], paths["ingest"], paths["encoder"], frames,
-                                   paths["costvolume"], False, res, "auto", r)),
+                                   paths["costvolume"], overwrite=False, resume=res, device="auto", run=r)),
         ("train", lambda: checkpoint_state(paths["head"]),
-         lambda r, res: train_head(paths["costvolume"], paths["ingest"], paths["head"], paths["encoder"], cfg, None,
-                                   False, res, "auto", r)),
+         lambda r, res: train_head(paths["costvolume"], paths["ingest"], paths["head"], init=paths["encoder"], cfg=cfg,
+                                   split=None,
+                                   overwrite=False, resume=res, device="auto", run=r)),
     ]
     summaries = {}
     for name, state_of, step in steps:  # each state is read just before its stage (earlier ones may rerun)
@@ -44,8 +48,9 @@ def demo(workdir: Path, cfg: Config, quiet: bool = False, frames: int = 16) -> d
             run.say("complete, reusing it")
             continue
         summaries[name] = step(run, state is False)
-    summaries["eval"] = evaluate(paths["ingest"], paths["eval"], None, paths["costvolume"], paths["head"], None,
-                                 "auto", StageRun("eval", quiet), overwrite=True)
+    summaries["eval"] = evaluate(paths["ingest"], paths["eval"], split=None, costvolume_url=paths["costvolume"],
+                                 checkpoint=paths["head"], submission=None,
+                                 device="auto", run=StageRun("eval", quiet), overwrite=True)
     StageRun("demo", quiet).say(f"preview {paths['data'] / 'preview.png'}; metrics, plots and renders in "
                                 f"{paths['eval']}")
     return summaries

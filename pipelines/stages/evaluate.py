@@ -261,7 +261,7 @@ def _finish(run: StageRun, summary: dict, n: int, out_dir: Path) -> None:
                       "outputs": str(out_dir)})
 
 
-def evaluate(ingest_url: str, out_dir: Path, split: str | None, costvolume_url: str | None,
+def evaluate(ingest_url: str, out_dir: Path, *, split: str | None, costvolume_url: str | None,
              checkpoint: Path | None, submission: Path | None, device: str, run: StageRun,
              overwrite: bool = False) -> dict:
     """``sfcli eval``: a head checkpoint on a costvolume store, or any submission file, against ingest GT."""

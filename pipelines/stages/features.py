@@ -69,7 +69,8 @@ def create_features_store(out: str, reader: IngestReader, ckpt: dict, cfg: Confi
     """Empty features store with provenance and ``done`` flags."""
     n, (h, w), m = reader.num_samples, feature_shape(cfg), cfg.model
     g = stores.create_store(out, "features", config_to_dict(cfg),
-                            {"ingest": ingest_prov, "encoder": {"stage": "encoder", "fingerprint": ckpt["fingerprint"]}},
+                            {"ingest": ingest_prov, "encoder": {"stage": "encoder",
+                                                                "fingerprint": ckpt["fingerprint"]}},
                             image_size=list(cfg.data.image_size), feature_hw=[h, w], num_frames=n,
                             depth_bins={"min": m.depth_min, "max": m.depth_max, "step": m.depth_step},
                             context_channels=m.context_channels)
@@ -218,7 +219,7 @@ def _print_depth_report(report: dict, run: StageRun) -> None:
     console.print(t)
 
 
-def features(ingest_url: str, checkpoint: Path, out: str, report: bool, overwrite: bool, resume: bool,
+def features(ingest_url: str, checkpoint: Path, out: str, *, report: bool, overwrite: bool, resume: bool,
              device: str, run: StageRun, shard: str | None = None) -> dict:
     """``sfcli features``: per-frame context and depth of every keyframe into features.zarr (+ depth report).
 

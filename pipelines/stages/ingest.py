@@ -269,7 +269,7 @@ def detect_version(dataroot: Path) -> str:
     return found[0]
 
 
-def ingest(dataroot: Path, version: str | None, split: str | None, out: str, cfg: Config, overwrite: bool,
+def ingest(dataroot: Path, *, version: str | None, split: str | None, out: str, cfg: Config, overwrite: bool,
            resume: bool, run: StageRun) -> dict:
     """``sfcli ingest``: index a nuScenes-format dataset into ``out`` (a zarr store)."""
     dataroot = Path(dataroot)

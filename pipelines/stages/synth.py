@@ -27,7 +27,7 @@ def synth_state(out: Path) -> bool | None:
     return None
 
 
-def synth(out: Path, cfg: Config, preview: bool, overwrite: bool, resume: bool, run: StageRun) -> dict:
+def synth(out: Path, cfg: Config, *, preview: bool, overwrite: bool, resume: bool, run: StageRun) -> dict:
     """``sfcli synth``: render the world into ``out`` (atomically), optionally with ``out/preview.png``."""
     out = Path(out)
     state = synth_state(out)

@@ -38,7 +38,7 @@ def train_plan(t) -> TrainPlan:
                      t.checkpoint_every, t.ema, t.precision)
 
 
-def train_encoder(ingest_url: str, out: Path, cfg: Config, split: str | None, overwrite: bool, resume: bool,
+def train_encoder(ingest_url: str, out: Path, cfg: Config, *, split: str | None, overwrite: bool, resume: bool,
                   device: str, run: StageRun) -> dict:
     """``sfcli train --stage encoder``: phase 1, single-frame detection + depth + stereo on images."""
 
@@ -56,8 +56,8 @@ def train_encoder(ingest_url: str, out: Path, cfg: Config, split: str | None, ov
                                         "rows": int(len(rows))})}
     run.say(f"phase 1 on {len(rows)} samples, {t.steps} steps of {ranks_times(world)}{t.batch_size} on {dev}")
     ds = PairDataset(reader, rows, cfg.data, STRIDE, train=True, seed=t.seed)
-    result = fit(model, ds, collate_pairs, phase1_loss, train_plan(t), out, mode == "resume", run, meta,
-                 cfg.data.workers, dev, world, reader.column("scene")[rows])
+    result = fit(model, ds, collate_pairs, phase1_loss, train_plan(t), out, resume=mode == "resume", run=run, meta=meta,
+                 workers=cfg.data.workers, device=dev, world=world, scenes=reader.column("scene")[rows])
     if world.main:
         save_config_beside(str(out), cfg)
     run.bytes_written = out.stat().st_size
@@ -66,7 +66,7 @@ def train_encoder(ingest_url: str, out: Path, cfg: Config, split: str | None, ov
     return run.print_summary()
 
 
-def train_head(costvolume_url: str, ingest_url: str, out: Path, init: Path | None, cfg: Config,
+def train_head(costvolume_url: str, ingest_url: str, out: Path, *, init: Path | None, cfg: Config,
                split: str | None, overwrite: bool, resume: bool, device: str, run: StageRun) -> dict:
     """``sfcli train``: phase 2 on cached volumes (history fusion + BEV encoder + head)."""
 
@@ -89,8 +89,9 @@ def train_head(costvolume_url: str, ingest_url: str, out: Path, init: Path | Non
     run.say(f"phase 2 on {len(rows)} samples x {frames + 1} frames, {cfg.train.steps} steps of "
             f"{ranks_times(world)}{cfg.train.batch_size} on {dev}")
     ds = VolumeDataset(costvolume_url, ingest_url, rows, cfg, train=True, seed=cfg.train.seed)
-    result = fit(model, ds, collate_volumes, phase2_loss, train_plan(cfg.train), out, mode == "resume", run, meta,
-                 cfg.data.workers, dev, world, np.asarray(ing["samples/scene"][:])[rows])
+    result = fit(model, ds, collate_volumes, phase2_loss, train_plan(cfg.train), out, resume=mode == "resume", run=run,
+                 meta=meta,
+                 workers=cfg.data.workers, device=dev, world=world, scenes=np.asarray(ing["samples/scene"][:])[rows])
     if world.main:
         save_config_beside(str(out), cfg)
     run.bytes_written = out.stat().st_size

@@ -199,7 +199,7 @@ def _box_records(size: np.ndarray) -> list:
 
 
 def make_thing(template: str, category: str, size: np.ndarray, role: str, xy: np.ndarray, yaw: float,
-               path: Path | None = None, start: float = 0.0, speed: float = 0.0, rider: bool = False) -> Thing:
+               *, path: Path | None = None, start: float = 0.0, speed: float = 0.0, rider: bool = False) -> Thing:
     """A thing whose placement record is its whole box."""
     return Thing(template, category, np.asarray(size, dtype=np.float64), role, np.asarray(xy, dtype=np.float64),
                  float(yaw), path, start, speed, rider, _box_records(size))
@@ -229,16 +229,17 @@ def _side(ctx: Context) -> int:
     return int(ctx.rng.choice([-1, 1]))
 
 
-def _mover(ctx: Context, template: str, category: str, size: np.ndarray, d: float, forward: bool, speed: float,
+def _mover(ctx: Context, template: str, category: str, size: np.ndarray, *, d: float, forward: bool, speed: float,
            s_window: tuple[float, float], t_at: float, rider: bool = False) -> Thing:
     """A thing driving/walking along the parallel at ``d``, at centreline s in ``s_window`` at time ``t_at``."""
     path, dist = ctx.placer.lane_path(d, forward)
     s = ctx.rng.uniform(*s_window)
     xy, h = ctx.placer.road_point(s, d)
-    return make_thing(template, category, size, "moving", xy, h, path, dist(s) - speed * t_at, speed, rider)
+    return make_thing(template, category, size, "moving", xy, h, path=path, start=dist(s) - speed * t_at, speed=speed,
+                      rider=rider)
 
 
-def _static(ctx: Context, template: str, category: str, size: np.ndarray, role: str, s: float, d: float,
+def _static(ctx: Context, template: str, category: str, size: np.ndarray, *, role: str, s: float, d: float,
             yaw_offset: float, rider: bool = False) -> Thing:
     xy, h = ctx.placer.road_point(s, d)
     return make_thing(template, category, size, role, xy, h + yaw_offset, rider=rider)
@@ -271,12 +272,13 @@ def vehicle(ctx: Context, cls: str, moving: bool, anchor: bool) -> tuple[Thing, 
     heading = 0.0 if side < 0 else np.pi          # traffic keeps right
     if moving:
         speed = rng.uniform(1.0, 4.0) if cls == "construction_vehicle" else rng.uniform(4.0, 13.0)
-        return _mover(ctx, cls, category, size, lane_d, side < 0, speed, mover_w, tm), None
+        return _mover(ctx, cls, category, size, d=lane_d, forward=side < 0, speed=speed, s_window=mover_w,
+                      t_at=tm), None
     s = rng.uniform(*static_w)
     if rng.random() < 0.2 and cls != "trailer":
-        return _static(ctx, cls, category, size, "stopped", s, lane_d, heading), (ground.ROAD,)
+        return _static(ctx, cls, category, size, role="stopped", s=s, d=lane_d, yaw_offset=heading), (ground.ROAD,)
     d = side * (sec.half_road - 0.25 - size[0] / 2)
-    return _static(ctx, cls, category, size, "parked", s, d, heading + rng.normal(0, 0.03)), "kerb"
+    return _static(ctx, cls, category, size, role="parked", s=s, d=d, yaw_offset=heading + rng.normal(0, 0.03)), "kerb"
 
 
 def pedestrian(ctx: Context, moving: bool, anchor: bool, category: str = "") -> tuple[Thing, tuple | None]:
@@ -293,16 +295,18 @@ def pedestrian(ctx: Context, moving: bool, anchor: bool, category: str = "") -> 
         return _crossing_walker(ctx, size, category, tm), None
     if moving:
         speed = rng.uniform(0.8, 1.7)
-        return _mover(ctx, "pedestrian_walking", category, size, walk_d, bool(rng.random() < 0.5), speed,
-                      mover_w, tm), None
+        return _mover(ctx, "pedestrian_walking", category, size, d=walk_d, forward=bool(rng.random() < 0.5),
+                      speed=speed,
+                      s_window=mover_w, t_at=tm), None
     s = rng.uniform(*static_w)
     if rng.random() < 0.25:
         size = size * np.array([1.0, 1.35, 0.68])
         d = side * (sec.half_width - 0.3 - size[1] / 2)
-        return _static(ctx, "pedestrian_sitting", category, size, "sitting", s, d, -side * np.pi / 2), \
+        return _static(ctx, "pedestrian_sitting", category, size, role="sitting", s=s, d=d,
+                       yaw_offset=-side * np.pi / 2), \
             (ground.SIDEWALK,)
-    return _static(ctx, "pedestrian", category, size, "standing", s, walk_d, rng.uniform(-np.pi, np.pi)), \
-        (ground.SIDEWALK,)
+    return _static(ctx, "pedestrian", category, size, role="standing", s=s, d=walk_d,
+                   yaw_offset=rng.uniform(-np.pi, np.pi)), (ground.SIDEWALK,)
 
 
 def _crossing_walker(ctx: Context, size: np.ndarray, category: str, tm: float) -> Thing:
@@ -317,7 +321,8 @@ def _crossing_walker(ctx: Context, size: np.ndarray, category: str, tm: float) -
     speed = rng.uniform(0.9, 1.5)
     start = rng.uniform(0, path.total) - speed * tm
     xy, h = path.at(np.array([start]))
-    return make_thing("pedestrian_walking", category, size, "moving", xy[0], float(h[0]), path, start, speed)
+    return make_thing("pedestrian_walking", category, size, "moving", xy[0], float(h[0]), path=path, start=start,
+                      speed=speed)
 
 
 def cycle(ctx: Context, cls: str, moving: bool, anchor: bool) -> tuple[Thing, tuple | None]:
@@ -331,13 +336,15 @@ def cycle(ctx: Context, cls: str, moving: bool, anchor: bool) -> tuple[Thing, tu
         size = size * np.array([1.0, 1.0, 1.3])
         d = side * (sec.carriageway - 0.4 - size[0] / 2)
         speed = rng.uniform(2.5, 6.5) if cls == "bicycle" else rng.uniform(5.0, 12.0)
-        return _mover(ctx, cls, category, size, d, side < 0, speed, mover_w, tm, rider=True), None
+        return _mover(ctx, cls, category, size, d=d, forward=side < 0, speed=speed, s_window=mover_w, t_at=tm,
+                      rider=True), None
     s = rng.uniform(*static_w)
     if cls == "motorcycle" and rng.random() < 0.5:
         d = side * (sec.carriageway + sec.parking / 2)
-        return _static(ctx, cls, category, size, "parked", s, d, rng.normal(0, 0.2)), (ground.ROAD,)
+        return _static(ctx, cls, category, size, role="parked", s=s, d=d, yaw_offset=rng.normal(0, 0.2)), (ground.ROAD,)
     d = side * (sec.half_road + 0.35 + size[1] / 2)
-    return _static(ctx, cls, category, size, "parked", s, d, np.pi / 2 + rng.normal(0, 0.15)), (ground.SIDEWALK,)
+    return _static(ctx, cls, category, size, role="parked", s=s, d=d,
+                   yaw_offset=np.pi / 2 + rng.normal(0, 0.15)), (ground.SIDEWALK,)
 
 
 def roadwork(ctx: Context, cls: str, anchor: bool) -> tuple[Thing, tuple | None]:
@@ -354,10 +361,12 @@ def roadwork(ctx: Context, cls: str, anchor: bool) -> tuple[Thing, tuple | None]
     if cls == "traffic_cone":
         d = side * (sec.carriageway + rng.uniform(0.2, sec.parking - 0.25)) if rng.random() < 0.7 else \
             side * sec.lane_width * int(rng.integers(1, sec.lanes + 1)) + rng.normal(0, 0.1)
-        return _static(ctx, cls, "movable_object.trafficcone", size, "static", s, d, rng.uniform(-np.pi, np.pi)), \
+        return _static(ctx, cls, "movable_object.trafficcone", size, role="static", s=s, d=d,
+                       yaw_offset=rng.uniform(-np.pi, np.pi)), \
             (ground.ROAD,)
     d = side * (sec.carriageway + rng.uniform(0.35, max(0.4, sec.parking - 0.35)))
-    return _static(ctx, cls, "movable_object.barrier", size, "static", s, d, np.pi / 2 + rng.normal(0, 0.05)), \
+    return _static(ctx, cls, "movable_object.barrier", size, role="static", s=s, d=d,
+                   yaw_offset=np.pi / 2 + rng.normal(0, 0.05)), \
         (ground.ROAD,)
 
 
@@ -452,7 +461,8 @@ def bicycle_rack(ctx: Context, anchor: bool) -> bool:
     size = np.array([1.9, rng.uniform(3.5, 7.0), 1.15])
     s = rng.uniform(*static_w)
     d = sec.half_road + 0.3 + size[0] / 2 if rng.random() < 0.5 else sec.half_width - 0.2 - size[0] / 2
-    rack = _static(ctx, "bicycle_rack", "static_object.bicycle_rack", size, "static", s, side * d, 0.0)
+    rack = _static(ctx, "bicycle_rack", "static_object.bicycle_rack", size, role="static", s=s, d=side * d,
+                   yaw_offset=0.0)
     sight = placer.sightline(ctx.lidar_xy, rack.xy) if anchor else np.full((len(placer.times), 4, 2), -1e7)
     if not placer.surface(rack, (ground.SIDEWALK, ground.KERB)) or not placer.free(rack, 0.2) \
             or not placer.free_records([(sight, 0.0, SIGHT_HEIGHT)]):
@@ -478,10 +488,10 @@ def sidewalk_item(ctx: Context, category: str) -> tuple[Thing, tuple]:
     side = _side(ctx)
     d = side * (sec.half_road + rng.uniform(1.0, max(1.1, sec.sidewalk - 0.7)))
     if name == "wheelchair" and rng.random() < 0.5:
-        return _mover(ctx, name, category, size, d, bool(rng.random() < 0.5), rng.uniform(0.5, 1.2),
-                      mover_w, tm), None
-    return _static(ctx, name, category, size, "standing" if name == "wheelchair" else "static",
-                   rng.uniform(*static_w), d, rng.uniform(-np.pi, np.pi)), (ground.SIDEWALK,)
+        return _mover(ctx, name, category, size, d=d, forward=bool(rng.random() < 0.5), speed=rng.uniform(0.5, 1.2),
+                      s_window=mover_w, t_at=tm), None
+    return _static(ctx, name, category, size, role="standing" if name == "wheelchair" else "static",
+                   s=rng.uniform(*static_w), d=d, yaw_offset=rng.uniform(-np.pi, np.pi)), (ground.SIDEWALK,)
 
 
 # ----------------------------------------------------------------------------- structures

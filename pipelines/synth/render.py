@@ -99,7 +99,7 @@ def camera_windows(corners: np.ndarray, global2cam: np.ndarray, cam: Camera) -> 
 
 
 def lidar_windows(centres: np.ndarray, yaws: np.ndarray, size_wlh: np.ndarray, origin: np.ndarray,
-                  azimuths: int, beams: int, sensor_yaw: float, max_range: float) -> tuple[np.ndarray, list]:
+                  *, azimuths: int, beams: int, sensor_yaw: float, max_range: float) -> tuple[np.ndarray, list]:
     """Per box ``[N]``: its beams (start, stop) ``[N, 2]`` and columns (index arrays) of the LiDAR grid.
 
     Elevation bounds use the nearest and farthest points of the footprint (a box's top edge can rise above
@@ -173,7 +173,7 @@ def ground_hits(origin: np.ndarray, dirs: np.ndarray, far: float = np.inf) -> tu
     return t, np.where(np.isfinite(t), GROUND, SKY)
 
 
-def cast(world: World, origin: np.ndarray, dirs: np.ndarray, centres: np.ndarray, yaws: np.ndarray,
+def cast(world: World, origin: np.ndarray, dirs: np.ndarray, *, centres: np.ndarray, yaws: np.ndarray,
          rows: np.ndarray, cols: list, far: float = np.inf) -> Hits:
     """Nearest hits of rays ``[H, W, 3]`` from ``origin`` against the ground and things.
 
@@ -320,7 +320,8 @@ def ground_albedo(world: World, xy: np.ndarray, footprint: np.ndarray) -> np.nda
         if not use.any():
             continue
         f = ground.RES * 2 ** k
-        colour = _remap(levels[k], xy[use, 0] / f - 0.5, xy[use, 1] / f - 0.5, cv2.BORDER_REFLECT_101) * np.float32(1 / 255)
+        colour = _remap(levels[k], xy[use, 0] / f - 0.5, xy[use, 1] / f - 0.5,
+                        cv2.BORDER_REFLECT_101) * np.float32(1 / 255)
         weight = np.where(lo[use] == k, 1 - frac[use, 0], frac[use, 0])[:, None]
         out[use] += weight * colour
     grain = (noise(xy[:, 0] / 0.03, xy[:, 1] / 0.03) - 0.5) * 0.25 * _lod(np.full_like(footprint, 0.04), footprint)
@@ -404,7 +405,7 @@ def render_camera(world: World, cam: Camera, t: float, with_image: bool = True) 
     corners = box_corners_xyz(centres, yaws, world.scenery.size)
     win = camera_windows(corners, np.linalg.inv(cam2global), cam)
     cols = [slice(int(a), int(b)) for a, b in win[:, 2:]]
-    hits = cast(world, origin, dirs, centres, yaws, win[:, :2], cols)
+    hits = cast(world, origin, dirs, centres=centres, yaws=yaws, rows=win[:, :2], cols=cols)
     owner = owners(world, hits.part)
     visible = np.bincount(owner[owner >= 0], minlength=len(centres))
     out = {"depth": hits.t.astype(np.float32), "seen": hits.seen, "visible": visible}
@@ -432,8 +433,9 @@ def render_lidar(world: World, lidar2ego: np.ndarray, t: float, azimuths: int, b
     origin = lidar2global[:3, 3].copy()
     centres, yaws = world.poses(t)
     sensor_yaw = float(np.arctan2(lidar2global[1, 0], lidar2global[0, 0]))
-    rows, cols = lidar_windows(centres, yaws, world.scenery.size, origin, azimuths, beams, sensor_yaw, max_range)
-    hits = cast(world, origin, dirs, centres, yaws, rows, cols, far=max_range)
+    rows, cols = lidar_windows(centres, yaws, world.scenery.size, origin, azimuths=azimuths, beams=beams,
+                               sensor_yaw=sensor_yaw, max_range=max_range)
+    hits = cast(world, origin, dirs, centres=centres, yaws=yaws, rows=rows, cols=cols, far=max_range)
     rng = np.random.default_rng([world.cfg.seed, world.index, 99, int(round(t * 1e6)) + 10 ** 9])
     keep = np.isfinite(hits.t) & (hits.t >= LIDAR_RANGE[0]) & (hits.t <= max_range)
     r = hits.t[keep] + rng.normal(0.0, 0.01, int(keep.sum()))

@@ -78,7 +78,8 @@ def vocabulary(seed: int) -> dict[str, list[dict]]:
     """category, attribute, visibility and sensor tables (the official vocabulary)."""
     return {
         "category": [{"token": token(seed, "category", n), "name": n, "description": d} for n, d in CATEGORIES.items()],
-        "attribute": [{"token": token(seed, "attribute", n), "name": n, "description": d} for n, d in ATTRIBUTES.items()],
+        "attribute": [{"token": token(seed, "attribute", n), "name": n, "description": d} for n,
+                      d in ATTRIBUTES.items()],
         "visibility": [{"token": k, "level": v, "description": _VISIBILITY_DESC[k]} for k, v in VISIBILITY.items()],
         "sensor": [{"token": token(seed, "sensor", c), "channel": c, "modality": "camera"} for c in CAMERAS]
         + [{"token": token(seed, "sensor", LIDAR), "channel": LIDAR, "modality": "lidar"}],
@@ -161,7 +162,7 @@ class SceneWriter:
         path.write_bytes(data)
         self.stats["bytes"] += len(data)
 
-    def _sample_data(self, channel: str, timestamp: int, sample: str, key: bool, filename: str,
+    def _sample_data(self, channel: str, timestamp: int, sample: str, *, key: bool, filename: str,
                      fileformat: str, width: int, height: int) -> tuple[dict, dict]:
         """A sample_data record and its own ego_pose record at ``timestamp``."""
         sd_token = token(self.seed, "sample_data", self.scene, channel, timestamp)

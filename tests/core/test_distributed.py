@@ -60,11 +60,15 @@ def w(tmp_path_factory) -> dict:
     p["config"].write_text(config_to_toml(cfg))
     p["one_step"] = root / "one-step.toml"
     p["one_step"].write_text(config_to_toml(small_config(load_config(REPO / "configs" / "tiny.toml"), steps=1)))
-    synth(root / "data", cfg, False, False, False, StageRun("synth", **Q))
-    ingest(root / "data", None, None, p["ingest"], cfg, False, False, StageRun("ingest", **Q))
-    train_encoder(p["ingest"], p["encoder"], cfg, None, False, False, "cpu", StageRun("t", **Q))
-    features(p["ingest"], p["encoder"], p["features"], False, False, False, "cpu", StageRun("f", **Q))
-    costvolume(p["features"], p["ingest"], p["encoder"], 1, p["cv"], False, False, "cpu", StageRun("c", **Q))
+    synth(root / "data", cfg, preview=False, overwrite=False, resume=False, run=StageRun("synth", **Q))
+    ingest(root / "data", version=None, split=None, out=p["ingest"], cfg=cfg, overwrite=False, resume=False,
+           run=StageRun("ingest", **Q))
+    train_encoder(p["ingest"], p["encoder"], cfg, split=None, overwrite=False, resume=False, device="cpu",
+                  run=StageRun("t", **Q))
+    features(p["ingest"], p["encoder"], p["features"], report=False, overwrite=False, resume=False, device="cpu",
+             run=StageRun("f", **Q))
+    costvolume(p["features"], p["ingest"], p["encoder"], 1, p["cv"], overwrite=False, resume=False, device="cpu",
+               run=StageRun("c", **Q))
     return p
 
 
@@ -278,11 +282,13 @@ def costvolume_args(w, out: str) -> list[str]:
 
 def test_features_two_shards_one_after_the_other_equal_one_process(w):
     out = str(w["root"] / "features-shards.zarr")
-    features(w["ingest"], w["encoder"], out, False, False, False, "cpu", StageRun("f", **Q), shard="1/2")
+    features(w["ingest"], w["encoder"], out, report=False, overwrite=False, resume=False, device="cpu",
+             run=StageRun("f", **Q), shard="1/2")
     assert stores.state(out) is False  # the other shard's scenes are still missing
     done = stores.rows_done(stores.open_store(out))
     assert 0 < done.sum() < len(done)
-    features(w["ingest"], w["encoder"], out, False, False, False, "cpu", StageRun("f", **Q), shard="0/2")
+    features(w["ingest"], w["encoder"], out, report=False, overwrite=False, resume=False, device="cpu",
+             run=StageRun("f", **Q), shard="0/2")
     assert stores.state(out) is True
     assert_same_stores(w["features"], out)
 
@@ -383,18 +389,23 @@ def test_torchrun_training_killed_then_resumed_equals_uninterrupted(w):
 
 def test_a_shard_of_another_encoder_or_frames_is_refused(w):
     out = str(w["root"] / "features-mixed.zarr")
-    features(w["ingest"], w["encoder"], out, False, False, False, "cpu", StageRun("f", **Q), shard="0/2")
+    features(w["ingest"], w["encoder"], out, report=False, overwrite=False, resume=False, device="cpu",
+             run=StageRun("f", **Q), shard="0/2")
     other = w["root"] / "encoder-other.pt"
     train_encoder(w["ingest"], other, dataclasses.replace(w["cfg"], train_encoder=dataclasses.replace(
-        w["cfg"].train_encoder, steps=1)), None, False, False, "cpu", StageRun("t", **Q))
+        w["cfg"].train_encoder, steps=1)), split=None, overwrite=False, resume=False, device="cpu",
+            run=StageRun("t", **Q))
     with pytest.raises(distributed.StageError, match="another encoder"):
-        features(w["ingest"], other, out, False, False, False, "cpu", StageRun("f", **Q), shard="1/2")
+        features(w["ingest"], other, out, report=False, overwrite=False, resume=False, device="cpu",
+                 run=StageRun("f", **Q), shard="1/2")
     assert stores.state(out) is False
     cv = str(w["root"] / "cv-mixed.zarr")
-    costvolume(w["features"], w["ingest"], w["encoder"], 1, cv, False, False, "cpu", StageRun("c", **Q),
+    costvolume(w["features"], w["ingest"], w["encoder"], 1, cv, overwrite=False, resume=False, device="cpu",
+               run=StageRun("c", **Q),
                       shard="0/2")
     with pytest.raises(distributed.StageError, match="frames differs"):
-        costvolume(w["features"], w["ingest"], w["encoder"], 2, cv, False, False, "cpu", StageRun("c", **Q),
+        costvolume(w["features"], w["ingest"], w["encoder"], 2, cv, overwrite=False, resume=False, device="cpu",
+                   run=StageRun("c", **Q),
                           shard="1/2")
     assert stores.state(cv) is False
 
@@ -407,7 +418,7 @@ def test_shards_at_a_url_wait_for_shard_0_to_create_the_store(w):
         stores._create_once(url, lambda loc: created.append(loc), shard=1, wait_s=0.2)
     assert not created and stores.state(url) is None
     for i in (0, 1):
-        costvolume(w["features"], w["ingest"], w["encoder"], 1, url, False, False, "cpu",
-                          StageRun("c", **Q), shard=f"{i}/2")
+        costvolume(w["features"], w["ingest"], w["encoder"], 1, url, overwrite=False, resume=False, device="cpu",
+                          run=StageRun("c", **Q), shard=f"{i}/2")
     assert stores.state(url) is True
     assert_same_stores(w["cv"], url)

@@ -53,7 +53,8 @@ def test_resume_continues_exactly(tmp_path):
     torch.manual_seed(0)
     ref = torch.nn.Linear(1, 1)
     init = {k: v.clone() for k, v in ref.state_dict().items()}
-    fit(ref, Toy(), collate, loss_fn, _plan(7), tmp_path / "ref.pt", False, StageRun("t", quiet=True), {})
+    fit(ref, Toy(), collate, loss_fn, _plan(7), tmp_path / "ref.pt", resume=False, run=StageRun("t", quiet=True),
+        meta={})
 
     calls = {"n": 0}
 
@@ -66,14 +67,14 @@ def test_resume_continues_exactly(tmp_path):
     part, out = torch.nn.Linear(1, 1), tmp_path / "run.pt"
     part.load_state_dict(init)
     with pytest.raises(Kill):
-        fit(part, Toy(), collate, dying_loss, _plan(7), out, False, StageRun("t", quiet=True), {})
+        fit(part, Toy(), collate, dying_loss, _plan(7), out, resume=False, run=StageRun("t", quiet=True), meta={})
     assert not out.exists() and int(load_checkpoint(resume_path(out))["step"]) == 3
     with pytest.raises(Exception, match="nothing to resume"):
-        fit(torch.nn.Linear(1, 1), Toy(), collate, loss_fn, _plan(7), tmp_path / "other.pt", True,
-            StageRun("t", quiet=True), {})
+        fit(torch.nn.Linear(1, 1), Toy(), collate, loss_fn, _plan(7), tmp_path / "other.pt", resume=True,
+            run=StageRun("t", quiet=True), meta={})
 
     resumed = torch.nn.Linear(1, 1)  # fresh weights: everything must come from the resume state
-    fit(resumed, Toy(), collate, loss_fn, _plan(7), out, True, StageRun("t", quiet=True), {})
+    fit(resumed, Toy(), collate, loss_fn, _plan(7), out, resume=True, run=StageRun("t", quiet=True), meta={})
     for k, v in ref.state_dict().items():
         torch.testing.assert_close(resumed.state_dict()[k], v, rtol=0, atol=0)
     final = load_checkpoint(out)
@@ -86,7 +87,8 @@ def test_resume_continues_exactly(tmp_path):
 def test_training_lowers_the_loss(tmp_path):
     torch.manual_seed(0)
     model = torch.nn.Linear(1, 1)
-    fit(model, Toy(), collate, loss_fn, _plan(60), tmp_path / "m.pt", False, StageRun("t", quiet=True), {})
+    fit(model, Toy(), collate, loss_fn, _plan(60), tmp_path / "m.pt", resume=False, run=StageRun("t", quiet=True),
+        meta={})
     log = [json.loads(x) for x in (tmp_path / "m.log.jsonl").read_text().splitlines()]
     assert log[-1]["loss"] < 0.1 * log[0]["loss"]
 
@@ -97,7 +99,7 @@ def test_ema_tracks_the_weights_and_is_checkpointed(tmp_path):
     torch.manual_seed(0)
     model = torch.nn.Linear(1, 1)
     plan = dataclasses.replace(_plan(30), ema=0.9)
-    fit(model, Toy(), collate, loss_fn, plan, tmp_path / "e.pt", False, StageRun("t", quiet=True), {})
+    fit(model, Toy(), collate, loss_fn, plan, tmp_path / "e.pt", resume=False, run=StageRun("t", quiet=True), meta={})
     ema = load_checkpoint(tmp_path / "e.pt")["ema"]
     assert set(ema) == set(model.state_dict())
     # The average lags the trained weight but has moved most of the way from the initial one.

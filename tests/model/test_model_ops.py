@@ -53,7 +53,8 @@ def test_paper_config_forward_shapes():
     enc = DepthEncoder(cfg).eval()
     with torch.no_grad():
         out = enc(torch.randn(1, 6, 3, 256, 704), k, s2e, aug)  # first frame: matches against itself
-        plan = plan_splat(s2e, k, aug, (256, 704), (16, 44), enc.depths, BevGrid(), (cfg.z_min, cfg.z_max))
+        plan = plan_splat(s2e, k, aug, image_size=(256, 704), feat_size=(16, 44), depths=enc.depths, grid=BevGrid(),
+                          z_range=(cfg.z_min, cfg.z_max))
         bev = splat(out.depth_logits.softmax(2), out.context, plan)
     assert cfg.depth_bins == 112 and enc.depths.shape == (112,)
     assert out.depth_logits.shape == (1, 6, 112, 16, 44)
@@ -241,7 +242,8 @@ def test_stereo_correlation_peaks_at_true_depth_bin():
     kt = torch.tensor(k, dtype=torch.float32).expand(1, 1, 3, 3)
     eye = torch.eye(3).expand(1, 1, 3, 3)
     curr2prev = torch.tensor(make_transform(-prev_centre, [1, 0, 0, 0]), dtype=torch.float32).expand(1, 1, 1, 4, 4)
-    corr = stereo_correlation(curr_f, prev_f, hyp, kt, eye, kt, eye, curr2prev, size, groups=5)
+    corr = stereo_correlation(curr_f, prev_f, hyp, kt, eye, prev_intrinsics=kt, prev_img_aug=eye, curr2prev=curr2prev,
+                              image_size=size, groups=5)
     corr = corr[0, 0].sum(0)  # D x h x w, summed over the 5 groups
     true_bin = int(depth_bin_index(torch.tensor(plane_z), 2.0, 58.0, 0.5))
     seen = (corr != 0).all(0)  # seen by the previous camera at every hypothesis
@@ -278,10 +280,10 @@ def test_splat_matches_naive_forward_and_backward():
     depths = depth_bin_centres(2.0, 58.0, 1.0)  # D = 56
     depth = torch.randn(2, 3, 56, 4, 11).softmax(2).requires_grad_()
     context = torch.randn(2, 3, 8, 4, 11, requires_grad=True)
-    plan = plan_splat(s2e, k, aug, (64, 176), (4, 11), depths, grid, z_range)
+    plan = plan_splat(s2e, k, aug, image_size=(64, 176), feat_size=(4, 11), depths=depths, grid=grid, z_range=z_range)
     assert plan.col.numel() < plan.point_depth.numel() < depth.numel()  # merged pairs and dropped points
     fast = splat(depth, context, plan)
-    naive = splat_naive(depth, context, s2e, k, aug, (64, 176), depths, grid, z_range)
+    naive = splat_naive(depth, context, s2e, k, aug, image_size=(64, 176), depths=depths, grid=grid, z_range=z_range)
     assert fast.shape == (2, 8, 128, 128)
     assert torch.allclose(fast, naive, atol=1e-5) and fast.abs().sum() > 0
     upstream = torch.randn_like(fast)

@@ -21,15 +21,17 @@ from pipelines.stages.train import train_encoder
 def world(tmp_path_factory) -> dict:
     cfg = load_config(REPO / "configs" / "tiny.toml")
     root = tmp_path_factory.mktemp("phase1")
-    synth(root / "data", cfg, False, False, False, StageRun("synth", quiet=True))
-    ingest(root / "data", None, None, str(root / "ingest.zarr"), cfg, False, False, StageRun("i", quiet=True))
+    synth(root / "data", cfg, preview=False, overwrite=False, resume=False, run=StageRun("synth", quiet=True))
+    ingest(root / "data", version=None, split=None, out=str(root / "ingest.zarr"), cfg=cfg, overwrite=False,
+           resume=False, run=StageRun("i", quiet=True))
     return {"root": root, "cfg": cfg, "ingest": str(root / "ingest.zarr")}
 
 
 @pytest.fixture(scope="module")
 def encoder(world) -> Path:
     out = world["root"] / "encoder.pt"
-    train_encoder(world["ingest"], out, world["cfg"], None, False, False, "cpu", StageRun("t", quiet=True))
+    train_encoder(world["ingest"], out, world["cfg"], split=None, overwrite=False, resume=False, device="cpu",
+                  run=StageRun("t", quiet=True))
     return out
 
 
@@ -40,15 +42,16 @@ def test_encoder_checkpoint_records_its_provenance(world, encoder):
     assert any(k.startswith("bev_layers.") for k in ckpt["model"]) and any(k.startswith("head.") for k in ckpt["model"])
     assert (world["root"] / "encoder.pt.config.toml").is_file() and (world["root"] / "encoder.loss.png").is_file()
     with pytest.raises(StageError, match="--overwrite"):
-        train_encoder(world["ingest"], encoder, world["cfg"], None, False, False, "cpu",
-                             StageRun("t", quiet=True))
+        train_encoder(world["ingest"], encoder, world["cfg"], split=None, overwrite=False, resume=False, device="cpu",
+                             run=StageRun("t", quiet=True))
 
 
 def test_short_training_lowers_the_depth_loss(world):
     cfg = dataclasses.replace(world["cfg"], train_encoder=dataclasses.replace(
         world["cfg"].train_encoder, steps=16, lr=3e-3, log_every=1, checkpoint_every=1000))
     out = world["root"] / "longer.pt"
-    train_encoder(world["ingest"], out, cfg, None, False, False, "cpu", StageRun("t", quiet=True))
+    train_encoder(world["ingest"], out, cfg, split=None, overwrite=False, resume=False, device="cpu",
+                  run=StageRun("t", quiet=True))
     log = [json.loads(x) for x in (world["root"] / "longer.log.jsonl").read_text().splitlines()]
     depth = np.array([r["loss_depth"] for r in log])
     assert len(depth) == 16 and depth[-4:].mean() < 0.9 * depth[:4].mean()
@@ -57,7 +60,8 @@ def test_short_training_lowers_the_depth_loss(world):
 @pytest.fixture(scope="module")
 def features(world, encoder) -> str:
     out = str(world["root"] / "features.zarr")
-    features_stage(world["ingest"], encoder, out, False, False, False, "cpu", StageRun("f", quiet=True))
+    features_stage(world["ingest"], encoder, out, report=False, overwrite=False, resume=False, device="cpu",
+                   run=StageRun("f", quiet=True))
     return out
 
 
@@ -75,7 +79,7 @@ def test_features_store_layout(world, features):
 
 
 def test_features_resume_equals_an_uninterrupted_run(world, encoder, features, monkeypatch):
-    import pipelines.features_stage as feat
+    import pipelines.stages.features as feat
 
     calls = {"n": 0}
     real = feat.encode_frame
@@ -89,19 +93,23 @@ def test_features_resume_equals_an_uninterrupted_run(world, encoder, features, m
     out = str(world["root"] / "features-resumed.zarr")
     monkeypatch.setattr(feat, "encode_frame", dies_at_5)
     with pytest.raises(KeyboardInterrupt):
-        features_stage(world["ingest"], encoder, out, False, False, False, "cpu", StageRun("f", quiet=True))
+        features_stage(world["ingest"], encoder, out, report=False, overwrite=False, resume=False, device="cpu",
+                   run=StageRun("f", quiet=True))
     monkeypatch.setattr(feat, "encode_frame", real)
     assert stores.state(out) is False and stores.rows_done(stores.open_store(out)).sum() == 4
     with pytest.raises(StageError, match="--resume"):
-        features_stage(world["ingest"], encoder, out, False, False, False, "cpu", StageRun("f", quiet=True))
-    features_stage(world["ingest"], encoder, out, False, False, True, "cpu", StageRun("f", quiet=True))
+        features_stage(world["ingest"], encoder, out, report=False, overwrite=False, resume=False, device="cpu",
+                   run=StageRun("f", quiet=True))
+    features_stage(world["ingest"], encoder, out, report=False, overwrite=False, resume=True, device="cpu",
+                   run=StageRun("f", quiet=True))
     a, b = stores.open_store(features), stores.open_store(out)
     for key in ("frames/context", "frames/depth", "frames/ida"):
         np.testing.assert_array_equal(np.asarray(a[key][:]), np.asarray(b[key][:]))
 
 
 def test_depth_report_has_every_band(world, encoder, features):
-    features_stage(world["ingest"], encoder, features, True, False, False, "cpu", StageRun("f", quiet=True))
+    features_stage(world["ingest"], encoder, features, report=True, overwrite=False, resume=False, device="cpu",
+                   run=StageRun("f", quiet=True))
     report = json.loads(Path(features + ".depth-report.json").read_text())
     assert set(report) == {"mono", "mono+stereo"}
     for bands in report.values():
@@ -114,8 +122,8 @@ def test_features_refuses_a_non_encoder_checkpoint(world, tmp_path):
 
     save_checkpoint(tmp_path / "head.pt", {"stage": "head", "complete": True})
     with pytest.raises(StageError, match="expected 'encoder'"):
-        features_stage(world["ingest"], tmp_path / "head.pt", str(tmp_path / "f.zarr"), False, False, False,
-                        "cpu", StageRun("f", quiet=True))
+        features_stage(world["ingest"], tmp_path / "head.pt", str(tmp_path / "f.zarr"), report=False, overwrite=False,
+                       resume=False, device="cpu", run=StageRun("f", quiet=True))
 
 
 def test_features_cli_with_profile_trace(world, encoder):

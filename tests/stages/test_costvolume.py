@@ -176,8 +176,8 @@ class Recorder(StageRun):
 
 
 def build(up: dict, out: Path, frames: int, mode: str = "new", run: StageRun | None = None, **kw) -> dict:
-    return cv.run_costvolume(up["features"], up["ingest"], up["checkpoint"], frames, str(out), up["cfg"],
-                             run or StageRun("costvolume", quiet=True), mode, device="cpu", **kw)
+    return cv.run_costvolume(up["features"], up["ingest"], up["checkpoint"], frames, str(out), cfg=up["cfg"],
+                             run=run or StageRun("costvolume", quiet=True), mode=mode, device="cpu", **kw)
 
 
 @pytest.fixture(scope="module")
@@ -192,9 +192,10 @@ def frame_map(up: dict, row: int) -> np.ndarray:
     """One frame's BEV map ``[C, H, W]``, lifted on its own."""
     f, s, m = open_store(up["features"]), open_store(up["ingest"])["samples"], up["cfg"].model
     as_t = lambda a: torch.as_tensor(np.asarray(a[row:row + 1], dtype=np.float32))  # noqa: E731
-    plan = plan_splat(as_t(s["cam2bev"]), as_t(s["cam_intrinsic"]), as_t(f["frames/ida"]), IMAGE, FEAT,
-                      depth_bin_centres(m.depth_min, m.depth_max, m.depth_step), cv.grid_of(up["cfg"]),
-                      (m.z_min, m.z_max))
+    plan = plan_splat(as_t(s["cam2bev"]), as_t(s["cam_intrinsic"]), as_t(f["frames/ida"]), image_size=IMAGE,
+                      feat_size=FEAT,
+                      depths=depth_bin_centres(m.depth_min, m.depth_max, m.depth_step), grid=cv.grid_of(up["cfg"]),
+                      z_range=(m.z_min, m.z_max))
     layers = random_layers(m.context_channels)
     with torch.no_grad():
         return layers(splat(as_t(f["frames/depth"]), as_t(f["frames/context"]), plan))[0].numpy()
