@@ -16,7 +16,7 @@ from pipelines.core.config import load_config
 from pipelines.core.contract import StageRun
 from pipelines.stages.costvolume import costvolume
 from pipelines.stages.evaluate import evaluate
-from pipelines.stages.train import train_head
+from pipelines.stages.train import train_fusion
 
 
 def ablate(workdir: Path, frames: list[int], steps: int | None, config: str | None) -> list[dict]:
@@ -32,7 +32,7 @@ def ablate(workdir: Path, frames: list[int], steps: int | None, config: str | No
         costvolume(features, ingest, encoder, t, cv, overwrite=True, resume=False, device="auto",
                    run=StageRun("costvolume", True))
         t1 = time.perf_counter()
-        train_head(cv, ingest, head, init=encoder, cfg=cfg, split=None, overwrite=True, resume=False, device="auto",
+        train_fusion(cv, ingest, head, init=encoder, cfg=cfg, split=None, overwrite=True, resume=False, device="auto",
                    run=StageRun("train", True))
         t2 = time.perf_counter()
         evaluate(ingest, ev, split=None, costvolume_url=cv, checkpoint=head, submission=None, device="auto",

@@ -29,9 +29,10 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from pipelines.core.geometry import BevGrid  # noqa: E402
 from pipelines.data.rig import rig_inputs  # noqa: E402
+from pipelines.data.vocabulary import CAMERA_LAYOUT  # noqa: E402
 from pipelines.model.splat import SplatPlan, depth_bin_centres, plan_splat, splat, splat_naive  # noqa: E402
 
-CAMERAS = ("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT")
+CAMERAS = sum(CAMERA_LAYOUT, ())  # front row first
 IMAGE, FEAT, BINS, CHANNELS, Z_RANGE = (256, 704), (16, 44), (2.0, 58.0, 0.5), 80, (-5.0, 3.0)
 
 

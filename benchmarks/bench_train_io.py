@@ -21,7 +21,7 @@ from pipelines.core.config import load_config
 from pipelines.core.contract import StageRun
 from pipelines.core.trainer import fit
 from pipelines.data.volumes import VolumeDataset, collate_volumes
-from pipelines.model.fusion import HeadModel, phase2_loss
+from pipelines.model.fusion import FusionDetector, phase2_loss
 from pipelines.stages.train import _with_model_of, train_plan
 
 
@@ -40,7 +40,7 @@ class InMemory(torch.utils.data.Dataset):
 
 def timed_fit(dataset, cfg, frames: int, steps: int, workers: int) -> float:
     torch.manual_seed(0)
-    model = HeadModel(cfg, frames)
+    model = FusionDetector(cfg, frames)
     plan = dataclasses.replace(train_plan(cfg.train), steps=steps, checkpoint_every=10 ** 9, log_every=10 ** 9)
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()

@@ -126,10 +126,11 @@ DeviceOpt = typer.Option("auto", help="auto (CUDA when present), cpu or cuda.")
 @app.command()
 @stage_command
 def train(
-    stage: str = typer.Option("head", help="encoder (phase 1: images) or head (phase 2: cached volumes)."),
+    stage: str = typer.Option("fusion", help="encoder (phase 1: images) or fusion (phase 2: history fusion + BEV "
+                                             "encoder + head on cached volumes; 'head' is its old name)."),
     ingest: str = typer.Option("work/ingest.zarr", help="ingest store."),
     costvolume: Optional[str] = typer.Option(None, help="costvolume store (phase 2)."),
-    out: Path = typer.Option(None, help="Checkpoint to write (default work/encoder.pt or work/head.pt)."),
+    out: Path = typer.Option(None, help="Checkpoint to write (default work/encoder.pt, or work/head.pt for phase 2)."),
     init: Optional[Path] = typer.Option(None, help="Phase 2: initialise matching weights from this checkpoint."),
     split: Optional[str] = typer.Option(None, help="Training split (default: the store's *train split)."),
     config: Optional[Path] = ConfigOpt,
@@ -140,12 +141,12 @@ def train(
     debug: bool = DebugOpt,
     quiet: bool = QuietOpt,
 ) -> None:
-    """Train phase 1 (--stage encoder) or phase 2 (--stage head, the default)."""
+    """Train phase 1 (--stage encoder) or phase 2 (--stage fusion, the default)."""
     from pipelines.stages import train as train_stage
 
-    if stage not in ("encoder", "head"):
-        raise StageError(f"--stage {stage}: expected 'encoder' or 'head'")
-    out = out or Path(f"work/{stage}.pt")
+    if stage not in ("encoder", "fusion", "head"):
+        raise StageError(f"--stage {stage}: expected 'encoder' or 'fusion'")
+    out = out or Path("work/encoder.pt" if stage == "encoder" else "work/head.pt")
     with maybe_profile(profile, trace_path(out) if profile else ""):
         if stage == "encoder":
             train_stage.train_encoder(ingest, out, load_config(config), split=split, overwrite=overwrite,
@@ -154,7 +155,7 @@ def train(
         elif costvolume is None:
             raise StageError("--costvolume is required for phase 2 (sfcli costvolume writes it)")
         else:
-            train_stage.train_head(costvolume, ingest, out, init=init, cfg=load_config(config), split=split,
+            train_stage.train_fusion(costvolume, ingest, out, init=init, cfg=load_config(config), split=split,
                                    overwrite=overwrite, resume=resume, device=device,
                               run=StageRun("train", quiet))
 

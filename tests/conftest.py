@@ -40,3 +40,24 @@ def assert_same_stores(a: str, b: str) -> None:
     for name in names:
         np.testing.assert_array_equal(np.asarray(ga[name][:]), np.asarray(gb[name][:]), err_msg=name)
     assert ga.attrs["fingerprint"] == gb.attrs["fingerprint"]
+
+
+# ----------------------------------------------------------------------------- geometry only tests use
+
+def project_points(intrinsic: np.ndarray, points_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Camera-frame points ``[..., 3]`` (z forward) -> pixels ``[..., 2]`` (u right, v down) and depth ``[...]``.
+
+    Depth is the camera z coordinate; pixels of points with z <= 0 are meaningless (mask on depth).
+    """
+    p = np.asarray(points_cam, dtype=np.float64)
+    depth = p[..., 2]
+    uvw = np.einsum("ij,...j->...i", np.asarray(intrinsic, dtype=np.float64), p)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = uvw[..., :2] / depth[..., None]
+    return uv, depth
+
+
+def wrap_angle(a: np.ndarray) -> np.ndarray:
+    """Angles -> (-pi, pi]."""
+    a = np.asarray(a, dtype=np.float64)
+    return np.pi - np.mod(np.pi - a, 2 * np.pi)

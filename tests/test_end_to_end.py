@@ -15,7 +15,7 @@ from pipelines.stages.evaluate import evaluate
 from pipelines.stages.features import features
 from pipelines.stages.ingest import ingest
 from pipelines.stages.synth import synth
-from pipelines.stages.train import train_encoder, train_head
+from pipelines.stages.train import train_encoder, train_fusion
 
 
 @pytest.fixture(scope="module")
@@ -42,7 +42,7 @@ def pipeline(tmp_path_factory) -> dict:
     costvolume(str(w / "features.zarr"), str(w / "ingest.zarr"), w / "encoder.pt", 2, str(w / "cv.zarr"),
                       overwrite=False, resume=False, device="cpu", run=StageRun("cv", **q))
     train_split = cfg.synth.train_split
-    train_head(str(w / "cv.zarr"), str(w / "ingest.zarr"), w / "head.pt", init=w / "encoder.pt", cfg=cfg,
+    train_fusion(str(w / "cv.zarr"), str(w / "ingest.zarr"), w / "head.pt", init=w / "encoder.pt", cfg=cfg,
                split=train_split,
                       overwrite=False, resume=False, device="cpu", run=StageRun("train", **q))
     result = evaluate(str(w / "ingest.zarr"), w / "eval", split=train_split, costvolume_url=str(w / "cv.zarr"),

@@ -26,7 +26,7 @@ from pipelines.core.contract import StageRun
 from pipelines.stages.costvolume import costvolume
 from pipelines.stages.features import features
 from pipelines.stages.synth import synth
-from pipelines.stages.train import train_encoder, train_head
+from pipelines.stages.train import train_encoder, train_fusion
 
 Q = dict(quiet=True)
 
@@ -61,7 +61,7 @@ def w(tmp_path_factory) -> dict:
     for frames, out in ((2, p["cv"]), (1, p["cv1"])):
         costvolume(p["features"], p["ingest"], p["encoder"], frames, out, overwrite=False, resume=False, device="cpu",
                           run=StageRun("cv", **Q))
-    train_head(p["cv"], p["ingest"], p["head"], init=None, cfg=cfg, split=None, overwrite=False, resume=False,
+    train_fusion(p["cv"], p["ingest"], p["head"], init=None, cfg=cfg, split=None, overwrite=False, resume=False,
                device="cpu", run=StageRun("h", **Q))
     return p
 

@@ -29,7 +29,7 @@ from pipelines.stages.evaluate import evaluate
 from pipelines.stages.features import features
 from pipelines.stages.ingest import ingest
 from pipelines.stages.synth import synth
-from pipelines.stages.train import train_encoder, train_head
+from pipelines.stages.train import train_encoder, train_fusion
 from sfcli.cli import app
 
 FRAMES = 2                      # history frames of the costvolume stores
@@ -89,7 +89,7 @@ def ref(tmp_path_factory) -> dict:
              run=run("features"))
     costvolume(p["features"], p["ingest"], p["encoder"], FRAMES, p["cv"], overwrite=False, resume=False, device="cpu",
                       run=run("costvolume"))
-    train_head(p["cv"], p["ingest"], p["head"], init=None, cfg=cfg, split=None, overwrite=False, resume=False,
+    train_fusion(p["cv"], p["ingest"], p["head"], init=None, cfg=cfg, split=None, overwrite=False, resume=False,
                device="cpu", run=run("train"))
     evaluate(p["ingest"], p["eval"], split="synth_val", costvolume_url=p["cv"], checkpoint=p["head"], submission=None,
              device="cpu", run=run("eval"))
@@ -132,7 +132,7 @@ def url_world(request, ref) -> dict:
                                              run=run("features"))),
         ("costvolume", lambda: costvolume(p["features"], p["ingest"], ref["encoder"], FRAMES, p["cv"], overwrite=False,
                                                  resume=False, device="cpu", run=run("costvolume"))),
-        ("train", lambda: train_head(p["cv"], p["ingest"], p["head"], init=None, cfg=cfg, split=None, overwrite=False,
+        ("train", lambda: train_fusion(p["cv"], p["ingest"], p["head"], init=None, cfg=cfg, split=None, overwrite=False,
                                      resume=False, device="cpu",
                                             run=run("train"))),
         ("eval", lambda: evaluate(p["ingest"], p["eval"], split="synth_val", costvolume_url=p["cv"],

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Literal
 
 from pipelines.core.contract import StageError
+from pipelines.core.geometry import BevGrid
 
 
 @dataclass(frozen=True)
@@ -91,17 +92,6 @@ class TrainConfig:
 
 
 @dataclass(frozen=True)
-class GridConfig:
-    """The BEV grid (DESIGN section 2); see :class:`pipelines.core.geometry.BevGrid`."""
-
-    x_min: float = -51.2
-    x_max: float = 51.2
-    y_min: float = -51.2
-    y_max: float = 51.2
-    cell: float = 0.8
-
-
-@dataclass(frozen=True)
 class ModelConfig:
     """Phase-1 image encoder, depth net, temporal stereo and lift-splat (DESIGN section 3).
 
@@ -146,7 +136,7 @@ class Config:
 
     synth: SynthConfig = field(default_factory=SynthConfig)
     ingest: IngestConfig = field(default_factory=IngestConfig)
-    grid: GridConfig = field(default_factory=GridConfig)
+    grid: BevGrid = field(default_factory=BevGrid)   # [grid]: the BEV grid (DESIGN section 2)
     model: ModelConfig = field(default_factory=ModelConfig)
     data: DataConfig = field(default_factory=DataConfig)
     train_encoder: TrainConfig = field(default_factory=lambda: TrainConfig(velocity_weight=0.2))

@@ -117,19 +117,6 @@ def cam2bev(ego2global_lidar: np.ndarray, ego2global_cam: np.ndarray, sensor2ego
     return invert_transform(ego2global_lidar) @ ego2global_cam @ sensor2ego_cam
 
 
-def project_points(intrinsic: np.ndarray, points_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Camera-frame points ``[..., 3]`` (z forward) -> pixels ``[..., 2]`` (u right, v down) and depth ``[...]``.
-
-    Depth is the camera z coordinate; pixels of points with z <= 0 are meaningless (mask on depth).
-    """
-    p = np.asarray(points_cam, dtype=np.float64)
-    depth = p[..., 2]
-    uvw = np.einsum("ij,...j->...i", np.asarray(intrinsic, dtype=np.float64), p)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uv = uvw[..., :2] / depth[..., None]
-    return uv, depth
-
-
 def scale_intrinsic(intrinsic: np.ndarray, sx: float, sy: float) -> np.ndarray:
     """Intrinsics ``[3, 3]`` for an image resized by (sx, sy), pixel-centre convention."""
     k = np.array(intrinsic, dtype=np.float64)
@@ -165,12 +152,6 @@ def points_in_boxes(points: np.ndarray, center: np.ndarray, size_wlh: np.ndarray
     size = np.asarray(size_wlh, dtype=np.float64)
     half = np.stack([size[:, 1], size[:, 0], size[:, 2]], -1)[:, None] / 2
     return np.all(np.abs(local) <= half, axis=-1)
-
-
-def wrap_angle(a: np.ndarray) -> np.ndarray:
-    """Angles -> (-pi, pi]."""
-    a = np.asarray(a, dtype=np.float64)
-    return np.pi - np.mod(np.pi - a, 2 * np.pi)
 
 
 # ----------------------------------------------------------------------------- BEV grid

@@ -27,7 +27,7 @@ def normalise_image(img: np.ndarray) -> np.ndarray:
     return ((img.astype(np.float32) - IMAGE_MEAN) / IMAGE_STD).transpose(2, 0, 1)
 
 
-def depth_targets(uvd: np.ndarray, ida: np.ndarray, out_hw: tuple[int, int], stride: int) -> np.ndarray:
+def depth_target_map(uvd: np.ndarray, ida: np.ndarray, out_hw: tuple[int, int], stride: int) -> np.ndarray:
     """LiDAR ``[P, 3]`` (u, v original pixels, depth) -> nearest depth per stride cell ``[H/s, W/s]`` (0 = none)."""
     h, w = out_hw[0] // stride, out_hw[1] // stride
     uv = uvd[:, :2] @ ida[:2, :2].T + ida[:2, 2]
@@ -82,7 +82,7 @@ class PairDataset(torch.utils.data.Dataset):
             "curr2prev": curr2prev_transforms(*[torch.from_numpy(x)[None] for x in (
                 cur["cam_ego2global"], cur["cam_sensor2ego"], prev["cam_ego2global"], prev["cam_sensor2ego"])])[0],
             "ida": torch.from_numpy(ida).float(),
-            "depth": torch.from_numpy(np.stack([depth_targets(self.reader.lidar_depth(row, c, n), ida[c],
+            "depth": torch.from_numpy(np.stack([depth_target_map(self.reader.lidar_depth(row, c, n), ida[c],
                                                               self.cfg.image_size, self.stride) for c in range(n)])),
             "bda": torch.from_numpy(bda).float(),
             "boxes": {k: v[: self.cfg.max_boxes] for k, v in boxes.items()},

@@ -101,4 +101,8 @@ MOVING_ATTRIBUTE: dict[str, str] = {
 CAMERAS: tuple[str, ...] = (
     "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT",
 )
+# The six cameras as they sit around the car, front row then back row, each left to right (contact sheets, and the
+# order in which tests and benchmarks take the first n cameras of the rig).
+CAMERA_LAYOUT: tuple[tuple[str, ...], tuple[str, ...]] = (("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT"),
+                                                          ("CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"))
 LIDAR = "LIDAR_TOP"

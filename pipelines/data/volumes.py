@@ -10,7 +10,6 @@ from pipelines.core import stores
 from pipelines.core.config import Config, DataConfig
 from pipelines.data.augment import augment_bev, augment_boxes, random_bev_augment
 from pipelines.data.reader import IngestReader
-from pipelines.model.encoder import bev_grid
 
 
 class VolumeDataset(torch.utils.data.Dataset):
@@ -19,7 +18,7 @@ class VolumeDataset(torch.utils.data.Dataset):
     def __init__(self, costvolume: str, ingest: str, rows: np.ndarray, cfg: Config, train: bool, seed: int = 0):
         self.costvolume, self.ingest, self.rows = costvolume, ingest, rows
         self.data_cfg: DataConfig = cfg.data
-        self.grid, self.train, self.seed = bev_grid(cfg), train, seed
+        self.grid, self.train, self.seed = cfg.grid, train, seed
         self.reader = IngestReader(ingest)  # GT boxes, opened lazily per process
         self._pid = -1
 

@@ -103,14 +103,6 @@ def _circles_overlap(rect_a: torch.Tensor, rect_b: torch.Tensor) -> torch.Tensor
     return dist < (diag_a[:, None] + diag_b[None]) / 2
 
 
-def rotated_iou_matrix(rect_a: torch.Tensor, rect_b: torch.Tensor) -> torch.Tensor:
-    """IoU ``N x M`` of BEV rectangles ``[N, 5]`` and ``[M, 5]``; only circle-overlapping pairs are clipped."""
-    i, j = torch.nonzero(_circles_overlap(rect_a, rect_b), as_tuple=True)
-    iou = torch.zeros(len(rect_a), len(rect_b), dtype=rect_a.dtype, device=rect_a.device)
-    iou[i, j] = rotated_iou_pairs(rect_a[i], rect_b[j])
-    return iou
-
-
 # ----------------------------------------------------------------------------- NMS
 def greedy_keep(suppress: torch.Tensor) -> torch.Tensor:
     """Greedy NMS on score-sorted boxes: ``suppress N x N`` (i would remove j, i < j used) -> keep mask ``[N]``.
@@ -235,15 +227,3 @@ def global_boxes(boxes: Mapping[str, np.ndarray | torch.Tensor],
             "label": _numpy(boxes["label"]).astype(np.int64), "speed": np.hypot(vel[:, 0], vel[:, 1])}
 
 
-def to_global(boxes: Mapping[str, np.ndarray | torch.Tensor], lidar_ego2global: np.ndarray,
-              sample_token: str | None = None) -> list[dict]:
-    """BEV-frame detections -> nuScenes submission records (JSON-able dicts), ``sample_token`` added if given."""
-    g = global_boxes(boxes, lidar_ego2global)
-    attrs = attribute_names(g["label"], g["speed"])
-    records = [{"translation": t.tolist(), "size": s.tolist(), "rotation": q.tolist(), "velocity": v.tolist(),
-                "detection_name": DETECTION_CLASSES[int(c)], "detection_score": float(p), "attribute_name": a}
-               for t, s, q, v, c, p, a in zip(g["translation"], g["size"], g["rotation"], g["velocity"],
-                                              g["label"], g["score"], attrs)]
-    if sample_token is not None:
-        records = [{"sample_token": sample_token, **r} for r in records]
-    return records

@@ -414,13 +414,6 @@ class MetricData:
         """The devkit's serialised form (``metrics_details.json`` entry)."""
         return {k: getattr(self, k).tolist() for k in ("recall", "precision", "confidence") + _MD_ERRORS}
 
-    @classmethod
-    def from_dict(cls, d: dict) -> MetricData:
-        """Inverse of :meth:`to_dict`."""
-        return cls(**{k: np.asarray(d[k], dtype=np.float64) for k in ("recall", "precision", "confidence")
-                      + _MD_ERRORS})
-
-
 def match_errors(gt: EvalBoxes, pred: EvalBoxes, gt_rows: np.ndarray, pred_rows: np.ndarray,
                  period: float) -> dict[str, np.ndarray]:
     """TP errors of matched pairs (rows ``[M]`` into gt / pred) -> name -> ``[M]``."""
@@ -535,18 +528,6 @@ class DetectionMetrics:
                 "mean_ap": self.mean_ap, "label_tp_errors": {c: dict(v) for c, v in self.label_tp_errors.items()},
                 "tp_errors": self.tp_errors, "tp_scores": self.tp_scores, "nd_score": self.nd_score,
                 "eval_time": self.eval_time, "cfg": self.cfg.to_dict()}
-
-    def to_dict(self) -> dict:
-        """Same as :meth:`serialize`."""
-        return self.serialize()
-
-    @classmethod
-    def from_dict(cls, d: dict) -> DetectionMetrics:
-        """Inverse of :meth:`serialize`; threshold keys may be strings (as read back from JSON)."""
-        aps = {c: {float(th): float(ap) for th, ap in v.items()} for c, v in d["label_aps"].items()}
-        tps = {c: {m: float(e) for m, e in v.items()} for c, v in d["label_tp_errors"].items()}
-        return cls(DetectionConfig.from_dict(d["cfg"]), aps, tps, d.get("eval_time"))
-
 
 def summarise(data: dict[tuple[str, float], MetricData], cfg: DetectionConfig,
               eval_time: float | None = None) -> DetectionMetrics:

@@ -194,9 +194,3 @@ def write_metrics(out_dir: str | Path, metrics: DetectionMetrics, data: dict[tup
         tmp.write_text(json.dumps(metric_details(data), indent=2))
 
 
-def read_metrics_summary(path: str | Path) -> DetectionMetrics:
-    """``metrics_summary.json`` -> :class:`DetectionMetrics`."""
-    try:
-        return DetectionMetrics.from_dict(json.loads(Path(path).read_text()))
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        raise StageError(f"{path}: not a metrics_summary.json ({e})") from None

@@ -24,12 +24,6 @@ from pipelines.model.stereo import PrevFrame
 STRIDE = 16
 
 
-def bev_grid(cfg: Config) -> BevGrid:
-    """The configured BEV grid."""
-    g = cfg.grid
-    return BevGrid(g.x_min, g.x_max, g.y_min, g.y_max, g.cell)
-
-
 def bev_to_frame(depth_probs: Tensor, context: Tensor, cam2bev: Tensor, intrinsics: Tensor, ida: Tensor,
                  *, image_size: tuple[int, int], depths: Tensor, grid: BevGrid, z_range: tuple[float, float]) -> Tensor:
     """Lift-splat one frame per sample: probs ``B x N x D x h x w``, context ``B x N x C x h x w`` -> ``B x C x H x W``."""
@@ -44,7 +38,7 @@ class EncoderModel(nn.Module):
     def __init__(self, cfg: Config):
         super().__init__()
         m = cfg.model
-        self.cfg, self.grid = cfg, bev_grid(cfg)
+        self.cfg, self.grid = cfg, cfg.grid
         self.encoder = DepthEncoder(m)
         self.bev_layers = FrameBevLayers(m.context_channels)
         self.bev_encoder = BevEncoder(m.context_channels, widths=tuple(m.bev_widths), out_ch=m.bev_out_channels)

@@ -1,6 +1,6 @@
 """Phase 2 (DESIGN section 3): cached history volumes -> history fusion -> BEV encoder -> CenterPoint head.
 
-``HeadModel`` is what ``sfcli train`` (phase 2) trains and ``sfcli eval`` runs. It reads a costvolume store
+``FusionDetector`` is what ``sfcli train`` (phase 2) trains and ``sfcli eval`` runs. It reads a costvolume store
 (``volume [N, T+1, C, H, W]``, ``ages [N, T+1]``) and the ingest store's GT boxes; BEV augmentation
 resamples whole volumes and moves the boxes with the same 4x4.
 """
@@ -11,7 +11,6 @@ from torch import Tensor, nn
 
 from pipelines.core.config import Config
 from pipelines.model.bev import BevEncoder
-from pipelines.model.encoder import bev_grid
 from pipelines.model.head import CenterPointHead, build_targets, centerpoint_loss
 
 
@@ -37,13 +36,13 @@ class HistoryFusion(nn.Module):
         return self.fuse(x.view(b, f * c, h, w))
 
 
-class HeadModel(nn.Module):
+class FusionDetector(nn.Module):
     """History fusion + BEV encoder + the CenterPoint head (the same head class phase 1 uses)."""
 
     def __init__(self, cfg: Config, frames: int):
         super().__init__()
         m = cfg.model
-        self.cfg, self.grid, self.frames = cfg, bev_grid(cfg), frames
+        self.cfg, self.grid, self.frames = cfg, cfg.grid, frames
         self.fusion = HistoryFusion(m.context_channels, frames)
         self.bev_encoder = BevEncoder(2 * m.context_channels, widths=tuple(m.bev_widths), out_ch=m.bev_out_channels)
         self.head = CenterPointHead(m.bev_out_channels, share_ch=m.head_channels, head_ch=m.head_channels)
@@ -62,7 +61,7 @@ def init_from(model: nn.Module, state: dict[str, Tensor]) -> list[str]:
     return sorted(same)
 
 
-def phase2_loss(model: HeadModel, batch: dict) -> tuple[Tensor, dict[str, float]]:
+def phase2_loss(model: FusionDetector, batch: dict) -> tuple[Tensor, dict[str, float]]:
     """CenterPoint loss with the ``[train]`` velocity weight."""
     preds = model(batch)
     targets = build_targets(batch["boxes"], model.grid, max_objs=model.cfg.data.max_boxes,

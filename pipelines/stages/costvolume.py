@@ -37,7 +37,6 @@ import zarr
 from torch import Tensor
 
 from pipelines.core import stores
-from pipelines.core.checkpoint import load_checkpoint
 from pipelines.core.config import Config, config_from_dict, config_to_dict
 from pipelines.core.contract import StageError, StageRun
 from pipelines.core.distributed import shard_scenes
@@ -48,6 +47,7 @@ from pipelines.stages.common import (
     claim_shared_output,
     data_shard,
     load_stage_checkpoint,
+    pick_device,
     save_config_beside,
     stored_config,
 )
@@ -124,15 +124,9 @@ def warp_bev(maps: Tensor, bev_prev_from_curr: np.ndarray | Tensor, grid: BevGri
 
 
 # ----------------------------------------------------------------------------- per-frame maps
-def load_bev_layers(checkpoint: Path) -> tuple[FrameBevLayers, Config, str]:
-    """The encoder checkpoint's per-frame BEV layers (eval mode), its resolved config and fingerprint."""
-    ckpt = load_checkpoint(checkpoint)
-    if ckpt.get("stage") != "encoder":
-        raise StageError(f"{checkpoint}: is a '{ckpt.get('stage')}' checkpoint, expected 'encoder'; "
-                         f"run `sfcli train --stage encoder`")
-    if not ckpt.get("complete"):
-        raise StageError(f"{checkpoint}: encoder checkpoint is incomplete (interrupted training); "
-                         f"run `sfcli train --stage encoder --resume`")
+def load_bev_layers(ckpt: dict, checkpoint: Path) -> tuple[FrameBevLayers, Config, str]:
+    """The per-frame BEV layers (eval mode) of a loaded encoder checkpoint
+    (:func:`pipelines.stages.common.load_stage_checkpoint`), its resolved config and its fingerprint."""
     cfg = config_from_dict(ckpt["config"], f"{checkpoint} config")
     weights = {k[len(PREFIX):]: v for k, v in ckpt["model"].items() if k.startswith(PREFIX)}
     layers = FrameBevLayers(cfg.model.context_channels)
@@ -172,13 +166,8 @@ class FrameLifter:
 def make_lifter(layers: FrameBevLayers, cfg: Config, features: zarr.Group, device: torch.device) -> FrameLifter:
     """A :class:`FrameLifter` on ``device`` for the features store's sizes and the encoder config ``cfg``."""
     a, m = features.attrs, cfg.model
-    return FrameLifter(layers.to(device), grid_of(cfg), depth_bin_centres(m.depth_min, m.depth_max, m.depth_step,
+    return FrameLifter(layers.to(device), cfg.grid, depth_bin_centres(m.depth_min, m.depth_max, m.depth_step,
                        device), (m.z_min, m.z_max), tuple(a["image_size"]), tuple(a["feature_hw"]), device)
-
-
-def grid_of(cfg: Config) -> BevGrid:
-    """The BEV grid of a config's ``[grid]`` section."""
-    return BevGrid(**dataclasses.asdict(cfg.grid))
 
 
 def scene_maps(lifter: FrameLifter, features: zarr.Group, ingest: zarr.Group, start: int, stop: int,
@@ -300,12 +289,12 @@ def check_features(features: zarr.Group, url: str, ingest: zarr.Group, ingest_ur
             raise StageError(f"{url}: {key} is {have!r}, expected {need!r} (ingest/encoder); rerun `sfcli features`")
 
 
-def open_inputs(features: str, ingest: str, checkpoint: Path, cfg: Config) -> tuple[zarr.Group, zarr.Group,
-                                                                                       FrameBevLayers, str]:
+def open_inputs(features: str, ingest: str, encoder: dict, checkpoint: Path,
+                cfg: Config) -> tuple[zarr.Group, zarr.Group, FrameBevLayers, str]:
     """Open and cross-check the upstream stores and the encoder; returns features, ingest, layers, fingerprint."""
     feat = stores.require_complete(features, "features", "sfcli features")
     ing = stores.require_complete(ingest, "ingest", "sfcli ingest")
-    layers, enc_cfg, enc_fp = load_bev_layers(checkpoint)
+    layers, enc_cfg, enc_fp = load_bev_layers(encoder, checkpoint)
     require_same_section("model", cfg.model, enc_cfg.model, checkpoint)
     require_same_section("grid", cfg.grid, enc_cfg.grid, checkpoint)
     check_features(feat, features, ing, ingest, enc_fp, checkpoint, cfg)
@@ -321,7 +310,7 @@ def upstream_record(features: zarr.Group, ingest: zarr.Group, enc_fp: str) -> di
 def create_volume_store(out: str, n: int, frames: int, cfg: Config, upstream: dict, scene_start: np.ndarray,
                         timestamp: np.ndarray) -> zarr.Group:
     """The empty output store with its schedule arrays (rows, history, ages) written, ``complete = False``."""
-    grid, c = grid_of(cfg), cfg.model.context_channels
+    grid, c = cfg.grid, cfg.model.context_channels
     group = stores.create_store(out, STAGE, config_to_dict(cfg), upstream, frames=frames,
                                 grid=config_to_dict(cfg.grid), C=c, num_samples=n)
     stores.empty(group, "volume", (n, frames + 1, c, grid.ny, grid.nx), np.float16, fill_value=0)
@@ -357,16 +346,18 @@ def finalize_costvolume(out: str) -> str:
 
 # ----------------------------------------------------------------------------- the stage
 def run_costvolume(features: str, ingest: str, checkpoint: Path, frames: int, out: str, *, cfg: Config, run: StageRun,
-                   mode: str, shard: tuple[int, int] = (0, 1), device: str | None = None) -> dict:
+                   mode: str, shard: tuple[int, int] = (0, 1), device: str = "auto", encoder: dict | None = None) -> dict:
     """Write ``out``: per ingest row, the ``[T+1, C, H, W]`` history volume (T = ``frames``) and its ages.
 
     ``mode`` is a :func:`pipelines.core.stores.open_output` mode. ``shard = (i, n)`` processes only the scenes with
     ordinal ``% n == i``; the store is marked complete by whichever process finds every row done after its own
-    (:func:`finalize_costvolume`). Returns counts and speeds.
+    (:func:`finalize_costvolume`). ``encoder``: the checkpoint already loaded (else it is loaded and checked here).
+    Returns counts and speeds.
     """
     if frames < 0:
         raise StageError(f"--frames {frames}: must be 0 or more")
-    feat, ing, layers, enc_fp = open_inputs(features, ingest, checkpoint, cfg)
+    encoder = encoder or load_stage_checkpoint(Path(checkpoint), "encoder", "sfcli train --stage encoder")
+    feat, ing, layers, enc_fp = open_inputs(features, ingest, encoder, Path(checkpoint), cfg)
     bounds = scene_bounds(ing, ingest)
     s = ing["samples"]
     scene_start, timestamp = np.asarray(s["scene_start"][:]), np.asarray(s["timestamp"][:])
@@ -377,7 +368,7 @@ def run_costvolume(features: str, ingest: str, checkpoint: Path, frames: int, ou
                                lambda: reopen_volume_store(out, frames, cfg, upstream), shard[0])
     todo = mine & ~stores.rows_done(group)
     say_size(run, n, frames, cfg, int(todo.sum()))
-    lifter = make_lifter(layers, cfg, feat, torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu")))
+    lifter = make_lifter(layers, cfg, feat, pick_device(device))
     t0 = time.perf_counter()
     written = write_volumes(group, volumes(lifter, feat, ing, bounds, todo, frames, run), int(todo.sum()), run)
     wall = time.perf_counter() - t0
@@ -397,7 +388,7 @@ def shard_rows(bounds: np.ndarray, n: int, shard: tuple[int, int]) -> np.ndarray
 def say_size(run: StageRun, n: int, frames: int, cfg: Config, todo: int) -> None:
     """Print the uncompressed size of the store (``costvolume: 320 samples x 17.8 MB = 5.7 GB``; run.say adds the
     stage name)."""
-    grid = grid_of(cfg)
+    grid = cfg.grid
     mb = (frames + 1) * cfg.model.context_channels * grid.ny * grid.nx * 2 / 1e6
     run.say(f"{n} samples x {mb:.1f} MB = {n * mb / 1e3:.1f} GB"
             + (f" ({todo} to write)" if todo != n else ""))
@@ -460,7 +451,7 @@ def costvolume(features_url: str, ingest_url: str, checkpoint: Path, frames: int
     part, world, dev = data_shard(shard, device, run)
     mode = claim_shared_output(out, overwrite, resume, part, world)
     run_costvolume(features_url, ingest_url, Path(checkpoint), frames, out, cfg=cfg, run=run, mode=mode, shard=part,
-                   device=str(dev))
+                   device=str(dev), encoder=ckpt)
     if world.main:
         save_config_beside(out, cfg)
     return run.print_summary()

@@ -12,7 +12,7 @@ from pipelines.stages.evaluate import evaluate
 from pipelines.stages.features import features
 from pipelines.stages.ingest import ingest
 from pipelines.stages.synth import synth, synth_state
-from pipelines.stages.train import train_encoder, train_head
+from pipelines.stages.train import train_encoder, train_fusion
 
 
 def demo(workdir: Path, cfg: Config, quiet: bool = False, frames: int = 16) -> dict:
@@ -37,7 +37,7 @@ def demo(workdir: Path, cfg: Config, quiet: bool = False, frames: int = 16) -> d
          lambda r, res: costvolume(paths["features"], paths["ingest"], paths["encoder"], frames,
                                    paths["costvolume"], overwrite=False, resume=res, device="auto", run=r)),
         ("train", lambda: checkpoint_state(paths["head"]),
-         lambda r, res: train_head(paths["costvolume"], paths["ingest"], paths["head"], init=paths["encoder"], cfg=cfg,
+         lambda r, res: train_fusion(paths["costvolume"], paths["ingest"], paths["head"], init=paths["encoder"], cfg=cfg,
                                    split=None,
                                    overwrite=False, resume=res, device="auto", run=r)),
     ]

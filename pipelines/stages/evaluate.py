@@ -43,8 +43,15 @@ from pipelines.evaluation.metrics import (
 )
 from pipelines.evaluation.metrics import evaluate as score_detections
 from pipelines.evaluation.submission import DEFAULT_META, load_submission, write_metrics, write_submission
-from pipelines.model.fusion import HeadModel
-from pipelines.stages.common import load_stage_checkpoint, open_costvolume, pick_device, stored_config
+from pipelines.model.fusion import FusionDetector
+from pipelines.stages.common import (
+    load_stage_checkpoint,
+    open_costvolume,
+    pick_device,
+    resolve_split,
+    split_rows,
+    stored_config,
+)
 
 # Split names the devkit maps to its own scene lists (``nuscenes.utils.splits.create_splits_scenes``).
 PREDEFINED_SPLITS = ("train", "val", "test", "mini_train", "mini_val", "train_detect", "train_track")
@@ -54,31 +61,6 @@ TP_HEADERS = {"trans_err": "ATE", "scale_err": "ASE", "orient_err": "AOE", "vel_
 
 
 # ----------------------------------------------------------------------------- ground truth
-def resolve_split(ingest: zarr.Group, split: str | None) -> str:
-    """The evaluated split's name: ``split``, by default the store's split whose name ends with 'val'."""
-    names = list(ingest.attrs.get("splits", []))
-    listed = ", ".join(names) or "none"
-    if split is None:
-        match = [n for n in names if n.endswith(DEFAULT_SPLIT_SUFFIX)]
-        if not match:
-            raise StageError(f"ingest store: no split named '*{DEFAULT_SPLIT_SUFFIX}' to evaluate by default; "
-                             f"pass --split (one of: {listed})")
-        return match[0]
-    if split not in names:
-        raise StageError(f"--split {split}: not a split of this ingest store (it has: {listed})")
-    return split
-
-
-def split_samples(ingest: zarr.Group, split: str | None) -> np.ndarray:
-    """Store rows ``[S]`` of the evaluated split (:func:`resolve_split`), ascending."""
-    name = resolve_split(ingest, split)
-    rows = np.flatnonzero(np.asarray(ingest["samples/split"][:]) == list(ingest.attrs["splits"]).index(name))
-    if not len(rows):
-        raise StageError(f"--split {name}: no samples of this split in the ingest store; ingest it with "
-                         f"`sfcli ingest DATAROOT --split {name}`")
-    return rows
-
-
 def ragged_index(offsets: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Value indices ``[M]`` of ``rows`` ``[S]`` of a ragged array and the position in ``rows`` of each ``[M]``."""
     counts = offsets[rows + 1] - offsets[rows]
@@ -231,7 +213,8 @@ def run_eval(ingest_url: str, out_dir: Path, split: str | None, run: StageRun,
     cfg = DetectionConfig.cvpr_2019()
     with run.phase("load"):
         ingest = require_complete(ingest_url, "ingest", f"sfcli ingest DATAROOT --out {ingest_url}")
-        name, rows = resolve_split(ingest, split), split_samples(ingest, split)
+        name = resolve_split(list(ingest.attrs.get("splits", [])), split, DEFAULT_SPLIT_SUFFIX)
+        rows = split_rows(ingest, split, DEFAULT_SPLIT_SUFFIX)
         gt, racks, ego, tokens = gt_from_ingest(ingest, rows)
         out_dir.mkdir(parents=True, exist_ok=True)
         pred, meta = load_predictions(ingest, rows, tokens, cfg, preds, submission, out_dir)
@@ -283,9 +266,9 @@ def evaluate(ingest_url: str, out_dir: Path, *, split: str | None, costvolume_ur
                          f"on that store")
     cfg = stored_config(ckpt["config"])
     dev = pick_device(device)
-    model = HeadModel(cfg, ckpt["frames"]).to(dev)
+    model = FusionDetector(cfg, ckpt["frames"]).to(dev)
     model.load_state_dict(ckpt["ema"] if ckpt.get("ema") else ckpt["model"])
-    rows = split_samples(stores.open_store(ingest_url), split)
+    rows = split_rows(stores.open_store(ingest_url), split, DEFAULT_SPLIT_SUFFIX)
     ds = VolumeDataset(costvolume_url, ingest_url, rows, cfg, train=False)
     with run.phase("predict"):
         preds = predict(model, ds, cfg.train.batch_size, dev, lambda it, n: run.track(it, n, "batches"))
@@ -296,7 +279,7 @@ def evaluate(ingest_url: str, out_dir: Path, *, split: str | None, costvolume_ur
 
 
 @torch.no_grad()
-def predict(model: HeadModel, dataset: VolumeDataset, batch_size: int, device: torch.device,
+def predict(model: FusionDetector, dataset: VolumeDataset, batch_size: int, device: torch.device,
             progress=lambda it, n: it) -> list[dict[str, np.ndarray]]:
     """Decoded BEV-frame boxes (numpy dicts, best first) for every row of ``dataset``, in order."""
     model.eval()

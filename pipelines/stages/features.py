@@ -186,7 +186,7 @@ def depth_report(ingest: str, ckpt: dict, device: torch.device, run: StageRun, s
 
     cfg = config_from_dict(ckpt["config"], "checkpoint config")
     reader = IngestReader(ingest)
-    rows = split_rows(reader.column("split"), reader.splits, split, "val")
+    rows = split_rows(stores.open_store(ingest), split, "val")
     model = EncoderModel(cfg)
     model.load_state_dict(ckpt["model"])
     model.to(device).eval()

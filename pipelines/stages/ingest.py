@@ -228,7 +228,7 @@ def lidar_to_cameras(frames: Frames) -> np.ndarray:
     return global2cam @ lidar2global[:, None]
 
 
-def depth_targets(points: np.ndarray, lidar2cam: np.ndarray, intrinsic: np.ndarray, hw: np.ndarray,
+def lidar_pixels(points: np.ndarray, lidar2cam: np.ndarray, intrinsic: np.ndarray, hw: np.ndarray,
                   min_depth: float, max_depth: float) -> np.ndarray:
     """LiDAR points ``[P, 3]`` (sensor frame) -> ``[P', 3]`` float32 (u, v, depth) inside one camera's image.
 
@@ -253,7 +253,7 @@ def write_depth(group: zarr.Group, ds: Dataset, frames: Frames, cfg: Config, run
     for n in run.track(range(len(frames)), len(frames), "depth targets"):
         points = read_points(ds, int(frames.sd_row[n, -1]), frames.filename[n, -1])
         for c in range(len(CAMERAS)):
-            writer.add(depth_targets(points, lidar2cam[n, c], frames.intrinsic[n, c], frames.hw[n, c],
+            writer.add(lidar_pixels(points, lidar2cam[n, c], frames.intrinsic[n, c], frames.hw[n, c],
                                      cfg.ingest.min_depth, cfg.ingest.max_depth))
     return writer.close()
 

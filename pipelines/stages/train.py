@@ -17,7 +17,7 @@ from pipelines.data.pairs import PairDataset, collate_pairs
 from pipelines.data.reader import IngestReader
 from pipelines.data.volumes import VolumeDataset, collate_volumes
 from pipelines.model.encoder import STRIDE, EncoderModel, phase1_loss
-from pipelines.model.fusion import HeadModel, init_from, phase2_loss
+from pipelines.model.fusion import FusionDetector, init_from, phase2_loss
 from pipelines.stages.common import (
     checkpoint_state,
     claim_output,
@@ -46,7 +46,7 @@ def train_encoder(ingest_url: str, out: Path, cfg: Config, *, split: str | None,
     mode = claim_output(out, overwrite, resume, checkpoint_state(out))
     world, dev = join_world(device, run)
     reader = IngestReader(ingest_url)
-    rows = split_rows(reader.column("split"), reader.splits, split, "train")
+    rows = split_rows(stores.open_store(ingest_url), split, "train")
     t = cfg.train_encoder
     torch_seed(t.seed)
     model = EncoderModel(cfg).to(dev)
@@ -66,7 +66,7 @@ def train_encoder(ingest_url: str, out: Path, cfg: Config, *, split: str | None,
     return run.print_summary()
 
 
-def train_head(costvolume_url: str, ingest_url: str, out: Path, *, init: Path | None, cfg: Config,
+def train_fusion(costvolume_url: str, ingest_url: str, out: Path, *, init: Path | None, cfg: Config,
                split: str | None, overwrite: bool, resume: bool, device: str, run: StageRun) -> dict:
     """``sfcli train``: phase 2 on cached volumes (history fusion + BEV encoder + head)."""
 
@@ -77,9 +77,9 @@ def train_head(costvolume_url: str, ingest_url: str, out: Path, *, init: Path | 
     frames = int(cv.attrs["frames"])
     world, dev = join_world(device, run)
     ing = stores.open_store(ingest_url)
-    rows = split_rows(np.asarray(ing["samples/split"][:]), list(ing.attrs["splits"]), split, "train")
+    rows = split_rows(ing, split, "train")
     torch_seed(cfg.train.seed)
-    model = HeadModel(cfg, frames).to(dev)
+    model = FusionDetector(cfg, frames).to(dev)
     if init is not None:
         copied = init_from(model, load_checkpoint(init)["model"])
         run.say(f"initialised {len(copied)} tensors from {init}")

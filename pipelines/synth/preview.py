@@ -15,13 +15,13 @@ import numpy as np
 
 from pipelines.core.contract import StageError
 from pipelines.core.geometry import apply_transform, box_corners, invert_transform, make_transform, quat_to_yaw
-from pipelines.data.vocabulary import CATEGORY_TO_DETECTION, LIDAR
+from pipelines.data.vocabulary import CAMERA_LAYOUT, CATEGORY_TO_DETECTION, LIDAR
 
 TILE = (480, 270)                 # camera tile width, height (px)
 BEV_SIZE = 540                    # BEV panel side (px)
 BEV_RANGE = 60.0                  # metres from the ego to the panel edge
 MAP_RES = 0.1                     # metres per map-mask pixel (nuScenes)
-LAYOUT = (("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT"), ("CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"))
+LAYOUT = CAMERA_LAYOUT
 COLOURS = {  # BGR per detection class
     "car": (255, 158, 0), "truck": (80, 127, 255), "bus": (60, 20, 220), "trailer": (0, 140, 255),
     "construction_vehicle": (0, 215, 255), "pedestrian": (230, 0, 0), "motorcycle": (193, 182, 255),

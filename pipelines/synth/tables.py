@@ -189,7 +189,8 @@ class SceneWriter:
                                   self.cfg.lidar_azimuths, self.cfg.lidar_beams)
             name = f"samples/{LIDAR}/{self.log}__{LIDAR}__{ts}.pcd.bin"
             self._write(name, points.tobytes())
-            _, lidar_pose = self._sample_data(LIDAR, ts, sample, True, name, "pcd", 0, 0)
+            _, lidar_pose = self._sample_data(LIDAR, ts, sample, key=True, filename=name, fileformat="pcd", width=0,
+                                                height=0)
             self.stats["lidar_points"] += len(points)
         seen = np.zeros(len(self.world.things), dtype=np.int64)
         visible = np.zeros_like(seen)
@@ -215,7 +216,8 @@ class SceneWriter:
             assert ok
             name = f"{'samples' if key else 'sweeps'}/{cam.name}/{self.log}__{cam.name}__{timestamp}.jpg"
             self._write(name, buf.tobytes())
-            self._sample_data(cam.name, timestamp, sample, key, name, "jpg", cam.width, cam.height)
+            self._sample_data(cam.name, timestamp, sample, key=key, filename=name, fileformat="jpg", width=cam.width,
+                              height=cam.height)
             self.stats["images"] += 1
         return out
 

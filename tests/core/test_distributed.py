@@ -207,7 +207,7 @@ def encoder_reference(w, steps: int) -> tuple[torch.nn.Module, list[float]]:
 
     cfg = w["cfg"]
     reader = IngestReader(w["ingest"])
-    rows = split_rows(reader.column("split"), reader.splits, None, "train")
+    rows = split_rows(stores.open_store(w["ingest"]), None, "train")
     torch.manual_seed(cfg.train_encoder.seed)
     model = EncoderModel(cfg)
     ds = PairDataset(reader, rows, cfg.data, STRIDE, train=True, seed=cfg.train_encoder.seed)
@@ -238,7 +238,7 @@ def test_torchrun_encoder_later_steps_have_the_losses_of_one_process(w):
 
 def test_torchrun_head_two_ranks_equals_one_process_on_twice_the_batch(w):
     from pipelines.data.volumes import VolumeDataset, collate_volumes
-    from pipelines.model.fusion import HeadModel, phase2_loss
+    from pipelines.model.fusion import FusionDetector, phase2_loss
 
     out = w["root"] / "head-ddp.pt"
     run_cli("train", "--costvolume", w["cv"], "--ingest", w["ingest"], "--out", str(out), "--config",
@@ -246,9 +246,9 @@ def test_torchrun_head_two_ranks_equals_one_process_on_twice_the_batch(w):
     ckpt = load_checkpoint(out)
     cfg = _with_model_of(w["cfg"], stores.open_store(w["cv"]))
     ing = stores.open_store(w["ingest"])
-    rows = split_rows(np.asarray(ing["samples/split"][:]), list(ing.attrs["splits"]), None, "train")
+    rows = split_rows(ing, None, "train")
     torch.manual_seed(cfg.train.seed)
-    model = HeadModel(cfg, 1)
+    model = FusionDetector(cfg, 1)
     ds = VolumeDataset(w["cv"], w["ingest"], rows, cfg, train=True, seed=cfg.train.seed)
     losses = reference_steps(model, ds, collate_volumes, phase2_loss,
                              dataclasses.replace(train_plan(cfg.train), steps=1),
@@ -259,9 +259,9 @@ def test_torchrun_head_two_ranks_equals_one_process_on_twice_the_batch(w):
 
 def test_sync_batchnorm_converts_every_batchnorm_of_both_models(w):
     from pipelines.model.encoder import EncoderModel
-    from pipelines.model.fusion import HeadModel
+    from pipelines.model.fusion import FusionDetector
 
-    for model in (EncoderModel(w["cfg"]), HeadModel(w["cfg"], 1)):
+    for model in (EncoderModel(w["cfg"]), FusionDetector(w["cfg"], 1)):
         before = model.state_dict()
         sync_batchnorm(model)
         norms = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]

@@ -2,6 +2,7 @@
 import numpy as np
 import pytest
 
+from conftest import project_points, wrap_angle
 from pipelines.core import geometry as g
 
 pyquaternion = pytest.importorskip("pyquaternion")
@@ -75,11 +76,11 @@ def test_transform_inverse_and_cam2bev_by_hand():
 
 def test_projection_and_intrinsic_scaling():
     k = np.array([[1000.0, 0, 800], [0, 1000, 450], [0, 0, 1]])
-    uv, depth = g.project_points(k, np.array([[1.0, -0.5, 10.0]]))
+    uv, depth = project_points(k, np.array([[1.0, -0.5, 10.0]]))
     np.testing.assert_allclose(uv, [[900.0, 400.0]])
     assert depth[0] == 10.0
     half = g.scale_intrinsic(k, 0.5, 0.5)
-    uv2, _ = g.project_points(half, np.array([[1.0, -0.5, 10.0]]))
+    uv2, _ = project_points(half, np.array([[1.0, -0.5, 10.0]]))
     # Pixel centres: u' + 0.5 = (u + 0.5) / 2.
     np.testing.assert_allclose(uv2 + 0.5, (uv + 0.5) * 0.5)
 
@@ -97,5 +98,5 @@ def test_bev_grid_mapping():
 
 
 def test_wrap_angle():
-    np.testing.assert_allclose(g.wrap_angle(np.array([3 * np.pi, -np.pi / 2, 2 * np.pi + 0.1])),
+    np.testing.assert_allclose(wrap_angle(np.array([3 * np.pi, -np.pi / 2, 2 * np.pi + 0.1])),
                                [np.pi, -np.pi / 2, 0.1], atol=1e-12)

@@ -4,7 +4,7 @@ import pytest
 
 from pipelines.core.config import DataConfig
 from pipelines.data.augment import ImageAug, image_aug_matrix, sample_image_aug, warp_image
-from pipelines.data.pairs import depth_targets
+from pipelines.data.pairs import depth_target_map
 
 
 @pytest.mark.parametrize("aug", [
@@ -36,7 +36,7 @@ def test_test_time_aug_is_deterministic_and_fills_the_input():
 def test_depth_targets_take_the_nearest_point_per_cell():
     ida = np.eye(3)
     uvd = np.array([[3.0, 2.0, 10.0], [5.0, 6.0, 7.0], [17.0, 1.0, 30.0], [-1.0, 0.0, 5.0], [16.4, 0.2, 20.0]])
-    d = depth_targets(uvd, ida, (16, 32), stride=8)
+    d = depth_target_map(uvd, ida, (16, 32), stride=8)
     assert d.shape == (2, 4)
     assert d[0, 0] == 7.0  # two points in cell (0, 0): nearest kept
     assert d[0, 2] == 20.0  # 16.4 and 17.0 share cell 2; 20 m is nearer than 30 m

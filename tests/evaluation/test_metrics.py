@@ -112,7 +112,7 @@ def assert_close(ours: object, theirs: object, where: str = "") -> None:
 
 def assert_parity(gt, racks, pred, ego):
     """Every metric and every metric-data curve of ours equals the devkit's."""
-    ours, data = M.evaluate(gt, racks, split=pred, costvolume_url=ego, checkpoint=CFG)
+    ours, data = M.evaluate(gt, racks, pred, ego, CFG)
     theirs, dk_data = devkit_evaluate(gt, racks, pred, ego)
     a, b = ours.serialize(), theirs.serialize()
     a.pop("eval_time"), b.pop("eval_time")
@@ -557,5 +557,5 @@ def test_empty_split_round_trips_and_scores_zero(tmp_path):
     write_submission(tmp_path / "results_nusc.json", empty)
     back, _ = load_submission(tmp_path / "results_nusc.json", ("a", "b"))
     assert len(back) == 0
-    metrics, _ = M.evaluate(empty, M.RackBoxes.empty(), split=back, costvolume_url=np.zeros((2, 3)), checkpoint=CFG)
+    metrics, _ = M.evaluate(empty, M.RackBoxes.empty(), back, np.zeros((2, 3)), CFG)
     assert metrics.mean_ap == 0 and metrics.nd_score == 0 and metrics.tp_errors["trans_err"] == 1

@@ -1,22 +1,25 @@
 """BEV side: per-frame layers / encoder shapes, CenterPoint targets, losses, decoding, NMS, BEV augmentation."""
 import math
+from collections.abc import Mapping
 
 import numpy as np
 import pytest
 import torch
 
+from conftest import wrap_angle
 from pipelines.core import geometry as g
 from pipelines.data.augment import augment_bev, augment_boxes, bev_augment_matrix
-from pipelines.data.vocabulary import CLASS_INDEX, TASK_GROUPS
+from pipelines.data.vocabulary import CLASS_INDEX, DETECTION_CLASSES, TASK_GROUPS
 from pipelines.evaluation.decode import (
+    _circles_overlap,
+    attribute_names,
     bev_rectangles,
     circle_nms,
     decode,
+    global_boxes,
     greedy_keep,
-    rotated_iou_matrix,
     rotated_iou_pairs,
     rotated_nms,
-    to_global,
 )
 from pipelines.model.bev import BevEncoder, FrameBevLayers
 from pipelines.model.head import (
@@ -170,7 +173,7 @@ def test_decode_inverts_targets_and_goes_global():
     assert len(got["score"]) == len(xy) and (got["score"] > 0.99).all()
     np.testing.assert_allclose(got["center"], want["center"], atol=1e-4)
     np.testing.assert_allclose(got["size"], want["size"], rtol=1e-5)
-    np.testing.assert_allclose(g.wrap_angle(got["yaw"] - want["yaw"]), 0, atol=1e-5)
+    np.testing.assert_allclose(wrap_angle(got["yaw"] - want["yaw"]), 0, atol=1e-5)
     np.testing.assert_allclose(got["velocity"], want["velocity"], atol=1e-5)
     assert got["label"].tolist() == want["label"].tolist()
     _check_global(got, want)
@@ -376,3 +379,27 @@ def test_training_a_random_head_reduces_the_loss():
         opt.step()
         history.append(loss.item())
     assert history[-1] < 0.5 * history[0]
+
+
+# ----------------------------------------------------------------------------- oracles (test-only)
+
+def rotated_iou_matrix(rect_a: torch.Tensor, rect_b: torch.Tensor) -> torch.Tensor:
+    """IoU ``N x M`` of BEV rectangles ``[N, 5]`` and ``[M, 5]``; only circle-overlapping pairs are clipped."""
+    i, j = torch.nonzero(_circles_overlap(rect_a, rect_b), as_tuple=True)
+    iou = torch.zeros(len(rect_a), len(rect_b), dtype=rect_a.dtype, device=rect_a.device)
+    iou[i, j] = rotated_iou_pairs(rect_a[i], rect_b[j])
+    return iou
+
+
+def to_global(boxes: Mapping[str, np.ndarray | torch.Tensor], lidar_ego2global: np.ndarray,
+              sample_token: str | None = None) -> list[dict]:
+    """BEV-frame detections -> nuScenes submission records (JSON-able dicts), ``sample_token`` added if given."""
+    g = global_boxes(boxes, lidar_ego2global)
+    attrs = attribute_names(g["label"], g["speed"])
+    records = [{"translation": t.tolist(), "size": s.tolist(), "rotation": q.tolist(), "velocity": v.tolist(),
+                "detection_name": DETECTION_CLASSES[int(c)], "detection_score": float(p), "attribute_name": a}
+               for t, s, q, v, c, p, a in zip(g["translation"], g["size"], g["rotation"], g["velocity"],
+                                              g["label"], g["score"], attrs)]
+    if sample_token is not None:
+        records = [{"sample_token": sample_token, **r} for r in records]
+    return records

@@ -7,10 +7,12 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import project_points
 from pipelines.core.config import ModelConfig
 from pipelines.core.contract import StageError
-from pipelines.core.geometry import BevGrid, apply_transform, invert_transform, make_transform, project_points, rot_z
+from pipelines.core.geometry import BevGrid, apply_transform, invert_transform, make_transform, rot_z
 from pipelines.data.rig import rig_inputs
+from pipelines.data.vocabulary import CAMERA_LAYOUT
 from pipelines.model.backbone import ResNet, load_backbone_weights
 from pipelines.model.depthnet import DepthEncoder
 from pipelines.model.splat import (
@@ -35,7 +37,7 @@ from pipelines.model.stereo import (
     warp_to_prev,
 )
 
-CAMERAS = ("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT")
+CAMERAS = sum(CAMERA_LAYOUT, ())  # front row first
 
 
 def rig(image_size: tuple[int, int], n: int = 6) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

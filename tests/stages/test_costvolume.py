@@ -194,7 +194,7 @@ def frame_map(up: dict, row: int) -> np.ndarray:
     as_t = lambda a: torch.as_tensor(np.asarray(a[row:row + 1], dtype=np.float32))  # noqa: E731
     plan = plan_splat(as_t(s["cam2bev"]), as_t(s["cam_intrinsic"]), as_t(f["frames/ida"]), image_size=IMAGE,
                       feat_size=FEAT,
-                      depths=depth_bin_centres(m.depth_min, m.depth_max, m.depth_step), grid=cv.grid_of(up["cfg"]),
+                      depths=depth_bin_centres(m.depth_min, m.depth_max, m.depth_step), grid=up["cfg"].grid,
                       z_range=(m.z_min, m.z_max))
     layers = random_layers(m.context_channels)
     with torch.no_grad():
@@ -205,7 +205,7 @@ def brute_force(up: dict, row: int, frames: int, maps: dict) -> tuple[np.ndarray
     """Volume ``[T+1, C, H, W]``, ages ``[T+1]`` and real history of one sample, following ``prev`` pointers."""
     s = open_store(up["ingest"])["samples"]
     prev, t, e = np.asarray(s["prev"][:]), np.asarray(s["timestamp"][:]), np.asarray(s["lidar_ego2global"][:])
-    grid = cv.grid_of(up["cfg"])
+    grid = up["cfg"].grid
     vol, ages, src, real = [maps[row]], [0.0], row, 0
     for _ in range(frames):
         if prev[src] >= 0:
@@ -226,7 +226,7 @@ def maps(upstream: dict) -> dict:
 def test_ring_buffer_equals_brute_force(upstream: dict, volumes: dict, maps: dict, frames: int) -> None:
     report, g = volumes[frames]
     s = open_store(upstream["ingest"])["samples"]
-    n, grid, c = len(maps), cv.grid_of(upstream["cfg"]), upstream["cfg"].model.context_channels
+    n, grid, c = len(maps), upstream["cfg"].grid, upstream["cfg"].model.context_channels
     assert report["samples"] == n and state(upstream["root"] / f"cv-{frames}.zarr") is True
     assert g["volume"].shape == (n, frames + 1, c, grid.ny, grid.nx) and g["volume"].dtype == np.float16
     assert g["volume"].chunks == (1, frames + 1, c, grid.ny, grid.nx)

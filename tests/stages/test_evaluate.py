@@ -30,7 +30,8 @@ from pipelines.data.vocabulary import ATTRIBUTE_NAMES, DETECTION_CLASSES
 from pipelines.evaluation.metrics import CYCLES, EvalBoxes
 from pipelines.evaluation.plots import GT_COLOUR
 from pipelines.evaluation.submission import submission_dict
-from pipelines.stages.evaluate import devkit_box_order, gt_from_ingest, run_eval, split_samples
+from pipelines.stages.common import split_rows
+from pipelines.stages.evaluate import devkit_box_order, gt_from_ingest, run_eval
 from pipelines.stages.ingest import run_ingest
 from pipelines.synth import generate
 
@@ -48,7 +49,7 @@ def world(tmp_path_factory: pytest.TempPathFactory) -> types.SimpleNamespace:
     url = str(root.parent / "ingest.zarr")
     run_ingest(root, cfg.synth.version, None, url, cfg, StageRun("ingest", quiet=True))
     store = open_store(url)
-    rows = split_samples(store, None)
+    rows = split_rows(store, None, "val")
     gt, racks, ego, tokens = gt_from_ingest(store, rows)
     nusc = NuScenes(cfg.synth.version, str(root), verbose=False)
     return types.SimpleNamespace(root=root, url=url, store=store, val=cfg.synth.val_split, rows=rows, gt=gt,
@@ -299,9 +300,9 @@ def test_split_selection(world) -> None:
     val = world.store.attrs["splits"].index(world.val)
     np.testing.assert_array_equal(world.rows, np.flatnonzero(split == val))
     train = world.store.attrs["splits"][1 - val]
-    np.testing.assert_array_equal(split_samples(world.store, train), np.flatnonzero(split != val))
+    np.testing.assert_array_equal(split_rows(world.store, train, "val"), np.flatnonzero(split != val))
     with pytest.raises(StageError, match=f"--split nope: .*{world.val}"):
-        split_samples(world.store, "nope")
+        split_rows(world.store, "nope", "val")
 
 
 def test_refusals(world, tmp_path: Path) -> None:

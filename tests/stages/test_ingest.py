@@ -149,7 +149,7 @@ def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="module")
 def ingested(dataset: Path, tmp_path_factory: pytest.TempPathFactory):
     out = tmp_path_factory.mktemp("out") / "ingest.zarr"
-    report = ingest(dataset, version=out)
+    report = ingest(dataset, out)
     return open_store(out), report
 
 
@@ -286,7 +286,7 @@ def test_depth_matches_devkit_projection(dataset: Path, ingested) -> None:
 
 def test_sweeps(dataset: Path, tmp_path: Path) -> None:
     cfg = dataclasses.replace(Config(), ingest=IngestConfig(cam_sweeps=2))
-    ingest(dataset, version=tmp_path / "s.zarr", cfg=cfg)
+    ingest(dataset, tmp_path / "s.zarr", cfg=cfg)
     s = open_store(tmp_path / "s.zarr")["samples"]
     path, m, stamp = s["sweep_path"][:], s["sweep_cam2bev"][:], s["sweep_timestamp"][:]
     assert path.shape == (6, 6, 2) and m.shape == (6, 6, 2, 4, 4)
@@ -299,39 +299,39 @@ def test_sweeps(dataset: Path, tmp_path: Path) -> None:
 
 
 def test_split_restriction_and_unknown_split(dataset: Path, tmp_path: Path) -> None:
-    ingest(dataset, version=tmp_path / "v.zarr", split="mini_val")
+    ingest(dataset, tmp_path / "v.zarr", split="mini_val")
     g = open_store(tmp_path / "v.zarr")
     assert g.attrs["split_counts"] == {"mini_train": 0, "mini_val": 3} and g.attrs["split_selected"] == "mini_val"
     assert list(g["samples/scene_name"][:]) == ["scene-0103"] * 3 and list(g["samples/split"][:]) == [1] * 3
     assert list(g["samples/prev"][:]) == [-1, 0, 1] and list(g["samples/scene"][:]) == [1] * 3
     assert len(read_ragged(g["boxes"], "label", 0)) == 2  # car, pedestrian (not the rack, wheelchair)
     with pytest.raises(StageError, match=r"--split 'train'.*available: mini_train, mini_val"):
-        ingest(dataset, version=tmp_path / "x.zarr", split="train")
+        ingest(dataset, tmp_path / "x.zarr", split="train")
 
 
 def test_custom_splits_json(dataset: Path, tmp_path: Path) -> None:
     root = tmp_path / "d"
     shutil.copytree(dataset, root)
     (root / "v1.0-mini" / "splits.json").write_text(json.dumps({"a": ["scene-0103"], "b": ["scene-0061", "x"]}))
-    ingest(root, version=tmp_path / "c.zarr", split="b")
+    ingest(root, tmp_path / "c.zarr", split="b")
     g = open_store(tmp_path / "c.zarr")
     assert g.attrs["splits"] == ["a", "b"] and g.attrs["split_counts"] == {"a": 0, "b": 3}
     (root / "v1.0-mini" / "splits.json").write_text(json.dumps({"a": ["scene-0103"], "c": ["x"]}))
     with pytest.raises(StageError, match=r"scene.json: split 'c'.*names none of its scenes"):
-        ingest(root, version=tmp_path / "e.zarr", split="c")
+        ingest(root, tmp_path / "e.zarr", split="c")
 
 
 def test_test_version_without_annotations(tmp_path: Path) -> None:
     root = write_dataset(tmp_path / "t", version="v1.0-test", names=("scene-0077", "scene-0078"), annotated=False)
-    report = ingest(root, version=tmp_path / "t.zarr", version="v1.0-test")
+    report = ingest(root, tmp_path / "t.zarr", version="v1.0-test")
     g = open_store(tmp_path / "t.zarr")
-    assert g.attrs["splits"] == ["all"] and g.attrs["split_counts"] == {"all": 6}
+    assert g.attrs["splits"] == ["test"] and g.attrs["split_counts"] == {"test": 6}
     assert report["num_boxes"] == 0 and g["boxes/label/offsets"].shape == (7,) and g["boxes/label/values"].shape == (0,)
     assert g["racks/center/values"].shape == (0, 3) and g["depth/uvd/values"].shape[0] > 0
 
 
 def test_output_url_and_never_complete_early(dataset: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    ingest(dataset, version="memory://ingest-test.zarr")
+    ingest(dataset, "memory://ingest-test.zarr")
     assert state("memory://ingest-test.zarr") is True
     import pipelines.stages.ingest as mod
 
@@ -339,7 +339,7 @@ def test_output_url_and_never_complete_early(dataset: Path, tmp_path: Path, monk
         raise RuntimeError("interrupted")
     monkeypatch.setattr(mod, "write_depth", broken)
     with pytest.raises(RuntimeError):
-        ingest(dataset, version=tmp_path / "i.zarr")
+        ingest(dataset, tmp_path / "i.zarr")
     assert state(tmp_path / "i.zarr") is False
 
 
@@ -475,7 +475,7 @@ def test_bad_input(case: str, dataset: Path, tmp_path: Path) -> None:
     shutil.copytree(dataset, root)
     mutate(root)
     with pytest.raises(StageError) as err:  # with a sweep so that sweep files are checked too
-        ingest(root, version=tmp_path / "o.zarr", cfg=dataclasses.replace(Config(), ingest=IngestConfig(cam_sweeps=1)))
+        ingest(root, tmp_path / "o.zarr", cfg=dataclasses.replace(Config(), ingest=IngestConfig(cam_sweeps=1)))
     message = str(err.value)
     assert "\n" not in message and where in message and what in message, message
     assert state(tmp_path / "o.zarr") is None  # validation fails before anything is written
@@ -493,7 +493,7 @@ def synth(tmp_path_factory: pytest.TempPathFactory):
     root = tmp_path_factory.mktemp("synth") / "data"
     generate(root, cfg.synth, StageRun("synth", quiet=True))
     out = root.parent / "ingest.zarr"
-    ingest(root, version=out, version=cfg.synth.version, cfg=cfg)
+    ingest(root, out, version=cfg.synth.version, cfg=cfg)
     return root, cfg, open_store(out)
 
 
@@ -528,7 +528,7 @@ def test_synth_depth_matches_renderer(synth) -> None:
 
 def test_synth_split_restriction(synth, tmp_path: Path) -> None:
     root, cfg, _ = synth
-    ingest(root, version=tmp_path / "val.zarr", version=cfg.synth.version, split=cfg.synth.val_split, cfg=cfg)
+    ingest(root, tmp_path / "val.zarr", version=cfg.synth.version, split=cfg.synth.val_split, cfg=cfg)
     g = open_store(tmp_path / "val.zarr")
     assert g.attrs["num_samples"] == cfg.synth.val_scenes * cfg.synth.frames
     assert set(g["samples/split"][:].tolist()) == {1}

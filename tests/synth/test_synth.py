@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
+from conftest import project_points
 from pipelines.core.config import SynthConfig
 from pipelines.core.contract import StageError, StageRun
 from pipelines.core.geometry import (
@@ -17,7 +18,6 @@ from pipelines.core.geometry import (
     invert_transform,
     make_transform,
     points_in_boxes,
-    project_points,
     quat_to_yaw,
     scale_intrinsic,
 )
