@@ -12,7 +12,7 @@ import typer
 
 # Each command imports its stage module inside its body: importing the stages (torch, zarr, cv2) takes 2.6 s
 # on the 2-core machine against 0.16 s for the CLI itself, so `sfcli --help` and refusals of bad flags stay fast.
-from pipelines.core.config import load_config, replace_section
+from pipelines.core.config import Config, apply_overrides, load_config, replace_section
 from pipelines.core.contract import StageError, StageRun, fail, maybe_profile
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
@@ -21,6 +21,9 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
 
 ConfigOpt = typer.Option(None, "--config", "-c", help="TOML config (defaults: the embedded synthetic config).",
                          dir_okay=False)
+SetOpt = typer.Option(None, "--set", metavar="SECTION.KEY=VALUE",
+                      help="section.key=value: override one config key (repeatable), type-checked "
+                                          "like the file and saved in the resolved config beside the output.")
 OverwriteOpt = typer.Option(False, "--overwrite", help="Replace an existing output.")
 ResumeOpt = typer.Option(False, "--resume", help="Continue an interrupted run.")
 DebugOpt = typer.Option(False, "--debug", help="Show tracebacks.")
@@ -29,6 +32,11 @@ ProfileOpt = typer.Option(False, "--profile", help="Write a torch profiler trace
 ShardOpt = typer.Option(None, "--shard", help="i/n: write only scenes i, i+n, ... (job arrays; every shard shares "
                                               "OUT, the last to finish marks it complete). Under torchrun each "
                                               "rank takes its own.")
+
+
+def resolved_config(path: Optional[Path], overrides: Optional[list[str]]) -> Config:
+    """The config file (or the embedded default) with the ``--set`` overrides applied."""
+    return apply_overrides(load_config(path), overrides or ())
 
 
 def trace_path(out: str | Path, shard: str | None = None) -> str:
@@ -81,6 +89,7 @@ def leave_process_group() -> None:
 def synth(
     out: Path = typer.Argument(..., help="Dataset root to write (nuScenes layout)."),
     config: Optional[Path] = ConfigOpt,
+    set_: Optional[list[str]] = SetOpt,
     scenes: Optional[int] = typer.Option(None, help="Number of scenes (overrides [synth] scenes)."),
     frames: Optional[int] = typer.Option(None, help="Keyframes per scene."),
     seed: Optional[int] = typer.Option(None, help="Random seed."),
@@ -94,7 +103,7 @@ def synth(
     """Render a synthetic nuScenes-format world into OUT."""
     from pipelines.stages import synth as stage
 
-    cfg = replace_section(load_config(config), "synth", scenes=scenes, frames=frames, seed=seed,
+    cfg = replace_section(resolved_config(config, set_), "synth", scenes=scenes, frames=frames, seed=seed,
                           image_scale=image_scale)
     stage.synth(out, cfg, preview=preview, overwrite=overwrite, resume=resume, run=StageRun("synth", quiet))
 
@@ -107,6 +116,7 @@ def ingest(
     split: Optional[str] = typer.Option(None, help="Keep only this split (official or from splits.json)."),
     out: str = typer.Option("work/ingest.zarr", help="Output store (path or fsspec URL)."),
     config: Optional[Path] = ConfigOpt,
+    set_: Optional[list[str]] = SetOpt,
     overwrite: bool = OverwriteOpt,
     resume: bool = ResumeOpt,
     debug: bool = DebugOpt,
@@ -115,12 +125,15 @@ def ingest(
     """Index a nuScenes-format dataset into ingest.zarr (frames, calibration, poses, GT, LiDAR depth)."""
     from pipelines.stages import ingest as stage
 
-    stage.ingest(dataroot, version=version, split=split, out=out, cfg=load_config(config), overwrite=overwrite,
+    stage.ingest(dataroot, version=version, split=split, out=out, cfg=resolved_config(config, set_),
+                 overwrite=overwrite,
                  resume=resume,
                   run=StageRun("ingest", quiet))
 
 
 DeviceOpt = typer.Option("auto", help="auto (CUDA when present), cpu or cuda.")
+DatarootOpt = typer.Option(None, "--dataroot", help="Read the images under this dataset root instead of the one the "
+                                                    "ingest store recorded (the dataset moved, or another machine).")
 
 
 @app.command()
@@ -133,7 +146,9 @@ def train(
     out: Path = typer.Option(None, help="Checkpoint to write (default work/encoder.pt, or work/head.pt for phase 2)."),
     init: Optional[Path] = typer.Option(None, help="Phase 2: initialise matching weights from this checkpoint."),
     split: Optional[str] = typer.Option(None, help="Training split (default: the store's *train split)."),
+    dataroot: Optional[str] = DatarootOpt,
     config: Optional[Path] = ConfigOpt,
+    set_: Optional[list[str]] = SetOpt,
     device: str = DeviceOpt,
     overwrite: bool = OverwriteOpt,
     resume: bool = ResumeOpt,
@@ -149,15 +164,14 @@ def train(
     out = out or Path("work/encoder.pt" if stage == "encoder" else "work/head.pt")
     with maybe_profile(profile, trace_path(out) if profile else ""):
         if stage == "encoder":
-            train_stage.train_encoder(ingest, out, load_config(config), split=split, overwrite=overwrite,
-                                      resume=resume, device=device,
-                                 run=StageRun("train-encoder", quiet))
+            train_stage.train_encoder(ingest, out, resolved_config(config, set_), split=split, overwrite=overwrite,
+                                      resume=resume, device=device, run=StageRun("train-encoder", quiet),
+                                      dataroot=dataroot)
         elif costvolume is None:
             raise StageError("--costvolume is required for phase 2 (sfcli costvolume writes it)")
         else:
-            train_stage.train_fusion(costvolume, ingest, out, init=init, cfg=load_config(config), split=split,
-                                   overwrite=overwrite, resume=resume, device=device,
-                              run=StageRun("train", quiet))
+            train_stage.train_fusion(costvolume, ingest, out, init=init, cfg=resolved_config(config, set_), split=split,
+                                     overwrite=overwrite, resume=resume, device=device, run=StageRun("train", quiet))
 
 
 @app.command()
@@ -167,6 +181,7 @@ def features(
     checkpoint: Path = typer.Option(Path("work/encoder.pt"), help="Phase-1 encoder checkpoint."),
     out: str = typer.Option("work/features.zarr", help="Output store (path or fsspec URL)."),
     depth_report: bool = typer.Option(False, "--depth-report", help="Also measure depth against LiDAR."),
+    dataroot: Optional[str] = DatarootOpt,
     device: str = DeviceOpt,
     overwrite: bool = OverwriteOpt,
     resume: bool = ResumeOpt,
@@ -180,7 +195,7 @@ def features(
 
     with maybe_profile(profile, trace_path(out, shard) if profile else ""):
         stage.features(ingest, checkpoint, out, report=depth_report, overwrite=overwrite, resume=resume, device=device,
-                        run=StageRun("features", quiet), shard=shard)
+                        run=StageRun("features", quiet), shard=shard, dataroot=dataroot)
 
 
 @app.command()
@@ -252,13 +267,14 @@ def inspect(
 def demo(
     workdir: Path = typer.Argument(Path("work/demo"), help="Work directory; completed stages are reused."),
     config: Optional[Path] = ConfigOpt,
+    set_: Optional[list[str]] = SetOpt,
     debug: bool = DebugOpt,
     quiet: bool = QuietOpt,
 ) -> None:
     """Everything, end to end, on the embedded default config."""
     from pipelines.stages import demo as stage
 
-    stage.demo(workdir, load_config(config), quiet=quiet)
+    stage.demo(workdir, resolved_config(config, set_), quiet=quiet)
 
 
 def main() -> None:

@@ -25,6 +25,7 @@ from pipelines.core.config import config_to_toml, load_config
 from pipelines.core.contract import StageRun
 from pipelines.stages.costvolume import costvolume
 from pipelines.stages.features import features
+from pipelines.stages.ingest import ingest
 from pipelines.stages.synth import synth
 from pipelines.stages.train import train_encoder, train_fusion
 
@@ -50,9 +51,9 @@ def w(tmp_path_factory) -> dict:
          "cv": str(root / "cv.zarr"), "cv1": str(root / "cv1.zarr"), "head": root / "head.pt"}
     p["config"].write_text(config_to_toml(cfg))
     other = dataclasses.replace(cfg, synth=dataclasses.replace(cfg.synth, seed=cfg.synth.seed + 1, scenes=1))
-    for data, ingest, c in ((root / "data", p["ingest"], cfg), (root / "data2", p["ingest2"], other)):
+    for data, ingest_url, c in ((root / "data", p["ingest"], cfg), (root / "data2", p["ingest2"], other)):
         synth(data, c, preview=False, overwrite=False, resume=False, run=StageRun("synth", **Q))
-        ingest(data, version=None, split=None, out=ingest, cfg=c, overwrite=False, resume=False,
+        ingest(data, version=None, split=None, out=ingest_url, cfg=c, overwrite=False, resume=False,
                run=StageRun("ingest", **Q))
     train_encoder(p["ingest"], p["encoder"], cfg, split=None, overwrite=False, resume=False, device="cpu",
                   run=StageRun("t", **Q))
@@ -122,6 +123,24 @@ def test_features_sigkill_then_resume_equals_uninterrupted(w):
     downstream = ["costvolume", "--frames", "2", "--features", out, "--ingest", w["ingest"], "--checkpoint",
                   str(w["encoder"]), "--out", str(cv), "--device", "cpu"]
     kill_refuse_resume(args, out, downstream, cv, "sfcli features", w["features"])
+
+
+def test_a_moved_dataset_is_read_with_dataroot(w, tmp_path):
+    """An ingest store whose dataset moved: features name --dataroot, and with it give the same arrays."""
+    shutil.copytree(w["root"] / "data", tmp_path / "before")
+    ingest_url = str(tmp_path / "ingest.zarr")
+    ingest(tmp_path / "before", version=None, split=None, out=ingest_url, cfg=w["cfg"], overwrite=False, resume=False,
+           run=StageRun("ingest", **Q))
+    (tmp_path / "before").rename(tmp_path / "after")
+    args = ["features", "--ingest", ingest_url, "--checkpoint", str(w["encoder"]), "--device", "cpu", "-q", "--out"]
+    one_line_error(sfcli(*args, str(tmp_path / "f.zarr")), "missing or unreadable image", "--dataroot",
+                   str(tmp_path / "before"))
+    assert stores.state(str(tmp_path / "f.zarr")) is not True
+    proc = sfcli(*args, str(tmp_path / "g.zarr"), "--dataroot", str(tmp_path / "after"))
+    assert proc.returncode == 0, proc.stderr
+    got, want = stores.open_store(str(tmp_path / "g.zarr")), stores.open_store(w["features"])
+    for name in ("frames/context", "frames/depth", "frames/ida"):
+        np.testing.assert_array_equal(np.asarray(got[name][:]), np.asarray(want[name][:]), err_msg=name)
 
 
 def test_costvolume_sigkill_then_resume_equals_uninterrupted(w):

@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import tomllib
 import types
 import typing
@@ -77,8 +78,10 @@ class DataConfig:
 class TrainConfig:
     """One training phase: ``[train_encoder]`` (phase 1, images) or ``[train]`` (phase 2, cached volumes)."""
 
-    steps: int = 200
-    batch_size: int = 2
+    steps: int = 200                    # optimiser steps (used when epochs = 0)
+    epochs: float = 0.0                 # > 0: the schedule in epochs of the training split (sets the steps, see
+                                        # schedule_steps); the paper's phase 1 is 6 epochs, phase 2 another 18
+    batch_size: int = 2                 # per rank (torchrun); the total batch is batch_size x ranks
     lr: float = 2e-4
     weight_decay: float = 1e-2
     grad_clip: float = 5.0
@@ -254,6 +257,36 @@ def load_config(path: str | Path | None) -> Config:
     except tomllib.TOMLDecodeError as e:
         raise StageError(f"{p}: not valid TOML: {e}") from None
     return config_from_dict(data, str(p))
+
+
+def schedule_steps(t: TrainConfig, samples: int, ranks: int = 1) -> int:
+    """Optimiser steps of a training phase: ``t.steps``, or with ``t.epochs > 0``
+    ``ceil(epochs * samples / (batch_size * ranks))`` (at least 1)."""
+    if t.epochs <= 0:
+        return t.steps
+    return max(1, math.ceil(t.epochs * samples / (t.batch_size * ranks)))
+
+
+def _override_value(text: str) -> object:
+    """A ``--set`` value as TOML reads it (``3``, ``2e-4``, ``true``, ``[256, 704]``, ``"x"``), else the bare string."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def apply_overrides(cfg: Config, overrides: list[str] | tuple[str, ...] = ()) -> Config:
+    """``cfg`` with ``--set section.key=value`` overrides applied, each type-checked like a key of the file."""
+    data = config_to_dict(cfg)
+    for item in overrides:
+        name, sep, text = item.partition("=")
+        section, dot, key = name.strip().partition(".")
+        if not sep or not dot or not key:
+            raise StageError(f"--set {item}: expected section.key=value (for example train.lr=2e-4)")
+        if section not in data:
+            raise StageError(f"--set {item}: unknown section [{section}] (known: {', '.join(data)})")
+        data[section][key] = _override_value(text.strip())
+    return config_from_dict(data, "--set") if overrides else cfg
 
 
 def replace_section(cfg: Config, section: str, **changes: object) -> Config:

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable, Iterator, TypeVar
 
+from rich.markup import escape
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
@@ -161,7 +162,7 @@ class StageRun:
     def say(self, message: str) -> None:
         """One informational line (e.g. the size about to be written)."""
         if not self.quiet:
-            console.print(f"[bold]{self.stage}[/]: {message}")
+            console.print(f"[bold]{self.stage}[/]: {escape(message)}")
 
     def summary(self) -> dict:
         """Items, wall time per phase, throughput, peak memory and bytes written, as a dict."""
@@ -215,5 +216,5 @@ def maybe_profile(enabled: bool, trace_path: str | os.PathLike) -> Iterator[None
 
 def fail(message: str) -> None:
     """Print a one-line error for a :class:`StageError` (the CLI exits 2 after it)."""
-    console.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
+    console.print(f"[bold red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
     sys.stderr.flush()

@@ -18,13 +18,16 @@ BOX_KEYS = ("center", "size", "yaw", "velocity", "label")
 
 
 class IngestReader:
-    """Row access to an ingest store, opened lazily per process (safe across DataLoader forks)."""
+    """Row access to an ingest store, opened lazily per process (safe across DataLoader forks).
+
+    Images are read under ``dataroot`` when given (the dataset moved, or the store was built on another machine),
+    else under the absolute dataroot the store recorded at ingest."""
 
     def __init__(self, url: str, dataroot: str | None = None) -> None:
         self.url = url
         group = stores.require_complete(url, "ingest", "sfcli ingest DATAROOT --out " + url)
         self.num_samples = int(group.attrs["num_samples"])
-        self.dataroot = Path(dataroot or group.attrs["dataroot"])
+        self.dataroot, self.moved = Path(dataroot or group.attrs["dataroot"]), dataroot is not None
         self.fingerprint = group.attrs["fingerprint"]
         self.splits = list(group.attrs.get("splits", []))
         self._pid, self._group, self._cache = -1, None, {}
@@ -59,7 +62,9 @@ class IngestReader:
     def image(self, rel_path: str) -> np.ndarray:
         """RGB uint8 image ``H x W x 3`` at ``rel_path`` under the dataroot."""
         path = self.dataroot / str(rel_path)
-        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        img = cv2.imdecode(np.fromfile(path, np.uint8), cv2.IMREAD_COLOR) if path.is_file() else None
         if img is None:
-            raise StageError(f"{path}: missing or unreadable image; check the dataroot or rerun `sfcli ingest`")
+            where = "--dataroot" if self.moved else f"the dataroot recorded at ingest ({self.dataroot})"
+            raise StageError(f"{path}: missing or unreadable image under {where}; if the dataset moved, pass "
+                             f"--dataroot NEW_ROOT, else rerun `sfcli ingest`")
         return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)

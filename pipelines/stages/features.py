@@ -103,15 +103,17 @@ def features_bytes(cfg: Config, n: int) -> int:
 
 @torch.no_grad()
 def run_features(ingest: str, ckpt: dict, out: str, mode: str, run: StageRun,
-                 device: torch.device = torch.device("cpu"), shard: tuple[int, int] = (0, 1)) -> dict:
+                 device: torch.device = torch.device("cpu"), shard: tuple[int, int] = (0, 1), *,
+                 dataroot: str | None = None) -> dict:
     """Encode every keyframe of ``ingest`` with the checkpoint's encoder into ``out`` (resumable).
 
-    ``mode``: a :func:`pipelines.core.stores.open_output` mode; ``shard = (i, n)``: only scenes ``i, i + n, ...``.
+    ``mode``: a :func:`pipelines.core.stores.open_output` mode; ``shard = (i, n)``: only scenes ``i, i + n, ...``;
+    ``dataroot``: where the images are now (default: the ingest store's).
     Whichever process finds every row done after its own marks the store complete.
     """
 
     cfg = config_from_dict(ckpt["config"], "checkpoint config")
-    reader = IngestReader(ingest)
+    reader = IngestReader(ingest, dataroot)
     model = EncoderModel(cfg)
     model.load_state_dict(ckpt["model"])
     model.to(device).eval()
@@ -181,11 +183,12 @@ def depth_metrics(pred: np.ndarray, target: np.ndarray) -> dict[str, dict[str, f
 
 
 @torch.no_grad()
-def depth_report(ingest: str, ckpt: dict, device: torch.device, run: StageRun, split: str | None = None) -> dict:
+def depth_report(ingest: str, ckpt: dict, device: torch.device, run: StageRun, split: str | None = None, *,
+                 dataroot: str | None = None) -> dict:
     """Depth (centre of the most probable bin) vs LiDAR at stride 16, mono only and mono + stereo, same weights."""
 
     cfg = config_from_dict(ckpt["config"], "checkpoint config")
-    reader = IngestReader(ingest)
+    reader = IngestReader(ingest, dataroot)
     rows = split_rows(stores.open_store(ingest), split, "val")
     model = EncoderModel(cfg)
     model.load_state_dict(ckpt["model"])
@@ -220,7 +223,7 @@ def _print_depth_report(report: dict, run: StageRun) -> None:
 
 
 def features(ingest_url: str, checkpoint: Path, out: str, *, report: bool, overwrite: bool, resume: bool,
-             device: str, run: StageRun, shard: str | None = None) -> dict:
+             device: str, run: StageRun, shard: str | None = None, dataroot: str | None = None) -> dict:
     """``sfcli features``: per-frame context and depth of every keyframe into features.zarr (+ depth report).
 
     With ``report`` and a complete ``out``, only the depth report runs. ``shard`` ``"i/n"``: only scenes
@@ -233,13 +236,13 @@ def features(ingest_url: str, checkpoint: Path, out: str, *, report: bool, overw
     part, world, dev = data_shard(shard, device, run)
     if not (report and not overwrite and stores.state(out)):  # (under --overwrite rank 0 may be deleting out)
         mode = claim_shared_output(out, overwrite, resume, part, world)
-        run_features(ingest_url, ckpt, out, mode, run, dev, part)
+        run_features(ingest_url, ckpt, out, mode, run, dev, part, dataroot=dataroot)
         if world.main:
             save_config_beside(out, stored_config(ckpt["config"]))
         run.bytes_written = stores.stored_bytes(stores.open_store(out))
     if report and world.main and stores.state(out):
         with run.phase("depth report"):
-            table = depth_report(ingest_url, ckpt, dev, run)
+            table = depth_report(ingest_url, ckpt, dev, run, dataroot=dataroot)
         path = Path(str(out) + ".depth-report.json") if not is_url(out) else None
         if path:
             path.write_text(json.dumps(table, indent=2))

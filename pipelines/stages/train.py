@@ -10,7 +10,7 @@ import zarr
 
 from pipelines.core import stores
 from pipelines.core.checkpoint import load_checkpoint
-from pipelines.core.config import Config, config_to_dict, fingerprint
+from pipelines.core.config import Config, TrainConfig, config_to_dict, fingerprint, schedule_steps
 from pipelines.core.contract import StageRun
 from pipelines.core.trainer import TrainPlan, fit
 from pipelines.data.pairs import PairDataset, collate_pairs
@@ -31,21 +31,26 @@ from pipelines.stages.common import (
 )
 
 
-def train_plan(t) -> TrainPlan:
-    """The loop settings of a ``TrainConfig`` section."""
-
-    return TrainPlan(t.steps, t.batch_size, t.lr, t.weight_decay, t.grad_clip, t.seed, t.log_every,
+def train_plan(t: TrainConfig, steps: int | None = None) -> TrainPlan:
+    """The loop settings of a ``TrainConfig`` section (``steps``: from :func:`schedule_steps`, else ``t.steps``)."""
+    return TrainPlan(t.steps if steps is None else steps, t.batch_size, t.lr, t.weight_decay, t.grad_clip, t.seed,
+                     t.log_every,
                      t.checkpoint_every, t.ema, t.precision)
 
 
+def schedule_text(t: TrainConfig, steps: int) -> str:
+    """``"120 steps"`` or ``"6 epochs = 2110 steps"`` for the training banner."""
+    return f"{t.epochs:g} epochs = {steps} steps" if t.epochs > 0 else f"{steps} steps"
+
+
 def train_encoder(ingest_url: str, out: Path, cfg: Config, *, split: str | None, overwrite: bool, resume: bool,
-                  device: str, run: StageRun) -> dict:
+                  device: str, run: StageRun, dataroot: str | None = None) -> dict:
     """``sfcli train --stage encoder``: phase 1, single-frame detection + depth + stereo on images."""
 
     out = Path(out)
     mode = claim_output(out, overwrite, resume, checkpoint_state(out))
     world, dev = join_world(device, run)
-    reader = IngestReader(ingest_url)
+    reader = IngestReader(ingest_url, dataroot)
     rows = split_rows(stores.open_store(ingest_url), split, "train")
     t = cfg.train_encoder
     torch_seed(t.seed)
@@ -54,9 +59,12 @@ def train_encoder(ingest_url: str, out: Path, cfg: Config, *, split: str | None,
     meta = {"stage": "encoder", "config": config_to_dict(cfg), "upstream": {"ingest": ingest_prov},
             "fingerprint": fingerprint({"stage": "encoder", "config": config_to_dict(cfg), "ingest": ingest_prov,
                                         "rows": int(len(rows))})}
-    run.say(f"phase 1 on {len(rows)} samples, {t.steps} steps of {ranks_times(world)}{t.batch_size} on {dev}")
+    steps = schedule_steps(t, len(rows), world.size)
+    run.say(f"phase 1 on {len(rows)} samples, {schedule_text(t, steps)} of {ranks_times(world)}{t.batch_size} on "
+            f"{dev}")
     ds = PairDataset(reader, rows, cfg.data, STRIDE, train=True, seed=t.seed)
-    result = fit(model, ds, collate_pairs, phase1_loss, train_plan(t), out, resume=mode == "resume", run=run, meta=meta,
+    result = fit(model, ds, collate_pairs, phase1_loss, train_plan(t, steps), out, resume=mode == "resume", run=run,
+                 meta=meta,
                  workers=cfg.data.workers, device=dev, world=world, scenes=reader.column("scene")[rows])
     if world.main:
         save_config_beside(str(out), cfg)
@@ -67,7 +75,7 @@ def train_encoder(ingest_url: str, out: Path, cfg: Config, *, split: str | None,
 
 
 def train_fusion(costvolume_url: str, ingest_url: str, out: Path, *, init: Path | None, cfg: Config,
-               split: str | None, overwrite: bool, resume: bool, device: str, run: StageRun) -> dict:
+                 split: str | None, overwrite: bool, resume: bool, device: str, run: StageRun) -> dict:
     """``sfcli train``: phase 2 on cached volumes (history fusion + BEV encoder + head)."""
 
     out = Path(out)
@@ -86,10 +94,12 @@ def train_fusion(costvolume_url: str, ingest_url: str, out: Path, *, init: Path 
     up = {"costvolume": stores.provenance(cv), "ingest": stores.provenance(ing)}
     meta = {"stage": "head", "frames": frames, "config": config_to_dict(cfg), "upstream": up,
             "fingerprint": fingerprint({"stage": "head", "config": config_to_dict(cfg), "upstream": up})}
-    run.say(f"phase 2 on {len(rows)} samples x {frames + 1} frames, {cfg.train.steps} steps of "
+    steps = schedule_steps(cfg.train, len(rows), world.size)
+    run.say(f"phase 2 on {len(rows)} samples x {frames + 1} frames, {schedule_text(cfg.train, steps)} of "
             f"{ranks_times(world)}{cfg.train.batch_size} on {dev}")
     ds = VolumeDataset(costvolume_url, ingest_url, rows, cfg, train=True, seed=cfg.train.seed)
-    result = fit(model, ds, collate_volumes, phase2_loss, train_plan(cfg.train), out, resume=mode == "resume", run=run,
+    result = fit(model, ds, collate_volumes, phase2_loss, train_plan(cfg.train, steps), out, resume=mode == "resume",
+                 run=run,
                  meta=meta,
                  workers=cfg.data.workers, device=dev, world=world, scenes=np.asarray(ing["samples/scene"][:])[rows])
     if world.main:

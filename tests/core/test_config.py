@@ -1,11 +1,14 @@
 """Configs: strict TOML -> frozen dataclasses, round trips, shipped files."""
 import dataclasses
+import tomllib
 from pathlib import Path
 
 import pytest
 
-from conftest import REPO
-from pipelines.core.config import Config, config_to_toml, fingerprint, load_config, replace_section, shipped_config
+from conftest import REPO, one_line_error, sfcli
+from pipelines.core.config import (Config, TrainConfig, apply_overrides, config_to_dict, config_to_toml, fingerprint,
+                                   load_config, replace_section, schedule_steps, shipped_config)
+from pipelines.core.geometry import BevGrid
 from pipelines.core.contract import StageError
 
 CONFIGS = REPO / "configs"
@@ -71,3 +74,65 @@ def test_a_section_keeps_its_own_defaults_for_keys_left_out(tmp_path):
     assert cfg.train_encoder.steps == 10
     assert cfg.train_encoder.velocity_weight == Config().train_encoder.velocity_weight == 0.2
     assert cfg.train.velocity_weight == 1.0
+
+
+# ----------------------------------------------------------------------------- shipped configs, schedules, --set
+@pytest.mark.parametrize("name", ["tiny.toml", "synthetic.toml", "nuscenes-r50.toml"])
+def test_shipped_configs_spell_out_every_key(name):
+    raw = tomllib.loads((CONFIGS / name).read_text())
+    assert raw == config_to_dict(load_config(CONFIGS / name))
+
+
+def test_nuscenes_r50_resolves_to_the_papers_settings():
+    cfg = load_config(CONFIGS / "nuscenes-r50.toml")
+    m, d, p1, p2 = cfg.model, cfg.data, cfg.train_encoder, cfg.train
+    assert d.image_size == (256, 704) and (m.backbone_depth, m.backbone_base) == (50, 64)
+    assert (m.depth_bins, m.depth_min, m.depth_max, m.depth_step) == (112, 2.0, 58.0, 0.5)
+    assert (m.context_channels, m.stereo_k, m.stereo_sigma, m.stereo) == (80, 7, 2.0, True)
+    assert cfg.grid == BevGrid(-51.2, 51.2, -51.2, 51.2, 0.8) and cfg.grid.shape == (128, 128)
+    assert (p1.epochs, p1.velocity_weight, p2.epochs, p2.velocity_weight) == (6.0, 0.2, 18.0, 1.0)
+    for t in (p1, p2):
+        assert (t.lr, t.weight_decay, t.batch_size * 8, t.ema) == (2e-4, 1e-2, 64, 0.0)
+
+
+def test_synthetic_and_tiny_resolve_to_their_cpu_scale():
+    syn, tiny = load_config(CONFIGS / "synthetic.toml"), load_config(CONFIGS / "tiny.toml")
+    assert (syn.synth.scenes, syn.synth.val_scenes, syn.synth.frames, syn.data.image_size) == (6, 2, 20, (128, 320))
+    assert (syn.model.backbone_depth, syn.model.context_channels, syn.model.depth_bins) == (18, 32, 112)
+    assert (syn.train_encoder.steps, syn.train.steps, syn.train.lr, syn.train.epochs) == (120, 240, 2e-3, 0.0)
+    assert (tiny.synth.scenes, tiny.synth.frames, tiny.data.image_size, tiny.train_encoder.steps) == (2, 4, (64, 160), 6)
+    assert (tiny.model.context_channels, tiny.model.bev_widths, tiny.train.steps) == (16, (16, 32, 64), 20)
+
+
+def test_schedule_in_epochs_becomes_steps_of_the_split():
+    t = TrainConfig(steps=7, epochs=0.0, batch_size=2)
+    assert schedule_steps(t, 1000) == 7
+    t = dataclasses.replace(t, epochs=6.0, batch_size=8)
+    assert schedule_steps(t, 28130, ranks=8) == 2638       # ceil(6 * 28130 / 64)
+    assert schedule_steps(dataclasses.replace(t, epochs=0.001), 10) == 1
+
+
+def test_set_overrides_are_typed_and_recorded():
+    cfg = apply_overrides(Config(), ["train.lr=1e-3", "data.image_size=[64, 160]", "model.stereo=false",
+                                     "synth.version=v1.0-x", "train_encoder.epochs=2"])
+    assert (cfg.train.lr, cfg.data.image_size, cfg.model.stereo, cfg.synth.version) == (1e-3, (64, 160), False, "v1.0-x")
+    assert cfg.train_encoder.epochs == 2.0 and "lr = 0.001" in config_to_toml(cfg)
+    assert apply_overrides(cfg, []) is cfg
+    for bad, words in (("train.lr=fast", "expected a number"), ("train.nope=1", "unknown key 'nope'"),
+                       ("nope.x=1", "unknown section [nope]"), ("train.lr", "section.key=value"),
+                       ("lr=1", "section.key=value"), ("train.precision=float16", "is not one of")):
+        with pytest.raises(StageError) as e:
+            apply_overrides(Config(), [bad])
+        assert all(w in str(e.value) for w in words.split("|")), str(e.value)
+
+
+def test_cli_set_is_saved_beside_the_output(tmp_path):
+    out = tmp_path / "w"
+    proc = sfcli("synth", str(out), "-c", str(CONFIGS / "tiny.toml"), "--set", "synth.scenes=1",
+                 "--set", "synth.frames=2", "--set", "synth.val_scenes=0", "-q")
+    assert proc.returncode == 0, proc.stderr
+    saved = load_config(out / "sfcli-config.toml")
+    assert (saved.synth.scenes, saved.synth.frames, saved.synth.val_scenes) == (1, 2, 0)
+    assert saved.model == load_config(CONFIGS / "tiny.toml").model
+    line = one_line_error(sfcli("synth", str(tmp_path / "x"), "--set", "synth.scenes=many"), "--set", "scenes")
+    assert "expected an integer" in line and not (tmp_path / "x").exists()
