@@ -28,7 +28,6 @@ STORE_Y, STORE_H = 262, 62
 LANE_TOP, LANE_STEP = 364, 22      # y of the highest lane, spacing between lanes
 FONT = cv2.FONT_HERSHEY_SIMPLEX
 INK: Colour = (40, 40, 40)
-WHITE: Colour = (255, 255, 255)
 
 STAGE_FILL: Colour = (236, 206, 160)      # light blue
 STORE_FILL: Colour = (222, 222, 222)      # grey: zarr stores

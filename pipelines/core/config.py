@@ -96,7 +96,7 @@ class TrainConfig:
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """Phase-1 image encoder, depth net, temporal stereo and lift-splat (DESIGN section 3).
+    """Phase-1 image encoder, depth net, temporal stereo and lift-splat (docs/DESIGN.md section 3).
 
     Defaults are the paper's; CPU configs shrink widths (``backbone_base``, channels), not the structure.
     Depth bin ``i`` covers ``[depth_min + i * depth_step, depth_min + (i + 1) * depth_step)`` and its
@@ -139,7 +139,7 @@ class Config:
 
     synth: SynthConfig = field(default_factory=SynthConfig)
     ingest: IngestConfig = field(default_factory=IngestConfig)
-    grid: BevGrid = field(default_factory=BevGrid)   # [grid]: the BEV grid (DESIGN section 2)
+    grid: BevGrid = field(default_factory=BevGrid)   # [grid]: the BEV grid (docs/DESIGN.md section 2)
     model: ModelConfig = field(default_factory=ModelConfig)
     data: DataConfig = field(default_factory=DataConfig)
     train_encoder: TrainConfig = field(default_factory=lambda: TrainConfig(velocity_weight=0.2))

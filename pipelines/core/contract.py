@@ -1,4 +1,4 @@
-"""The stage contract (DESIGN section 8), built once and used by every stage.
+"""The stage contract (docs/DESIGN.md section 8), built once and used by every stage.
 
 - :class:`StageError`: bad input; the CLI prints its one line and exits with code 2.
 - :func:`claim_output`: refuses to replace an output without ``--overwrite``, or to continue one

@@ -1,6 +1,6 @@
 """Frames, rotations, boxes and the BEV grid: the one place these conventions live.
 
-Conventions (DESIGN section 2):
+Conventions (docs/DESIGN.md section 2):
 - quaternions are ``[w, x, y, z]`` (nuScenes order), rotations are active (``R @ p``);
 - a 4x4 transform named ``a2b`` maps homogeneous points in frame ``a`` to frame ``b``;
 - box ``size`` is ``[width, length, height]``, length along the heading (local x);
@@ -157,7 +157,7 @@ def points_in_boxes(points: np.ndarray, center: np.ndarray, size_wlh: np.ndarray
 # ----------------------------------------------------------------------------- BEV grid
 @dataclass(frozen=True)
 class BevGrid:
-    """The one BEV index <-> metre map (DESIGN section 2).
+    """The one BEV index <-> metre map (docs/DESIGN.md section 2).
 
     A BEV tensor is ``[..., H, W]`` with ``H = ny`` rows along +y and ``W = nx`` columns along +x.
     Continuous cell coordinates: ``u = (x - x_min) / cell`` (column), ``v = (y - y_min) / cell`` (row);

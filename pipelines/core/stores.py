@@ -1,4 +1,4 @@
-"""Chunked zarr v3 stores shared by every stage (DESIGN section 4).
+"""Chunked zarr v3 stores shared by every stage (docs/DESIGN.md section 4).
 
 A store is a zarr group. Its attributes carry ``stage``, ``package_version``, the resolved ``config``,
 ``upstream`` (name -> fingerprint record of each input), ``complete`` (set true as the very last write) and,

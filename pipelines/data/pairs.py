@@ -19,7 +19,7 @@ IMAGE_MEAN = np.array([123.675, 116.28, 103.53], dtype=np.float32)
 IMAGE_STD = np.array([58.395, 57.12, 57.375], dtype=np.float32)
 
 
-# ----------------------------------------------------------------------------- image augmentation
+# ----------------------------------------------------------------------------- depth targets
 
 
 def normalise_image(img: np.ndarray) -> np.ndarray:
@@ -38,9 +38,6 @@ def depth_target_map(uvd: np.ndarray, ida: np.ndarray, out_hw: tuple[int, int], 
     np.minimum.at(out, flat, uvd[keep, 2].astype(np.float32))
     out[np.isinf(out)] = 0.0
     return out.reshape(h, w)
-
-
-# ----------------------------------------------------------------------------- store access
 
 
 # ----------------------------------------------------------------------------- phase-1 pairs

@@ -347,7 +347,8 @@ def scene_chains(ds: Dataset) -> list[np.ndarray]:
     prev, nxt = sample.refs("prev", sample, optional=True), sample.refs("next", sample, optional=True)
     stamp = sample.ints("timestamp", fix=_TIMESTAMP_FIX)
     seen = np.zeros(len(sample), bool)
-    chains = [_walk(scene, sample, s, first[s], owner=owner, prev=prev, nxt=nxt, stamp=stamp, seen=seen) for s in range(len(scene))]
+    chains = [_walk(scene, sample, s, first[s], owner=owner, prev=prev, nxt=nxt, stamp=stamp, seen=seen)
+              for s in range(len(scene))]
     for s, rows in enumerate(chains):
         if rows[-1] != last[s]:
             raise scene.error(s, "last_sample_token", f"the chain from first_sample_token ends at sample "

@@ -1,4 +1,4 @@
-"""CenterPoint maps -> BEV boxes -> NMS -> global-frame detections (DESIGN section 3, "Decoding").
+"""CenterPoint maps -> BEV boxes -> NMS -> global-frame detections (docs/DESIGN.md section 3, "Decoding").
 
 Per task group: sigmoid heatmap, 3x3 max-pool peaks, the ``topk`` best (class, cell) peaks, score >= 0.1, then
 NMS and at most ``post_max_size`` (83) boxes; the tasks' boxes are merged and the ``max_boxes`` (500) best kept.

@@ -1,4 +1,4 @@
-"""The nuScenes detection metric (DESIGN section 5), vectorised, agreeing with nuscenes-devkit 1.2.0.
+"""The nuScenes detection metric (docs/DESIGN.md section 5), vectorised, agreeing with nuscenes-devkit 1.2.0.
 
 mAP over centre-distance thresholds 0.5 / 1 / 2 / 4 m, TP errors ATE / ASE / AOE / AVE / AAE at 2 m, and NDS,
 computed on columnar :class:`EvalBoxes` that hold every box of a split at once (global frame).
@@ -528,6 +528,14 @@ class DetectionMetrics:
                 "mean_ap": self.mean_ap, "label_tp_errors": {c: dict(v) for c, v in self.label_tp_errors.items()},
                 "tp_errors": self.tp_errors, "tp_scores": self.tp_scores, "nd_score": self.nd_score,
                 "eval_time": self.eval_time, "cfg": self.cfg.to_dict()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> DetectionMetrics:
+        """Inverse of :meth:`serialize`; threshold keys may be strings (as read back from JSON)."""
+        aps = {c: {float(th): float(ap) for th, ap in v.items()} for c, v in d["label_aps"].items()}
+        tps = {c: {m: float(e) for m, e in v.items()} for c, v in d["label_tp_errors"].items()}
+        return cls(DetectionConfig.from_dict(d["cfg"]), aps, tps, d.get("eval_time"))
+
 
 def summarise(data: dict[tuple[str, float], MetricData], cfg: DetectionConfig,
               eval_time: float | None = None) -> DetectionMetrics:

@@ -3,7 +3,7 @@
 All maps are ``B x C x H x W`` in the :class:`pipelines.core.geometry.BevGrid` layout (rows along +y, columns along +x).
 
 - :class:`FrameBevLayers` -- the per-frame "pre-process" blocks and 1x1 embed applied to every splatted BEV map
-  before it is cached or fused (part of the encoder checkpoint, DESIGN section 3).
+  before it is cached or fused (part of the encoder checkpoint, docs/DESIGN.md section 3).
 - :class:`BevEncoder` -- a 3-stage residual net (strides 1, 2, 2 relative to its input) and an FPN-style neck
   that upsamples the last stage back to stride 1 and fuses it with the first: the output has the input's
   resolution (the BEV grid, 128 x 128 at 0.8 m), which is also the CenterPoint heatmap resolution.

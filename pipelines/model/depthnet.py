@@ -1,4 +1,4 @@
-"""Camera-aware depth net and the phase-1 per-frame depth encoder (DESIGN section 3).
+"""Camera-aware depth net and the phase-1 per-frame depth encoder (docs/DESIGN.md section 3).
 
 - :func:`camera_params`: the 22 numbers a camera gate sees (fx, fy, cx, cy; sensor2ego 3x4; image aug 2x3).
 - :class:`DepthNet`: stride-16 neck features -> D depth logits and C context channels; both branches are

@@ -1,4 +1,4 @@
-"""The phase-1 model (DESIGN section 3): images -> depth + context -> BEV -> per-frame BEV layers -> head.
+"""The phase-1 model (docs/DESIGN.md section 3): images -> depth + context -> BEV -> per-frame BEV layers -> head.
 
 ``EncoderModel`` is what ``sfcli train --stage encoder`` trains and what its checkpoint holds. Its
 submodules keep fixed names that later stages load by prefix: ``encoder.*`` (backbone, neck, depth net,
@@ -63,7 +63,8 @@ class EncoderModel(nn.Module):
         """Per-frame BEV map after the BEV layers: ``B x C x H x W``."""
         probs = out.depth_logits.softmax(2)
         bev = bev_to_frame(probs, out.context, batch["cam2bev"], batch["intrinsics"], batch["ida"],
-                           image_size=tuple(batch["images"].shape[-2:]), depths=self.depths, grid=self.grid, z_range=self.z_range)
+                           image_size=tuple(batch["images"].shape[-2:]), depths=self.depths, grid=self.grid,
+                           z_range=self.z_range)
         return self.bev_layers(bev)
 
     def forward(self, batch: dict) -> tuple[list[dict[str, Tensor]], Tensor]:

@@ -1,4 +1,4 @@
-"""Phase 2 (DESIGN section 3): cached history volumes -> history fusion -> BEV encoder -> CenterPoint head.
+"""Phase 2 (docs/DESIGN.md section 3): cached history volumes -> history fusion -> BEV encoder -> CenterPoint head.
 
 ``FusionDetector`` is what ``sfcli train`` (phase 2) trains and ``sfcli eval`` runs. It reads a costvolume store
 (``volume [N, T+1, C, H, W]``, ``ages [N, T+1]``) and the ingest store's GT boxes; BEV augmentation

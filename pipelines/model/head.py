@@ -1,4 +1,4 @@
-"""The CenterPoint head, its training targets and its losses (DESIGN section 3).
+"""The CenterPoint head, its training targets and its losses (docs/DESIGN.md section 3).
 
 One head class serves both phases: ``in_ch`` is whatever feeds it (the BEV encoder's output in the full model).
 

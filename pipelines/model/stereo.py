@@ -1,4 +1,4 @@
-"""Short-term temporal stereo at stride 4 against the previous keyframe's cameras (DESIGN section 3).
+"""Short-term temporal stereo at stride 4 against the previous keyframe's cameras (docs/DESIGN.md section 3).
 
 Per current-camera pixel (stride 4):
 1. hypotheses: Gaussian-spaced top-k bins of the mono depth distribution (upsampled 16 -> 4),
@@ -241,8 +241,8 @@ class TemporalStereo(nn.Module):
         h4, w4 = curr.shape[-2:]
         idx = self.hypotheses(mono_logits, (h4, w4))  # B x N x k x h4 x w4
         corr = stereo_correlation(curr, prev.match, self.depths[idx], intrinsics, img_aug,
-                                  prev_intrinsics=prev.intrinsics,
-                                  prev_img_aug=prev.img_aug, curr2prev=prev.curr2prev, image_size=image_size, groups=self.groups)  # B x N x G x k x h4 x w4
+                                  prev_intrinsics=prev.intrinsics, prev_img_aug=prev.img_aug, curr2prev=prev.curr2prev,
+                                  image_size=image_size, groups=self.groups)  # B x N x G x k x h4 x w4
         scores = self.head(corr.flatten(0, 1)).view(b, n, self.k, h4, w4)
         cost = hypotheses_to_bins(idx, scores, d)  # B x N x D x h4 x w4
         cost = F.adaptive_avg_pool2d(cost.flatten(0, 1), (h16, w16)).view(b, n, d, h16, w16)

@@ -1,5 +1,5 @@
 """What the stage drivers share: claiming outputs, checkpoint checks, split selection, device choice, configs
-saved beside outputs (the stage contract, DESIGN section 8).
+saved beside outputs (the stage contract, docs/DESIGN.md section 8).
 
 Each driver (one per module of :mod:`pipelines.stages`) claims its output (``--overwrite`` / ``--resume``), prints
 the size it is about to write, runs the work under a :class:`StageRun`, saves the resolved config beside the
@@ -20,10 +20,7 @@ from pipelines.core.contract import StageError, StageRun, claim_output, is_url
 from pipelines.core.distributed import World, join, parse_shard, world_from_env
 from pipelines.core.trainer import resume_path
 
-# ----------------------------------------------------------------------------- synth
-
-
-# ----------------------------------------------------------------------------- ingest
+# ----------------------------------------------------------------------------- outputs and their configs
 
 
 def config_beside(out: str | Path) -> Path:
@@ -38,10 +35,7 @@ def save_config_beside(out: str, cfg: Config) -> None:
         config_beside(out).write_text(config_to_toml(cfg))
 
 
-# ----------------------------------------------------------------------------- demo
-
-
-# ----------------------------------------------------------------------------- phase 1
+# ----------------------------------------------------------------------------- devices, ranks, splits, checkpoints
 def pick_device(name: str, local_rank: int = 0) -> torch.device:
     """``auto`` -> CUDA when present, else CPU; ``cpu`` / ``cuda`` / ``cuda:1`` as given. Under torchrun, ``auto``
     and ``cuda`` mean the GPU of the process's ``local_rank``."""
@@ -151,10 +145,7 @@ def stored_config(data: dict) -> Config:
     return config_from_dict(data, "stored config")
 
 
-# ----------------------------------------------------------------------------- history
-
-
-# ----------------------------------------------------------------------------- phase 2 and eval
+# ----------------------------------------------------------------------------- upstream stores
 def open_costvolume(url: str, ingest_url: str) -> zarr.Group:
     """A complete costvolume store built from this ingest store (else a StageError naming the command)."""
     cv = stores.require_complete(url, "costvolume", "sfcli costvolume --frames T --out " + url)

@@ -346,7 +346,8 @@ def finalize_costvolume(out: str) -> str:
 
 # ----------------------------------------------------------------------------- the stage
 def run_costvolume(features: str, ingest: str, checkpoint: Path, frames: int, out: str, *, cfg: Config, run: StageRun,
-                   mode: str, shard: tuple[int, int] = (0, 1), device: str = "auto", encoder: dict | None = None) -> dict:
+                   mode: str, shard: tuple[int, int] = (0, 1), device: str = "auto",
+                   encoder: dict | None = None) -> dict:
     """Write ``out``: per ingest row, the ``[T+1, C, H, W]`` history volume (T = ``frames``) and its ages.
 
     ``mode`` is a :func:`pipelines.core.stores.open_output` mode. ``shard = (i, n)`` processes only the scenes with

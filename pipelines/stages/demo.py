@@ -37,9 +37,8 @@ def demo(workdir: Path, cfg: Config, quiet: bool = False, frames: int = 16) -> d
          lambda r, res: costvolume(paths["features"], paths["ingest"], paths["encoder"], frames,
                                    paths["costvolume"], overwrite=False, resume=res, device="auto", run=r)),
         ("train", lambda: checkpoint_state(paths["head"]),
-         lambda r, res: train_fusion(paths["costvolume"], paths["ingest"], paths["head"], init=paths["encoder"], cfg=cfg,
-                                   split=None,
-                                   overwrite=False, resume=res, device="auto", run=r)),
+         lambda r, res: train_fusion(paths["costvolume"], paths["ingest"], paths["head"], init=paths["encoder"],
+                                     cfg=cfg, split=None, overwrite=False, resume=res, device="auto", run=r)),
     ]
     summaries = {}
     for name, state_of, step in steps:  # each state is read just before its stage (earlier ones may rerun)

@@ -1,4 +1,4 @@
-"""``sfcli eval``: the nuScenes detection metric of decoded predictions or of any submission file (DESIGN section 5).
+"""``sfcli eval``: the nuScenes detection metric of decoded predictions or of any submission file (docs/DESIGN.md section 5).
 
 Ground truth, bicycle racks and ego positions come from ``ingest.zarr`` (global frame, the stored values exactly);
 predictions are either per-sample BEV-frame boxes from :func:`pipelines.evaluation.decode.decode` (moved to the global frame

@@ -119,7 +119,7 @@ def run_features(ingest: str, ckpt: dict, out: str, mode: str, run: StageRun,
     model.to(device).eval()
     ingest_prov = stores.provenance(stores.open_store(ingest))
     n = reader.num_samples
-    run.say(f"features: {n} frames x {features_bytes(cfg, 1) / 1e6:.1f} MB = "
+    run.say(f"{n} frames x {features_bytes(cfg, 1) / 1e6:.1f} MB = "
             f"{human_bytes(features_bytes(cfg, n))} (float16, before compression)")
     group = stores.open_output(out, mode, lambda loc: create_features_store(loc, reader, ckpt, cfg, ingest_prov),
                                lambda: reopen_features_store(out, ckpt, ingest_prov), shard[0])

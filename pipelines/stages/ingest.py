@@ -4,11 +4,11 @@ The tables are loaded and validated once (:mod:`pipelines.data.tables`, which do
 splits are found); every referenced file is checked before anything is written; the store is marked complete
 as its last write, so an interrupted (or resumed, which simply redoes everything) run never looks finished.
 
-Splits: a ``splits.json`` ({split: [scene names]}, the devkit's custom-split format) in ``DATAROOT/VERSION/`` or
-``DATAROOT/`` gives the split names (synth writes one); without it v1.0-mini uses the official mini_train /
-mini_val lists (embedded) and every other version (trainval, test) puts all scenes in one split "all" -- the
-devkit's 850-scene lists are not embedded (it pins numpy<2 and cannot be imported at run time); write them to
-a ``splits.json`` to use them. ``--split NAME`` keeps only that split's scenes; an unknown name lists the others.
+Splits (:mod:`pipelines.data.tables`): a ``splits.json`` ({split: [scene names]}, the devkit's custom-split format)
+in ``DATAROOT/VERSION/`` or ``DATAROOT/`` gives the split names (synth writes one); without it the devkit's official
+lists, embedded in ``pipelines/data/nuscenes_splits.json``, give v1.0-trainval ``train`` / ``val``, v1.0-test
+``test`` and v1.0-mini ``mini_train`` / ``mini_val``; any other version puts all scenes in one split "all".
+``--split NAME`` keeps only that split's scenes; an unknown name lists the others.
 
 Store layout (zarr v3; ``N`` samples, ``M`` boxes, ``R`` bicycle racks, ``S`` = ``[ingest] cam_sweeps``;
 cameras in ``pipelines.data.vocabulary.CAMERAS`` order; "BEV frame" = the ego frame at the sample's LIDAR_TOP key frame)

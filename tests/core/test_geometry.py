@@ -1,4 +1,4 @@
-"""Geometry round trips and hand-computed frames (DESIGN section 2)."""
+"""Geometry round trips and hand-computed frames (docs/DESIGN.md section 2)."""
 import numpy as np
 import pytest
 

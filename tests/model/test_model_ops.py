@@ -1,4 +1,4 @@
-"""Model building blocks: backbone, depth net, temporal stereo, lift-splat (DESIGN section 3)."""
+"""Model building blocks: backbone, depth net, temporal stereo, lift-splat (docs/DESIGN.md section 3)."""
 from __future__ import annotations
 
 import dataclasses
