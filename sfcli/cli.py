@@ -147,6 +147,8 @@ def train(
     init: Optional[Path] = typer.Option(None, help="Phase 2: initialise matching weights from this checkpoint."),
     split: Optional[str] = typer.Option(None, help="Training split (default: the store's *train split)."),
     dataroot: Optional[str] = DatarootOpt,
+    eval_every: int = typer.Option(0, "--eval-every", min=0, help="Score the held-out *val split (mAP, NDS, mATE) "
+                                   "every N steps and at the end; logged and drawn beside the losses."),
     config: Optional[Path] = ConfigOpt,
     set_: Optional[list[str]] = SetOpt,
     device: str = DeviceOpt,
@@ -166,12 +168,13 @@ def train(
         if stage == "encoder":
             train_stage.train_encoder(ingest, out, resolved_config(config, set_), split=split, overwrite=overwrite,
                                       resume=resume, device=device, run=StageRun("train-encoder", quiet),
-                                      dataroot=dataroot)
+                                      dataroot=dataroot, eval_every=eval_every)
         elif costvolume is None:
             raise StageError("--costvolume is required for phase 2 (sfcli costvolume writes it)")
         else:
             train_stage.train_fusion(costvolume, ingest, out, init=init, cfg=resolved_config(config, set_), split=split,
-                                     overwrite=overwrite, resume=resume, device=device, run=StageRun("train", quiet))
+                                     overwrite=overwrite, resume=resume, device=device, run=StageRun("train", quiet),
+                                     eval_every=eval_every)
 
 
 @app.command()

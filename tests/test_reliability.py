@@ -14,6 +14,7 @@ import sys
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -211,6 +212,26 @@ def test_eval_refuses_a_costvolume_with_other_frames(w):
                          "--out", str(out), "--split", "synth_val", "--device", "cpu"),
                    "2 history frames", "sfcli costvolume --frames 2")
     assert not (out / "metrics_summary.json").exists()
+
+
+def test_eval_every_logs_held_out_scores_and_draws_them(w, tmp_path):
+    """``--eval-every 1`` on both phases: one held-out record per step, the last one equal to ``sfcli eval``."""
+    enc, head = tmp_path / "enc.pt", tmp_path / "head.pt"
+    base = ["--ingest", w["ingest"], "-c", str(w["config"]), "--device", "cpu", "-q", "--eval-every", "1"]
+    assert sfcli("train", "--stage", "encoder", "--out", str(enc), *base, "--set", "train_encoder.steps=2",
+                 "--set", "train_encoder.checkpoint_every=100").returncode == 0
+    assert sfcli("train", "--costvolume", w["cv"], "--out", str(head), *base).returncode == 0
+    for ckpt, steps in ((enc, 2), (head, w["cfg"].train.steps)):
+        log = [json.loads(x) for x in ckpt.with_name(ckpt.stem + ".log.jsonl").read_text().splitlines()]
+        evals = [r for r in log if "eval" in r]
+        assert [r["step"] for r in evals] == list(range(1, steps + 1))
+        assert {"mean_ap", "nd_score", "trans_err", "vel_err"} <= set(evals[-1]["eval"])
+        assert cv2.imread(str(ckpt.with_name(ckpt.stem + ".loss.png"))).shape[1] == 1120  # losses + held-out panels
+    proc = sfcli("eval", "--costvolume", w["cv"], "--ingest", w["ingest"], "--checkpoint", str(head), "--out",
+                 str(tmp_path / "eval"), "--device", "cpu", "-q")
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads((tmp_path / "eval" / "metrics_summary.json").read_text())
+    assert (evals[-1]["eval"]["mean_ap"], evals[-1]["eval"]["nd_score"]) == (summary["mean_ap"], summary["nd_score"])
 
 
 # ----------------------------------------------------------------------------- 3. hostile input

@@ -91,7 +91,8 @@ class TrainConfig:
     depth_weight: float = 3.0           # BCE depth loss weight (phase 1)
     velocity_weight: float = 1.0        # velocity channels of the L1 regression loss
     ema: float = 0.0                    # EMA decay of the weights (0: off)
-    precision: Literal["float32", "float64"] = "float32"  # float64: exactness checks (DDP vs one process)
+    precision: Literal["float32", "float64", "bfloat16"] = "float32"  # float64: exactness checks (DDP vs one
+                                        # process); bfloat16: autocast (pipelines/core/precision.py)
 
 
 @dataclass(frozen=True)

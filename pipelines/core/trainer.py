@@ -19,7 +19,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterator
 
-import cv2
 import numpy as np
 import torch
 
@@ -27,9 +26,12 @@ from pipelines.core import distributed
 from pipelines.core.checkpoint import load_checkpoint, save_checkpoint
 from pipelines.core.contract import StageError, StageRun
 from pipelines.core.distributed import World
-from pipelines.core.precision import DTYPES, cast_batch, default_dtype
+from pipelines.core.precision import AUTOCAST, DTYPES, autocast, batchnorm_in_float32, cast_batch, default_dtype
+from pipelines.evaluation import plots
 
 LossFn = Callable[[torch.nn.Module, dict], tuple[torch.Tensor, dict[str, float]]]
+Scorer = Callable[[torch.nn.Module], dict[str, float]]   # model -> held-out metrics (mean_ap, nd_score, trans_err...)
+HELD_OUT_KEYS = ("mean_ap", "nd_score", "trans_err")
 
 
 @dataclass(frozen=True)
@@ -46,6 +48,7 @@ class TrainPlan:
     checkpoint_every: int
     ema: float = 0.0
     precision: str = "float32"
+    eval_every: int = 0             # > 0: score the held-out split every this many steps and at the end
 
 
 class Ema:
@@ -154,7 +157,8 @@ def train_step(model: torch.nn.Module, opt: torch.optim.Optimizer, batch: dict, 
                plan: TrainPlan) -> tuple[torch.Tensor, dict[str, float], float]:
     """One optimisation step on a batch (already on the device): loss, its named parts (means over ranks) and
     the clipped gradient norm. ``model`` may be the DDP wrapper."""
-    loss, parts = loss_fn(model, batch)
+    with autocast(plan.precision, next(model.parameters()).device):
+        loss, parts = loss_fn(model, batch)
     logged = distributed.mean_scalars({"loss": float(loss.detach()), **parts})
     if not math.isfinite(logged["loss"]):
         raise StageError(f"loss became {logged['loss']}; lower the learning rate")
@@ -179,6 +183,7 @@ class _Session:
     world: World
     device: torch.device
     dtype: torch.dtype
+    scorer: Scorer | None = None
 
     @property
     def log_path(self) -> Path:
@@ -188,23 +193,26 @@ class _Session:
 def fit(model: torch.nn.Module, dataset: torch.utils.data.Dataset, collate: Callable, loss_fn: LossFn,
         plan: TrainPlan, out: Path, *, resume: bool, run: StageRun, meta: dict, workers: int = 0,
         device: torch.device = torch.device("cpu"), world: World = World(),
-        scenes: np.ndarray | None = None) -> dict:
+        scenes: np.ndarray | None = None, scorer: Scorer | None = None) -> dict:
     """Train ``model`` for ``plan.steps`` steps. ``dataset[(index, epoch)]`` gives one sample; ``collate`` a batch.
 
     Batches are loaded by ``workers`` processes ahead of the step (overlapping compute); ``loss_fn(model, batch)``
     returns the loss and a dict of named parts to log. Writes ``out`` (checkpoint), ``<stem>.log.jsonl`` and
     ``<stem>.loss.png`` (rank 0). ``scenes`` ``[len(dataset)]``: each sample's scene (needed when ``world`` has
-    several ranks).
+    several ranks). ``scorer(model)`` (rank 0, every ``plan.eval_every`` steps and after the last) returns
+    held-out metrics, logged as ``{"step", "eval": {...}}`` records and drawn beside the losses.
     """
     torch.manual_seed(plan.seed)
     items = rank_items(len(dataset), scenes, world, plan.batch_size)
     dtype = DTYPES[plan.precision]
     model = distributed.sync_batchnorm(model.to(dtype)) if world.size > 1 else model.to(dtype)
+    if plan.precision in AUTOCAST:
+        batchnorm_in_float32(model)
     opt = make_optimizer(model, plan)
     ema = Ema(model, plan.ema)
     start = _restore(model, opt, ema, out, resume)
     trained = _Ddp(model, device_ids=[device] if device.type == "cuda" else None) if world.size > 1 else model
-    s = _Session(model, trained, opt, ema, plan, out, meta, world, device, dtype)
+    s = _Session(model, trained, opt, ema, plan, out, meta, world, device, dtype, scorer)
     if world.main:
         _truncate_log(s.log_path, start)
     loader = torch.utils.data.DataLoader(dataset, batch_sampler=_Batches(plan, items, start),
@@ -240,11 +248,24 @@ def _steps(s: _Session, loader, loss_fn: LossFn, start: int, run: StageRun) -> d
         if s.world.main:
             _append_log(s.log_path, last, (step + 1) % s.plan.log_every == 0 or step + 1 == s.plan.steps
                         or step == start)
+            _held_out(s, step + 1, run)
             if (step + 1) % s.plan.checkpoint_every == 0 and step + 1 < s.plan.steps:
                 with run.phase("checkpoint"):
                     _save(resume_path(s.out), s.model, s.opt, s.ema, step + 1, s.meta, complete=False)
         data_t = time.perf_counter()
     return last
+
+
+def _held_out(s: _Session, step: int, run: StageRun) -> None:
+    """Score the held-out split after ``step`` when it is due, log it, and return the model to training."""
+    due = s.plan.eval_every > 0 and (step % s.plan.eval_every == 0 or step == s.plan.steps)
+    if s.scorer is None or not due:
+        return
+    with run.phase("held-out eval"):
+        scores = s.scorer(s.model)
+    s.model.train()
+    _append_log(s.log_path, {"step": step, "eval": scores}, True)
+    run.say(f"step {step}: held-out " + ", ".join(f"{k} {v:.4f}" for k, v in scores.items() if k in HELD_OUT_KEYS))
 
 
 def _truncate_log(path: Path, start: int) -> None:
@@ -261,26 +282,7 @@ def _append_log(path: Path, record: dict, keep: bool) -> None:
             f.write(json.dumps(record) + "\n")
 
 
-def plot_losses(log_path: Path, png_path: Path, size: tuple[int, int] = (360, 640)) -> Path:
-    """Draw every ``loss*`` series of a JSONL log as lines on one PNG (log scale on y)."""
+def plot_losses(log_path: Path, png_path: Path) -> Path:
+    """The training curves of a JSONL log (:func:`pipelines.evaluation.plots.training_figure`) as a PNG."""
     records = [json.loads(line) for line in log_path.read_text().splitlines() if line.strip()]
-    keys = sorted({k for r in records for k in r if k.startswith("loss")})
-    h, w = size
-    img = np.full((h, w, 3), 255, np.uint8)
-    steps = np.array([r["step"] for r in records], dtype=np.float64)
-    colours = [(200, 60, 30), (30, 120, 200), (40, 160, 40), (150, 40, 160), (20, 20, 20), (0, 140, 140)]
-    vals = np.log10(np.clip([[r.get(k, np.nan) for k in keys] for r in records], 1e-6, None))
-    lo, hi = np.nanmin(vals), np.nanmax(vals) + 1e-9
-    x = 50 + (steps - steps.min()) / max(np.ptp(steps), 1) * (w - 70)
-    for j, key in enumerate(keys):
-        y = h - 30 - (vals[:, j] - lo) / (hi - lo) * (h - 60)
-        pts = np.stack([x, y], -1)[np.isfinite(y)].astype(np.int32)
-        cv2.polylines(img, [pts], False, colours[j % len(colours)], 2, cv2.LINE_AA)
-        cv2.putText(img, key, (w - 200, 20 + 18 * j), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colours[j % len(colours)], 1)
-    cv2.rectangle(img, (50, 30), (w - 20, h - 30), (120, 120, 120), 1)
-    cv2.putText(img, f"log10 loss  {10 ** lo:.3g} .. {10 ** hi:.3g}", (52, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
-                (0, 0, 0), 1)
-    cv2.putText(img, f"step {int(steps.min())} .. {int(steps.max())}", (52, h - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
-                (0, 0, 0), 1)
-    cv2.imwrite(str(png_path), img)
-    return png_path
+    return plots.write_png(png_path, plots.training_figure(records))

@@ -286,3 +286,63 @@ def write_png(path: str | Path, img: np.ndarray) -> Path:
     with atomic_file(path) as tmp:
         tmp.write_bytes(blob.tobytes())
     return Path(path)
+
+
+# ----------------------------------------------------------------------------- training curves
+LINE_COLOURS = ((180, 119, 31), (14, 127, 255), (44, 160, 44), (40, 39, 214), (189, 103, 148), (75, 86, 140))
+HELD_OUT = (("mean_ap", "mAP"), ("nd_score", "NDS"), ("trans_err", "mATE"))
+CURVE_PANEL = (380, 560)      # height, width of one training-curve panel
+
+
+def nice_ticks(lo: float, hi: float, n: int = 5) -> list[float]:
+    """About ``n`` round tick values covering ``[lo, hi]``."""
+    span = max(hi - lo, 1e-12)
+    step = 10 ** np.floor(np.log10(span / n))
+    step *= min((m for m in (1, 2, 5, 10) if span / (step * m) <= n), default=10)
+    return [float(v) for v in np.arange(np.ceil(lo / step) * step, hi + step / 2, step)]
+
+
+def curve_panel(img: np.ndarray, origin: tuple[int, int], series: Mapping[str, tuple[np.ndarray, np.ndarray]],
+                title: str, ylabel: str, *, log_y: bool = False, y_range: tuple[float, float] | None = None) -> None:
+    """Lines of ``series`` (name -> steps ``[K]``, values ``[K]``) in one labelled panel at ``origin`` (x, y);
+    ``log_y``: log10 values, ticks labelled with the values themselves."""
+    xs = np.concatenate([s for s, _ in series.values()])
+    ys = {k: np.log10(np.clip(v, 1e-6, None)) if log_y else np.asarray(v, np.float64) for k, (_, v) in series.items()}
+    finite = np.concatenate([y[np.isfinite(y)] for y in ys.values()] + [np.zeros(0)])
+    lo, hi = y_range or ((float(finite.min()), float(finite.max()) + 1e-9) if len(finite) else (0.0, 1.0))
+    ax = Axes(origin[0] + 70, origin[1] + 50, CURVE_PANEL[1] - 100, CURVE_PANEL[0] - 110,
+              (float(xs.min()), max(float(xs.max()), float(xs.min()) + 1)), (lo, hi if hi > lo else lo + 1))
+    yt = nice_ticks(*ax.y_range)
+    draw_frame(img, ax, title, nice_ticks(*ax.x_range), yt, xlabel="step", ylabel="" if log_y else ylabel)
+    if log_y:  # relabel the log ticks with values
+        img[ax.top - 8:ax.top + ax.height + 8, ax.left - 50:ax.left - 2] = 255
+        for y in yt:
+            text(img, f"{10 ** y:.3g}", (ax.left - 5, ax.px(np.array([ax.x_range[0]]), np.array([y]))[0, 1] + 4), 0.38,
+                 align="right")
+        vertical_text(img, ylabel, (ax.left - 50, ax.top + ax.height / 2), 0.4)
+    for j, (name, (steps, _)) in enumerate(series.items()):
+        pts = ax.px(steps, ys[name])[np.isfinite(ys[name])]
+        colour = LINE_COLOURS[j % len(LINE_COLOURS)]
+        cv2.polylines(img, [fixed(pts)], False, colour, 2, cv2.LINE_AA, shift=SHIFT)
+        for p in pts if len(pts) < 40 else ():
+            cv2.circle(img, tuple(fixed(p)), 3 << SHIFT, colour, -1, cv2.LINE_AA, shift=SHIFT)
+    legend_row(img, [(n, LINE_COLOURS[j % len(LINE_COLOURS)]) for j, n in enumerate(series)],
+               ax.left + ax.width / 2, ax.top - 8)
+
+
+def training_figure(records: Sequence[Mapping]) -> np.ndarray:
+    """Training curves of a JSONL log: every ``loss*`` series (log scale) and, when the log has held-out
+    evaluations (``{"step", "eval": {...}}`` records), mAP, NDS and mATE against the step."""
+    losses = [r for r in records if "eval" not in r]
+    evals = [r for r in records if "eval" in r]
+    keys = sorted({k for r in losses for k in r if k.startswith("loss")})
+    img = np.full((CURVE_PANEL[0], CURVE_PANEL[1] * (2 if evals else 1), 3), 255, dtype=np.uint8)
+    steps = np.array([r["step"] for r in losses], np.float64)
+    curve_panel(img, (0, 0), {k: (steps, np.array([r.get(k, np.nan) for r in losses], np.float64)) for k in keys},
+                "training losses", "loss (log scale)", log_y=True)
+    if evals:
+        es = np.array([r["step"] for r in evals], np.float64)
+        curve_panel(img, (CURVE_PANEL[1], 0), {label: (es, np.array([r["eval"].get(k, np.nan) for r in evals]))
+                                                for k, label in HELD_OUT}, "held-out split", "score / error (m)",
+                    y_range=(0.0, 1.0))
+    return img

@@ -14,7 +14,7 @@ from torch import Tensor, nn
 from pipelines.core.config import Config
 from pipelines.core.distributed import mean_denominator
 from pipelines.core.geometry import BevGrid
-from pipelines.core.precision import at_least_float32
+from pipelines.core.precision import at_least_float32, full_precision
 from pipelines.model.bev import BevEncoder, FrameBevLayers
 from pipelines.model.depthnet import DepthEncoder, EncoderOutput
 from pipelines.model.head import CenterPointHead, build_targets, centerpoint_loss
@@ -73,6 +73,7 @@ class EncoderModel(nn.Module):
         return self.head(self.bev_encoder(self.frame_bev(out, batch))), out.depth_logits
 
 
+@full_precision
 def depth_loss(depth_logits: Tensor, depth_target: Tensor, depths_cfg: tuple[float, float, float]) -> Tensor:
     """BCE of softmax depth against one-hot LiDAR bins, averaged over cells with a target (the whole batch's,
     under several ranks).

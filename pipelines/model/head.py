@@ -21,7 +21,7 @@ from torch import nn
 
 from pipelines.core.distributed import mean_denominator
 from pipelines.core.geometry import BevGrid
-from pipelines.core.precision import at_least_float32
+from pipelines.core.precision import at_least_float32, full_precision
 from pipelines.data.vocabulary import CLASS_INDEX, DETECTION_CLASSES, TASK_GROUPS
 from pipelines.model.backbone import conv_bn_relu
 
@@ -234,6 +234,7 @@ def code_weights(vel_weight: float = 1.0) -> tuple[float, ...]:
     return (1.0,) * 8 + (vel_weight, vel_weight)
 
 
+@full_precision
 def centerpoint_loss(preds: Sequence[Mapping[str, torch.Tensor]], targets: Sequence[Mapping[str, torch.Tensor]],
                      vel_weight: float = 1.0, reg_weight: float = 0.25) -> dict[str, torch.Tensor]:
     """Heatmap focal loss + ``reg_weight`` x L1 (per-channel :func:`code_weights`, / number of objects).

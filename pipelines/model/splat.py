@@ -26,7 +26,7 @@ import torch
 from torch import Tensor
 
 from pipelines.core.geometry import BevGrid
-from pipelines.core.precision import at_least_float32
+from pipelines.core.precision import at_least_float32, full_precision
 
 
 # ----------------------------------------------------------------------------- depth bins
@@ -175,6 +175,7 @@ class _SparseSplat(torch.autograd.Function):
         return grad_depth, grad_context, None
 
 
+@full_precision
 def splat(depth_probs: Tensor, context: Tensor, plan: SplatPlan) -> Tensor:
     """Sum-pool depth x context into BEV: depth ``[B, N, D, h, w]``, context ``[B, N, C, h, w]`` -> ``[B, C, ny, nx]``.
 

@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from pipelines.core.precision import at_least_float32
+from pipelines.core.precision import at_least_float32, full_precision
 from pipelines.model.backbone import StereoNeck
 from pipelines.model.splat import feature_pixels, pixel_rays
 
@@ -130,6 +130,7 @@ def grid_matrix(image_size: tuple[int, int], device: torch.device | None = None)
     return torch.tensor([[2 / img_w, 0, 1 / img_w - 1], [0, 2 / img_h, 1 / img_h - 1], [0, 0, 1]], device=device)
 
 
+@full_precision
 def stereo_correlation(curr: Tensor, prev: Tensor, depth: Tensor, intrinsics: Tensor, img_aug: Tensor,
                        *, prev_intrinsics: Tensor, prev_img_aug: Tensor, curr2prev: Tensor,
                        image_size: tuple[int, int], groups: int = 8) -> Tensor:

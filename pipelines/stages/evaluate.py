@@ -28,7 +28,9 @@ from rich.table import Table
 
 from pipelines.core import stores
 from pipelines.core.contract import StageError, StageRun, claim_output, console, dir_bytes
+from pipelines.core.precision import cast_batch
 from pipelines.core.stores import ragged_offsets, require_complete
+from pipelines.data.pairs import PairDataset, collate_pairs
 from pipelines.data.volumes import VolumeDataset, collate_volumes
 from pipelines.evaluation import plots
 from pipelines.evaluation.decode import attribute_names, decode, global_boxes
@@ -43,6 +45,7 @@ from pipelines.evaluation.metrics import (
 )
 from pipelines.evaluation.metrics import evaluate as score_detections
 from pipelines.evaluation.submission import DEFAULT_META, load_submission, write_metrics, write_submission
+from pipelines.model.encoder import EncoderModel
 from pipelines.model.fusion import FusionDetector
 from pipelines.stages.common import (
     load_stage_checkpoint,
@@ -290,3 +293,28 @@ def predict(model: FusionDetector, dataset: VolumeDataset, batch_size: int, devi
         preds = model({"volume": batch["volume"].to(device), "ages": batch["ages"].to(device)})
         out += [{k: v.cpu().numpy() for k, v in d.items()} for d in decode(preds, model.grid)]
     return out
+
+
+@torch.no_grad()
+def predict_frames(model: EncoderModel, dataset: PairDataset, batch_size: int,
+                   device: torch.device) -> list[dict[str, np.ndarray]]:
+    """The phase-1 (single-frame + stereo) detector's decoded BEV-frame boxes for every row of ``dataset``."""
+    model.eval()
+    dtype, out = next(model.parameters()).dtype, []
+    for s in range(0, len(dataset), batch_size):
+        batch = collate_pairs([dataset[(i, 0)] for i in range(s, min(s + batch_size, len(dataset)))])
+        maps, _ = model(cast_batch(batch, device, dtype))
+        out += [{k: v.cpu().numpy() for k, v in d.items()} for d in decode(maps, model.grid)]
+    return out
+
+
+def held_out_scores(ingest: zarr.Group, split: str | None, preds: Sequence[Mapping]) -> dict[str, float]:
+    """mAP, NDS and the mean TP errors of decoded ``preds`` (one per row of the split, as in :func:`run_eval`)."""
+    cfg = DetectionConfig.cvpr_2019()
+    name = resolve_split(list(ingest.attrs.get("splits", [])), split, DEFAULT_SPLIT_SUFFIX)
+    rows = split_rows(ingest, split, DEFAULT_SPLIT_SUFFIX)
+    gt, racks, ego, _ = gt_from_ingest(ingest, rows)
+    pred = devkit_box_order(predictions_to_boxes(preds, ingest, rows), name)
+    check_box_counts(pred, cfg)
+    metrics, _ = score_detections(gt, racks, pred, ego, cfg)
+    return {"mean_ap": metrics.mean_ap, "nd_score": metrics.nd_score, **metrics.tp_errors}

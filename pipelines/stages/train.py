@@ -12,7 +12,7 @@ from pipelines.core import stores
 from pipelines.core.checkpoint import load_checkpoint
 from pipelines.core.config import Config, TrainConfig, config_to_dict, fingerprint, schedule_steps
 from pipelines.core.contract import StageRun
-from pipelines.core.trainer import TrainPlan, fit
+from pipelines.core.trainer import Scorer, TrainPlan, fit
 from pipelines.data.pairs import PairDataset, collate_pairs
 from pipelines.data.reader import IngestReader
 from pipelines.data.volumes import VolumeDataset, collate_volumes
@@ -29,13 +29,13 @@ from pipelines.stages.common import (
     stored_config,
     torch_seed,
 )
+from pipelines.stages.evaluate import held_out_scores, predict, predict_frames
 
 
-def train_plan(t: TrainConfig, steps: int | None = None) -> TrainPlan:
+def train_plan(t: TrainConfig, steps: int | None = None, eval_every: int = 0) -> TrainPlan:
     """The loop settings of a ``TrainConfig`` section (``steps``: from :func:`schedule_steps`, else ``t.steps``)."""
     return TrainPlan(t.steps if steps is None else steps, t.batch_size, t.lr, t.weight_decay, t.grad_clip, t.seed,
-                     t.log_every,
-                     t.checkpoint_every, t.ema, t.precision)
+                     t.log_every, t.checkpoint_every, t.ema, t.precision, eval_every)
 
 
 def schedule_text(t: TrainConfig, steps: int) -> str:
@@ -43,10 +43,24 @@ def schedule_text(t: TrainConfig, steps: int) -> str:
     return f"{t.epochs:g} epochs = {steps} steps" if t.epochs > 0 else f"{steps} steps"
 
 
-def train_encoder(ingest_url: str, out: Path, cfg: Config, *, split: str | None, overwrite: bool, resume: bool,
-                  device: str, run: StageRun, dataroot: str | None = None) -> dict:
-    """``sfcli train --stage encoder``: phase 1, single-frame detection + depth + stereo on images."""
+def frames_scorer(ingest_url: str, cfg: Config, device, *, dataroot: str | None = None) -> Scorer:
+    """Held-out metrics of the phase-1 detector on the ingest store's ``*val`` split (``--eval-every``)."""
+    ing = stores.open_store(ingest_url)
+    ds = PairDataset(IngestReader(ingest_url, dataroot), split_rows(ing, None, "val"), cfg.data, STRIDE, train=False)
+    return lambda model: held_out_scores(ing, None, predict_frames(model, ds, cfg.train_encoder.batch_size, device))
 
+
+def volumes_scorer(costvolume_url: str, ingest_url: str, cfg: Config, device) -> Scorer:
+    """Held-out metrics of the phase-2 detector on the ingest store's ``*val`` split (``--eval-every``)."""
+    ing = stores.open_store(ingest_url)
+    ds = VolumeDataset(costvolume_url, ingest_url, split_rows(ing, None, "val"), cfg, train=False)
+    return lambda model: held_out_scores(ing, None, predict(model, ds, cfg.train.batch_size, device))
+
+
+def train_encoder(ingest_url: str, out: Path, cfg: Config, *, split: str | None, overwrite: bool, resume: bool,
+                  device: str, run: StageRun, dataroot: str | None = None, eval_every: int = 0) -> dict:
+    """``sfcli train --stage encoder``: phase 1, single-frame detection + depth + stereo on images; with
+    ``eval_every`` the held-out split is scored every that many steps."""
     out = Path(out)
     mode = claim_output(out, overwrite, resume, checkpoint_state(out))
     world, dev = join_world(device, run)
@@ -63,21 +77,18 @@ def train_encoder(ingest_url: str, out: Path, cfg: Config, *, split: str | None,
     run.say(f"phase 1 on {len(rows)} samples, {schedule_text(t, steps)} of {ranks_times(world)}{t.batch_size} on "
             f"{dev}")
     ds = PairDataset(reader, rows, cfg.data, STRIDE, train=True, seed=t.seed)
-    result = fit(model, ds, collate_pairs, phase1_loss, train_plan(t, steps), out, resume=mode == "resume", run=run,
-                 meta=meta,
-                 workers=cfg.data.workers, device=dev, world=world, scenes=reader.column("scene")[rows])
-    if world.main:
-        save_config_beside(str(out), cfg)
-    run.bytes_written = out.stat().st_size
-    run.extra.update({"checkpoint": str(out), "final loss": f"{result['final_loss']:.4f}",
-                      "loss curve": str(out.with_name(out.stem + ".loss.png"))})
-    return run.print_summary()
+    scorer = frames_scorer(ingest_url, cfg, dev, dataroot=dataroot) if eval_every and world.main else None
+    result = fit(model, ds, collate_pairs, phase1_loss, train_plan(t, steps, eval_every), out,
+                 resume=mode == "resume", run=run, meta=meta, workers=cfg.data.workers, device=dev, world=world,
+                 scenes=reader.column("scene")[rows], scorer=scorer)
+    return _finish(run, out, cfg, world.main, result)
 
 
 def train_fusion(costvolume_url: str, ingest_url: str, out: Path, *, init: Path | None, cfg: Config,
-                 split: str | None, overwrite: bool, resume: bool, device: str, run: StageRun) -> dict:
-    """``sfcli train``: phase 2 on cached volumes (history fusion + BEV encoder + head)."""
-
+                 split: str | None, overwrite: bool, resume: bool, device: str, run: StageRun,
+                 eval_every: int = 0) -> dict:
+    """``sfcli train``: phase 2 on cached volumes (history fusion + BEV encoder + head); with ``eval_every`` the
+    held-out split is scored every that many steps."""
     out = Path(out)
     cv = open_costvolume(costvolume_url, ingest_url)
     mode = claim_output(out, overwrite, resume, checkpoint_state(out))
@@ -98,19 +109,24 @@ def train_fusion(costvolume_url: str, ingest_url: str, out: Path, *, init: Path 
     run.say(f"phase 2 on {len(rows)} samples x {frames + 1} frames, {schedule_text(cfg.train, steps)} of "
             f"{ranks_times(world)}{cfg.train.batch_size} on {dev}")
     ds = VolumeDataset(costvolume_url, ingest_url, rows, cfg, train=True, seed=cfg.train.seed)
-    result = fit(model, ds, collate_volumes, phase2_loss, train_plan(cfg.train, steps), out, resume=mode == "resume",
-                 run=run,
-                 meta=meta,
-                 workers=cfg.data.workers, device=dev, world=world, scenes=np.asarray(ing["samples/scene"][:])[rows])
-    if world.main:
+    scorer = volumes_scorer(costvolume_url, ingest_url, cfg, dev) if eval_every and world.main else None
+    result = fit(model, ds, collate_volumes, phase2_loss, train_plan(cfg.train, steps, eval_every), out,
+                 resume=mode == "resume", run=run, meta=meta, workers=cfg.data.workers, device=dev, world=world,
+                 scenes=np.asarray(ing["samples/scene"][:])[rows], scorer=scorer)
+    return _finish(run, out, cfg, world.main, result)
+
+
+def _finish(run: StageRun, out: Path, cfg: Config, main: bool, result: dict) -> dict:
+    """Save the resolved config beside the checkpoint (rank 0) and print the closing summary."""
+    if main:
         save_config_beside(str(out), cfg)
     run.bytes_written = out.stat().st_size
-    run.extra.update({"checkpoint": str(out), "final loss": f"{result['final_loss']:.4f}"})
+    run.extra.update({"checkpoint": str(out), "final loss": f"{result['final_loss']:.4f}",
+                      "curves": str(out.with_name(out.stem + ".loss.png"))})
     return run.print_summary()
 
 
 def _with_model_of(cfg: Config, cv: zarr.Group) -> Config:
     """``cfg`` with the [model] and [grid] the costvolume was built with (they fix the volume's shape)."""
-
     built = stored_config(cv.attrs["config"])
     return dataclasses.replace(cfg, model=built.model, grid=built.grid)

@@ -5,12 +5,19 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from conftest import REPO
 from pipelines.core import stores
 from pipelines.core.checkpoint import load_checkpoint
 from pipelines.core.config import load_config
 from pipelines.core.contract import StageError, StageRun
+from pipelines.core.geometry import BevGrid
+from pipelines.core.precision import autocast, batchnorm_in_float32
+from pipelines.data.pairs import PairDataset, collate_pairs
+from pipelines.data.reader import IngestReader
+from pipelines.model.encoder import STRIDE, EncoderModel, depth_loss, phase1_loss
+from pipelines.model.splat import plan_splat, splat
 from pipelines.stages.features import features as features_stage
 from pipelines.stages.ingest import ingest
 from pipelines.stages.synth import synth
@@ -138,3 +145,56 @@ def test_features_cli_with_profile_trace(world, encoder):
     assert stores.state(str(out)) is True
     trace = json.loads(Path(str(out) + ".trace.json").read_text())
     assert trace["traceEvents"]
+
+
+def _loss_and_grads(model, batch, precision: str) -> tuple[float, dict[str, torch.Tensor]]:
+    """The phase-1 loss of one batch and every parameter's gradient under ``precision``."""
+    model.zero_grad(set_to_none=True)
+    with autocast(precision, torch.device("cpu")):
+        loss, _ = phase1_loss(model, batch)
+    loss.backward()
+    return float(loss.detach()), {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
+
+
+def _cosine(a: dict, b: dict, prefix: str) -> float:
+    x = torch.cat([a[n].flatten() for n in b if n.startswith(prefix)])
+    y = torch.cat([b[n].flatten() for n in b if n.startswith(prefix)])
+    return float(x @ y / (x.norm() * y.norm()))
+
+
+def test_a_bfloat16_step_matches_float32(world):
+    """bf16 autocast against fp32 on one batch of the untrained tiny model: the loss within 1 % (measured 0.24 %),
+    the head's gradient at cosine >= 0.98 (measured 0.993). Gradients further back are not comparable at
+    initialisation: the untrained net is ill-conditioned (fp32 and fp64 gradients already differ by 0.36 %, a
+    condition number near 4e4), so bf16's 0.4 % rounding leaves them at cosine 0.1-0.4 (measured; training still
+    learns, see the README's learning curves). What stays fp32 is checked exactly: parameters, gradients, batch-norm
+    statistics, and the splat, stereo correlation and losses, which run with autocast off."""
+    cfg = world["cfg"]
+    ds = PairDataset(IngestReader(world["ingest"]), np.arange(2), cfg.data, STRIDE, train=True, seed=0)
+    batch = collate_pairs([ds[(0, 0)], ds[(1, 0)]])
+    torch.manual_seed(0)
+    model = batchnorm_in_float32(EncoderModel(cfg).train())
+    state = {k: v.clone() for k, v in model.state_dict().items()}
+    loss32, g32 = _loss_and_grads(model, batch, "float32")
+    model.load_state_dict(state)
+    loss16, g16 = _loss_and_grads(model, batch, "bfloat16")
+    assert abs(loss16 - loss32) <= 0.01 * abs(loss32), (loss16, loss32)
+    assert _cosine(g16, g32, "head.") >= 0.98
+    assert all(g.dtype == torch.float32 and torch.isfinite(g).all() for g in g16.values())
+    bn = [m for m in model.modules() if isinstance(m, torch.nn.BatchNorm2d)]
+    assert bn and all(m.running_mean.dtype == m.running_var.dtype == torch.float32 for m in bn)
+
+
+def test_accumulating_ops_run_in_float32_under_autocast():
+    torch.manual_seed(0)
+    probs, ctx = torch.rand(1, 1, 3, 2, 2).softmax(2), torch.randn(1, 1, 4, 2, 2)
+    k = torch.tensor([[[[10.0, 0, 2], [0, 10.0, 1], [0, 0, 1]]]])
+    plan = plan_splat(torch.eye(4)[None, None], k, torch.eye(3)[None, None], image_size=(4, 4), feat_size=(2, 2),
+                      depths=torch.tensor([2.0, 3.0, 4.0]), grid=BevGrid(-8, 8, -8, 8, 1.0), z_range=(-5.0, 5.0))
+    with autocast("bfloat16", torch.device("cpu")):
+        assert torch.nn.functional.linear(ctx[..., 0, 0], torch.randn(4, 4)).dtype == torch.bfloat16
+        out = splat(probs.bfloat16(), ctx.bfloat16(), plan)
+        d = depth_loss(torch.randn(1, 1, 112, 2, 2).bfloat16(), torch.full((1, 1, 2, 2), 10.0), (2.0, 58.0, 0.5))
+        assert out.dtype == d.dtype == torch.float32
+    np.testing.assert_allclose(out.numpy(), splat(probs.bfloat16().float(), ctx.bfloat16().float(), plan).numpy(),
+                               rtol=1e-6, atol=1e-7)

@@ -31,7 +31,7 @@ from pipelines.evaluation.metrics import CYCLES, EvalBoxes
 from pipelines.evaluation.plots import GT_COLOUR
 from pipelines.evaluation.submission import submission_dict
 from pipelines.stages.common import split_rows
-from pipelines.stages.evaluate import devkit_box_order, gt_from_ingest, run_eval
+from pipelines.stages.evaluate import devkit_box_order, gt_from_ingest, held_out_scores, run_eval
 from pipelines.stages.ingest import run_ingest
 from pipelines.synth import generate
 
@@ -242,6 +242,20 @@ def test_decoded_gt_gives_map_one(world, tmp_path: Path, capsys: pytest.CaptureF
     theirs, _ = devkit_eval(world, path, tmp_path / "devkit")
     for key in SUMMARY_KEYS:
         close(summary[key], theirs[key], key)
+
+
+def test_held_out_scores_equal_the_eval_stage(world, tmp_path: Path) -> None:
+    """What ``train --eval-every`` logs is what ``sfcli eval`` reports, for GT-equal and for perturbed predictions."""
+    perfect = bev_predictions(world)
+    shifted = [{**p, "center": p["center"] + torch.tensor([0.7, -0.4, 0.0], dtype=p["center"].dtype)}
+               for p in perfect]
+    for k, preds in enumerate((perfect, shifted)):
+        summary = run_eval(world.url, tmp_path / f"e{k}", None, StageRun("eval", quiet=True), preds=preds)
+        scores = held_out_scores(world.store, None, preds)
+        assert scores["mean_ap"] == summary["mean_ap"] and scores["nd_score"] == summary["nd_score"]
+        assert {m: scores[m] for m in summary["tp_errors"]} == summary["tp_errors"]
+    assert held_out_scores(world.store, None, perfect)["mean_ap"] == pytest.approx(1.0, abs=1e-12)
+    assert 0.3 < held_out_scores(world.store, None, shifted)["trans_err"] < 1.0
 
 
 def test_decoded_empty_sample_is_written(world, tmp_path: Path) -> None:
