@@ -33,6 +33,14 @@ def batchnorm_in_float32(model: torch.nn.Module) -> torch.nn.Module:
     return model
 
 
+def convolutions_channels_last(model: torch.nn.Module) -> torch.nn.Module:
+    """``model`` with every 2D convolution's weight in channels_last memory format (values unchanged; oneDNN then
+    runs the convolutions channels-last). Returns ``model``."""
+    for conv in (m for m in model.modules() if isinstance(m, torch.nn.Conv2d)):
+        conv.weight.data = conv.weight.data.contiguous(memory_format=torch.channels_last)
+    return model
+
+
 def full_precision(fn: Callable) -> Callable:
     """``fn`` with autocast off and its floating-point tensor arguments in at least float32 (accumulating ops)."""
     @functools.wraps(fn)

@@ -26,7 +26,8 @@ from pipelines.core import distributed
 from pipelines.core.checkpoint import load_checkpoint, save_checkpoint
 from pipelines.core.contract import StageError, StageRun
 from pipelines.core.distributed import World
-from pipelines.core.precision import AUTOCAST, DTYPES, autocast, batchnorm_in_float32, cast_batch, default_dtype
+from pipelines.core.precision import (AUTOCAST, DTYPES, autocast, batchnorm_in_float32, cast_batch,
+                                      convolutions_channels_last, default_dtype)
 from pipelines.evaluation import plots
 
 LossFn = Callable[[torch.nn.Module, dict], tuple[torch.Tensor, dict[str, float]]]
@@ -49,6 +50,7 @@ class TrainPlan:
     ema: float = 0.0
     precision: str = "float32"
     eval_every: int = 0             # > 0: score the held-out split every this many steps and at the end
+    channels_last: bool = False     # 2D convolution weights channels_last
 
 
 class Ema:
@@ -208,6 +210,8 @@ def fit(model: torch.nn.Module, dataset: torch.utils.data.Dataset, collate: Call
     model = distributed.sync_batchnorm(model.to(dtype)) if world.size > 1 else model.to(dtype)
     if plan.precision in AUTOCAST:
         batchnorm_in_float32(model)
+    if plan.channels_last:
+        convolutions_channels_last(model)
     opt = make_optimizer(model, plan)
     ema = Ema(model, plan.ema)
     start = _restore(model, opt, ema, out, resume)

@@ -35,7 +35,7 @@ from pipelines.stages.evaluate import held_out_scores, predict, predict_frames
 def train_plan(t: TrainConfig, steps: int | None = None, eval_every: int = 0) -> TrainPlan:
     """The loop settings of a ``TrainConfig`` section (``steps``: from :func:`schedule_steps`, else ``t.steps``)."""
     return TrainPlan(t.steps if steps is None else steps, t.batch_size, t.lr, t.weight_decay, t.grad_clip, t.seed,
-                     t.log_every, t.checkpoint_every, t.ema, t.precision, eval_every)
+                     t.log_every, t.checkpoint_every, t.ema, t.precision, eval_every, t.channels_last)
 
 
 def schedule_text(t: TrainConfig, steps: int) -> str:
