@@ -205,7 +205,7 @@ def maybe_profile(enabled: bool, trace_path: str | os.PathLike) -> Iterator[None
     if not enabled:
         yield
         return
-    import torch.profiler
+    import torch.profiler  # here, not at the top: the CLI imports this module, and torch alone takes ~2 s to import
 
     with torch.profiler.profile(record_shapes=True) as prof:
         yield

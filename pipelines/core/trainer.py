@@ -26,8 +26,15 @@ from pipelines.core import distributed
 from pipelines.core.checkpoint import load_checkpoint, save_checkpoint
 from pipelines.core.contract import StageError, StageRun
 from pipelines.core.distributed import World
-from pipelines.core.precision import (AUTOCAST, DTYPES, autocast, batchnorm_in_float32, cast_batch,
-                                      convolutions_channels_last, default_dtype)
+from pipelines.core.precision import (
+    AUTOCAST,
+    DTYPES,
+    autocast,
+    batchnorm_in_float32,
+    cast_batch,
+    convolutions_channels_last,
+    default_dtype,
+)
 from pipelines.evaluation import plots
 
 LossFn = Callable[[torch.nn.Module, dict], tuple[torch.Tensor, dict[str, float]]]

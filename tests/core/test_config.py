@@ -6,10 +6,20 @@ from pathlib import Path
 import pytest
 
 from conftest import REPO, one_line_error, sfcli
-from pipelines.core.config import (Config, TrainConfig, apply_overrides, config_to_dict, config_to_toml, fingerprint,
-                                   load_config, replace_section, schedule_steps, shipped_config)
-from pipelines.core.geometry import BevGrid
+from pipelines.core.config import (
+    Config,
+    TrainConfig,
+    apply_overrides,
+    config_to_dict,
+    config_to_toml,
+    fingerprint,
+    load_config,
+    replace_section,
+    schedule_steps,
+    shipped_config,
+)
 from pipelines.core.contract import StageError
+from pipelines.core.geometry import BevGrid
 
 CONFIGS = REPO / "configs"
 

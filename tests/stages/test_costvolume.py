@@ -153,7 +153,7 @@ def write_checkpoint(path: Path, cfg: Config, stage: str = "encoder") -> Path:
 @pytest.fixture(scope="module")
 def upstream(tmp_path_factory: pytest.TempPathFactory) -> dict:
     from pipelines.stages.ingest import run_ingest
-    from pipelines.synth import generate
+    from pipelines.synth.tables import generate
 
     cfg = small_config()
     root = tmp_path_factory.mktemp("cv")

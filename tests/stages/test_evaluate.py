@@ -33,7 +33,7 @@ from pipelines.evaluation.submission import submission_dict
 from pipelines.stages.common import split_rows
 from pipelines.stages.evaluate import devkit_box_order, gt_from_ingest, held_out_scores, run_eval
 from pipelines.stages.ingest import run_ingest
-from pipelines.synth import generate
+from pipelines.synth.tables import generate
 
 TOL = 1e-6
 SUMMARY_KEYS = ("label_aps", "mean_dist_aps", "mean_ap", "label_tp_errors", "tp_errors", "tp_scores", "nd_score",

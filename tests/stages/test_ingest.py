@@ -487,7 +487,7 @@ def test_bad_input(case: str, dataset: Path, tmp_path: Path) -> None:
 @pytest.fixture(scope="module")
 def synth(tmp_path_factory: pytest.TempPathFactory):
     from pipelines.core.config import load_config
-    from pipelines.synth import generate
+    from pipelines.synth.tables import generate
 
     cfg = load_config(REPO / "configs" / "tiny.toml")
     root = tmp_path_factory.mktemp("synth") / "data"
@@ -508,7 +508,7 @@ def test_synth_gt_and_splits_match_devkit(synth) -> None:
 
 
 def test_synth_depth_matches_renderer(synth) -> None:
-    from pipelines.synth import render_depth
+    from pipelines.synth.render import render_depth
 
     _, cfg, g = synth
     off = np.asarray(g["depth/uvd/offsets"][:])

@@ -23,11 +23,11 @@ from pipelines.core.geometry import (
 )
 from pipelines.data.rig import load_rig, rig_path
 from pipelines.data.vocabulary import CAMERAS, CATEGORY_TO_DETECTION, DETECTION_CLASSES
-from pipelines.synth import build_world, generate, render_depth, write_preview
-from pipelines.synth.preview import preview_size
+from pipelines.synth.preview import preview_size, write_preview
+from pipelines.synth.render import render_depth
 from pipelines.synth.shapes import SIZE_PRIOR, SIZE_VARIATION, TEMPLATES, rider_parts, template_parts
-from pipelines.synth.tables import TABLES
-from pipelines.synth.world import plan_route
+from pipelines.synth.tables import TABLES, generate
+from pipelines.synth.world import build_world, plan_route
 
 TINY = SynthConfig(scenes=2, val_scenes=1, frames=4, image_scale=0.1, sweeps=1, lidar_azimuths=360,
                    objects=24, structures=16)
