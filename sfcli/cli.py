@@ -147,8 +147,9 @@ def train(
     init: Optional[Path] = typer.Option(None, help="Phase 2: initialise matching weights from this checkpoint."),
     split: Optional[str] = typer.Option(None, help="Training split (default: the store's *train split)."),
     dataroot: Optional[str] = DatarootOpt,
-    eval_every: int = typer.Option(0, "--eval-every", min=0, help="Score the held-out *val split (mAP, NDS, mATE) "
-                                   "every N steps and at the end; logged and drawn beside the losses."),
+    eval_every: Optional[int] = typer.Option(None, "--eval-every", min=0, help="Score the held-out *val split (mAP, "
+                                             "NDS, mATE) every N steps and at the end; logged and drawn beside the "
+                                             "losses (default: the config's eval_every)."),
     config: Optional[Path] = ConfigOpt,
     set_: Optional[list[str]] = SetOpt,
     device: str = DeviceOpt,

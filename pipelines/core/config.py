@@ -93,6 +93,8 @@ class TrainConfig:
     ema: float = 0.0                    # EMA decay of the weights (0: off)
     precision: Literal["float32", "float64", "bfloat16"] = "float32"  # float64: exactness checks (DDP vs one
                                         # process); bfloat16: autocast (pipelines/core/precision.py)
+    eval_every: int = 0                 # > 0: score the held-out *val split every this many steps and at the end
+                                        # (mAP, NDS, mATE, drawn beside the losses); --eval-every overrides
     channels_last: bool = False         # 2D convolution weights in channels_last memory format (faster with bf16 on
                                         # CPU: benchmarks/bench_train_step.py)
 

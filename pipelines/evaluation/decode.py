@@ -24,6 +24,7 @@ import torch
 import torch.nn.functional as F
 
 from pipelines.core.geometry import BevGrid, apply_transform, matrix_to_quat, rot_z
+from pipelines.core.precision import full_precision
 from pipelines.data.vocabulary import CLASS_INDEX, DEFAULT_ATTRIBUTE, DETECTION_CLASSES, MOVING_ATTRIBUTE, TASK_GROUPS
 from pipelines.model.head import gather_code
 
@@ -180,6 +181,7 @@ def _nms_boxes(boxes: Mapping[str, torch.Tensor], score_threshold: float, nms_io
     return _select(boxes, keep)
 
 
+@full_precision  # decoded boxes in float32 even when the head ran under bf16 autocast
 def decode(preds: Sequence[Mapping[str, torch.Tensor]], grid: BevGrid, *, tasks: Sequence[Sequence[str]] = TASK_GROUPS,
            score_threshold: float = 0.1, topk: int = 500, max_boxes: int = 500, nms_iou: float = 0.2,
            post_max_size: int = 83,

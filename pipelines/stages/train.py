@@ -12,6 +12,7 @@ from pipelines.core import stores
 from pipelines.core.checkpoint import load_checkpoint
 from pipelines.core.config import Config, TrainConfig, config_to_dict, fingerprint, schedule_steps
 from pipelines.core.contract import StageRun
+from pipelines.core.precision import autocast
 from pipelines.core.trainer import Scorer, TrainPlan, fit
 from pipelines.data.pairs import PairDataset, collate_pairs
 from pipelines.data.reader import IngestReader
@@ -32,10 +33,12 @@ from pipelines.stages.common import (
 from pipelines.stages.evaluate import held_out_scores, predict, predict_frames
 
 
-def train_plan(t: TrainConfig, steps: int | None = None, eval_every: int = 0) -> TrainPlan:
-    """The loop settings of a ``TrainConfig`` section (``steps``: from :func:`schedule_steps`, else ``t.steps``)."""
+def train_plan(t: TrainConfig, steps: int | None = None, eval_every: int | None = None) -> TrainPlan:
+    """The loop settings of a ``TrainConfig`` section (``steps``: from :func:`schedule_steps`, else ``t.steps``;
+    ``eval_every``: the ``--eval-every`` flag, else the section's)."""
+    every = t.eval_every if eval_every is None else eval_every
     return TrainPlan(t.steps if steps is None else steps, t.batch_size, t.lr, t.weight_decay, t.grad_clip, t.seed,
-                     t.log_every, t.checkpoint_every, t.ema, t.precision, eval_every, t.channels_last)
+                     t.log_every, t.checkpoint_every, t.ema, t.precision, every, t.channels_last)
 
 
 def schedule_text(t: TrainConfig, steps: int) -> str:
@@ -44,21 +47,31 @@ def schedule_text(t: TrainConfig, steps: int) -> str:
 
 
 def frames_scorer(ingest_url: str, cfg: Config, device, *, dataroot: str | None = None) -> Scorer:
-    """Held-out metrics of the phase-1 detector on the ingest store's ``*val`` split (``--eval-every``)."""
-    ing = stores.open_store(ingest_url)
+    """Held-out metrics of the phase-1 detector on the ingest store's ``*val`` split (``--eval-every``), its forward
+    pass in the training precision."""
+    ing, t = stores.open_store(ingest_url), cfg.train_encoder
     ds = PairDataset(IngestReader(ingest_url, dataroot), split_rows(ing, None, "val"), cfg.data, STRIDE, train=False)
-    return lambda model: held_out_scores(ing, None, predict_frames(model, ds, cfg.train_encoder.batch_size, device))
+
+    def score(model: EncoderModel) -> dict[str, float]:
+        with autocast(t.precision, device):
+            return held_out_scores(ing, None, predict_frames(model, ds, t.batch_size, device))
+    return score
 
 
 def volumes_scorer(costvolume_url: str, ingest_url: str, cfg: Config, device) -> Scorer:
-    """Held-out metrics of the phase-2 detector on the ingest store's ``*val`` split (``--eval-every``)."""
-    ing = stores.open_store(ingest_url)
+    """Held-out metrics of the phase-2 detector on the ingest store's ``*val`` split (``--eval-every``), its forward
+    pass in the training precision."""
+    ing, t = stores.open_store(ingest_url), cfg.train
     ds = VolumeDataset(costvolume_url, ingest_url, split_rows(ing, None, "val"), cfg, train=False)
-    return lambda model: held_out_scores(ing, None, predict(model, ds, cfg.train.batch_size, device))
+
+    def score(model: FusionDetector) -> dict[str, float]:
+        with autocast(t.precision, device):
+            return held_out_scores(ing, None, predict(model, ds, t.batch_size, device))
+    return score
 
 
 def train_encoder(ingest_url: str, out: Path, cfg: Config, *, split: str | None, overwrite: bool, resume: bool,
-                  device: str, run: StageRun, dataroot: str | None = None, eval_every: int = 0) -> dict:
+                  device: str, run: StageRun, dataroot: str | None = None, eval_every: int | None = None) -> dict:
     """``sfcli train --stage encoder``: phase 1, single-frame detection + depth + stereo on images; with
     ``eval_every`` the held-out split is scored every that many steps."""
     out = Path(out)
@@ -77,8 +90,9 @@ def train_encoder(ingest_url: str, out: Path, cfg: Config, *, split: str | None,
     run.say(f"phase 1 on {len(rows)} samples, {schedule_text(t, steps)} of {ranks_times(world)}{t.batch_size} on "
             f"{dev}")
     ds = PairDataset(reader, rows, cfg.data, STRIDE, train=True, seed=t.seed)
-    scorer = frames_scorer(ingest_url, cfg, dev, dataroot=dataroot) if eval_every and world.main else None
-    result = fit(model, ds, collate_pairs, phase1_loss, train_plan(t, steps, eval_every), out,
+    plan = train_plan(t, steps, eval_every)
+    scorer = frames_scorer(ingest_url, cfg, dev, dataroot=dataroot) if plan.eval_every and world.main else None
+    result = fit(model, ds, collate_pairs, phase1_loss, plan, out,
                  resume=mode == "resume", run=run, meta=meta, workers=cfg.data.workers, device=dev, world=world,
                  scenes=reader.column("scene")[rows], scorer=scorer)
     return _finish(run, out, cfg, world.main, result)
@@ -86,7 +100,7 @@ def train_encoder(ingest_url: str, out: Path, cfg: Config, *, split: str | None,
 
 def train_fusion(costvolume_url: str, ingest_url: str, out: Path, *, init: Path | None, cfg: Config,
                  split: str | None, overwrite: bool, resume: bool, device: str, run: StageRun,
-                 eval_every: int = 0) -> dict:
+                 eval_every: int | None = None) -> dict:
     """``sfcli train``: phase 2 on cached volumes (history fusion + BEV encoder + head); with ``eval_every`` the
     held-out split is scored every that many steps."""
     out = Path(out)
@@ -109,8 +123,9 @@ def train_fusion(costvolume_url: str, ingest_url: str, out: Path, *, init: Path 
     run.say(f"phase 2 on {len(rows)} samples x {frames + 1} frames, {schedule_text(cfg.train, steps)} of "
             f"{ranks_times(world)}{cfg.train.batch_size} on {dev}")
     ds = VolumeDataset(costvolume_url, ingest_url, rows, cfg, train=True, seed=cfg.train.seed)
-    scorer = volumes_scorer(costvolume_url, ingest_url, cfg, dev) if eval_every and world.main else None
-    result = fit(model, ds, collate_volumes, phase2_loss, train_plan(cfg.train, steps, eval_every), out,
+    plan = train_plan(cfg.train, steps, eval_every)
+    scorer = volumes_scorer(costvolume_url, ingest_url, cfg, dev) if plan.eval_every and world.main else None
+    result = fit(model, ds, collate_volumes, phase2_loss, plan, out,
                  resume=mode == "resume", run=run, meta=meta, workers=cfg.data.workers, device=dev, world=world,
                  scenes=np.asarray(ing["samples/scene"][:])[rows], scorer=scorer)
     return _finish(run, out, cfg, world.main, result)
