@@ -299,7 +299,7 @@ def nice_ticks(lo: float, hi: float, n: int = 5) -> list[float]:
     span = max(hi - lo, 1e-12)
     step = 10 ** np.floor(np.log10(span / n))
     step *= min((m for m in (1, 2, 5, 10) if span / (step * m) <= n), default=10)
-    return [float(v) for v in np.arange(np.ceil(lo / step) * step, hi + step / 2, step)]
+    return [float(v) for v in np.arange(np.ceil(lo / step) * step, hi + step / 2, step) if v <= hi + 1e-9 * span]
 
 
 def curve_panel(img: np.ndarray, origin: tuple[int, int], series: Mapping[str, tuple[np.ndarray, np.ndarray]],
@@ -315,7 +315,7 @@ def curve_panel(img: np.ndarray, origin: tuple[int, int], series: Mapping[str, t
     yt = nice_ticks(*ax.y_range)
     draw_frame(img, ax, title, nice_ticks(*ax.x_range), yt, xlabel="step", ylabel="" if log_y else ylabel)
     if log_y:  # relabel the log ticks with values
-        img[ax.top - 8:ax.top + ax.height + 8, ax.left - 50:ax.left - 2] = 255
+        img[ax.top - 12:ax.top + ax.height + 8, ax.left - 50:ax.left - 2] = 255
         for y in yt:
             text(img, f"{10 ** y:.3g}", (ax.left - 5, ax.px(np.array([ax.x_range[0]]), np.array([y]))[0, 1] + 4), 0.38,
                  align="right")
@@ -342,7 +342,7 @@ def training_figure(records: Sequence[Mapping]) -> np.ndarray:
                 "training losses", "loss (log scale)", log_y=True)
     if evals:
         es = np.array([r["step"] for r in evals], np.float64)
-        curve_panel(img, (CURVE_PANEL[1], 0), {label: (es, np.array([r["eval"].get(k, np.nan) for r in evals]))
-                                                for k, label in HELD_OUT}, "held-out split", "score / error (m)",
-                    y_range=(0.0, 1.0))
+        series = {label: (es, np.array([r["eval"].get(k, np.nan) for r in evals], np.float64)) for k, label in HELD_OUT}
+        top = max([1.0] + [float(np.nanmax(v)) * 1.1 for _, v in series.values() if np.isfinite(v).any()])
+        curve_panel(img, (CURVE_PANEL[1], 0), series, "held-out split", "score / error (m)", y_range=(0.0, top))
     return img
