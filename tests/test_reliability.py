@@ -99,22 +99,20 @@ def part_way(out: str):
 
 
 # ----------------------------------------------------------------------------- 1. SIGKILL, then --resume
-def kill_refuse_resume(args: list[str], out: str, downstream: list[str], downstream_out: Path, rerun: str,
-                       reference: str) -> None:
+def kill_refuse_resume(args: list[str], out: str, downstream: list[str], downstream_out: Path,
+                       rerun: str) -> np.ndarray:
     """SIGKILL ``sfcli ARGS`` part-way; the store at ``out`` is incomplete (``inspect`` says so), the ``downstream``
-    stage refuses it naming ``rerun`` and writes nothing at ``downstream_out``; ``--resume`` then completes it
-    equal to ``reference``."""
+    stage refuses it naming ``rerun`` and writes nothing at ``downstream_out``; ``--resume`` then completes it.
+    Returns the ``done`` flags ``[N]`` the kill left behind."""
     kill_when(args, part_way(out))
     assert stores.state(out) is False
     done = stores.rows_done(stores.open_store(out))
-    assert 2 <= done.sum() < len(done)
     assert json.loads(sfcli("inspect", out, "--json").stdout)["complete"] is False
     one_line_error(sfcli(*downstream), "incomplete", rerun)
     assert not downstream_out.exists()
     proc = sfcli(*args, "--resume")
     assert proc.returncode == 0, proc.stderr
-    assert stores.state(out) is True
-    assert_same_stores(reference, out)
+    return done
 
 
 def test_features_sigkill_then_resume_equals_uninterrupted(w):
@@ -123,7 +121,10 @@ def test_features_sigkill_then_resume_equals_uninterrupted(w):
             "-q"]
     downstream = ["costvolume", "--frames", "2", "--features", out, "--ingest", w["ingest"], "--checkpoint",
                   str(w["encoder"]), "--out", str(cv), "--device", "cpu"]
-    kill_refuse_resume(args, out, downstream, cv, "sfcli features", w["features"])
+    done = kill_refuse_resume(args, out, downstream, cv, "sfcli features")
+    assert 2 <= done.sum() < len(done)  # the kill came part-way
+    assert stores.state(out) is True
+    assert_same_stores(w["features"], out)
 
 
 def test_a_moved_dataset_is_read_with_dataroot(w, tmp_path):
@@ -150,7 +151,10 @@ def test_costvolume_sigkill_then_resume_equals_uninterrupted(w):
             str(w["encoder"]), "--out", out, "--device", "cpu", "-q"]
     downstream = ["train", "--costvolume", out, "--ingest", w["ingest"], "--out", str(head), "-c", str(w["config"]),
                   "--device", "cpu"]
-    kill_refuse_resume(args, out, downstream, head, "sfcli costvolume", w["cv"])
+    done = kill_refuse_resume(args, out, downstream, head, "sfcli costvolume")
+    assert 2 <= done.sum() < len(done)  # the kill came part-way
+    assert stores.state(out) is True
+    assert_same_stores(w["cv"], out)
 
 
 def test_train_encoder_sigkill_then_resume_equals_uninterrupted(w):

@@ -282,26 +282,35 @@ def _override_value(text: str) -> object:
 
 def apply_overrides(cfg: Config, overrides: list[str] | tuple[str, ...] = ()) -> Config:
     """``cfg`` with ``--set section.key=value`` overrides applied, each type-checked like a key of the file."""
-    data = config_to_dict(cfg)
-    for item in overrides:
-        name, sep, text = item.partition("=")
-        section, dot, key = name.strip().partition(".")
-        if not sep or not dot or not key:
-            raise StageError(f"--set {item}: expected section.key=value (for example train.lr=2e-4)")
-        if section not in data:
-            raise StageError(f"--set {item}: unknown section [{section}] (known: {', '.join(data)})")
-        data[section][key] = _override_value(text.strip())
-    return config_from_dict(data, "--set") if overrides else cfg
+    return _with_values(cfg, [_parse_override(item) for item in overrides], "--set")
+
+
+def _parse_override(item: str) -> tuple[str, str, object]:
+    """``"section.key=value"`` -> ``(section, key, value)`` (the value as TOML reads it)."""
+    name, sep, text = item.partition("=")
+    section, dot, key = name.strip().partition(".")
+    if not sep or not dot or not key:
+        raise StageError(f"--set {item}: expected section.key=value (for example train.lr=2e-4)")
+    sections = [f.name for f in dataclasses.fields(Config)]
+    if section not in sections:
+        raise StageError(f"--set {item}: unknown section [{section}] (known: {', '.join(sections)})")
+    return section, key, _override_value(text.strip())
 
 
 def replace_section(cfg: Config, section: str, **changes: object) -> Config:
-    """A copy of ``cfg`` with fields of one section replaced (CLI overrides such as ``--scenes``)."""
-    changes = {k: v for k, v in changes.items() if v is not None}
-    if not changes:
+    """A copy of ``cfg`` with fields of one section replaced (CLI overrides such as ``--scenes``; None: unchanged)."""
+    values = [(section, k, v) for k, v in changes.items() if v is not None]
+    return _with_values(cfg, values, f"[{section}] override")
+
+
+def _with_values(cfg: Config, values: list[tuple[str, str, object]], source: str) -> Config:
+    """``cfg`` with ``(section, key, value)`` replaced, rebuilt and type-checked as a file would be."""
+    if not values:
         return cfg
-    current = config_to_dict(cfg)
-    current[section].update(changes)
-    return config_from_dict(current, f"[{section}] override")
+    data = config_to_dict(cfg)
+    for section, key, value in values:
+        data[section][key] = value
+    return config_from_dict(data, source)
 
 
 # ----------------------------------------------------------------------------- saving

@@ -45,6 +45,8 @@ def full_precision(fn: Callable) -> Callable:
     """``fn`` with autocast off and its floating-point tensor arguments in at least float32 (accumulating ops)."""
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
+        if not any(torch.is_autocast_enabled(d) for d in ("cpu", "cuda")):  # the float32 path: nothing to walk
+            return fn(*args, **kwargs)
         first = _first_tensor((args, kwargs))
         if first is None or not torch.is_autocast_enabled(first.device.type):
             return fn(*args, **kwargs)

@@ -18,7 +18,7 @@ order, which is (scene, time) order: the same wherever ``sample.json`` lists sam
 from __future__ import annotations
 
 import json
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -216,9 +216,8 @@ def run_eval(ingest_url: str, out_dir: Path, split: str | None, run: StageRun,
     cfg = DetectionConfig.cvpr_2019()
     with run.phase("load"):
         ingest = require_complete(ingest_url, "ingest", f"sfcli ingest DATAROOT --out {ingest_url}")
-        name = resolve_split(list(ingest.attrs.get("splits", [])), split, DEFAULT_SPLIT_SUFFIX)
-        rows = split_rows(ingest, split, DEFAULT_SPLIT_SUFFIX)
-        gt, racks, ego, tokens = gt_from_ingest(ingest, rows)
+        held = HeldOutSplit(ingest, split)
+        name, rows, gt, racks, ego, tokens = held.name, held.rows, held.gt, held.racks, held.ego, held.tokens
         out_dir.mkdir(parents=True, exist_ok=True)
         pred, meta = load_predictions(ingest, rows, tokens, cfg, preds, submission, out_dir)
         pred = devkit_box_order(pred, name)
@@ -281,40 +280,50 @@ def evaluate(ingest_url: str, out_dir: Path, *, split: str | None, costvolume_ur
     return {"metrics": summary, **run.print_summary()}
 
 
-@torch.no_grad()
 def predict(model: FusionDetector, dataset: VolumeDataset, batch_size: int, device: torch.device,
             progress=lambda it, n: it) -> list[dict[str, np.ndarray]]:
     """Decoded BEV-frame boxes (numpy dicts, best first) for every row of ``dataset``, in order."""
+    def head_maps(items: list[dict]) -> list[dict[str, torch.Tensor]]:
+        batch = collate_volumes(items)
+        return model({"volume": batch["volume"].to(device), "ages": batch["ages"].to(device)})
+    return _decoded(model, dataset, batch_size, head_maps, progress)
+
+
+def predict_frames(model: EncoderModel, dataset: PairDataset, batch_size: int,
+                   device: torch.device) -> list[dict[str, np.ndarray]]:
+    """The phase-1 (single-frame + stereo) detector's decoded BEV-frame boxes for every row of ``dataset``."""
+    dtype = next(model.parameters()).dtype
+    return _decoded(model, dataset, batch_size, lambda items: model(cast_batch(collate_pairs(items), device, dtype))[0])
+
+
+@torch.no_grad()
+def _decoded(model: torch.nn.Module, dataset: torch.utils.data.Dataset, batch_size: int,
+             head_maps: Callable[[list[dict]], list[dict[str, torch.Tensor]]],
+             progress=lambda it, n: it) -> list[dict[str, np.ndarray]]:
+    """Decoded boxes of every row of ``dataset``: ``head_maps`` turns a list of items into the head's maps."""
     model.eval()
     out: list[dict[str, np.ndarray]] = []
     starts = range(0, len(dataset), batch_size)
     for s in progress(starts, len(starts)):
-        batch = collate_volumes([dataset[(i, 0)] for i in range(s, min(s + batch_size, len(dataset)))])
-        preds = model({"volume": batch["volume"].to(device), "ages": batch["ages"].to(device)})
-        out += [{k: v.cpu().numpy() for k, v in d.items()} for d in decode(preds, model.grid)]
-    return out
-
-
-@torch.no_grad()
-def predict_frames(model: EncoderModel, dataset: PairDataset, batch_size: int,
-                   device: torch.device) -> list[dict[str, np.ndarray]]:
-    """The phase-1 (single-frame + stereo) detector's decoded BEV-frame boxes for every row of ``dataset``."""
-    model.eval()
-    dtype, out = next(model.parameters()).dtype, []
-    for s in range(0, len(dataset), batch_size):
-        batch = collate_pairs([dataset[(i, 0)] for i in range(s, min(s + batch_size, len(dataset)))])
-        maps, _ = model(cast_batch(batch, device, dtype))
+        maps = head_maps([dataset[(i, 0)] for i in range(s, min(s + batch_size, len(dataset)))])
         out += [{k: v.cpu().numpy() for k, v in d.items()} for d in decode(maps, model.grid)]
     return out
 
 
-def held_out_scores(ingest: zarr.Group, split: str | None, preds: Sequence[Mapping]) -> dict[str, float]:
-    """mAP, NDS and the mean TP errors of decoded ``preds`` (one per row of the split, as in :func:`run_eval`)."""
-    cfg = DetectionConfig.cvpr_2019()
-    name = resolve_split(list(ingest.attrs.get("splits", [])), split, DEFAULT_SPLIT_SUFFIX)
-    rows = split_rows(ingest, split, DEFAULT_SPLIT_SUFFIX)
-    gt, racks, ego, _ = gt_from_ingest(ingest, rows)
-    pred = devkit_box_order(predictions_to_boxes(preds, ingest, rows), name)
-    check_box_counts(pred, cfg)
-    metrics, _ = score_detections(gt, racks, pred, ego, cfg)
-    return {"mean_ap": metrics.mean_ap, "nd_score": metrics.nd_score, **metrics.tp_errors}
+class HeldOutSplit:
+    """One split's ground truth, read once, and the metric of decoded predictions on it, exactly as
+    :func:`run_eval` computes it (``sfcli train --eval-every`` scores the same split many times)."""
+
+    def __init__(self, ingest: zarr.Group, split: str | None = None) -> None:
+        self.ingest = ingest
+        self.name = resolve_split(list(ingest.attrs.get("splits", [])), split, DEFAULT_SPLIT_SUFFIX)
+        self.rows = split_rows(ingest, self.name, DEFAULT_SPLIT_SUFFIX)
+        self.gt, self.racks, self.ego, self.tokens = gt_from_ingest(ingest, self.rows)
+
+    def scores(self, preds: Sequence[Mapping]) -> dict[str, float]:
+        """mAP, NDS and the mean TP errors of ``preds`` (one decoded dict per row of the split, in row order)."""
+        cfg = DetectionConfig.cvpr_2019()
+        pred = devkit_box_order(predictions_to_boxes(preds, self.ingest, self.rows), self.name)
+        check_box_counts(pred, cfg)
+        metrics, _ = score_detections(self.gt, self.racks, pred, self.ego, cfg)
+        return {"mean_ap": metrics.mean_ap, "nd_score": metrics.nd_score, **metrics.tp_errors}

@@ -30,7 +30,7 @@ from pipelines.stages.common import (
     stored_config,
     torch_seed,
 )
-from pipelines.stages.evaluate import held_out_scores, predict, predict_frames
+from pipelines.stages.evaluate import HeldOutSplit, predict, predict_frames
 
 
 def train_plan(t: TrainConfig, steps: int | None = None, eval_every: int | None = None) -> TrainPlan:
@@ -49,24 +49,24 @@ def schedule_text(t: TrainConfig, steps: int) -> str:
 def frames_scorer(ingest_url: str, cfg: Config, device, *, dataroot: str | None = None) -> Scorer:
     """Held-out metrics of the phase-1 detector on the ingest store's ``*val`` split (``--eval-every``), its forward
     pass in the training precision."""
-    ing, t = stores.open_store(ingest_url), cfg.train_encoder
-    ds = PairDataset(IngestReader(ingest_url, dataroot), split_rows(ing, None, "val"), cfg.data, STRIDE, train=False)
+    split, t = HeldOutSplit(stores.open_store(ingest_url)), cfg.train_encoder
+    ds = PairDataset(IngestReader(ingest_url, dataroot), split.rows, cfg.data, STRIDE, train=False)
 
     def score(model: EncoderModel) -> dict[str, float]:
         with autocast(t.precision, device):
-            return held_out_scores(ing, None, predict_frames(model, ds, t.batch_size, device))
+            return split.scores(predict_frames(model, ds, t.batch_size, device))
     return score
 
 
 def volumes_scorer(costvolume_url: str, ingest_url: str, cfg: Config, device) -> Scorer:
     """Held-out metrics of the phase-2 detector on the ingest store's ``*val`` split (``--eval-every``), its forward
     pass in the training precision."""
-    ing, t = stores.open_store(ingest_url), cfg.train
-    ds = VolumeDataset(costvolume_url, ingest_url, split_rows(ing, None, "val"), cfg, train=False)
+    split, t = HeldOutSplit(stores.open_store(ingest_url)), cfg.train
+    ds = VolumeDataset(costvolume_url, ingest_url, split.rows, cfg, train=False)
 
     def score(model: FusionDetector) -> dict[str, float]:
         with autocast(t.precision, device):
-            return held_out_scores(ing, None, predict(model, ds, t.batch_size, device))
+            return split.scores(predict(model, ds, t.batch_size, device))
     return score
 
 

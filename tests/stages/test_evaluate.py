@@ -31,7 +31,7 @@ from pipelines.evaluation.metrics import CYCLES, EvalBoxes
 from pipelines.evaluation.plots import GT_COLOUR
 from pipelines.evaluation.submission import submission_dict
 from pipelines.stages.common import split_rows
-from pipelines.stages.evaluate import devkit_box_order, gt_from_ingest, held_out_scores, run_eval
+from pipelines.stages.evaluate import HeldOutSplit, devkit_box_order, gt_from_ingest, run_eval
 from pipelines.stages.ingest import run_ingest
 from pipelines.synth.tables import generate
 
@@ -251,11 +251,11 @@ def test_held_out_scores_equal_the_eval_stage(world, tmp_path: Path) -> None:
                for p in perfect]
     for k, preds in enumerate((perfect, shifted)):
         summary = run_eval(world.url, tmp_path / f"e{k}", None, StageRun("eval", quiet=True), preds=preds)
-        scores = held_out_scores(world.store, None, preds)
+        scores = HeldOutSplit(world.store).scores(preds)
         assert scores["mean_ap"] == summary["mean_ap"] and scores["nd_score"] == summary["nd_score"]
         assert {m: scores[m] for m in summary["tp_errors"]} == summary["tp_errors"]
-    assert held_out_scores(world.store, None, perfect)["mean_ap"] == pytest.approx(1.0, abs=1e-12)
-    assert 0.3 < held_out_scores(world.store, None, shifted)["trans_err"] < 1.0
+    assert HeldOutSplit(world.store).scores(perfect)["mean_ap"] == pytest.approx(1.0, abs=1e-12)
+    assert 0.3 < HeldOutSplit(world.store).scores(shifted)["trans_err"] < 1.0
 
 
 def test_decoded_empty_sample_is_written(world, tmp_path: Path) -> None:
