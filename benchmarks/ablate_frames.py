@@ -1,62 +1,160 @@
-"""The frames ablation: costvolume + train + eval for T in {0, 1, 4, 16} from one encoder, one training budget.
+"""The frames ablation, from nothing: one world, one encoder, one phase-2 detector per history length T.
 
-Run after `sfcli demo` (it reuses the demo's ingest store, encoder and features):
-    python benchmarks/ablate_frames.py --workdir work/demo [--frames 0 1 4 16] [--steps N]
-Prints JSON (one record per T: mAP, NDS, mATE, mAVE and wall times) and a markdown table.
+    python benchmarks/ablate_frames.py --workdir W --out W/ablation.json [--schedule long] [--frames 0 1 4 16]
+        [--seeds 0] [--draws 200] [--config FILE]
+
+Runs the demo's upstream stages on the schedule's config (synth, ingest, phase 1, features: `sfcli demo W
+--schedule long` runs the same ones into the same files), then for every T and seed: costvolume, phase 2
+(the schedule's steps), eval on the held-out split. Completed stages are reused, so an interrupted run is
+rerun with the same command. The row of T = 16 with the config's seed is the long recipe's detector.
+
+Noise: a paired scene bootstrap over the held-out scenes (the same draws for every run) gives 90 % intervals of
+each metric and of each run's difference from T = 0. Depth: mono vs mono + stereo abs-rel of the same encoder.
+Writes JSON: ``{"rows": [{"frames", "stereo", "seed", "mean_ap", "nd_score", "trans_err", "vel_err", "steps",
+"wall_s", "interval"}], "vs_frames_0": ..., "depth": ..., "upstream_wall_s", "wall_s", ...}``; prints tables.
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
 import json
+import platform
+import sys
 import time
 from pathlib import Path
 
-from pipelines.core.config import load_config
+import numpy as np
+import torch
+
+from pipelines.core import stores
+from pipelines.core.config import Config, config_to_dict, load_config
 from pipelines.core.contract import StageRun
-from pipelines.stages.costvolume import costvolume
-from pipelines.stages.evaluate import evaluate
-from pipelines.stages.train import train_fusion
+from pipelines.evaluation import bootstrap
+from pipelines.evaluation.submission import load_submission
+from pipelines.stages.common import load_stage_checkpoint, pick_device
+from pipelines.stages.demo import Workdir, detector_steps, evaluate_head, run_steps, schedule_config, upstream_steps
+from pipelines.stages.evaluate import HeldOutSplit, devkit_box_order
+from pipelines.stages.features import depth_report
+
+ROW_KEYS = ("mean_ap", "nd_score", "trans_err", "vel_err")
 
 
-def ablate(workdir: Path, frames: list[int], steps: int | None, config: str | None) -> list[dict]:
-    cfg = load_config(config)
-    if steps is not None:
-        cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, steps=steps))
-    ingest, encoder, features = str(workdir / "ingest.zarr"), workdir / "encoder.pt", str(workdir / "features.zarr")
-    out = workdir / "ablation"
-    rows = []
-    for t in frames:
-        cv, head, ev = str(out / f"costvolume-{t}.zarr"), out / f"head-{t}.pt", out / f"eval-{t}"
-        t0 = time.perf_counter()
-        costvolume(features, ingest, encoder, t, cv, overwrite=True, resume=False, device="auto",
-                   run=StageRun("costvolume", True))
-        t1 = time.perf_counter()
-        train_fusion(cv, ingest, head, init=encoder, cfg=cfg, split=None, overwrite=True, resume=False, device="auto",
-                   run=StageRun("train", True))
-        t2 = time.perf_counter()
-        evaluate(ingest, ev, split=None, costvolume_url=cv, checkpoint=head, submission=None, device="auto",
-                 run=StageRun("eval", True), overwrite=True)
-        s = json.loads((ev / "metrics_summary.json").read_text())
-        rows.append({"frames": t, "mAP": s["mean_ap"], "NDS": s["nd_score"], "mATE": s["tp_errors"]["trans_err"],
-                     "mAVE": s["tp_errors"]["vel_err"], "costvolume_s": round(t1 - t0, 1),
-                     "train_s": round(t2 - t1, 1), "steps": cfg.train.steps})
-        print(json.dumps(rows[-1]), flush=True)
-    return rows
+def run_name(frames: int, seed: int) -> str:
+    return f"T{frames}-seed{seed}"
+
+
+def detector(w: Workdir, cfg: Config, frames: int, seed: int, quiet: bool) -> dict:
+    """costvolume (shared by the seeds of a T), phase 2 and eval of one run; its metrics and wall time."""
+    t0 = time.perf_counter()
+    c = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, seed=seed))
+    head, out = w.detector / f"head-{run_name(frames, seed)}.pt", w.detector / f"eval-{run_name(frames, seed)}"
+    run_steps(detector_steps(w, c, frames, head), quiet)
+    evaluate_head(w, frames, head, out, quiet)
+    s = json.loads((out / "metrics_summary.json").read_text())
+    return {"frames": frames, "stereo": c.model.stereo, "seed": seed, "mean_ap": s["mean_ap"],
+            "nd_score": s["nd_score"], "trans_err": s["tp_errors"]["trans_err"],
+            "vel_err": s["tp_errors"]["vel_err"], "steps": c.train.steps, "wall_s": round(time.perf_counter() - t0, 1),
+            "eval": str(out)}
+
+
+def held_out(ingest_url: str) -> tuple[bootstrap.Split, tuple[str, ...], str]:
+    """The held-out split for the bootstrap, its sample tokens and name."""
+    ing = stores.open_store(ingest_url)
+    h = HeldOutSplit(ing)
+    scenes = np.asarray(ing["samples/scene"][:])[h.rows]
+    return bootstrap.Split(h.gt, h.racks, h.ego, scenes), tuple(h.tokens), h.name
+
+
+def intervals(rows: list[dict], split: bootstrap.Split, tokens: tuple[str, ...], name: str, *,
+              draws: int) -> dict:
+    """Bootstrap intervals of every row's metrics (added to the rows) and of each row's difference from the
+    T = 0 row of its seed."""
+    preds = {run_name(r["frames"], r["seed"]): devkit_box_order(
+        load_submission(Path(r["eval"]) / "results_nusc.json", tokens)[0], name) for r in rows}
+    full = {k: bootstrap.scores(split, p) for k, p in preds.items()}
+    draws_ = bootstrap.paired_bootstrap(split, preds, draws=draws)
+    diffs = {}
+    for r in rows:
+        k = run_name(r["frames"], r["seed"])
+        assert abs(full[k]["mean_ap"] - r["mean_ap"]) < 1e-9, "bootstrap metric differs from sfcli eval"
+        r["interval"] = {m: bootstrap.interval(full[k][m], [d[k][m] for d in draws_]).to_dict() for m in ROW_KEYS}
+        base = run_name(0, r["seed"])
+        if base in full and base != k:
+            diffs[k] = {m: bootstrap.interval(full[k][m] - full[base][m],
+                                              [d[k][m] - d[base][m] for d in draws_]).to_dict() for m in ROW_KEYS}
+    return diffs
+
+
+def depth_table(w: Workdir, quiet: bool) -> dict:
+    """Mono vs mono + stereo depth of the encoder on the held-out split (``sfcli features --depth-report``)."""
+    ckpt = load_stage_checkpoint(w.encoder, "encoder", "sfcli train --stage encoder")
+    return depth_report(w.ingest, ckpt, pick_device("auto"), StageRun("depth report", quiet))
+
+
+def ablate(workdir: Path, cfg: Config, *, frames: list[int], seeds: list[int], draws: int, quiet: bool) -> dict:
+    """Everything the module docstring lists, on ``cfg``; the JSON document."""
+    t0 = time.perf_counter()
+    w = Workdir(workdir, workdir / "ablation")
+    run_steps(upstream_steps(w, cfg), quiet)
+    upstream_s = time.perf_counter() - t0
+    rows = [detector(w, cfg, t, s, quiet) for t in frames for s in seeds]
+    split, tokens, name = held_out(w.ingest)
+    diffs = intervals(rows, split, tokens, name, draws=draws)
+    depth = depth_table(w, quiet)
+    return {"rows": rows, "vs_frames_0": diffs, "depth": depth, "draws": draws,
+            "held_out": {"split": name, "scenes": int(len(np.unique(split.scenes))), "samples": len(tokens)},
+            "upstream_wall_s": round(upstream_s, 1), "wall_s": round(time.perf_counter() - t0, 1),
+            "machine": machine(), "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
+            "config": config_to_dict(cfg)}
+
+
+def machine() -> dict:
+    return {"cpu": platform.processor() or platform.machine(), "threads": torch.get_num_threads(),
+            "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None, "torch": torch.__version__}
+
+
+def _ci(iv: dict, fmt: str) -> str:
+    return f"{iv['value']:{fmt}} [{iv['low']:{fmt}}, {iv['high']:{fmt}}]"
+
+
+def tables(doc: dict) -> str:
+    """Markdown: the rows with their intervals, the differences from T = 0, the depth bands."""
+    lines = ["| T | seed | mAP [90 % CI] | NDS [90 % CI] | mATE (m) [90 % CI] | mAVE | steps | wall (s) |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in doc["rows"]:
+        iv = r["interval"]
+        lines.append(f"| {r['frames']} | {r['seed']} | {_ci(iv['mean_ap'], '.4f')} | {_ci(iv['nd_score'], '.4f')} | "
+                     f"{_ci(iv['trans_err'], '.3f')} | {r['vel_err']:.3f} | {r['steps']} | {r['wall_s']:.0f} |")
+    lines += ["", "| run − T0 | ΔmAP [90 % CI] | ΔNDS [90 % CI] | ΔmATE (m) [90 % CI] |", "|---|---|---|---|"]
+    for k, d in doc["vs_frames_0"].items():
+        lines.append(f"| {k} | {_ci(d['mean_ap'], '+.4f')} | {_ci(d['nd_score'], '+.4f')} | "
+                     f"{_ci(d['trans_err'], '+.3f')} |")
+    lines += ["", "| depth | band | abs-rel | δ<1.25 |", "|---|---|---|---|"]
+    for model, bands in doc["depth"].items():
+        lines += [f"| {model} | {b} | {m['abs_rel']:.3f} | {m['delta_1.25']:.3f} |" for b, m in bands.items()]
+    return "\n".join(lines)
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--workdir", type=Path, default=Path("work/demo"))
+    p.add_argument("--workdir", type=Path, required=True, help="work directory (created; completed stages reused)")
+    p.add_argument("--out", type=Path, required=True, help="the JSON document")
+    p.add_argument("--schedule", default="long", help="the shipped recipe whose config runs (demo or long)")
+    p.add_argument("--config", type=Path, default=None, help="a config file instead of the schedule's")
     p.add_argument("--frames", type=int, nargs="+", default=[0, 1, 4, 16])
-    p.add_argument("--steps", type=int, default=None, help="phase-2 steps per T (default: the config's)")
-    p.add_argument("--config", default=None, help="config (default: the embedded synthetic one)")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0], help="phase-2 seeds per T")
+    p.add_argument("--draws", type=int, default=200, help="scene bootstrap draws")
+    p.add_argument("--quiet", action="store_true")
     a = p.parse_args()
-    rows = ablate(a.workdir, a.frames, a.steps, a.config)
-    print(json.dumps({"ablation": rows}, indent=2))
-    print("| T | mAP | NDS | mATE | mAVE |\n|---|---|---|---|---|")
-    for r in rows:
-        print(f"| {r['frames']} | {r['mAP']:.4f} | {r['NDS']:.4f} | {r['mATE']:.3f} | {r['mAVE']:.3f} |")
+    if 0 not in a.frames:
+        p.error("--frames must include 0 (the differences are taken against it)")
+    cfg = load_config(a.config) if a.config else schedule_config(a.schedule)
+    doc = ablate(a.workdir, cfg, frames=a.frames, seeds=a.seeds, draws=a.draws, quiet=a.quiet)
+    doc["recipe"] = str(a.config) if a.config else f"--schedule {a.schedule}"
+    a.out.parent.mkdir(parents=True, exist_ok=True)
+    a.out.write_text(json.dumps(doc, indent=2))
+    print(tables(doc))
+    print(f"wrote {a.out} ({doc['wall_s'] / 60:.1f} min)")
 
 
 if __name__ == "__main__":

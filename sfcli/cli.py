@@ -270,15 +270,20 @@ def inspect(
 @stage_command
 def demo(
     workdir: Path = typer.Argument(Path("work/demo"), help="Work directory; completed stages are reused."),
+    schedule: Optional[str] = typer.Option(None, "--schedule", help="Shipped recipe: demo (the default, ~13 min on "
+                                           "2 CPU cores) or long (~1 h; README)."),
     config: Optional[Path] = ConfigOpt,
     set_: Optional[list[str]] = SetOpt,
     debug: bool = DebugOpt,
     quiet: bool = QuietOpt,
 ) -> None:
-    """Everything, end to end, on the embedded default config."""
+    """Everything, end to end, on the embedded default config (or a --schedule's)."""
     from pipelines.stages import demo as stage
 
-    stage.demo(workdir, resolved_config(config, set_), quiet=quiet)
+    if schedule is not None and config is not None:
+        raise StageError("demo: pass --schedule or --config, not both")
+    cfg = stage.schedule_config(schedule or "demo") if config is None else load_config(config)
+    stage.demo(workdir, apply_overrides(cfg, set_ or ()), quiet=quiet)
 
 
 def main() -> None:

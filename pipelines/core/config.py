@@ -97,6 +97,9 @@ class TrainConfig:
                                         # (mAP, NDS, mATE, drawn beside the losses); --eval-every overrides
     channels_last: bool = False         # 2D convolution weights in channels_last memory format (faster with bf16 on
                                         # CPU: benchmarks/bench_train_step.py)
+    lr_schedule: Literal["constant", "cosine"] = "constant"  # constant: the paper's; cosine: decay to 0 at the last
+                                        # step (a deviation for short CPU schedules, README)
+    warmup_steps: int = 0               # linear warm-up from 0 over this many steps (either schedule)
 
 
 @dataclass(frozen=True)

@@ -58,6 +58,8 @@ class TrainPlan:
     precision: str = "float32"
     eval_every: int = 0             # > 0: score the held-out split every this many steps and at the end
     channels_last: bool = False     # 2D convolution weights channels_last
+    lr_schedule: str = "constant"   # "constant" or "cosine" (to 0 at plan.steps)
+    warmup_steps: int = 0           # linear warm-up over the first steps
 
 
 class Ema:
@@ -162,6 +164,20 @@ def make_optimizer(model: torch.nn.Module, plan: TrainPlan) -> torch.optim.Optim
                              weight_decay=plan.weight_decay)
 
 
+def learning_rate(plan: TrainPlan, step: int) -> float:
+    """The learning rate of optimiser step ``step`` (0-based): linear warm-up, then constant or cosine to 0."""
+    warm = min(1.0, (step + 1) / plan.warmup_steps) if plan.warmup_steps > 0 else 1.0
+    if plan.lr_schedule == "constant":
+        return plan.lr * warm
+    progress = min(1.0, max(0, step - plan.warmup_steps) / max(1, plan.steps - plan.warmup_steps))
+    return plan.lr * warm * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+def set_learning_rate(opt: torch.optim.Optimizer, lr: float) -> None:
+    for group in opt.param_groups:
+        group["lr"] = lr
+
+
 def train_step(model: torch.nn.Module, opt: torch.optim.Optimizer, batch: dict, loss_fn: LossFn,
                plan: TrainPlan) -> tuple[torch.Tensor, dict[str, float], float]:
     """One optimisation step on a batch (already on the device): loss, its named parts (means over ranks) and
@@ -247,13 +263,14 @@ def _steps(s: _Session, loader, loss_fn: LossFn, start: int, run: StageRun) -> d
     for step, batch in enumerate(run.track(loader, s.plan.steps - start, "steps"), start):
         run.phases["data"] = run.phases.get("data", 0.0) + time.perf_counter() - data_t
         with run.phase("step"):
+            set_learning_rate(s.opt, learning_rate(s.plan, step))
             try:
                 _, logged, gnorm = train_step(s.trained, s.opt, cast_batch(batch, s.device, s.dtype), loss_fn, s.plan)
             except StageError as e:
                 raise StageError(f"{s.out}: {e} (step {step})") from None
             s.ema.update(s.model)
         n = s.world.size * s.plan.batch_size * (step + 1 - start)
-        last = {"step": step + 1, **logged, "grad_norm": gnorm,
+        last = {"step": step + 1, **logged, "grad_norm": gnorm, "lr": s.opt.param_groups[0]["lr"],
                 "samples_per_s": n / max(time.perf_counter() - t0, 1e-9)}
         run.status = f"loss {last['loss']:.3f}  {last['samples_per_s']:.2f} samples/s"
         if s.world.main:

@@ -79,8 +79,8 @@ class PairDataset(torch.utils.data.Dataset):
             "curr2prev": curr2prev_transforms(*[torch.from_numpy(x)[None] for x in (
                 cur["cam_ego2global"], cur["cam_sensor2ego"], prev["cam_ego2global"], prev["cam_sensor2ego"])])[0],
             "ida": torch.from_numpy(ida).float(),
-            "depth": torch.from_numpy(np.stack([depth_target_map(self.reader.lidar_depth(row, c, n), ida[c],
-                                                              self.cfg.image_size, self.stride) for c in range(n)])),
+            "depth": torch.from_numpy(np.stack([depth_target_map(uvd, ida[c], self.cfg.image_size, self.stride)
+                                                for c, uvd in enumerate(self.reader.lidar_depths(row, n))])),
             "bda": torch.from_numpy(bda).float(),
             "boxes": {k: v[: self.cfg.max_boxes] for k, v in boxes.items()},
             "row": row,

@@ -33,9 +33,13 @@ class IngestReader:
         self._pid, self._group, self._cache = -1, None, {}
 
     def _open(self):
+        """The store, its ragged offsets and the per-sample columns, read once per process (a zarr read costs
+        ~2 ms whatever its size, so one per key per sample was most of a phase-1 sample's loading)."""
         if self._pid != os.getpid():
             self._group, self._pid = stores.open_store(self.url), os.getpid()
             self._cache = {k: stores.ragged_offsets(self._group, k) for k in ("boxes/center", "depth/uvd")}
+            self._columns = {k: np.asarray(self._group[f"samples/{k}"][:]) for k in SAMPLE_KEYS}
+            self._values = {k: self._group[f"{k}/values"] for k in (*(f"boxes/{b}" for b in BOX_KEYS), "depth/uvd")}
         return self._group
 
     def column(self, key: str) -> np.ndarray:
@@ -44,20 +48,21 @@ class IngestReader:
 
     def sample(self, row: int) -> dict[str, np.ndarray]:
         """Calibration, poses and paths of one keyframe row."""
-        g = self._open()
-        return {k: np.asarray(g[f"samples/{k}"][row]) for k in SAMPLE_KEYS}
+        self._open()
+        return {k: self._columns[k][row].copy() for k in SAMPLE_KEYS}
 
     def boxes(self, row: int) -> dict[str, np.ndarray]:
         """GT boxes (BEV frame) of one row: center [M,3], size [M,3], yaw [M], velocity [M,2], label [M]."""
-        g = self._open()
+        self._open()
         off = self._cache["boxes/center"]
-        return {k: np.asarray(g[f"boxes/{k}/values"][int(off[row]):int(off[row + 1])]) for k in BOX_KEYS}
+        return {k: np.asarray(self._values[f"boxes/{k}"][int(off[row]):int(off[row + 1])]) for k in BOX_KEYS}
 
-    def lidar_depth(self, row: int, cam: int, num_cams: int) -> np.ndarray:
-        """LiDAR depth targets ``[P, 3]`` (u, v, depth) of one camera of one row."""
-        g = self._open()
-        off, r = self._cache["depth/uvd"], row * num_cams + cam
-        return np.asarray(g["depth/uvd/values"][int(off[r]):int(off[r + 1])])
+    def lidar_depths(self, row: int, num_cams: int) -> list[np.ndarray]:
+        """LiDAR depth targets ``[P_c, 3]`` (u, v, depth) of each camera ``c`` of one row, in one read."""
+        self._open()
+        off = self._cache["depth/uvd"][row * num_cams:(row + 1) * num_cams + 1].astype(np.int64)
+        values = np.asarray(self._values["depth/uvd"][int(off[0]):int(off[-1])])
+        return [values[a - off[0]:b - off[0]] for a, b in zip(off[:-1], off[1:])]
 
     def image(self, rel_path: str) -> np.ndarray:
         """RGB uint8 image ``H x W x 3`` at ``rel_path`` under the dataroot."""

@@ -28,6 +28,7 @@ class VolumeDataset(torch.utils.data.Dataset):
     def _open(self) -> None:
         if self._pid != os.getpid():  # zarr's event loop does not survive fork: open in each worker
             self._cv = stores.open_store(self.costvolume)
+            self._volume = self._cv["volume"]  # the array handle once: a group lookup costs a zarr read
             self._ages = np.asarray(self._cv["ages"][:], np.float32)
             self._pid = os.getpid()
 
@@ -35,7 +36,7 @@ class VolumeDataset(torch.utils.data.Dataset):
         self._open()
         index, epoch = key
         row = int(self.rows[index])
-        volume = torch.from_numpy(np.asarray(self._cv["volume"][row], np.float32))  # (T+1) x C x H x W
+        volume = torch.from_numpy(np.asarray(self._volume[row], np.float32))  # (T+1) x C x H x W
         boxes = self.reader.boxes(row)
         if self.train:
             m = self._bev_aug(np.random.default_rng([self.seed, epoch, row]))

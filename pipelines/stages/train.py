@@ -38,7 +38,8 @@ def train_plan(t: TrainConfig, steps: int | None = None, eval_every: int | None 
     ``eval_every``: the ``--eval-every`` flag, else the section's)."""
     every = t.eval_every if eval_every is None else eval_every
     return TrainPlan(t.steps if steps is None else steps, t.batch_size, t.lr, t.weight_decay, t.grad_clip, t.seed,
-                     t.log_every, t.checkpoint_every, t.ema, t.precision, every, t.channels_last)
+                     t.log_every, t.checkpoint_every, t.ema, t.precision, every, t.channels_last, t.lr_schedule,
+                     t.warmup_steps)
 
 
 def schedule_text(t: TrainConfig, steps: int) -> str:

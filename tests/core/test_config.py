@@ -30,7 +30,7 @@ def _write(tmp_path: Path, text: str) -> Path:
     return p
 
 
-@pytest.mark.parametrize("name", ["tiny.toml", "synthetic.toml", "nuscenes-r50.toml"])
+@pytest.mark.parametrize("name", ["tiny.toml", "synthetic.toml", "synthetic-long.toml", "nuscenes-r50.toml"])
 def test_shipped_configs_load_and_round_trip(name, tmp_path):
     cfg = load_config(CONFIGS / name)
     again = load_config(_write(tmp_path, config_to_toml(cfg)))
@@ -87,7 +87,7 @@ def test_a_section_keeps_its_own_defaults_for_keys_left_out(tmp_path):
 
 
 # ----------------------------------------------------------------------------- shipped configs, schedules, --set
-@pytest.mark.parametrize("name", ["tiny.toml", "synthetic.toml", "nuscenes-r50.toml"])
+@pytest.mark.parametrize("name", ["tiny.toml", "synthetic.toml", "synthetic-long.toml", "nuscenes-r50.toml"])
 def test_shipped_configs_spell_out_every_key(name):
     raw = tomllib.loads((CONFIGS / name).read_text())
     assert raw == config_to_dict(load_config(CONFIGS / name))
@@ -111,8 +111,19 @@ def test_synthetic_and_tiny_resolve_to_their_cpu_scale():
     assert (syn.model.backbone_depth, syn.model.context_channels, syn.model.depth_bins) == (18, 32, 112)
     assert (syn.train_encoder.steps, syn.train.steps, syn.train.lr, syn.train.epochs) == (750, 200, 2e-3, 0.0)
     assert (syn.grid.shape, syn.train.precision, syn.train_encoder.channels_last) == ((64, 64), "bfloat16", True)
+    assert (syn.train_encoder.lr_schedule, syn.train_encoder.warmup_steps, syn.train.warmup_steps) == ("cosine", 50, 20)
     assert (tiny.synth.scenes, tiny.synth.frames, tiny.data.image_size, tiny.train_encoder.steps) == (2, 4, (64, 160), 6)
     assert (tiny.model.context_channels, tiny.model.bev_widths, tiny.train.steps) == (16, (16, 32, 64), 20)
+
+
+def test_the_long_recipe_changes_only_the_budget():
+    syn, long = load_config(CONFIGS / "synthetic.toml"), load_config(CONFIGS / "synthetic-long.toml")
+    assert (long.synth.scenes, long.synth.val_scenes, long.train_encoder.steps, long.train.steps) == (36, 6, 4500, 800)
+    same_world = dataclasses.replace(long.synth, scenes=syn.synth.scenes, val_scenes=syn.synth.val_scenes)
+    assert (same_world, long.model, long.grid, long.data) == (syn.synth, syn.model, syn.grid, syn.data)
+    budget = ("steps", "eval_every", "warmup_steps", "checkpoint_every")
+    for a, b in ((long.train_encoder, syn.train_encoder), (long.train, syn.train)):
+        assert dataclasses.replace(a, **{k: getattr(b, k) for k in budget}) == b
 
 
 def test_schedule_in_epochs_becomes_steps_of_the_split():

@@ -7,7 +7,7 @@ import torch
 
 from pipelines.core.checkpoint import load_checkpoint
 from pipelines.core.contract import StageRun
-from pipelines.core.trainer import TrainPlan, batch_order, fit, resume_path, schedule
+from pipelines.core.trainer import TrainPlan, batch_order, fit, learning_rate, resume_path, schedule
 
 
 class Toy(torch.utils.data.Dataset):
@@ -32,9 +32,18 @@ def loss_fn(model, batch):
     return loss, {"loss_mse": float(loss.detach())}
 
 
-def _plan(steps):
+def _plan(steps, lr_schedule="constant", warmup_steps=0):
     return TrainPlan(steps=steps, batch_size=4, lr=0.05, weight_decay=0.0, grad_clip=5.0, seed=3, log_every=1,
-                     checkpoint_every=3)
+                     checkpoint_every=3, lr_schedule=lr_schedule, warmup_steps=warmup_steps)
+
+
+def test_learning_rate_warms_up_then_follows_its_schedule():
+    const, cos = _plan(10, "constant", 4), _plan(10, "cosine", 4)
+    assert [learning_rate(const, s) for s in (0, 1, 3, 9)] == pytest.approx([0.0125, 0.025, 0.05, 0.05])
+    # cosine over steps 4..9 of 10: progress (step - 4) / 6, lr 0 only after the last step
+    assert [learning_rate(cos, s) for s in (0, 3, 4, 7, 9)] == pytest.approx(
+        [0.0125, 0.05, 0.05, 0.025, 0.05 * 0.5 * (1 + np.cos(np.pi * 5 / 6))])
+    assert learning_rate(_plan(10, "cosine"), 0) == pytest.approx(0.05)
 
 
 def test_schedule_is_a_seeded_epoch_permutation():
@@ -49,11 +58,13 @@ class Kill(Exception):
     """Stands in for SIGKILL part-way through a run."""
 
 
-def test_resume_continues_exactly(tmp_path):
+@pytest.mark.parametrize("lr_schedule", ["constant", "cosine"])
+def test_resume_continues_exactly(tmp_path, lr_schedule):
+    plan = _plan(7, lr_schedule, warmup_steps=2)
     torch.manual_seed(0)
     ref = torch.nn.Linear(1, 1)
     init = {k: v.clone() for k, v in ref.state_dict().items()}
-    fit(ref, Toy(), collate, loss_fn, _plan(7), tmp_path / "ref.pt", resume=False, run=StageRun("t", quiet=True),
+    fit(ref, Toy(), collate, loss_fn, plan, tmp_path / "ref.pt", resume=False, run=StageRun("t", quiet=True),
         meta={})
 
     calls = {"n": 0}
@@ -67,20 +78,21 @@ def test_resume_continues_exactly(tmp_path):
     part, out = torch.nn.Linear(1, 1), tmp_path / "run.pt"
     part.load_state_dict(init)
     with pytest.raises(Kill):
-        fit(part, Toy(), collate, dying_loss, _plan(7), out, resume=False, run=StageRun("t", quiet=True), meta={})
+        fit(part, Toy(), collate, dying_loss, plan, out, resume=False, run=StageRun("t", quiet=True), meta={})
     assert not out.exists() and int(load_checkpoint(resume_path(out))["step"]) == 3
     with pytest.raises(Exception, match="nothing to resume"):
         fit(torch.nn.Linear(1, 1), Toy(), collate, loss_fn, _plan(7), tmp_path / "other.pt", resume=True,
             run=StageRun("t", quiet=True), meta={})
 
     resumed = torch.nn.Linear(1, 1)  # fresh weights: everything must come from the resume state
-    fit(resumed, Toy(), collate, loss_fn, _plan(7), out, resume=True, run=StageRun("t", quiet=True), meta={})
+    fit(resumed, Toy(), collate, loss_fn, plan, out, resume=True, run=StageRun("t", quiet=True), meta={})
     for k, v in ref.state_dict().items():
         torch.testing.assert_close(resumed.state_dict()[k], v, rtol=0, atol=0)
     final = load_checkpoint(out)
     assert final["complete"] is True and final["step"] == 7 and not resume_path(out).exists()
     log = [json.loads(x) for x in (tmp_path / "run.log.jsonl").read_text().splitlines()]
     assert [r["step"] for r in log] == [1, 2, 3, 4, 5, 6, 7]  # step 4 was logged, dropped on resume, replayed
+    assert [r["lr"] for r in log] == pytest.approx([learning_rate(plan, s) for s in range(7)])
     assert (tmp_path / "run.loss.png").stat().st_size > 1000
 
 

@@ -1,0 +1,36 @@
+"""benchmarks/ablate_frames.py from nothing on the tiny config, then `sfcli demo` reusing its upstream stages."""
+import json
+import subprocess
+import sys
+
+from conftest import REPO, one_line_error, sfcli
+
+
+def test_ablation_runs_from_nothing_and_the_demo_reuses_its_upstream(tmp_path):
+    w, out = tmp_path / "w", tmp_path / "w" / "ablation.json"
+    cmd = [sys.executable, str(REPO / "benchmarks" / "ablate_frames.py"), "--workdir", str(w), "--out", str(out),
+           "--config", str(REPO / "configs" / "tiny.toml"), "--frames", "0", "1", "--draws", "5", "--quiet"]
+    res = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO)
+    assert res.returncode == 0, res.stderr[-3000:]
+    doc = json.loads(out.read_text())
+    keys = {"frames", "stereo", "seed", "mean_ap", "nd_score", "trans_err", "vel_err", "steps", "wall_s"}
+    assert [r["frames"] for r in doc["rows"]] == [0, 1] and all(keys <= set(r) for r in doc["rows"])
+    assert all(r["steps"] == 20 and r["stereo"] is True and r["wall_s"] > 0 for r in doc["rows"])
+    for r in doc["rows"]:  # the bootstrap's full-split value is sfcli eval's own number
+        summary = json.loads((w / "ablation" / f"eval-T{r['frames']}-seed0" / "metrics_summary.json").read_text())
+        assert r["interval"]["mean_ap"]["value"] == summary["mean_ap"] == r["mean_ap"]
+    assert list(doc["vs_frames_0"]) == ["T1-seed0"] and doc["held_out"]["scenes"] == 1
+    assert {"mono", "mono+stereo"} == set(doc["depth"]) and "20-40 m" in doc["depth"]["mono"]
+    assert "| T | seed |" in res.stdout and 0 < doc["upstream_wall_s"] < doc["wall_s"]
+
+    demo = sfcli("demo", str(w), "--config", str(REPO / "configs" / "tiny.toml"))
+    assert demo.returncode == 0, demo.stderr[-3000:]
+    assert demo.stderr.count("complete, reusing it") == 4  # synth, ingest, encoder, features
+    assert (w / "head.pt").is_file() and (w / "eval" / "metrics_summary.json").is_file()
+
+
+def test_demo_refuses_a_schedule_it_does_not_ship_and_two_recipes(tmp_path):
+    one_line_error(sfcli("demo", str(tmp_path), "--schedule", "forever"), "--schedule forever: unknown",
+                   "demo, long")
+    one_line_error(sfcli("demo", str(tmp_path), "--schedule", "long", "--config", str(REPO / "configs" / "tiny.toml")),
+                   "not both")
