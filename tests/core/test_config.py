@@ -111,17 +111,18 @@ def test_synthetic_and_tiny_resolve_to_their_cpu_scale():
     assert (syn.model.backbone_depth, syn.model.context_channels, syn.model.depth_bins) == (18, 32, 112)
     assert (syn.train_encoder.steps, syn.train.steps, syn.train.lr, syn.train.epochs) == (750, 200, 2e-3, 0.0)
     assert (syn.grid.shape, syn.train.precision, syn.train_encoder.channels_last) == ((64, 64), "bfloat16", True)
-    assert (syn.train_encoder.lr_schedule, syn.train_encoder.warmup_steps, syn.train.warmup_steps) == ("cosine", 50, 20)
+    assert (syn.train_encoder.lr_schedule, syn.train.lr_schedule, syn.train.warmup_steps) == ("constant", "constant", 0)
     assert (tiny.synth.scenes, tiny.synth.frames, tiny.data.image_size, tiny.train_encoder.steps) == (2, 4, (64, 160), 6)
     assert (tiny.model.context_channels, tiny.model.bev_widths, tiny.train.steps) == (16, (16, 32, 64), 20)
 
 
-def test_the_long_recipe_changes_only_the_budget():
+def test_the_long_recipe_changes_only_the_budget_and_its_lr_schedule():
     syn, long = load_config(CONFIGS / "synthetic.toml"), load_config(CONFIGS / "synthetic-long.toml")
     assert (long.synth.scenes, long.synth.val_scenes, long.train_encoder.steps, long.train.steps) == (36, 6, 4500, 800)
     same_world = dataclasses.replace(long.synth, scenes=syn.synth.scenes, val_scenes=syn.synth.val_scenes)
     assert (same_world, long.model, long.grid, long.data) == (syn.synth, syn.model, syn.grid, syn.data)
-    budget = ("steps", "eval_every", "warmup_steps", "checkpoint_every")
+    assert (long.train_encoder.lr_schedule, long.train_encoder.warmup_steps, long.train.warmup_steps) == ("cosine", 100, 40)
+    budget = ("steps", "eval_every", "lr_schedule", "warmup_steps", "checkpoint_every")
     for a, b in ((long.train_encoder, syn.train_encoder), (long.train, syn.train)):
         assert dataclasses.replace(a, **{k: getattr(b, k) for k in budget}) == b
 

@@ -532,3 +532,25 @@ def test_synth_split_restriction(synth, tmp_path: Path) -> None:
     g = open_store(tmp_path / "val.zarr")
     assert g.attrs["num_samples"] == cfg.synth.val_scenes * cfg.synth.frames
     assert set(g["samples/split"][:].tolist()) == {1}
+
+
+def test_reader_rows_equal_direct_zarr_reads(dataset: Path, tmp_path: Path) -> None:
+    """IngestReader (columns read once, one read per row for boxes and LiDAR) against the naive per-key reads."""
+    from pipelines.data.reader import BOX_KEYS, SAMPLE_KEYS, IngestReader
+
+    out = tmp_path / "ingest.zarr"
+    ingest(dataset, out)
+    g, reader = open_store(out), IngestReader(str(out))
+    depth_off = g["depth/uvd/offsets"][:]
+    n_cams = g["samples/cam_intrinsic"].shape[1]
+    for row in range(int(g.attrs["num_samples"])):
+        got = reader.sample(row)
+        for k in SAMPLE_KEYS:
+            np.testing.assert_array_equal(got[k], np.asarray(g[f"samples/{k}"][row]), err_msg=k)
+        got_boxes = reader.boxes(row)
+        for k in BOX_KEYS:
+            np.testing.assert_array_equal(got_boxes[k], read_ragged(g["boxes"], k, row), err_msg=k)
+        for cam, uvd in enumerate(reader.lidar_depths(row, n_cams)):
+            r = row * n_cams + cam
+            np.testing.assert_array_equal(uvd, g["depth/uvd/values"][depth_off[r]:depth_off[r + 1]])
+    assert sum(len(u) for u in reader.lidar_depths(0, n_cams)) > 0
