@@ -34,7 +34,7 @@ class IngestReader:
 
     def _open(self):
         """The store, its ragged offsets and the per-sample columns, read once per process (a zarr read costs
-        ~2 ms whatever its size, so one per key per sample was most of a phase-1 sample's loading)."""
+        ~2 ms whatever its size, so one per key per sample was two thirds of a phase-1 sample's loading)."""
         if self._pid != os.getpid():
             self._group, self._pid = stores.open_store(self.url), os.getpid()
             self._cache = {k: stores.ragged_offsets(self._group, k) for k in ("boxes/center", "depth/uvd")}
