@@ -12,6 +12,7 @@ Noise: a paired scene bootstrap over the held-out scenes (the same draws for eve
 each metric and of each run's difference from T = 0. Depth: mono vs mono + stereo abs-rel of the same encoder.
 Writes JSON: ``{"rows": [{"frames", "stereo", "seed", "mean_ap", "nd_score", "trans_err", "vel_err", "steps",
 "wall_s", "interval"}], "vs_frames_0": ..., "depth": ..., "upstream_wall_s", "wall_s", ...}``; prints tables.
+Wall times are this invocation's: a stage reused from an earlier one costs nothing here.
 """
 from __future__ import annotations
 
@@ -76,7 +77,9 @@ def intervals(rows: list[dict], split: bootstrap.Split, tokens: tuple[str, ...],
     diffs = {}
     for r in rows:
         k = run_name(r["frames"], r["seed"])
-        assert abs(full[k]["mean_ap"] - r["mean_ap"]) < 1e-9, "bootstrap metric differs from sfcli eval"
+        if abs(full[k]["mean_ap"] - r["mean_ap"]) > 1e-9:
+            raise RuntimeError(f"{k}: the bootstrap's full-split mAP {full[k]['mean_ap']} is not sfcli eval's "
+                               f"{r['mean_ap']}")
         r["interval"] = {m: bootstrap.interval(full[k][m], [d[k][m] for d in draws_]).to_dict() for m in ROW_KEYS}
         base = run_name(0, r["seed"])
         if base in full and base != k:
