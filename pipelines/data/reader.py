@@ -44,7 +44,8 @@ class IngestReader:
 
     def column(self, key: str) -> np.ndarray:
         """A whole ``samples/<key>`` column ``[N, ...]``."""
-        return np.asarray(self._open()[f"samples/{key}"][:])
+        g = self._open()
+        return self._columns[key].copy() if key in self._columns else np.asarray(g[f"samples/{key}"][:])
 
     def sample(self, row: int) -> dict[str, np.ndarray]:
         """Calibration, poses and paths of one keyframe row."""

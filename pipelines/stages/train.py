@@ -48,26 +48,26 @@ def schedule_text(t: TrainConfig, steps: int) -> str:
 
 
 def frames_scorer(ingest_url: str, cfg: Config, device, *, dataroot: str | None = None) -> Scorer:
-    """Held-out metrics of the phase-1 detector on the ingest store's ``*val`` split (``--eval-every``), its forward
-    pass in the training precision."""
-    split, t = HeldOutSplit(stores.open_store(ingest_url)), cfg.train_encoder
+    """Held-out metrics of the phase-1 detector on the ingest store's ``*val`` split (``--eval-every``)."""
+    split = HeldOutSplit(stores.open_store(ingest_url))
     ds = PairDataset(IngestReader(ingest_url, dataroot), split.rows, cfg.data, STRIDE, train=False)
-
-    def score(model: EncoderModel) -> dict[str, float]:
-        with autocast(t.precision, device):
-            return split.scores(predict_frames(model, ds, t.batch_size, device))
-    return score
+    return _scorer(split, cfg.train_encoder, device, lambda m: predict_frames(m, ds, cfg.train_encoder.batch_size,
+                                                                              device))
 
 
 def volumes_scorer(costvolume_url: str, ingest_url: str, cfg: Config, device) -> Scorer:
-    """Held-out metrics of the phase-2 detector on the ingest store's ``*val`` split (``--eval-every``), its forward
-    pass in the training precision."""
-    split, t = HeldOutSplit(stores.open_store(ingest_url)), cfg.train
+    """Held-out metrics of the phase-2 detector on the ingest store's ``*val`` split (``--eval-every``)."""
+    split = HeldOutSplit(stores.open_store(ingest_url))
     ds = VolumeDataset(costvolume_url, ingest_url, split.rows, cfg, train=False)
+    return _scorer(split, cfg.train, device, lambda m: predict(m, ds, cfg.train.batch_size, device))
 
-    def score(model: FusionDetector) -> dict[str, float]:
+
+def _scorer(split: HeldOutSplit, t: TrainConfig, device, predictions) -> Scorer:
+    """``split``'s metrics of ``predictions(model)`` (decoded boxes per row), the forward pass in ``t``'s
+    precision."""
+    def score(model) -> dict[str, float]:
         with autocast(t.precision, device):
-            return split.scores(predict(model, ds, t.batch_size, device))
+            return split.scores(predictions(model))
     return score
 
 

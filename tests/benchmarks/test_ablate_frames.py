@@ -30,7 +30,8 @@ def test_ablation_runs_from_nothing_and_the_demo_reuses_its_upstream(tmp_path):
 
 
 def test_demo_refuses_a_schedule_it_does_not_ship_and_two_recipes(tmp_path):
-    one_line_error(sfcli("demo", str(tmp_path), "--schedule", "forever"), "--schedule forever: unknown",
-                   "demo, long")
-    one_line_error(sfcli("demo", str(tmp_path), "--schedule", "long", "--config", str(REPO / "configs" / "tiny.toml")),
-                   "not both")
+    unknown = one_line_error(sfcli("demo", str(tmp_path), "--schedule", "forever"), "--schedule forever: unknown")
+    assert unknown.endswith("choose one of demo, long")
+    both = one_line_error(sfcli("demo", str(tmp_path), "--schedule", "long", "--config",
+                                str(REPO / "configs" / "tiny.toml")), "not both")
+    assert "--schedule or --config" in both and not (tmp_path / "data").exists()  # refused before any stage ran
