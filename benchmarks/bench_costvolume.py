@@ -1,23 +1,29 @@
-"""``sfcli costvolume`` throughput, write speed, warp cost and memory, at paper sizes (prints JSON).
+"""``sfcli costvolume`` at the paper's sizes: both layouts' size and throughput, the disk, the warp, the codecs,
+a phase-2 step reading the compact store, and memory (prints JSON; ``--json OUT`` also writes it).
 
 Inputs are written first under ``--workdir``: an ingest-layout store of ``--scenes`` scenes x ``--scene-frames``
-keyframes (the nuScenes rig, ego driving 2.2 m per keyframe while turning), a features store of random context
+keyframes (the nuScenes rig, ego driving 2.2 m per keyframe while turning; each camera fires at its own time in
+the LiDAR sweep, so ``cam2bev`` changes every frame as in real nuScenes), a features store of random context
 (C = 80) and softmax depth (112 bins) at 16 x 44 for a 256 x 704 input, and an encoder checkpoint holding randomly
-initialised per-frame BEV layers. Then:
+initialised per-frame BEV layers. Then, in one run:
 
-- ``stage``: one full ``run_costvolume`` at ``--frames`` (samples/s, MB/s stored and uncompressed, phases);
-- ``disk``: the raw sequential write speed of the same folder in the same run (incompressible 8 MB blocks,
-  with and without a final fsync; the stage does not fsync);
-- ``warp``: the per-sample cost of :func:`pipelines.stages.costvolume.assemble_volume` (warps + float16 cast) for T = 16
-  vs T = 1 at 80 x 128 x 128, median over ``--repeats``, interleaved;
-- ``rss``: peak RSS (VmHWM) of the stage in a fresh subprocess for 2 vs 8 scenes (should be flat; the first
-  few samples still grow the allocator's per-thread arenas, so 2 scenes of 4 keyframes read a little lower).
+- ``stage``: one full ``run_costvolume`` per layout (dense, frames) at ``--frames``: samples/s, MB/s stored and
+  uncompressed, MB per sample, phases, splat-plan cache hits;
+- ``disk``: the raw sequential write speed of the same folder (incompressible 8 MB blocks, buffered and fsync'd);
+- ``warp``: the per-sample cost of :func:`pipelines.data.history.assemble_volume` for T = 16 vs T = 1 at
+  80 x 128 x 128 (medians, interleaved), and its floor: a float16 copy of the same output;
+- ``codecs``: compression ratio and single-thread MB/s of candidate codecs on one full-history dense sample
+  (``--codec-sample STORE``: a sample of a real costvolume store instead);
+- ``step``: a phase-2 training step (bf16 autocast, batch ``--step-batch``) on volumes assembled from the frames
+  store vs on the same tensors already in memory, interleaved (``compact_step_over_memory``);
+- ``rss``: peak RSS (VmHWM) of the stage in a fresh subprocess for 2 vs 8 scenes (should be flat).
 
-    python benchmarks/bench_costvolume.py [--frames 16] [--scenes 1] [--scene-frames 20] [--device cpu]
+    python benchmarks/bench_costvolume.py [--frames 16] [--scenes 1] [--scene-frames 20] [--json OUT]
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import shutil
@@ -31,17 +37,25 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import zarr
+import zarr.codecs
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from jsonout import emit  # noqa: E402  (benchmarks/, the script's folder)
+
 from pipelines.core.checkpoint import save_checkpoint  # noqa: E402
 from pipelines.core.config import Config, config_to_dict  # noqa: E402
 from pipelines.core.contract import StageRun, peak_rss_bytes  # noqa: E402
 from pipelines.core.geometry import BevGrid, make_transform, yaw_to_quat  # noqa: E402
 from pipelines.core.stores import create_store, empty, finalize, open_store, provenance, put  # noqa: E402
-from pipelines.data.rig import rig_inputs  # noqa: E402
+from pipelines.core.trainer import make_optimizer, train_step  # noqa: E402
+from pipelines.data.rig import load_rig, rig_inputs  # noqa: E402
 from pipelines.data.vocabulary import CAMERAS  # noqa: E402
+from pipelines.data.volumes import HistoryReader  # noqa: E402
 from pipelines.model.bev import FrameBevLayers  # noqa: E402
+from pipelines.model.fusion import FusionDetector, phase2_loss  # noqa: E402
 from pipelines.stages import costvolume as cv  # noqa: E402
+from pipelines.stages.train import train_plan  # noqa: E402
 
 IMAGE, FEAT = (256, 704), (16, 44)
 ENCODER_FP = "bench-encoder"
@@ -56,20 +70,26 @@ def rig() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def write_ingest(out: Path, scenes: int, frames: int) -> str:
-    """An ingest-layout store (only the columns costvolume reads), cameras synchronous with LIDAR_TOP."""
+    """An ingest-layout store (only the columns costvolume reads). The ego's speed varies (1.5-2.9 m per keyframe)
+    and each camera fires at its own time in the sweep, so every frame has its own ``cam2bev``."""
     n = scenes * frames
     k, s2e, _ = rig()
     frame = np.tile(np.arange(frames), scenes)
+    step = 2.2 * (1.0 + 0.3 * np.sin(0.7 * frame))                       # metres per keyframe (0.5 s)
     yaw = 0.04 * frame + np.repeat(np.arange(scenes), frames)
-    xy = np.stack([2.2 * frame * np.cos(yaw), 2.2 * frame * np.sin(yaw)], -1) + np.repeat(
-        np.arange(scenes), frames)[:, None] * 1000.0
+    heading = np.stack([np.cos(yaw), np.sin(yaw)], -1)
+    xy = np.cumsum(step[:, None] * heading, 0) + np.repeat(np.arange(scenes), frames)[:, None] * 1000.0
     ego = make_transform(np.concatenate([xy, np.zeros((n, 1))], -1), yaw_to_quat(yaw))
+    offsets = np.array([c.time_offset for c in load_rig(1.0).cameras])  # s, camera vs LiDAR timestamp
+    shift = (step[:, None] / 0.5) * offsets[None]                        # N x 6 metres along the heading
+    lag = make_transform(np.stack([shift, np.zeros_like(shift), np.zeros_like(shift)], -1),
+                         yaw_to_quat(0.08 * offsets[None].repeat(n, 0)))  # lidar ego <- camera ego, N x 6 x 4 x 4
     g = create_store(out, "ingest", config_to_dict(Config()), {"dataset": {"bench": True}}, num_samples=n,
                      cameras=list(CAMERAS))
     cols = {"scene": np.repeat(np.arange(scenes), frames).astype(np.int32), "frame": frame.astype(np.int32),
             "scene_start": frame == 0, "prev": np.where(frame == 0, -1, np.arange(n) - 1).astype(np.int64),
             "timestamp": (10**15 + np.arange(n) * 500_000).astype(np.int64), "lidar_ego2global": ego,
-            "cam_intrinsic": np.broadcast_to(k, (n, 6, 3, 3)), "cam2bev": np.broadcast_to(s2e, (n, 6, 4, 4)),
+            "cam_intrinsic": np.broadcast_to(k, (n, 6, 3, 3)), "cam2bev": lag @ s2e,
             "image_hw": np.broadcast_to(np.array([900, 1600], np.int32), (n, 6, 2))}
     for name, data in cols.items():
         put(g, f"samples/{name}", np.ascontiguousarray(data))
@@ -109,23 +129,27 @@ def write_inputs(root: Path, scenes: int, frames: int, cfg: Config) -> dict:
 
 
 # ----------------------------------------------------------------------------- measurements
-def run_stage(inputs: dict, out: Path, frames: int, device: str) -> dict:
-    """One complete stage run; its report plus the wall time and peak RSS of this process."""
+def run_stage(inputs: dict, out: Path, frames: int, device: str, layout: str = "dense") -> dict:
+    """One complete stage run; its report plus the wall time of this process."""
     shutil.rmtree(out, ignore_errors=True)
     t0 = time.perf_counter()
     report = cv.run_costvolume(inputs["features"], inputs["ingest"], Path(inputs["checkpoint"]), frames, str(out),
-                               cfg=Config(), run=StageRun("costvolume", quiet=True), mode="new", device=device)
+                               cfg=Config(), run=StageRun("costvolume", quiet=True), mode="new", device=device,
+                               layout=layout)
     return {**report, "total_wall_s": round(time.perf_counter() - t0, 3)}
 
 
 def stage_figures(report: dict, frames: int) -> dict:
-    """Samples/s, MB/s (stored and uncompressed) and phases of a stage report."""
-    grid, c = BevGrid(), Config().model.context_channels
-    raw, wall = report["samples"] * (frames + 1) * c * grid.ny * grid.nx * 2, report["wall_s"]
-    return {"frames": frames, "samples": report["samples"], "samples_per_s": report["samples_per_s"],
-            "stored_MB_per_s": round(report["bytes_stored"] / 1e6 / wall, 1),
-            "uncompressed_MB_per_s": round(raw / 1e6 / wall, 1), "sample_MB": round(raw / report["samples"] / 1e6, 1),
-            "compression_ratio": round(raw / report["bytes_stored"], 2), "wall_s": wall, "phases_s": report["phases_s"]}
+    """Samples/s, MB/s (stored and uncompressed), MB per sample and phases of a stage report."""
+    raw = report["samples"] * cv.sample_bytes(frames, Config(), report["layout"])
+    wall = report["wall_s"]
+    return {"layout": report["layout"], "frames": frames, "samples": report["samples"],
+            "samples_per_s": report["samples_per_s"], "stored_MB_per_s": round(report["bytes_stored"] / 1e6 / wall, 1),
+            "uncompressed_MB_per_s": round(raw / 1e6 / wall, 1),
+            "sample_MB": round(raw / report["samples"] / 1e6, 2),
+            "stored_MB_per_sample": round(report["bytes_stored"] / report["samples"] / 1e6, 2),
+            "compression_ratio": round(raw / report["bytes_stored"], 2), "wall_s": wall,
+            "splat_plans": report["splat_plans"], "phases_s": report["phases_s"]}
 
 
 def disk_speed(folder: Path, megabytes: int, repeats: int = 3) -> dict:
@@ -149,19 +173,102 @@ def disk_speed(folder: Path, megabytes: int, repeats: int = 3) -> dict:
 
 
 def warp_cost(repeats: int, device: str) -> dict:
-    """Median ms of assembling one sample (T warps + float16 copy to host) for T = 16 and T = 1."""
+    """Median ms of assembling one sample (T warps, float16 volume on the host) for T = 16 and T = 1, and of a
+    plain float16 copy of the T = 16 volume's slots (the bytes any assembly writes)."""
     grid, c = BevGrid(), Config().model.context_channels
     gen = torch.Generator().manual_seed(0)
-    ring = deque(torch.randn(17, c, grid.ny, grid.nx, generator=gen).to(device).unbind(0), maxlen=17)
+    ring = deque(torch.randn(17, c, grid.ny, grid.nx, generator=gen).half().to(device).unbind(0), maxlen=17)
     motion = np.stack([make_transform([-2.2 * j, 0.1 * j, 0], yaw_to_quat(-0.04 * j)) for j in range(1, 17)])
-    times: dict[int, list[float]] = {16: [], 1: []}
+    steps = {"T16_ms": lambda: cv.assemble_volume(ring, 16, 16, motion, grid).cpu(),
+             "T1_ms": lambda: cv.assemble_volume(ring, 1, 1, motion[:1], grid).cpu(),
+             "T16_copy_ms": lambda: torch.stack(list(ring)).cpu()}
+    times: dict[str, list[float]] = {k: [] for k in steps}
     for _ in range(repeats + 1):
-        for frames in times:
+        for name, fn in steps.items():
             t0 = time.perf_counter()
-            cv.assemble_volume(ring, frames, frames, motion[:frames], grid).to(torch.float16).cpu()
-            times[frames].append(time.perf_counter() - t0)
-    ms = {f"T{t}_ms": round(1e3 * statistics.median(v[1:]), 2) for t, v in times.items()}
-    return {**ms, "ratio": round(ms["T16_ms"] / ms["T1_ms"], 2)}
+            fn()
+            times[name].append(time.perf_counter() - t0)
+    ms = {k: round(1e3 * statistics.median(v[1:]), 2) for k, v in times.items()}
+    return {**ms, "ratio": round(ms["T16_ms"] / ms["T1_ms"], 2),
+            "copy_floor_ratio": round(ms["T16_copy_ms"] / ms["T1_ms"], 2)}
+
+
+CODECS = {"none": None, "zstd-1": zarr.codecs.ZstdCodec(level=1), "zstd-3": zarr.codecs.ZstdCodec(level=3),
+          "zstd-9": zarr.codecs.ZstdCodec(level=9),
+          "blosc-lz4-shuffle": zarr.codecs.BloscCodec(cname="lz4", clevel=5, shuffle="shuffle", typesize=2),
+          "blosc-zstd-1-bitshuffle": zarr.codecs.BloscCodec(cname="zstd", clevel=1, shuffle="bitshuffle",
+                                                            typesize=2)}
+
+
+def codec_figures(sample: np.ndarray, folder: Path, repeats: int = 4) -> dict:
+    """Per codec: compression ratio, write and read MB/s (medians, one chunk per sample) of ``sample``."""
+    out = {}
+    for name, codec in CODECS.items():
+        group = zarr.open_group(str(folder / f"codec-{name}"), mode="w")
+        arr = group.create_array("v", shape=(repeats, *sample.shape), dtype=sample.dtype,
+                                 chunks=(1, *sample.shape), compressors=codec)
+        write, read = [], []
+        for i in range(repeats):
+            t0 = time.perf_counter()
+            arr[i] = sample
+            write.append(time.perf_counter() - t0)
+        for i in range(repeats):
+            t0 = time.perf_counter()
+            arr[i]
+            read.append(time.perf_counter() - t0)
+        mb = sample.nbytes / 1e6
+        out[name] = {"ratio": round(sample.nbytes * repeats / arr.nbytes_stored(), 2),
+                     "write_MB_per_s": round(mb / statistics.median(write), 1),
+                     "read_MB_per_s": round(mb / statistics.median(read), 1)}
+        shutil.rmtree(folder / f"codec-{name}")
+    return out
+
+
+def codec_sample(store: str | None, dense: Path) -> tuple[np.ndarray, str]:
+    """One full-history sample: from a real costvolume store (dense, or assembled from frames) or the bench's."""
+    group = open_store(store or dense)
+    history = np.asarray(group["history"][:])
+    row = int(np.flatnonzero(history == history.max())[len(np.flatnonzero(history == history.max())) // 2])
+    return HistoryReader(group, BevGrid(**group.attrs["grid"])).volume(row).numpy(), str(store or "bench volumes")
+
+
+def random_boxes(count: int, seed: int) -> dict:
+    """GT boxes of one sample in the BEV frame (the dataset's dict) for a loss to train against."""
+    rng = np.random.default_rng(seed)
+    size = rng.uniform(1.5, 5.0, (count, 3)).astype(np.float32)
+    return {"center": np.c_[rng.uniform(-40, 40, (count, 2)), np.zeros(count)].astype(np.float32),
+            "size": size, "yaw": rng.uniform(-np.pi, np.pi, count).astype(np.float32),
+            "velocity": rng.normal(0, 2, (count, 2)).astype(np.float32), "label": rng.integers(0, 10, count)}
+
+
+def step_figures(frames_store: Path, batch: int, repeats: int) -> dict:
+    """Seconds of a phase-2 step (bf16 autocast) on volumes read + assembled from the frames store (no map cache:
+    every map decoded again) vs on the same samples' tensors already in memory (medians, interleaved), and their
+    ratio."""
+    group, cfg = open_store(frames_store), Config()
+    cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, precision="bfloat16"))
+    reader, ages = HistoryReader(group, cfg.grid, cache_bytes=0), torch.from_numpy(np.asarray(group["ages"][:]))
+    frames, rows = int(group.attrs["frames"]), np.flatnonzero(np.asarray(group["history"][:]) == group.attrs["frames"])
+    boxes = [{k: torch.from_numpy(v) for k, v in random_boxes(20, i).items()} for i in range(batch)]
+    model, plan = FusionDetector(cfg, frames).train(), train_plan(cfg.train)
+    opt = make_optimizer(model, plan)
+
+    def read(rs) -> dict:
+        return {"volume": torch.stack([reader.volume(int(r)).float() for r in rs]), "ages": ages[rs], "boxes": boxes}
+
+    picks = [np.roll(rows, -i * batch)[:batch] for i in range(repeats + 1)]  # the same samples for both
+    memory = [read(p) for p in picks]
+    steps = {"memory_s": lambda i: train_step(model, opt, memory[i], phase2_loss, plan),
+             "compact_s": lambda i: train_step(model, opt, read(picks[i]), phase2_loss, plan)}
+    times: dict[str, list[float]] = {k: [] for k in steps}
+    for i in range(repeats + 1):
+        for name, fn in steps.items():
+            t0 = time.perf_counter()
+            fn(i)
+            times[name].append(time.perf_counter() - t0)
+    med = {k: statistics.median(v[1:]) for k, v in times.items()}
+    return {"batch": batch, "precision": "bfloat16", **{k: round(v, 3) for k, v in med.items()},
+            "ratio": round(med["compact_s"] / med["memory_s"], 3)}
 
 
 def peak_rss_mb() -> float:
@@ -195,6 +302,23 @@ def rss_flatness(work: Path, scene_counts: tuple[int, ...], scene_frames: int, f
     return out
 
 
+def headline(result: dict) -> dict:
+    """The issue's figures, flat: sizes per sample (stored), dense throughput, disk, warp and step ratios."""
+    dense, frames = result["stage"]["dense"], result["stage"]["frames"]
+    return {"dense_mb_per_sample": dense["stored_MB_per_sample"],
+            "compact_mb_per_sample": frames["stored_MB_per_sample"],
+            "compact_over_dense": round(frames["stored_MB_per_sample"] / dense["stored_MB_per_sample"], 4),
+            "trainval_compact_gb": round(TRAINVAL_KEYFRAMES * frames["stored_MB_per_sample"] / 1e3, 1),
+            "trainval_dense_gb": round(TRAINVAL_KEYFRAMES * dense["stored_MB_per_sample"] / 1e3, 1),
+            "samples_per_s": dense["samples_per_s"], "compact_samples_per_s": frames["samples_per_s"],
+            "stored_mb_s": dense["stored_MB_per_s"], "disk_write_mb_s": result["disk"]["buffered_MB_per_s"],
+            "dense_write_over_disk": round(dense["stored_MB_per_s"] / result["disk"]["buffered_MB_per_s"], 3),
+            "warp_t16_over_t1": result["warp"]["ratio"], "compact_step_over_memory": result["step"]["ratio"]}
+
+
+TRAINVAL_KEYFRAMES = 34149   # nuScenes v1.0-trainval samples (28,130 train + 6,019 val)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=16)
@@ -203,8 +327,12 @@ def main() -> None:
     ap.add_argument("--rss-frames", type=int, default=8, help="history frames T of the RSS runs")
     ap.add_argument("--rss-scenes", default="2,8", help="scene counts of the RSS runs (4 keyframes each)")
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--step-batch", type=int, default=2)
+    ap.add_argument("--step-repeats", type=int, default=3)
+    ap.add_argument("--codec-sample", default=None, help="costvolume store to take the codecs' sample from")
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--workdir", type=Path, default=None)
+    ap.add_argument("--json", type=Path, default=None, help="also write the JSON here")
     ap.add_argument("--rss-child", type=Path, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.rss_child:
@@ -212,14 +340,20 @@ def main() -> None:
         return
     work = Path(args.workdir or tempfile.mkdtemp(prefix="bench-costvolume-"))
     inputs = write_inputs(work / "inputs", args.scenes, args.scene_frames, Config())
-    stage = stage_figures(run_stage(inputs, work / "cv.zarr", args.frames, args.device), args.frames)
-    disk = disk_speed(work, 1024)
-    shutil.rmtree(work / "cv.zarr")
-    result = {"device": args.device, "torch_threads": torch.get_num_threads(), "load_avg_1min": os.getloadavg()[0],
-              "stage": stage, "disk": disk, "warp": warp_cost(args.repeats, args.device),
-              "rss": rss_flatness(work, tuple(int(x) for x in args.rss_scenes.split(",")), 4, args.rss_frames,
-                                  args.device)}
-    print(json.dumps(result, indent=2))
+    stage = {layout: stage_figures(run_stage(inputs, work / f"cv-{layout}.zarr", args.frames, args.device, layout),
+                                   args.frames) for layout in ("dense", "frames")}
+    sample, source = codec_sample(args.codec_sample, work / "cv-dense.zarr")
+    result = {"device": args.device, "torch_threads": torch.get_num_threads(), "writers": cv.WRITERS,
+              "codec": str(cv.CODEC), "load_avg_1min": os.getloadavg()[0], "stage": stage,
+              "disk": disk_speed(work, 1024), "warp": warp_cost(args.repeats, args.device),
+              "codecs": {"sample": source, "shape": list(sample.shape), **codec_figures(sample, work)},
+              "step": step_figures(work / "cv-frames.zarr", args.step_batch, args.step_repeats)}
+    shutil.rmtree(work / "cv-dense.zarr")
+    shutil.rmtree(work / "cv-frames.zarr")
+    result["rss"] = rss_flatness(work, tuple(int(x) for x in args.rss_scenes.split(",")), 4, args.rss_frames,
+                                 args.device)
+    result = {**headline(result), **result}
+    emit(result, args.json)
     if args.workdir is None:
         shutil.rmtree(work)
 

@@ -210,6 +210,9 @@ def costvolume(
     ingest: str = typer.Option("work/ingest.zarr", help="ingest store."),
     checkpoint: Path = typer.Option(Path("work/encoder.pt"), help="Phase-1 encoder checkpoint."),
     out: Optional[str] = typer.Option(None, help="Output store (default work/costvolume-T.zarr)."),
+    layout: str = typer.Option("frames", help="frames: each keyframe's map once plus every sample's slots and "
+                               "warps (volumes assembled on read, ~1/(T+1) the size); dense: every sample's "
+                               "assembled [T+1, C, H, W] volume."),
     device: str = DeviceOpt,
     overwrite: bool = OverwriteOpt,
     resume: bool = ResumeOpt,
@@ -218,13 +221,32 @@ def costvolume(
     debug: bool = DebugOpt,
     quiet: bool = QuietOpt,
 ) -> None:
-    """Build per-sample BEV history volumes: the current map plus T previous maps warped into its frame."""
+    """Build per-sample BEV history: the current map plus T previous maps warped into its frame."""
     from pipelines.stages import costvolume as stage
 
     out = out or f"work/costvolume-{frames}.zarr"
     with maybe_profile(profile, trace_path(out, shard) if profile else ""):
         stage.costvolume(features, ingest, checkpoint, frames, out, overwrite=overwrite, resume=resume, device=device,
-                          run=StageRun("costvolume", quiet), shard=shard)
+                         run=StageRun("costvolume", quiet), shard=shard, layout=layout)
+
+
+@app.command()
+@stage_command
+def potential(
+    out: Path = typer.Option(..., help="Output folder: figures, potential.json, potential_grids.npz."),
+    ingest: Optional[str] = typer.Option(None, help="ingest store: real ego poses and GT centres for the table of "
+                                                    "centres reaching one pixel."),
+    frames: int = typer.Option(16, help="T, the largest time difference (keyframes) and history aggregated."),
+    stride: int = typer.Option(16, help="Feature stride of the centre table (image pixels per feature pixel)."),
+    rig: Optional[Path] = typer.Option(None, help="Rig JSON in the embedded nuScenes rig's format (default: that "
+                                                  "rig).", dir_okay=False),
+    debug: bool = DebugOpt,
+    quiet: bool = QuietOpt,
+) -> None:
+    """Localization potential (paper section 3): best time difference, gain over one frame, centres reaching 1 px."""
+    from pipelines.stages import potential as stage
+
+    stage.potential(out, ingest=ingest, frames=frames, stride=stride, rig=rig, run=StageRun("potential", quiet))
 
 
 @app.command("eval")
@@ -247,6 +269,30 @@ def eval_(
     stage.evaluate(ingest, out, split=split, costvolume_url=costvolume, checkpoint=checkpoint, submission=submission,
                    device=device, run=StageRun("eval", quiet),
                     overwrite=overwrite)
+
+
+@app.command()
+@stage_command
+def detect(
+    ingest: str = typer.Option("work/ingest.zarr", help="ingest store (calibration, poses, scene order; GT)."),
+    checkpoint: Path = typer.Option(Path("work/encoder.pt"), help="Phase-1 encoder checkpoint."),
+    head: Path = typer.Option(Path("work/head.pt"), help="Phase-2 head checkpoint (its T sets the history)."),
+    out: Path = typer.Option(Path("work/detect"), help="Output folder."),
+    split: Optional[str] = typer.Option(None, help="Walked split (default: the store's *val split)."),
+    scene: Optional[list[str]] = typer.Option(None, "--scene", help="Only this scene of the split (repeatable; "
+                                              "no metric then)."),
+    video: bool = typer.Option(False, "--video", help="One MP4 per scene: BEV predictions + GT beside the cameras."),
+    dataroot: Optional[str] = DatarootOpt,
+    device: str = DeviceOpt,
+    overwrite: bool = OverwriteOpt,
+    debug: bool = DebugOpt,
+    quiet: bool = QuietOpt,
+) -> None:
+    """Streaming detection from the camera images, frame by frame, keeping its own history (no cache stores)."""
+    from pipelines.stages import detect as stage
+
+    stage.detect(ingest, checkpoint, head, out, split=split, scenes=scene, device=device, video=video,
+                 overwrite=overwrite, dataroot=dataroot, run=StageRun("detect", quiet))
 
 
 @app.command()

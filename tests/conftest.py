@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from pipelines.core import stores
+from pipelines.core.geometry import BevGrid
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -61,3 +62,20 @@ def wrap_angle(a: np.ndarray) -> np.ndarray:
     """Angles -> (-pi, pi]."""
     a = np.asarray(a, dtype=np.float64)
     return np.pi - np.mod(np.pi - a, 2 * np.pi)
+
+
+def bilinear_reference(prev: np.ndarray, m: np.ndarray, grid: BevGrid) -> np.ndarray:
+    """Previous map ``[C, H, W]`` seen from the current frame: each current cell centre is carried to the previous
+    frame by ``m`` (bev_prev <- bev_curr, z = 0) and the four surrounding previous cell centres are blended."""
+    xy = grid.centres()  # H x W x 2
+    p = np.einsum("ij,hwj->hwi", m[:2, :2], xy) + m[:2, 3]
+    u, v = (p[..., 0] - grid.x_min) / grid.cell - 0.5, (p[..., 1] - grid.y_min) / grid.cell - 0.5
+    j0, i0 = np.floor(u).astype(int), np.floor(v).astype(int)
+    out = np.zeros_like(prev, dtype=np.float64)
+    for di in (0, 1):
+        for dj in (0, 1):
+            i, j = i0 + di, j0 + dj
+            w = (1 - np.abs(u - j)) * (1 - np.abs(v - i))
+            ok = (i >= 0) & (i < grid.ny) & (j >= 0) & (j < grid.nx)
+            out += np.where(ok, w, 0.0) * prev[:, np.clip(i, 0, grid.ny - 1), np.clip(j, 0, grid.nx - 1)]
+    return out

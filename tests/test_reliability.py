@@ -24,6 +24,8 @@ from pipelines.core import stores
 from pipelines.core.checkpoint import load_checkpoint, save_checkpoint
 from pipelines.core.config import config_to_toml, load_config
 from pipelines.core.contract import StageRun
+from pipelines.core.geometry import BevGrid
+from pipelines.data.volumes import HistoryReader
 from pipelines.stages.costvolume import costvolume
 from pipelines.stages.features import features
 from pipelines.stages.ingest import ingest
@@ -338,7 +340,8 @@ def test_scenes_of_one_frame_run_through_every_stage(w, tmp_path):
         assert proc.returncode == 0, (args[0], proc.stderr)
     cv = stores.open_store(p["cv"])
     assert cv["history"][:].tolist() == [0, 0] and not cv["ages"][:].any()
-    volume = np.asarray(cv["volume"][:])
+    grid = BevGrid(**cv.attrs["grid"])
+    volume = np.stack([HistoryReader(cv, grid).volume(row).numpy() for row in range(2)])  # the frames layout
     for slot in (1, 2):  # the frame itself, through the identity warp (float16)
         np.testing.assert_allclose(volume[:, slot], volume[:, 0], atol=2e-3)
     assert (Path(p["eval"]) / "metrics_summary.json").is_file()

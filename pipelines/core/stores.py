@@ -191,13 +191,14 @@ def put(group: zarr.Group, name: str, data: np.ndarray, chunk_rows: int = 1) -> 
 
 
 def empty(group: zarr.Group, name: str, shape: tuple[int, ...], dtype: object, chunk_rows: int = 1,
-          fill_value: object = None) -> zarr.Array:
-    """Create an array to be filled row by row (one chunk per ``chunk_rows`` rows)."""
+          fill_value: object = None, *, compressors: object = _COMPRESSOR) -> zarr.Array:
+    """Create an array to be filled row by row (one chunk per ``chunk_rows`` rows), compressed by ``compressors``
+    (zstd level 3 unless told; ``None``: stored raw)."""
     shape = tuple(int(s) for s in shape)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", category=UserWarning)
         return group.create_array(name, shape=shape, dtype=dtype, chunks=_chunks(shape, chunk_rows),
-                                  compressors=_COMPRESSOR, fill_value=fill_value, overwrite=True)
+                                  compressors=compressors, fill_value=fill_value, overwrite=True)
 
 
 def put_ragged(group: zarr.Group, name: str, pieces: list[np.ndarray], trailing: tuple[int, ...] = (),

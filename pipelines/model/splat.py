@@ -19,7 +19,9 @@ pattern. No ``points x C`` tensor is ever built. :func:`splat_naive` is the mate
 """
 from __future__ import annotations
 
+import functools
 import warnings
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import torch
@@ -96,19 +98,24 @@ class SplatPlan:
     """Precomputed frustum -> BEV ranks for one batch geometry (BEVPool-v2 "rank" tensors).
 
     Kept frustum points are sorted by (cell, pixel); points of one pixel that share a cell form a *pair*,
-    one entry of the sparse ``cells x pixels`` matrix.
+    one entry of the sparse ``cells x pixels`` matrix. The transposed layout (``pixels x cells``, for the
+    backward only) is built on first use and kept.
     """
 
     point_depth: Tensor    # [P] flat index of each kept point into depth probs [B, N, D, h, w]
     point_pair: Tensor     # [P] index of the point's (cell, pixel) pair, non-decreasing
     crow: Tensor           # [cells + 1] CSR row pointers of S (rows = B * ny * nx cells)
     col: Tensor            # [U] pixel of each pair (flat into [B, N, h, w])
-    crow_t: Tensor         # [pixels + 1] CSR row pointers of S^T
-    col_t: Tensor          # [U] cell of each pair in S^T order
-    perm_t: Tensor         # [U] pair index of each S^T entry
+    rows: Tensor           # [U] cell of each pair (non-decreasing)
     n_cells: int
     n_pixels: int
     bev_shape: tuple[int, int, int]   # (B, ny, nx)
+
+    @functools.cached_property
+    def transposed(self) -> tuple[Tensor, Tensor, Tensor]:
+        """``S^T`` in CSR: row pointers ``[pixels + 1]``, cell ``[U]`` and pair index ``[U]`` of each entry."""
+        _, perm_t = torch.sort(self.col * self.n_cells + self.rows)
+        return _csr_pointers(self.col[perm_t], self.n_pixels), self.rows[perm_t], perm_t
 
 
 def _csr_pointers(rows: Tensor, n_rows: int) -> Tensor:
@@ -130,13 +137,45 @@ def plan_splat(cam2bev: Tensor, intrinsics: Tensor, img_aug: Tensor, *, image_si
     key, order = torch.sort(cell * n_pixels + camera * (h * w) + pix_in_cam)
     pair_key, point_pair = torch.unique_consecutive(key, return_inverse=True)
     rows, cols = pair_key // n_pixels, pair_key % n_pixels
-    _, perm_t = torch.sort(cols * (b * cells_per_map) + rows)
-    return SplatPlan(
-        point_depth=point_depth[order], point_pair=point_pair,
-        crow=_csr_pointers(rows, b * cells_per_map), col=cols,
-        crow_t=_csr_pointers(cols[perm_t], n_pixels), col_t=rows[perm_t], perm_t=perm_t,
-        n_cells=b * cells_per_map, n_pixels=n_pixels, bev_shape=(b, grid.ny, grid.nx),
-    )
+    return SplatPlan(point_depth=point_depth[order], point_pair=point_pair, crow=_csr_pointers(rows, b * cells_per_map),
+                     col=cols, rows=rows, n_cells=b * cells_per_map, n_pixels=n_pixels,
+                     bev_shape=(b, grid.ny, grid.nx))
+
+
+def geometry_key(*arrays: Tensor, **sizes: object) -> tuple:
+    """Hashable, exact key of a splat geometry: the bytes of each tensor (with its dtype, shape and device) and the
+    sizes, bins and grid."""
+    parts = tuple((str(a.dtype), tuple(a.shape), str(a.device), a.detach().cpu().numpy().tobytes()) for a in arrays)
+    return parts + tuple(sorted((k, repr(v)) for k, v in sizes.items()))
+
+
+class SplatPlanCache:
+    """:func:`plan_splat`, remembered: the last ``size`` plans, keyed exactly on (cam2bev, intrinsics, image
+    transform, image and feature size, depth bins, grid, z range); a plan is rebuilt only for a geometry not seen.
+
+    ``hits`` / ``misses`` count the calls. Exact: a geometry differing in any bit gets its own plan.
+    """
+
+    def __init__(self, size: int = 4):
+        self.size, self.hits, self.misses = size, 0, 0
+        self._plans: OrderedDict[tuple, SplatPlan] = OrderedDict()
+
+    def __call__(self, cam2bev: Tensor, intrinsics: Tensor, img_aug: Tensor, *, image_size: tuple[int, int],
+                 feat_size: tuple[int, int], depths: Tensor, grid: BevGrid,
+                 z_range: tuple[float, float]) -> SplatPlan:
+        """The plan of :func:`plan_splat` for this geometry (``[B, N, ...]`` inputs), from the cache when seen."""
+        key = geometry_key(cam2bev, intrinsics, img_aug, depths, image_size=tuple(image_size),
+                           feat_size=tuple(feat_size), grid=grid, z_range=tuple(z_range))
+        if key in self._plans:
+            self.hits += 1
+            self._plans.move_to_end(key)
+            return self._plans[key]
+        self.misses += 1
+        self._plans[key] = plan_splat(cam2bev, intrinsics, img_aug, image_size=image_size, feat_size=feat_size,
+                                      depths=depths, grid=grid, z_range=z_range)
+        while len(self._plans) > self.size:
+            self._plans.popitem(last=False)
+        return self._plans[key]
 
 
 # ----------------------------------------------------------------------------- splat
@@ -163,7 +202,8 @@ class _SparseSplat(torch.autograd.Function):
         grad_out = grad_out.contiguous()
         grad_depth = grad_context = None
         if ctx.needs_input_grad[1]:
-            s_t = _csr(plan.crow_t, plan.col_t, pair_vals[plan.perm_t], (plan.n_pixels, plan.n_cells))
+            crow_t, col_t, perm_t = plan.transposed
+            s_t = _csr(crow_t, col_t, pair_vals[perm_t], (plan.n_pixels, plan.n_cells))
             grad_context = s_t @ grad_out
         if ctx.needs_input_grad[0]:
             pattern = _csr(plan.crow, plan.col, torch.ones_like(pair_vals), (plan.n_cells, plan.n_pixels))

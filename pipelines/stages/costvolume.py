@@ -4,21 +4,24 @@ Inputs: ``features.zarr`` (per frame and camera: context ``C x h x w`` and depth
 at stride 16, plus the test-time image transform ``ida``), ``ingest.zarr`` (LIDAR_TOP ego poses, camera
 calibration, scene boundaries) and the encoder checkpoint (the per-frame BEV layers, ``bev_layers.*``).
 
-- Per frame: lift-splat context x depth into the BEV grid (:mod:`pipelines.model.splat`) and apply the encoder's
-  :class:`pipelines.model.bev.FrameBevLayers` -> map ``C x H x W`` (float32), computed once per frame.
-- Per sample (row ``r`` of a scene starting at row ``s``): slot ``j`` (0..T) holds the map of row
-  ``max(r - j, s)`` warped into ``r``'s BEV frame by ``bev_prev <- bev_curr = inv(ego2global_prev) @
-  ego2global_curr`` (:func:`warp_bev`), with age ``(t_r - t_prev) / 1e6`` seconds. So at a scene start the
-  missing slots repeat the scene's first frame with its true age (the reference behaviour); scenes never mix.
+- Per frame: lift-splat context x depth into the BEV grid (:mod:`pipelines.model.splat`, the plan cached per
+  geometry) and apply the encoder's :class:`pipelines.model.bev.FrameBevLayers` -> map ``C x H x W``, rounded to
+  float16, computed once per frame.
+- Per sample: the history schedule, ages and warps of :mod:`pipelines.data.history` (slot ``j`` of row ``r`` in a
+  scene starting at ``s`` shows row ``max(r - j, s)``; scenes never mix).
 
-Store (stage ``"costvolume"``, zstd): ``volume [N, T+1, C, H, W]`` float16 and ``done [N]`` bool, one chunk per
-sample (shards write disjoint chunks); ``ages [N, T+1]`` float32 (slot 0 = 0), ``history [N]`` int32 (real history
-frames, ``min(r - s, T)``) and ``rows [N]`` int64 (ingest rows), written whole when the store is created; attributes
-``frames``, ``grid``, ``C``, ``upstream`` {features, ingest, encoder}, ``config``, and ``complete`` (last) +
-``fingerprint``.
+Two layouts (``--layout``; attribute ``layout``), one chunk per row, zstd; both hold ``ages [N, T+1]`` float32,
+``history [N]`` int32, ``rows [N]`` int64 (written whole when the store is created) and ``done [N]`` bool:
 
-Scenes are processed one at a time through a ring buffer of the last T+1 maps, so memory does not grow with
-the dataset. Rows marked done are skipped on resume (a partly done scene recomputes its maps from its start).
+- ``frames`` (default): ``maps [N, C, H, W]`` float16 (each keyframe's map once), ``slots [N, T+1]`` int64 and
+  ``transforms [N, T, 4, 4]`` float64 (bev_slot <- bev_row). The volume is assembled on read
+  (:class:`pipelines.data.volumes.HistoryReader`), bit-identical to the dense one. ~1/(T+1) of the dense size.
+- ``dense``: ``volume [N, T+1, C, H, W]`` float16, assembled here.
+
+Attributes: ``frames``, ``layout``, ``grid``, ``C``, ``upstream`` {features, ingest, encoder}, ``config``, and
+``complete`` (last) + ``fingerprint``. Rows marked done are skipped on resume: the frames layout lifts only those
+rows; the dense one goes through a scene's frames from its start with a ring of the last T+1 maps, so memory does
+not grow with the dataset.
 """
 from __future__ import annotations
 
@@ -32,7 +35,6 @@ from typing import Iterator
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 import zarr
 from torch import Tensor
 
@@ -40,9 +42,10 @@ from pipelines.core import stores
 from pipelines.core.config import Config, config_from_dict, config_to_dict
 from pipelines.core.contract import StageError, StageRun
 from pipelines.core.distributed import shard_scenes
-from pipelines.core.geometry import BevGrid, invert_transform
+from pipelines.core.geometry import BevGrid
+from pipelines.data.history import assemble_volume, history_counts, history_slots, slot_ages, slot_transforms
 from pipelines.model.bev import FrameBevLayers
-from pipelines.model.splat import depth_bin_centres, plan_splat, splat
+from pipelines.model.splat import SplatPlan, SplatPlanCache, depth_bin_centres, splat
 from pipelines.stages.common import (
     claim_shared_output,
     data_shard,
@@ -56,71 +59,9 @@ STAGE = "costvolume"
 PREFIX = "bev_layers."
 FRAME_BATCH = 4                                      # frames lifted together (one splat plan, one forward)
 WRITERS = max(1, min(8, (os.cpu_count() or 2) // 2))  # threads compressing + writing volumes (zstd drops the GIL)
-
-
-# ----------------------------------------------------------------------------- the history schedule
-def scene_first_rows(scene_start: np.ndarray) -> np.ndarray:
-    """Row of each row's scene start ``[N]`` (int64) from the start-of-scene flags ``[N]``."""
-    rows = np.arange(len(scene_start), dtype=np.int64)
-    return np.maximum.accumulate(np.where(scene_start, rows, 0))
-
-
-def history_slots(scene_start: np.ndarray, frames: int) -> np.ndarray:
-    """Ingest row shown in each slot ``[N, T+1]``: slot ``j`` of row ``r`` is ``max(r - j, scene start)``."""
-    rows = np.arange(len(scene_start), dtype=np.int64)
-    return np.maximum(rows[:, None] - np.arange(frames + 1), scene_first_rows(scene_start)[:, None])
-
-
-def history_counts(scene_start: np.ndarray, frames: int) -> np.ndarray:
-    """Real history frames per row ``[N]`` (int32): ``min(r - scene start, T)``."""
-    rows = np.arange(len(scene_start), dtype=np.int64)
-    return np.minimum(rows - scene_first_rows(scene_start), frames).astype(np.int32)
-
-
-def slot_ages(timestamp: np.ndarray, slots: np.ndarray) -> np.ndarray:
-    """Age of every slot in seconds ``[N, T+1]`` (float32) from timestamps ``[N]`` (us) and slots ``[N, T+1]``."""
-    t = np.asarray(timestamp, dtype=np.int64)
-    return ((t[slots[:, :1]] - t[slots]) / 1e6).astype(np.float32)
-
-
-def prev_from_curr(ego2global_prev: np.ndarray, ego2global_curr: np.ndarray) -> np.ndarray:
-    """``bev_prev <- bev_curr`` ``[..., 4, 4]`` = ``inv(ego2global_prev) @ ego2global_curr`` (LIDAR_TOP poses)."""
-    return invert_transform(ego2global_prev) @ np.asarray(ego2global_curr, dtype=np.float64)
-
-
-# ----------------------------------------------------------------------------- warping
-def normalised_from_metres(grid: BevGrid) -> np.ndarray:
-    """``3 x 3`` map from BEV metres (x, y, 1) to grid_sample coordinates (align_corners=False).
-
-    ``gx = 2 u / W - 1`` with ``u = (x - x_min) / cell`` (:class:`BevGrid`), likewise ``gy`` from y and H.
-    """
-    sx, sy = 2.0 / (grid.nx * grid.cell), 2.0 / (grid.ny * grid.cell)
-    return np.array([[sx, 0.0, -sx * grid.x_min - 1.0], [0.0, sy, -sy * grid.y_min - 1.0], [0.0, 0.0, 1.0]])
-
-
-def sampling_affine(bev_prev_from_curr: np.ndarray, grid: BevGrid) -> np.ndarray:
-    """Per map ``[B, 2, 3]``: current-frame grid coordinates -> previous-frame grid coordinates.
-
-    The 4x4 transforms ``[B, 4, 4]`` act on the z = 0 plane of the (z-collapsed) BEV map.
-    """
-    m = np.asarray(bev_prev_from_curr, dtype=np.float64)
-    planar = np.zeros(m.shape[:-2] + (3, 3))
-    planar[..., :2, :2], planar[..., :2, 2], planar[..., 2, 2] = m[..., :2, :2], m[..., :2, 3], 1.0
-    norm = normalised_from_metres(grid)
-    return (norm @ planar @ np.linalg.inv(norm))[..., :2, :]
-
-
-def warp_bev(maps: Tensor, bev_prev_from_curr: np.ndarray | Tensor, grid: BevGrid) -> Tensor:
-    """Resample previous-frame maps ``[B, C, H, W]`` into the current BEV frame -> ``[B, C, H, W]``.
-
-    ``bev_prev_from_curr`` ``[B, 4, 4]`` maps current BEV-frame points to the previous frame; every output cell
-    centre is carried there and the previous map is sampled bilinearly (zeros outside, align_corners=False).
-    """
-    m = bev_prev_from_curr.detach().cpu().double().numpy() if isinstance(bev_prev_from_curr, Tensor) \
-        else bev_prev_from_curr
-    theta = torch.as_tensor(sampling_affine(m, grid), dtype=maps.dtype, device=maps.device)  # B x 2 x 3
-    coords = F.affine_grid(theta, list(maps.shape), align_corners=False)  # B x H x W x 2 (gx, gy)
-    return F.grid_sample(maps, coords, mode="bilinear", padding_mode="zeros", align_corners=False)
+LAYOUTS = ("frames", "dense")
+DEFAULT_LAYOUT = "frames"                            # README "costvolume-T.zarr": why
+CODEC = zarr.codecs.ZstdCodec(level=1)  # maps / volumes: level 3 packs them no smaller, slower (bench_costvolume)
 
 
 # ----------------------------------------------------------------------------- per-frame maps
@@ -141,7 +82,11 @@ def load_bev_layers(ckpt: dict, checkpoint: Path) -> tuple[FrameBevLayers, Confi
 
 @dataclasses.dataclass(frozen=True)
 class FrameLifter:
-    """Splat + per-frame BEV layers for batches of frames (geometry from the stores, weights from the encoder)."""
+    """Splat + per-frame BEV layers for batches of frames (geometry from the stores, weights from the encoder).
+
+    Each frame's splat plan comes from ``plans`` (:class:`pipelines.model.splat.SplatPlanCache`): built once per
+    distinct geometry (calibration, image transform, sizes, bins, grid), so a rig whose geometry repeats reuses it.
+    """
 
     layers: FrameBevLayers
     grid: BevGrid
@@ -150,6 +95,7 @@ class FrameLifter:
     image_size: tuple[int, int]     # network input (H_in, W_in)
     feature_hw: tuple[int, int]     # (h, w), stride 16
     device: torch.device
+    plans: SplatPlanCache = dataclasses.field(default_factory=SplatPlanCache)
 
     @torch.inference_mode()
     def __call__(self, context: np.ndarray, depth: np.ndarray, cam2bev: np.ndarray, intrinsic: np.ndarray,
@@ -157,10 +103,15 @@ class FrameLifter:
         """Context ``[B, N, C, h, w]``, depth probs ``[B, N, D, h, w]``, cam2bev ``[B, N, 4, 4]``, intrinsics and
         ida ``[B, N, 3, 3]`` -> BEV maps ``[B, C, H, W]`` float32 (on ``device``)."""
         as_t = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float32), device=self.device)  # noqa: E731
-        plan = plan_splat(as_t(cam2bev), as_t(intrinsic), as_t(ida), image_size=self.image_size,
-                          feat_size=self.feature_hw, depths=self.depths,
-                          grid=self.grid, z_range=self.z_range)
-        return self.layers(splat(as_t(depth), as_t(context), plan))
+        bev = [splat(as_t(depth[i:i + 1]), as_t(context[i:i + 1]), self.plan(cam2bev[i], intrinsic[i], ida[i]))
+               for i in range(len(context))]  # B x (1 x C x H x W)
+        return self.layers(torch.cat(bev))
+
+    def plan(self, cam2bev: np.ndarray, intrinsic: np.ndarray, ida: np.ndarray) -> SplatPlan:
+        """The splat plan of one frame: cam2bev ``[N, 4, 4]``, intrinsics and ida ``[N, 3, 3]``."""
+        as_t = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float32)[None], device=self.device)  # noqa: E731
+        return self.plans(as_t(cam2bev), as_t(intrinsic), as_t(ida), image_size=self.image_size,
+                          feat_size=self.feature_hw, depths=self.depths, grid=self.grid, z_range=self.z_range)
 
 
 def make_lifter(layers: FrameBevLayers, cfg: Config, features: zarr.Group, device: torch.device) -> FrameLifter:
@@ -195,46 +146,74 @@ def read_rows(group: zarr.Group, name: str, start: int, stop: int, rerun: str) -
                          f"{str(e).splitlines()[0] if str(e) else 'corrupt chunk'}); rerun `{rerun}`") from None
 
 
-# ----------------------------------------------------------------------------- volumes
-def assemble_volume(ring: deque, history: int, frames: int, transforms: np.ndarray, grid: BevGrid) -> Tensor:
-    """One sample's ``[T+1, C, H, W]`` from the ring (oldest .. current maps ``[C, H, W]``).
+# ----------------------------------------------------------------------------- the schedule
+@dataclasses.dataclass(frozen=True)
+class Schedule:
+    """The history of every ingest row (:mod:`pipelines.data.history`)."""
 
-    Slot ``j`` warps ``ring[-1 - min(j, history)]`` by ``transforms[j - 1]`` (``[T, 4, 4]`` bev_prev <- bev_curr);
-    slots past the real history repeat the last warped one (the scene's first frame).
-    """
-    current = ring[-1]
-    if frames == 0:
-        return current[None]
-    n = max(history, 1)
-    prev = torch.stack([ring[-1 - min(j, history)] for j in range(1, n + 1)])  # n x C x H x W
-    warped = warp_bev(prev, transforms[:n], grid)
-    return torch.cat([current[None], warped, warped[-1:].expand(frames - n, *warped.shape[1:])])
+    slots: np.ndarray       # [N, T+1] int64 ingest row shown in each slot
+    history: np.ndarray     # [N] int32 real history frames
+    ages: np.ndarray        # [N, T+1] float32 seconds
+    transforms: np.ndarray  # [N, T, 4, 4] float64 bev_slot <- bev_row of slots 1..T
+
+    @property
+    def frames(self) -> int:
+        return self.slots.shape[1] - 1
 
 
-def scene_volumes(maps: Iterator[Tensor], rows: range, todo: np.ndarray, *, slots: np.ndarray, history: np.ndarray,
-                  ego2global: np.ndarray, grid: BevGrid, run: StageRun) -> Iterator[tuple[int, np.ndarray]]:
-    """``(row, volume [T+1, C, H, W] float16)`` for the rows of one scene (``rows``) flagged in ``todo`` ``[N]``.
+def make_schedule(ingest: zarr.Group, frames: int) -> Schedule:
+    """The :class:`Schedule` of an ingest store's rows for T = ``frames``."""
+    s = ingest["samples"]
+    scene_start, timestamp = np.asarray(s["scene_start"][:]), np.asarray(s["timestamp"][:])
+    slots = history_slots(scene_start, frames)
+    return Schedule(slots, history_counts(scene_start, frames), slot_ages(timestamp, slots),
+                    slot_transforms(np.asarray(s["lidar_ego2global"][:]), slots))
 
-    ``maps`` yields each row's map once, in order; a ring buffer keeps the last T+1 of them. ``slots`` ``[N, T+1]``
-    and ``history`` ``[N]`` are the schedule (:func:`history_slots`), ``ego2global`` ``[len(rows), 4, 4]`` the
-    scene's LIDAR_TOP poses.
-    """
-    frames = slots.shape[1] - 1
-    ring: deque = deque(maxlen=frames + 1)
+
+# ----------------------------------------------------------------------------- what is written per row
+def scene_volumes(maps: Iterator[Tensor], rows: range, todo: np.ndarray, schedule: Schedule, grid: BevGrid,
+                  run: StageRun) -> Iterator[tuple[int, np.ndarray]]:
+    """Dense layout: ``(row, volume [T+1, C, H, W] float16)`` for the rows of one scene (``rows``) flagged in
+    ``todo`` ``[N]``. ``maps`` yields each row's map once, in order; a ring keeps the last T+1 (float16, as stored)."""
+    ring: deque = deque(maxlen=schedule.frames + 1)
     for row, bev in zip(rows, maps):
-        ring.append(bev)
+        ring.append(bev.to(torch.float16))
         if not todo[row]:
             continue
         with run.phase("warp"):
-            transforms = prev_from_curr(ego2global[slots[row, 1:] - rows.start], ego2global[row - rows.start])
-            volume = assemble_volume(ring, int(history[row]), frames, transforms, grid)
-            out = volume.to(torch.float16).cpu().numpy()
+            volume = assemble_volume(ring, int(schedule.history[row]), schedule.frames, schedule.transforms[row], grid)
+            out = volume.cpu().numpy()
         yield row, out
 
 
-def write_sample(group: zarr.Group, row: int, volume: np.ndarray) -> None:
-    """Write one sample's volume chunk, then flag the row done."""
-    group["volume"][row] = volume
+def dense_items(lifter: FrameLifter, features: zarr.Group, ingest: zarr.Group, bounds: np.ndarray, todo: np.ndarray,
+                schedule: Schedule, run: StageRun) -> Iterator[tuple[int, np.ndarray]]:
+    """``(row, volume)`` for every row flagged in ``todo``, scene by scene; scenes with nothing to do are skipped,
+    a scene with something to do is lifted from its start (so its frame batches never depend on what is done)."""
+    for start, stop in bounds:
+        if todo[start:stop].any():
+            maps = scene_maps(lifter, features, ingest, start, stop, run)
+            yield from scene_volumes(maps, range(start, stop), todo, schedule, lifter.grid, run)
+
+
+def frame_items(lifter: FrameLifter, features: zarr.Group, ingest: zarr.Group, todo: np.ndarray,
+                run: StageRun) -> Iterator[tuple[int, np.ndarray]]:
+    """Frames layout: ``(row, map [C, H, W] float16)`` for every row flagged in ``todo`` ``[N]`` (only those are
+    lifted: a row's map depends on its own frame alone)."""
+    for start, stop in true_runs(todo):
+        for row, bev in zip(range(start, stop), scene_maps(lifter, features, ingest, start, stop, run)):
+            yield row, bev.to(torch.float16).cpu().numpy()
+
+
+def true_runs(flags: np.ndarray) -> list[tuple[int, int]]:
+    """``[start, stop)`` of every run of True in ``flags`` ``[N]``."""
+    edges = np.diff(np.concatenate([[0], flags.astype(np.int8), [0]]))
+    return list(zip(np.flatnonzero(edges == 1).tolist(), np.flatnonzero(edges == -1).tolist()))
+
+
+def write_row(group: zarr.Group, name: str, row: int, data: np.ndarray) -> None:
+    """Write one row's chunk of ``group[name]``, then flag the row done."""
+    group[name][row] = data
     stores.mark_done(group, [row])
 
 
@@ -307,31 +286,45 @@ def upstream_record(features: zarr.Group, ingest: zarr.Group, enc_fp: str) -> di
             "encoder": {"fingerprint": enc_fp}}
 
 
-def create_volume_store(out: str, n: int, frames: int, cfg: Config, upstream: dict, scene_start: np.ndarray,
-                        timestamp: np.ndarray) -> zarr.Group:
-    """The empty output store with its schedule arrays (rows, history, ages) written, ``complete = False``."""
-    grid, c = cfg.grid, cfg.model.context_channels
-    group = stores.create_store(out, STAGE, config_to_dict(cfg), upstream, frames=frames,
+def create_volume_store(out: str, frames: int, cfg: Config, upstream: dict, schedule: Schedule,
+                        layout: str) -> zarr.Group:
+    """The empty output store of ``layout`` with its schedule arrays written, ``complete = False``."""
+    grid, c, n = cfg.grid, cfg.model.context_channels, len(schedule.history)
+    group = stores.create_store(out, STAGE, config_to_dict(cfg), upstream, frames=frames, layout=layout,
                                 grid=config_to_dict(cfg.grid), C=c, num_samples=n)
-    stores.empty(group, "volume", (n, frames + 1, c, grid.ny, grid.nx), np.float16, fill_value=0)
-    stores.put(group, "ages", slot_ages(timestamp, history_slots(scene_start, frames)), chunk_rows=n)
-    stores.put(group, "history", history_counts(scene_start, frames), chunk_rows=n)
+    if layout == "dense":
+        stores.empty(group, "volume", (n, frames + 1, c, grid.ny, grid.nx), np.float16, fill_value=0,
+                     compressors=CODEC)
+    else:
+        stores.empty(group, "maps", (n, c, grid.ny, grid.nx), np.float16, fill_value=0, compressors=CODEC)
+        stores.put(group, "slots", schedule.slots, chunk_rows=n)
+        stores.put(group, "transforms", schedule.transforms, chunk_rows=n)
+    stores.put(group, "ages", schedule.ages, chunk_rows=n)
+    stores.put(group, "history", schedule.history, chunk_rows=n)
     stores.put(group, "rows", np.arange(n, dtype=np.int64), chunk_rows=n)
     stores.empty(group, "done", (n,), bool, fill_value=False)
     return group
 
 
-def reopen_volume_store(out: str, frames: int, cfg: Config, upstream: dict) -> zarr.Group:
-    """The interrupted output store, refused unless it was started with the same frames, inputs and config."""
+def reopen_volume_store(out: str, frames: int, cfg: Config, upstream: dict, layout: str) -> zarr.Group:
+    """The interrupted output store, refused unless it was started with the same frames, layout, inputs and
+    config."""
     group = stores.open_store(out, mode="r+")
     a = group.attrs
     same = {"stage": (a.get("stage"), STAGE), "frames": (a.get("frames"), frames),
-            "config": (a.get("config"), config_to_dict(cfg)), "upstream": (a.get("upstream"), upstream)}
+            "layout": (store_layout(group), layout), "config": (a.get("config"), config_to_dict(cfg)),
+            "upstream": (a.get("upstream"), upstream)}
     for key, (have, want) in same.items():
         if have != want:
-            raise StageError(f"{out}: cannot resume or join: its {key} differs from this run's; rerun "
-                             f"`sfcli costvolume --frames {frames} --overwrite` (shards: remove the store first)")
+            raise StageError(f"{out}: cannot resume or join: its {key} differs from this run's ({have!r}, this run: "
+                             f"{want!r}); rerun `sfcli costvolume --frames {frames} --layout {layout} --overwrite` "
+                             f"(shards: remove the store first)")
     return group
+
+
+def store_layout(group: zarr.Group) -> str:
+    """A costvolume store's layout (stores written before layouts existed are dense)."""
+    return str(group.attrs.get("layout", "dense"))
 
 
 def finalize_costvolume(out: str) -> str:
@@ -341,40 +334,49 @@ def finalize_costvolume(out: str) -> str:
     if not done.all():
         raise StageError(f"{out}: {int((~done).sum())} of {len(done)} samples are not written yet; "
                          f"run the remaining `sfcli costvolume --shard i/n --resume` shards first")
-    return stores.finalize(group, {"frames": int(group.attrs["frames"]), "num_samples": len(done)})
+    return stores.finalize(group, {"frames": int(group.attrs["frames"]), "layout": store_layout(group),
+                                   "num_samples": len(done)})
 
 
 # ----------------------------------------------------------------------------- the stage
 def run_costvolume(features: str, ingest: str, checkpoint: Path, frames: int, out: str, *, cfg: Config, run: StageRun,
-                   mode: str, shard: tuple[int, int] = (0, 1), device: str = "auto",
+                   mode: str, shard: tuple[int, int] = (0, 1), device: str = "auto", layout: str = DEFAULT_LAYOUT,
                    encoder: dict | None = None) -> dict:
-    """Write ``out``: per ingest row, the ``[T+1, C, H, W]`` history volume (T = ``frames``) and its ages.
+    """Write ``out``: per ingest row its history (T = ``frames``) in ``layout`` ("frames": the row's map once plus
+    its slots and warps; "dense": the assembled ``[T+1, C, H, W]`` volume), and its ages.
 
     ``mode`` is a :func:`pipelines.core.stores.open_output` mode. ``shard = (i, n)`` processes only the scenes with
     ordinal ``% n == i``; the store is marked complete by whichever process finds every row done after its own
     (:func:`finalize_costvolume`). ``encoder``: the checkpoint already loaded (else it is loaded and checked here).
     Returns counts and speeds.
     """
-    if frames < 0:
-        raise StageError(f"--frames {frames}: must be 0 or more")
+    check_arguments(frames, layout)
     encoder = encoder or load_stage_checkpoint(Path(checkpoint), "encoder", "sfcli train --stage encoder")
     feat, ing, layers, enc_fp = open_inputs(features, ingest, encoder, Path(checkpoint), cfg)
-    bounds = scene_bounds(ing, ingest)
-    s = ing["samples"]
-    scene_start, timestamp = np.asarray(s["scene_start"][:]), np.asarray(s["timestamp"][:])
-    n, upstream = len(scene_start), upstream_record(feat, ing, enc_fp)
+    bounds, schedule = scene_bounds(ing, ingest), make_schedule(ing, frames)
+    n, upstream = len(schedule.history), upstream_record(feat, ing, enc_fp)
     mine = shard_rows(bounds, n, shard)
-    group = stores.open_output(out, mode, lambda loc: create_volume_store(loc, n, frames, cfg, upstream, scene_start,
-                                                                        timestamp),
-                               lambda: reopen_volume_store(out, frames, cfg, upstream), shard[0])
+    group = stores.open_output(out, mode, lambda loc: create_volume_store(loc, frames, cfg, upstream, schedule, layout),
+                               lambda: reopen_volume_store(out, frames, cfg, upstream, layout), shard[0])
     todo = mine & ~stores.rows_done(group)
-    say_size(run, n, frames, cfg, int(todo.sum()))
+    say_size(run, n, frames, cfg, int(todo.sum()), layout)
     lifter = make_lifter(layers, cfg, feat, pick_device(device))
+    items = dense_items(lifter, feat, ing, bounds, todo, schedule, run) if layout == "dense" \
+        else frame_items(lifter, feat, ing, todo, run)
     t0 = time.perf_counter()
-    written = write_volumes(group, volumes(lifter, feat, ing, bounds, todo, frames, run), int(todo.sum()), run)
+    written = write_rows(group, "volume" if layout == "dense" else "maps", items, int(todo.sum()), run)
     wall = time.perf_counter() - t0
     stores.close_output(out, mode, lambda: finalize_costvolume(out), shard, run.say)
-    return report(run, stores.open_store(out), written, frames, wall)
+    return {**report(run, stores.open_store(out), written, frames, wall),
+            "splat_plans": {"built": lifter.plans.misses, "reused": lifter.plans.hits}}
+
+
+def check_arguments(frames: int, layout: str) -> None:
+    """Refuse a negative T or an unknown layout."""
+    if frames < 0:
+        raise StageError(f"--frames {frames}: must be 0 or more")
+    if layout not in LAYOUTS:
+        raise StageError(f"--layout {layout}: must be one of {', '.join(LAYOUTS)}")
 
 
 def shard_rows(bounds: np.ndarray, n: int, shard: tuple[int, int]) -> np.ndarray:
@@ -386,41 +388,33 @@ def shard_rows(bounds: np.ndarray, n: int, shard: tuple[int, int]) -> np.ndarray
     return mine
 
 
-def say_size(run: StageRun, n: int, frames: int, cfg: Config, todo: int) -> None:
-    """Print the uncompressed size of the store (``costvolume: 320 samples x 17.8 MB = 5.7 GB``; run.say adds the
-    stage name)."""
+def sample_bytes(frames: int, cfg: Config, layout: str) -> int:
+    """Uncompressed bytes stored per sample: one map (frames) or T+1 of them (dense), float16."""
     grid = cfg.grid
-    mb = (frames + 1) * cfg.model.context_channels * grid.ny * grid.nx * 2 / 1e6
-    run.say(f"{n} samples x {mb:.1f} MB = {n * mb / 1e3:.1f} GB"
+    return (frames + 1 if layout == "dense" else 1) * cfg.model.context_channels * grid.ny * grid.nx * 2
+
+
+def say_size(run: StageRun, n: int, frames: int, cfg: Config, todo: int, layout: str) -> None:
+    """Print the uncompressed size of the store (``costvolume: 320 samples x 2.6 MB = 0.8 GB (frames layout)``;
+    run.say adds the stage name)."""
+    mb = sample_bytes(frames, cfg, layout) / 1e6
+    run.say(f"{n} samples x {mb:.1f} MB = {n * mb / 1e3:.1f} GB ({layout} layout)"
             + (f" ({todo} to write)" if todo != n else ""))
 
 
-def volumes(lifter: FrameLifter, features: zarr.Group, ingest: zarr.Group, bounds: np.ndarray, todo: np.ndarray,
-            frames: int, run: StageRun) -> Iterator[tuple[int, np.ndarray]]:
-    """``(row, volume)`` for every row flagged in ``todo``, scene by scene; scenes with nothing to do are skipped,
-    a scene with something to do is lifted from its start (so its frame batches never depend on what is done)."""
-    scene_start = np.asarray(ingest["samples/scene_start"][:])
-    slots, history = history_slots(scene_start, frames), history_counts(scene_start, frames)
-    for start, stop in bounds:
-        if not todo[start:stop].any():
-            continue
-        ego2global = np.asarray(ingest["samples/lidar_ego2global"][start:stop])
-        maps = scene_maps(lifter, features, ingest, start, stop, run)
-        yield from scene_volumes(maps, range(start, stop), todo, slots=slots, history=history, ego2global=ego2global,
-                                 grid=lifter.grid, run=run)
-
-
-def write_volumes(group: zarr.Group, items: Iterator[tuple[int, np.ndarray]], total: int, run: StageRun) -> int:
-    """Write ``(row, volume)`` items through ``WRITERS`` background threads (compression overlaps the next samples'
-    compute; at most ``WRITERS + 1`` volumes pending); returns the number written. A failed write is raised here."""
+def write_rows(group: zarr.Group, name: str, items: Iterator[tuple[int, np.ndarray]], total: int,
+               run: StageRun) -> int:
+    """Write ``(row, data)`` items into ``group[name]`` through ``WRITERS`` background threads (compression overlaps
+    the next rows' compute; at most ``WRITERS + 1`` rows pending); returns the number written. A failed write is
+    raised here."""
     pending: deque = deque()
     count = 0
     with concurrent.futures.ThreadPoolExecutor(max_workers=WRITERS) as writer:
-        for row, volume in run.track(items, total, "samples"):
+        for row, data in run.track(items, total, "samples"):
             with run.phase("write (waiting)"):
                 while len(pending) > WRITERS:
                     pending.popleft().result()
-            pending.append(writer.submit(write_sample, group, row, volume))
+            pending.append(writer.submit(write_row, group, name, row, data))
             count += 1
         with run.phase("write (waiting)"):
             for future in pending:
@@ -433,26 +427,30 @@ def report(run: StageRun, group: zarr.Group, written: int, frames: int, wall_s: 
     run.items, run.item_name = written, "samples"
     run.bytes_written = stores.stored_bytes(group)
     run.extra["history frames"] = str(frames)
-    return {"samples": written, "frames": frames, "complete": bool(group.attrs.get("complete", False)),
-            "bytes_stored": run.bytes_written, "wall_s": round(wall_s, 3),
-            "samples_per_s": round(written / wall_s, 3) if wall_s > 0 else None,
+    run.extra["layout"] = store_layout(group)
+    return {"samples": written, "frames": frames, "layout": store_layout(group),
+            "complete": bool(group.attrs.get("complete", False)), "bytes_stored": run.bytes_written,
+            "wall_s": round(wall_s, 3), "samples_per_s": round(written / wall_s, 3) if wall_s > 0 else None,
             "phases_s": {k: round(v, 3) for k, v in run.phases.items()}}
 
 
 def costvolume(features_url: str, ingest_url: str, checkpoint: Path, frames: int, out: str, *, overwrite: bool,
-               resume: bool, device: str, run: StageRun, shard: str | None = None) -> dict:
-    """``sfcli costvolume --frames T``: per sample the current BEV map plus T warped previous ones.
+               resume: bool, device: str, run: StageRun, shard: str | None = None,
+               layout: str = DEFAULT_LAYOUT) -> dict:
+    """``sfcli costvolume --frames T``: per sample the current BEV map plus T warped previous ones (stored as
+    ``layout``).
 
     ``shard`` ``"i/n"``: only scenes ``i, i + n, ...`` (torchrun ranks split the scenes by themselves); the process
     finishing last marks the store complete.
     """
 
+    check_arguments(frames, layout)
     ckpt = load_stage_checkpoint(Path(checkpoint), "encoder", "sfcli train --stage encoder")
     cfg = stored_config(ckpt["config"])
     part, world, dev = data_shard(shard, device, run)
     mode = claim_shared_output(out, overwrite, resume, part, world)
     run_costvolume(features_url, ingest_url, Path(checkpoint), frames, out, cfg=cfg, run=run, mode=mode, shard=part,
-                   device=str(dev), encoder=ckpt)
+                   device=str(dev), layout=layout, encoder=ckpt)
     if world.main:
         save_config_beside(out, cfg)
     return run.print_summary()

@@ -62,8 +62,15 @@ def describe_store(group: zarr.Group, path: str) -> dict:
         "split_counts": _split_counts(group), "config": attrs.get("config"),
         "attributes": {k: v for k, v in attrs.items()
                        if k not in ("config", "upstream", "stage", "package_version", "complete", "fingerprint")},
-        "arrays": _arrays(group), "stored_bytes": stores.stored_bytes(group),
+        "arrays": _arrays(group), "stored_bytes": stores.stored_bytes(group), "history": _history(attrs),
     }
+
+
+def _history(attrs: dict) -> str | None:
+    """A costvolume store's T and layout (``T = 16, frames layout``); None for other stores."""
+    if attrs.get("stage") != "costvolume":
+        return None
+    return f"T = {attrs.get('frames')}, {attrs.get('layout', 'dense')} layout"
 
 
 def describe_checkpoint(path: Path) -> dict:
@@ -102,7 +109,7 @@ def describe_dataset(root: Path) -> dict:
 def print_description(info: dict) -> None:
     """Render :func:`describe`'s dict as rich tables."""
     head = Table(show_header=False, box=None, title=f"{info['kind']}: {info['path']}")
-    for key in ("stage", "package_version", "complete", "fingerprint", "rows_done", "parameters", "tensors",
+    for key in ("stage", "history", "package_version", "complete", "fingerprint", "rows_done", "parameters", "tensors",
                 "has_ema", "preview"):
         if info.get(key) is not None:
             head.add_row(key, str(info[key]))

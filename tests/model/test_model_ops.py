@@ -16,6 +16,7 @@ from pipelines.data.vocabulary import CAMERA_LAYOUT
 from pipelines.model.backbone import ResNet, load_backbone_weights
 from pipelines.model.depthnet import DepthEncoder
 from pipelines.model.splat import (
+    SplatPlanCache,
     bev_cells,
     depth_bin_centres,
     depth_bin_index,
@@ -293,6 +294,29 @@ def test_splat_matches_naive_forward_and_backward():
     g_naive = torch.autograd.grad(naive, (depth, context), upstream)
     for a, b in zip(g_fast, g_naive):
         assert torch.allclose(a, b, atol=1e-4) and a.abs().sum() > 0
+
+
+def test_plan_cache_reuses_a_plan_only_for_the_same_geometry():
+    grid, z_range, depths = BevGrid(), (-5.0, 3.0), depth_bin_centres(2.0, 58.0, 1.0)
+    k, s2e, aug = rig((64, 176), n=3)
+    cache = SplatPlanCache(size=2)
+    kw = dict(image_size=(64, 176), feat_size=(4, 11), depths=depths, grid=grid, z_range=z_range)
+    first = cache(s2e, k, aug, **kw)
+    assert cache(s2e.clone(), k.clone(), aug.clone(), **kw) is first and (cache.hits, cache.misses) == (1, 1)
+    moved = s2e.clone()
+    moved[..., 0, 3] += 1e-3                                    # 1 mm: another geometry, another plan
+    other = cache(moved, k, aug, **kw)
+    assert other is not first and (cache.hits, cache.misses) == (1, 2)
+    assert cache(s2e, k, aug, **{**kw, "z_range": (-4.0, 3.0)}) is not first     # so are other bins / ranges
+    assert cache(s2e, k, aug, **kw) is not first and cache.misses == 4           # LRU of 2: the first was dropped
+    fresh = plan_splat(moved, k, aug, **kw)
+    for name in ("point_depth", "point_pair", "crow", "col", "rows"):
+        assert torch.equal(getattr(other, name), getattr(fresh, name)), name
+    depth = torch.randn(1, 3, 56, 4, 11).softmax(2).requires_grad_()
+    context = torch.randn(1, 3, 8, 4, 11, requires_grad=True)
+    bev = splat(depth, context, other)                       # the transposed layout is built by the backward
+    torch.autograd.grad(bev.sum(), (depth, context))
+    assert "transposed" in other.__dict__ and "transposed" not in fresh.__dict__
 
 
 # ----------------------------------------------------------------------------- backbone weights

@@ -1,4 +1,4 @@
-"""`sfcli costvolume`: the ego-motion warp, the history schedule, ring buffer vs brute force, resume, refusals."""
+"""`sfcli costvolume`: both layouts against brute force and each other, resume, shards, refusals."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -7,93 +7,19 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import REPO
+from conftest import REPO, bilinear_reference
 from pipelines.core.checkpoint import save_checkpoint
 from pipelines.core.config import Config, config_to_dict, load_config, replace_section
 from pipelines.core.contract import StageError, StageRun
-from pipelines.core.geometry import BevGrid, apply_transform, invert_transform, make_transform, yaw_to_quat
-from pipelines.core.stores import create_store, finalize, open_store, provenance, put, state
+from pipelines.core.geometry import invert_transform
+from pipelines.core.stores import create_store, finalize, open_store, provenance, put, state, stored_bytes
+from pipelines.data.volumes import HistoryReader
 from pipelines.model.bev import FrameBevLayers
 from pipelines.model.splat import depth_bin_centres, plan_splat, splat
 from pipelines.stages import costvolume as cv
 
 IMAGE, FEAT = (64, 128), (4, 8)     # network input and stride-16 feature map
 ENCODER_FP = "enc-0123456789ab"
-
-
-# ----------------------------------------------------------------------------- a numpy bilinear oracle
-def bilinear_reference(prev: np.ndarray, m: np.ndarray, grid: BevGrid) -> np.ndarray:
-    """Previous map ``[C, H, W]`` seen from the current frame: each current cell centre is carried to the previous
-    frame by ``m`` (bev_prev <- bev_curr, z = 0) and the four surrounding previous cell centres are blended."""
-    xy = grid.centres()  # H x W x 2
-    p = np.einsum("ij,hwj->hwi", m[:2, :2], xy) + m[:2, 3]
-    u, v = (p[..., 0] - grid.x_min) / grid.cell - 0.5, (p[..., 1] - grid.y_min) / grid.cell - 0.5
-    j0, i0 = np.floor(u).astype(int), np.floor(v).astype(int)
-    out = np.zeros_like(prev, dtype=np.float64)
-    for di in (0, 1):
-        for dj in (0, 1):
-            i, j = i0 + di, j0 + dj
-            w = (1 - np.abs(u - j)) * (1 - np.abs(v - i))
-            ok = (i >= 0) & (i < grid.ny) & (j >= 0) & (j < grid.nx)
-            out += np.where(ok, w, 0.0) * prev[:, np.clip(i, 0, grid.ny - 1), np.clip(j, 0, grid.nx - 1)]
-    return out
-
-
-def pose(x: float, y: float, yaw_deg: float) -> np.ndarray:
-    return make_transform([x, y, 0.0], yaw_to_quat(np.radians(yaw_deg)))
-
-
-# ----------------------------------------------------------------------------- warping
-@pytest.mark.parametrize("motion", [(8.0, -3.2, 0.0), (0.0, 0.0, 25.0), (6.0, 2.5, -30.0)],
-                         ids=["translation", "rotation", "both"])
-def test_warp_puts_a_world_point_where_the_current_frame_sees_it(motion) -> None:
-    grid = BevGrid()
-    e_prev = pose(310.0, -42.0, 70.0)
-    e_curr = e_prev @ pose(*motion)
-    row, col = 41, 90                                         # the bright cell of the previous map
-    centre = grid.to_metres(np.array([col + 0.5, row + 0.5]))
-    world = apply_transform(e_prev, [centre[0], centre[1], 0.0])
-    prev = torch.zeros(1, 3, grid.ny, grid.nx)
-    prev[0, :, row, col] = 1.0
-
-    def peak(m: np.ndarray) -> np.ndarray:
-        out = cv.warp_bev(prev, m[None], grid)[0, 1]
-        return np.array(np.unravel_index(int(out.argmax()), out.shape)) if out.max() > 0.2 else np.array([1e9, 1e9])
-
-    seen = apply_transform(invert_transform(e_curr), world)[:2]
-    r, c, inside = grid.cell_index(seen)
-    assert inside
-    assert np.abs(peak(cv.prev_from_curr(e_prev, e_curr)) - [r, c]).max() <= 1
-    assert np.abs(peak(cv.prev_from_curr(e_curr, e_prev)) - [r, c]).max() > 4   # the wrong way round
-
-
-def test_warp_equals_bilinear_sampling_and_identity_is_exact() -> None:
-    grid = BevGrid(-12.8, 12.8, -9.6, 9.6, 0.8)                   # non-square: 24 rows x 32 columns
-    gen = torch.Generator().manual_seed(0)
-    maps = torch.randn(2, 4, grid.ny, grid.nx, generator=gen)
-    ms = np.stack([pose(1.3, -0.7, 12.0), pose(-2.1, 0.4, -40.0)])
-    got = cv.warp_bev(maps, ms, grid).numpy()
-    for b in range(2):
-        np.testing.assert_allclose(got[b], bilinear_reference(maps[b].numpy(), ms[b], grid), atol=1e-4)
-    ident = cv.warp_bev(maps, np.stack([np.eye(4)] * 2), grid)
-    np.testing.assert_allclose(ident.numpy(), maps.numpy(), atol=1e-5)
-
-
-# ----------------------------------------------------------------------------- the schedule
-def test_schedule_of_short_and_long_scenes() -> None:
-    start = np.zeros(11, bool)
-    start[[0, 1, 4]] = True                                     # scenes of 1, 3 and 7 rows
-    slots = cv.history_slots(start, 4)
-    assert slots[0].tolist() == [0] * 5
-    assert slots[3].tolist() == [3, 2, 1, 1, 1]
-    assert slots[6].tolist() == [6, 5, 4, 4, 4]
-    assert slots[10].tolist() == [10, 9, 8, 7, 6]
-    assert cv.history_counts(start, 4).tolist() == [0, 0, 1, 2, 0, 1, 2, 3, 4, 4, 4]
-    t = np.arange(11, dtype=np.int64) * 500_000 + 10**15
-    ages = cv.slot_ages(t, slots)
-    np.testing.assert_allclose(ages[3], [0, 0.5, 1.0, 1.0, 1.0])
-    np.testing.assert_allclose(ages[10], [0, 0.5, 1.0, 1.5, 2.0])
-    assert cv.history_slots(start, 0).tolist() == [[r] for r in range(11)]
 
 
 # ----------------------------------------------------------------------------- tiny upstream stores
@@ -182,9 +108,16 @@ def build(up: dict, out: Path, frames: int, mode: str = "new", run: StageRun | N
 
 @pytest.fixture(scope="module")
 def volumes(upstream: dict) -> dict:
-    """Complete stores for T = 0, 2, 4, 16 (scenes of 6 rows: T = 16 is longer than every scene)."""
-    return {t: (build(upstream, upstream["root"] / f"cv-{t}.zarr", t), open_store(upstream["root"] / f"cv-{t}.zarr"))
-            for t in (0, 2, 4, 16)}
+    """Complete dense stores for T = 0, 2, 4, 16 (scenes of 6 rows: T = 16 is longer than every scene)."""
+    return {t: (build(upstream, upstream["root"] / f"cv-{t}.zarr", t, layout="dense"),
+                open_store(upstream["root"] / f"cv-{t}.zarr")) for t in (0, 2, 4, 16)}
+
+
+@pytest.fixture(scope="module")
+def compact(upstream: dict) -> dict:
+    """Complete frames-layout stores for T = 0, 2, 16."""
+    return {t: (build(upstream, upstream["root"] / f"cvf-{t}.zarr", t), open_store(upstream["root"] / f"cvf-{t}.zarr"))
+            for t in (0, 2, 16)}
 
 
 # ----------------------------------------------------------------------------- brute force
@@ -251,48 +184,89 @@ def test_long_volume_starts_with_the_short_one(volumes: dict) -> None:
     assert int(g16["history"][:].max()) == 5 and np.all(g16["ages"][5, 5:] > 0)     # scene 0's last sample
 
 
-# ----------------------------------------------------------------------------- resume, shards, refusals
-def test_interrupted_run_resumes_to_the_same_store(upstream: dict, volumes: dict, monkeypatch, tmp_path: Path) -> None:
-    out, write, k = tmp_path / "cv.zarr", cv.write_sample, 8          # scene 0 is rows 0-5, scene 1 rows 6-11
+@pytest.mark.parametrize("frames", [0, 2, 16])
+def test_frames_layout_assembles_the_dense_volume_bit_for_bit(upstream: dict, volumes: dict, compact: dict,
+                                                               frames: int) -> None:
+    (_, dense), (report, g) = volumes[frames], compact[frames]
+    n, grid, c = dense["rows"].shape[0], upstream["cfg"].grid, upstream["cfg"].model.context_channels
+    assert report["layout"] == "frames" and g.attrs["layout"] == "frames" and "volume" not in g
+    assert g["maps"].shape == (n, c, grid.ny, grid.nx) and g["maps"].chunks == (1, c, grid.ny, grid.nx)
+    assert g["slots"].shape == (n, frames + 1) and g["transforms"].shape == (n, frames, 4, 4)
+    reader = HistoryReader(g, grid)
+    for row in range(n):                                          # scene starts (rows 0 and 6) included
+        assert np.array_equal(reader.volume(row).numpy(), dense["volume"][row]), row
+    for name in ("ages", "history", "rows", "done"):
+        np.testing.assert_array_equal(g[name][:], dense[name][:])
+    assert HistoryReader(dense, grid).layout == "dense"
+    assert g["maps"].nbytes * (frames + 1) == dense["volume"].nbytes              # one map per sample, not T+1
+    assert stored_bytes(g) < stored_bytes(dense) or frames == 0
 
-    def flaky(group, row, volume):
+
+def test_the_reader_keeps_decoded_maps_within_its_budget(compact: dict, upstream: dict) -> None:
+    g, grid = compact[16][1], upstream["cfg"].grid
+    one = int(np.asarray(g["maps"][0]).nbytes)
+    reader = HistoryReader(g, grid, cache_bytes=3 * one)
+    want = HistoryReader(g, grid).volume(11)
+    for row in (11, 10, 9, 11):                                   # 6 maps each (rows 6..11 of scene 1)
+        assert torch.equal(reader.volume(row), HistoryReader(g, grid, cache_bytes=0).volume(row))
+    assert len(reader._maps._maps) == 6 and list(reader._maps._maps)[-1] == 6      # a sample's maps stay
+    reader.volume(1)                                              # scene 0: rows 0 and 1 in, LRU rows out
+    assert reader._maps.bytes == 3 * one and sorted(reader._maps._maps) == [0, 1, 6]
+    assert torch.equal(reader.volume(11), want)
+
+
+# ----------------------------------------------------------------------------- resume, shards, refusals
+@pytest.mark.parametrize("layout", ["dense", "frames"])
+def test_interrupted_run_resumes_to_the_same_store(upstream: dict, volumes: dict, compact: dict, layout: str,
+                                                   monkeypatch, tmp_path: Path) -> None:
+    out, write, k = tmp_path / "cv.zarr", cv.write_row, 8          # scene 0 is rows 0-5, scene 1 rows 6-11
+
+    def flaky(group, name, row, data):
         if row >= k:
             raise RuntimeError("disk went away")
-        write(group, row, volume)
+        write(group, name, row, data)
 
     monkeypatch.setattr(cv, "WRITERS", 2)
-    monkeypatch.setattr(cv, "write_sample", flaky)
+    monkeypatch.setattr(cv, "write_row", flaky)
     with pytest.raises(RuntimeError, match="disk went away"):
-        build(upstream, out, 2)
+        build(upstream, out, 2, layout=layout)
     assert state(out) is False and np.flatnonzero(open_store(out)["done"][:]).tolist() == list(range(k))
     lifted: list[int] = []
     scene_maps = cv.scene_maps
-    monkeypatch.setattr(cv, "write_sample", write)
+    monkeypatch.setattr(cv, "write_row", write)
     monkeypatch.setattr(cv, "scene_maps", lambda lifter, f, i, start, stop, run: lifted.append(start) or
                         scene_maps(lifter, f, i, start, stop, run))
+    with pytest.raises(StageError, match="layout differs"):
+        build(upstream, out, 2, mode="resume", layout="frames" if layout == "dense" else "dense")
     run = Recorder()
-    report = build(upstream, out, 2, mode="resume", run=run)
-    assert report["samples"] == 12 - k and lifted == [6] and state(out) is True
-    assert run.said == [f"12 samples x 0.2 MB = 0.0 GB ({12 - k} to write)"]   # 3 x 8 x 64 x 64 float16
-    ref, got = volumes[2][1], open_store(out)
-    for name in ("volume", "ages", "history", "rows", "done"):
+    report = build(upstream, out, 2, mode="resume", run=run, layout=layout)
+    mb = "0.2" if layout == "dense" else "0.1"                      # (3 or 1) x 8 x 64 x 64 float16
+    assert report["samples"] == 12 - k and state(out) is True
+    assert lifted == ([6] if layout == "dense" else [k])            # dense: the scene from its start; frames: the rows
+    assert run.said == [f"12 samples x {mb} MB = 0.0 GB ({layout} layout) ({12 - k} to write)"]
+    ref, got = (volumes if layout == "dense" else compact)[2][1], open_store(out)
+    for name in ("volume" if layout == "dense" else "maps", "ages", "history", "rows", "done"):
         np.testing.assert_array_equal(got[name][:], ref[name][:])
     assert got.attrs["fingerprint"] == ref.attrs["fingerprint"]
 
 
-def test_shards_write_disjoint_scenes_and_finalise(upstream: dict, volumes: dict, tmp_path: Path) -> None:
+@pytest.mark.parametrize("layout", ["dense", "frames"])
+def test_shards_write_disjoint_scenes_and_finalise(upstream: dict, volumes: dict, compact: dict, layout: str,
+                                                   tmp_path: Path) -> None:
     out = tmp_path / "cv.zarr"
-    build(upstream, out, 2, shard=(1, 2))
+    build(upstream, out, 2, shard=(1, 2), layout=layout)
     assert state(out) is False and open_store(out)["done"][:].tolist() == [False] * 6 + [True] * 6
     with pytest.raises(StageError, match="6 of 12 samples"):
         cv.finalize_costvolume(str(out))
-    build(upstream, out, 2, mode="shard", shard=(0, 2))
+    build(upstream, out, 2, mode="shard", shard=(0, 2), layout=layout)
     assert state(out) is True  # the shard finishing last marks the store complete
     fp = open_store(out).attrs["fingerprint"]
     assert cv.finalize_costvolume(str(out)) == fp  # idempotent: two shards finishing together both finalise
-    np.testing.assert_array_equal(open_store(out)["volume"][:], volumes[2][1]["volume"][:])
+    name, ref = ("volume", volumes) if layout == "dense" else ("maps", compact)
+    np.testing.assert_array_equal(open_store(out)[name][:], ref[2][1][name][:])
+    assert fp == ref[2][1].attrs["fingerprint"]
     with pytest.raises(StageError, match="--shard 2/2"):
-        build(upstream, tmp_path / "bad.zarr", 2, shard=(2, 2))
+        build(upstream, tmp_path / "bad.zarr", 2, shard=(2, 2), layout=layout)
     assert state(tmp_path / "bad.zarr") is None
 
 
@@ -319,5 +293,18 @@ def test_refuses_mismatched_or_incomplete_upstream(upstream: dict, volumes: dict
     other = replace_section(cfg, "model", z_max=2.0)
     with pytest.raises(StageError, match=r"\[model\] z_max"):
         build({**upstream, "cfg": other}, tmp_path / "cfg.zarr", 2)
-    with pytest.raises(StageError, match="--frames 4 --overwrite"):
-        build(upstream, upstream["root"] / "cv-2.zarr", 4, mode="resume")
+    with pytest.raises(StageError, match="--frames 4 --layout dense --overwrite"):
+        build(upstream, upstream["root"] / "cv-2.zarr", 4, mode="resume", layout="dense")
+    with pytest.raises(StageError, match="--layout sparse: must be one of frames, dense"):
+        build(upstream, tmp_path / "sparse.zarr", 2, layout="sparse")
+    assert state(tmp_path / "sparse.zarr") is None
+
+
+def test_inspect_names_the_layout(upstream: dict, volumes: dict, compact: dict, capsys) -> None:
+    from pipelines.stages.inspection import describe, print_description
+
+    assert describe(str(upstream["root"] / "cvf-2.zarr"))["history"] == "T = 2, frames layout"
+    info = describe(str(upstream["root"] / "cv-16.zarr"))
+    print_description(info)
+    assert info["history"] == "T = 16, dense layout" and "T = 16, dense layout" in capsys.readouterr().out
+    assert describe(upstream["ingest"])["history"] is None

@@ -1,0 +1,168 @@
+"""Streaming detection latency with long-term history (T = 16) against none (T = 0), side by side in one run.
+
+The paper's claim: long-term fusion costs almost nothing (17.6 -> 15.9 FPS, 1.11x per frame). Two
+:class:`pipelines.stages.detect.StreamingDetector` share the encoder checkpoint and walk the same keyframes, one
+frame each in turn (their order swapped every frame), each doing its whole per-frame work: images, encoder +
+stereo, lift, history warp, head, decode. Reported per detector: median / p90 ms per phase and in total (the first
+frame of each pass, which builds the splat plan, left out), FPS, and ``t16_over_t0``, the ratio of the median
+per-frame latencies.
+
+Heads: trained checkpoints (``--heads T0.pt T16.pt``), or with ``--random-heads`` random-initialised
+``FusionDetector`` s of the encoder's config for ``--frames`` (the latency does not depend on the weights).
+
+    python benchmarks/bench_detect.py --ingest /tmp/abl/w/ingest.zarr --checkpoint /tmp/abl/w/encoder.pt \\
+        --heads /tmp/abl/w/ablation/head-T0-seed0.pt /tmp/abl/w/ablation/head-T16-seed0.pt [--device cuda]
+"""
+from __future__ import annotations
+
+import argparse
+import platform
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from jsonout import emit  # noqa: E402  (benchmarks/, the script's folder)
+
+from pipelines.core import stores  # noqa: E402
+from pipelines.core.checkpoint import save_checkpoint  # noqa: E402
+from pipelines.core.config import config_from_dict, config_to_dict, load_config  # noqa: E402
+from pipelines.data.reader import IngestReader  # noqa: E402
+from pipelines.model.encoder import EncoderModel  # noqa: E402
+from pipelines.model.fusion import FusionDetector  # noqa: E402
+from pipelines.stages.common import pick_device  # noqa: E402
+from pipelines.stages.detect import (  # noqa: E402
+    PHASES,
+    StreamingDetector,
+    build_detector,
+    timing_report,
+    walked_scenes,
+)
+
+PAPER = {"fps_t0": 17.6, "fps_t16": 15.9, "t16_over_t0": round(17.6 / 15.9, 3)}
+
+
+def random_head(checkpoint: Path, frames: int, seed: int = 0) -> FusionDetector:
+    """A random-initialised phase-2 model of the encoder checkpoint's config for T = ``frames``."""
+    ckpt = torch.load(checkpoint, map_location="cpu", weights_only=True)
+    torch.manual_seed(seed)
+    return FusionDetector(config_from_dict(ckpt["config"], "encoder config"), frames).eval()
+
+
+def random_encoder(config: Path, out: Path, seed: int = 0) -> Path:
+    """A random-initialised phase-1 checkpoint of ``config`` at ``out`` (``--config``: e.g. the paper's sizes)."""
+    cfg = load_config(config)
+    torch.manual_seed(seed)
+    save_checkpoint(out, {"stage": "encoder", "complete": True, "config": config_to_dict(cfg),
+                          "model": EncoderModel(cfg).state_dict(), "fingerprint": "random", "upstream": {}})
+    return out
+
+
+def detectors(args: argparse.Namespace, device: torch.device) -> dict[int, StreamingDetector]:
+    """T -> detector, from ``--heads`` or ``--random-heads``."""
+    heads = [random_head(args.checkpoint, t) for t in args.frames] if args.random_heads else args.heads
+    made = [build_detector(args.checkpoint, h, device) for h in heads]
+    return {d.head.frames: d for d in made}
+
+
+def rows_to_walk(ingest: str, split: str | None, max_frames: int) -> list[np.ndarray]:
+    """The split's scenes, cut to ``max_frames`` keyframes in all (whole scenes first, then part of the next)."""
+    scenes, left = [], max_frames
+    for rows in walked_scenes(stores.open_store(ingest), ingest, split, None):
+        if left <= 0:
+            break
+        scenes.append(rows[:left])
+        left -= len(scenes[-1])
+    return scenes
+
+
+def interleaved(dets: dict[int, StreamingDetector], reader: IngestReader, scenes: list[np.ndarray],
+                passes: int) -> dict[int, list[dict[str, float]]]:
+    """Per detector the per-frame phase times (ms); each pass walks every scene, detectors alternating first."""
+    times: dict[int, list[dict[str, float]]] = {t: [] for t in dets}
+    order = sorted(dets)
+    for p in range(passes):
+        for rows in scenes:
+            for d in dets.values():
+                d.reset()
+            for k, row in enumerate(rows):
+                for t in (order if k % 2 == 0 else order[::-1]):
+                    times[t].append(dets[t].step(reader, int(row))[0].ms)
+            print(f"pass {p + 1}/{passes}: scene of {len(rows)} frames: " + ", ".join(
+                f"T{t} {np.median([sum(m.values()) for m in times[t]]):.0f} ms" for t in order), file=sys.stderr)
+    return times
+
+
+def summary(times: dict[int, list[dict[str, float]]], device: torch.device, scene_lengths: list[int]) -> dict:
+    """Per-T timing reports (warm-up = the first frame of each pass) and the T16 / T0 ratios."""
+    per_pass = sum(scene_lengths)
+    reports = {}
+    for t, ms in times.items():
+        warm = {i for i in range(0, len(ms), per_pass)}
+        kept = [m for i, m in enumerate(ms) if i not in warm]
+        rep = timing_report(kept, frames=t, device=device, warmup=0)
+        rep.pop("per_frame_ms")
+        rep["warmup_frames"] = len(warm)
+        reports[f"T{t}"] = rep
+    lo, hi = min(times), max(times)
+    a, b = reports[f"T{lo}"], reports[f"T{hi}"]
+    ratio = {p: round(b["phases_ms"][p]["median"] / max(a["phases_ms"][p]["median"], 1e-9), 3) for p in PHASES}
+    return {"reports": reports, f"t{hi}_over_t{lo}": round(b["total_ms"]["median"] / a["total_ms"]["median"], 4),
+            f"t{hi}_over_t{lo}_mean": round(b["total_ms"]["mean"] / a["total_ms"]["mean"], 4),
+            "phase_ratio_median": ratio,
+            "extra_ms_median": round(b["total_ms"]["median"] - a["total_ms"]["median"], 3)}
+
+
+def cpu_name() -> str:
+    """The CPU model (Linux ``/proc/cpuinfo``), else the platform's name for it."""
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+        return next(ln.split(":", 1)[1].strip() for ln in lines if ln.startswith("model name"))
+    except (OSError, StopIteration):
+        return platform.processor() or platform.machine()
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--ingest", default="/tmp/abl/w/ingest.zarr")
+    p.add_argument("--checkpoint", type=Path, default=Path("/tmp/abl/w/encoder.pt"))
+    p.add_argument("--heads", type=Path, nargs=2, default=[Path("/tmp/abl/w/ablation/head-T0-seed0.pt"),
+                                                           Path("/tmp/abl/w/ablation/head-T16-seed0.pt")])
+    p.add_argument("--random-heads", action="store_true", help="random-initialised heads for --frames instead")
+    p.add_argument("--config", type=Path, default=None, help="a random encoder and random heads of this config "
+                   "(e.g. configs/nuscenes-r50.toml, the paper's sizes) instead of --checkpoint / --heads")
+    p.add_argument("--frames", type=int, nargs=2, default=[0, 16])
+    p.add_argument("--split", default=None)
+    p.add_argument("--max-frames", type=int, default=40)
+    p.add_argument("--passes", type=int, default=2)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--out", type=Path, default=None, help="also write the JSON here")
+    args = p.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = pick_device(args.device)
+    with tempfile.TemporaryDirectory(prefix="bench-detect-") as tmp:
+        if args.config is not None:  # everything random, at the config's sizes
+            args.checkpoint, args.random_heads = random_encoder(args.config, Path(tmp) / "encoder.pt"), True
+        dets = detectors(args, device)
+    scenes = rows_to_walk(args.ingest, args.split, args.max_frames)
+    times = interleaved(dets, IngestReader(args.ingest), scenes, args.passes)
+    cfg = next(iter(dets.values())).head.cfg
+    result = {"benchmark": "bench_detect", "device": str(device),
+              "device_name": torch.cuda.get_device_name(device) if device.type == "cuda" else cpu_name(),
+              "threads": torch.get_num_threads(), "torch": torch.__version__,
+              "ingest": args.ingest, "encoder": "random" if args.config else str(args.checkpoint),
+              "config": str(args.config) if args.config else "of the encoder checkpoint",
+              "heads": "random" if args.random_heads else [str(h) for h in args.heads],
+              "image_size": list(cfg.data.image_size), "grid": [cfg.grid.ny, cfg.grid.nx],
+              "context_channels": cfg.model.context_channels, "frames_per_pass": int(sum(len(r) for r in scenes)),
+              "passes": args.passes, **summary(times, device, [len(r) for r in scenes]), "paper": PAPER}
+    emit(result, args.out)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,133 @@
+"""`sfcli potential` end to end through the CLI: the embedded rig, a tiny synthetic ingest store, the probes and
+the refusals."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from conftest import REPO, one_line_error
+from pipelines.analysis import potential as pot
+from pipelines.core.config import load_config
+from pipelines.core.contract import StageRun
+from pipelines.data.rig import load_rig, rig_path
+from pipelines.stages.ingest import run_ingest
+from pipelines.synth.tables import generate
+from sfcli.cli import app
+
+PROBE_KEYS = {"camera", "column", "depth", "frames", "px_per_m"}
+
+
+@pytest.fixture(scope="module")
+def ingest_url(tmp_path_factory: pytest.TempPathFactory) -> str:
+    """A tiny synthetic world (2 scenes x 4 keyframes), ingested."""
+    cfg = load_config(REPO / "configs" / "tiny.toml")
+    root = tmp_path_factory.mktemp("potworld") / "data"
+    generate(root, cfg.synth, StageRun("synth", quiet=True))
+    url = str(root.parent / "ingest.zarr")
+    run_ingest(root, cfg.synth.version, None, url, cfg, StageRun("ingest", quiet=True))
+    return url
+
+
+def run(*args: str):
+    return CliRunner().invoke(app, ["potential", *args])
+
+
+def test_embedded_rig_outputs(tmp_path: Path) -> None:
+    result = run("--out", str(tmp_path), "--frames", "8", "-q")
+    assert result.exit_code == 0, result.output
+    for name in ("optimal_frames.png", "relative_increase.png"):
+        img = cv2.imread(str(tmp_path / name))
+        assert img is not None and img.shape[0] > 500 and img.shape[1] > 1200
+        assert len(np.unique(img.reshape(-1, 3), axis=0)) > 20              # a heat map, not a blank canvas
+    assert not (tmp_path / "centres_reaching_1px.png").exists()
+    tables = json.loads((tmp_path / "potential.json").read_text())
+    assert tables["frames"] == 8 and "centres" not in tables
+    assert set(tables["straight"]) == {c.name for c in load_rig(1.0).cameras}
+    grids = np.load(tmp_path / "potential_grids.npz")
+    assert grids["optimal"].shape == grids["increase"].shape == (6, len(grids["depths"]), len(grids["columns"]))
+    assert grids["optimal"].max() == 8 and grids["optimal"].min() == 0      # k = 1..T; 0 where nothing projects
+    front = tables["straight"]["CAM_FRONT"]["by_depth"]
+    assert front["10"]["median_optimal_k"] < front["30"]["median_optimal_k"] <= front["50"]["median_optimal_k"]
+
+
+def test_probes_schema_and_values(tmp_path: Path) -> None:
+    """45 CAM_FRONT probes at 1600 x 900; non-decreasing in frames; frames = 1 is eq. 3's time form (theta = 0)."""
+    assert run("--out", str(tmp_path), "-q").exit_code == 0
+    probes = json.loads((tmp_path / "potential.json").read_text())["probes"]
+    k = load_rig(1.0).camera("CAM_FRONT").intrinsic
+    assert len(probes) == 45 and all(set(p) == PROBE_KEYS and p["camera"] == "CAM_FRONT" for p in probes)
+    assert {p["column"] for p in probes} == {round(k[0, 2], 3), round(k[0, 2] + 400, 3), 1590.0}
+    assert {p["depth"] for p in probes} == {10.0, 30.0, 50.0} and {p["frames"] for p in probes} == {1, 2, 4, 8, 16}
+    by = {(p["column"], p["depth"], p["frames"]): p["px_per_m"] for p in probes}
+    for (col, depth, frames), v in by.items():
+        if frames > 1:
+            assert v >= by[(col, depth, frames // 2)]
+        else:
+            tx, _, tz = pot.PAPER_STEP
+            want = pot.closed_form_potential(col, depth, focal=k[0, 0], cx=k[0, 2], tx=tx, tz=tz)
+            assert v == pytest.approx(float(want), rel=1e-3, abs=1e-4)
+    assert by[(1590.0, 50.0, 16)] > 4 * by[(1590.0, 50.0, 1)]
+
+
+def test_with_ingest(tmp_path: Path, ingest_url: str) -> None:
+    result = run("--out", str(tmp_path), "--ingest", ingest_url, "--frames", "3", "--stride", "4", "-q")
+    assert result.exit_code == 0, result.output
+    c = json.loads((tmp_path / "potential.json").read_text())["centres"]
+    assert c["frames"] == 3 and c["stride"] == 4 and c["centres"] > 10
+    assert sum(v["all"] for v in c["counts"].values()) == c["centres"]
+    for name, bands in c["percent_stride"].items():
+        for band, pct in bands.items():
+            if pct[0] is None:
+                continue
+            assert len(pct) == 3 and all(a <= b for a, b in zip(pct, pct[1:]))            # more K, never fewer
+            assert all(s <= f for s, f in zip(pct, c["percent_full"][name][band]))         # full res reaches more
+            assert all(s <= a for s, a in zip(c["percent_stride_same_camera"][name][band], pct))
+    assert c["percent_full"]["all cameras"]["all"][-1] > 0
+    img = cv2.imread(str(tmp_path / "centres_reaching_1px.png"))
+    assert img is not None and img.shape[1] > 1000
+
+
+def test_custom_rig_file(tmp_path: Path) -> None:
+    """--rig: a rig JSON in the embedded format (here only the front cameras, half the image size)."""
+    data = json.loads(Path(rig_path()).read_text())
+    data["image_size"] = [800, 450]
+    data["cameras"] = {n: c for n, c in data["cameras"].items() if n.startswith("CAM_FRONT")}
+    for c in data["cameras"].values():
+        c["camera_intrinsic"] = (np.array(c["camera_intrinsic"]) * [[0.5], [0.5], [1]]).tolist()
+    path = tmp_path / "rig.json"
+    path.write_text(json.dumps(data))
+    assert run("--out", str(tmp_path / "out"), "--rig", str(path), "--frames", "4", "-q").exit_code == 0
+    tables = json.loads((tmp_path / "out" / "potential.json").read_text())
+    assert set(tables["straight"]) == {"CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT"}
+    assert tables["image_size"] == [800, 450]
+    assert all(p["px_per_m"] is None for p in tables["probes"] if p["column"] == 1590.0)   # outside an 800 px image
+
+
+@pytest.mark.parametrize("args, needles", [
+    (["--frames", "0"], ["--frames 0", "at least 1"]),
+    (["--stride", "0"], ["--stride 0"]),
+    (["--ingest", "/nonexistent/ingest.zarr"], ["/nonexistent/ingest.zarr", "sfcli ingest"]),
+    (["--rig", "/nonexistent/rig.json"], ["--rig /nonexistent/rig.json", "not a readable rig JSON"]),
+])
+def test_refusals(tmp_path: Path, args: list[str], needles: list[str]) -> None:
+    one_line_error(run("--out", str(tmp_path), *args), *needles)
+
+
+def test_refuses_out_file(tmp_path: Path) -> None:
+    (tmp_path / "f").write_text("x")
+    one_line_error(run("--out", str(tmp_path / "f")), "--out", "a file is there")
+
+
+def test_refuses_bad_rig(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    one_line_error(run("--out", str(tmp_path), "--rig", str(bad)), "--rig", "bad.json")
+    data = json.loads(Path(rig_path()).read_text())
+    del data["cameras"]["CAM_FRONT"]
+    bad.write_text(json.dumps(data))
+    one_line_error(run("--out", str(tmp_path), "--rig", str(bad)), "CAM_FRONT")
