@@ -308,3 +308,16 @@ def test_inspect_names_the_layout(upstream: dict, volumes: dict, compact: dict, 
     print_description(info)
     assert info["history"] == "T = 16, dense layout" and "T = 16, dense layout" in capsys.readouterr().out
     assert describe(upstream["ingest"])["history"] is None
+
+
+@pytest.mark.parametrize("train", [False, True])
+def test_phase2_reads_both_layouts_alike(upstream: dict, volumes: dict, compact: dict, train: bool) -> None:
+    from pipelines.data.volumes import VolumeDataset, collate_volumes
+
+    rows, cfg = np.arange(12), upstream["cfg"]
+    dense, frames = (VolumeDataset(str(upstream["root"] / name), upstream["ingest"], rows, cfg, train=train, seed=3)
+                     for name in ("cv-16.zarr", "cvf-16.zarr"))
+    a, b = (collate_volumes([ds[(i, 1)] for i in range(12)]) for ds in (dense, frames))
+    assert a["volume"].dtype == torch.float32 and a["volume"].shape[1] == 17
+    assert torch.equal(a["volume"], b["volume"]) and torch.equal(a["ages"], b["ages"])
+    assert all(np.array_equal(x[k], y[k]) for x, y in zip(a["boxes"], b["boxes"]) for k in x)
