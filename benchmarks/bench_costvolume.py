@@ -228,7 +228,8 @@ def codec_sample(store: str | None, dense: Path) -> tuple[np.ndarray, str]:
     """One full-history sample: from a real costvolume store (dense, or assembled from frames) or the bench's."""
     group = open_store(store or dense)
     history = np.asarray(group["history"][:])
-    row = int(np.flatnonzero(history == history.max())[len(np.flatnonzero(history == history.max())) // 2])
+    full = np.flatnonzero(history == history.max())
+    row = int(full[len(full) // 2])
     return HistoryReader(group, BevGrid(**group.attrs["grid"])).volume(row).numpy(), str(store or "bench volumes")
 
 

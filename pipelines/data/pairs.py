@@ -40,6 +40,19 @@ def depth_target_map(uvd: np.ndarray, ida: np.ndarray, out_hw: tuple[int, int], 
     return out.reshape(h, w)
 
 
+# ----------------------------------------------------------------------------- network images
+def image_transforms(image_hw: np.ndarray, cfg: DataConfig, train: bool, rng: np.random.Generator) -> np.ndarray:
+    """One image transform per camera ``[N, 3, 3]`` (original pixel -> network pixel) for images of size
+    ``image_hw [N, 2]``: random with ``train``, else the test-time centred resize-crop (``rng`` then unused)."""
+    augs = [sample_image_aug(tuple(hw), cfg, train, rng) for hw in image_hw]
+    return np.stack([image_aug_matrix(a, cfg.image_size) for a in augs])
+
+
+def network_images(images: list[np.ndarray], ida: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:
+    """RGB images ``H0 x W0 x 3`` warped by ``ida [N, 3, 3]`` and normalised: ``N x 3 x H x W`` float32."""
+    return np.stack([normalise_image(warp_image(img, ida[c], image_size)) for c, img in enumerate(images)])
+
+
 # ----------------------------------------------------------------------------- phase-1 pairs
 class PairDataset(torch.utils.data.Dataset):
     """(current, previous keyframe) pairs for phase 1; ``dataset[(row, epoch)]`` -> one sample dict.
@@ -65,8 +78,7 @@ class PairDataset(torch.utils.data.Dataset):
         rng = np.random.default_rng([self.seed, epoch, row])
         cur, prev = self.reader.sample(row), self.reader.sample(prev_row)
         n = len(cur["image_path"])
-        augs = [sample_image_aug(tuple(cur["image_hw"][c]), self.cfg, self.train, rng) for c in range(n)]
-        ida = np.stack([image_aug_matrix(a, self.cfg.image_size) for a in augs])  # N x 3 x 3
+        ida = image_transforms(cur["image_hw"], self.cfg, self.train, rng)  # N x 3 x 3
         bda = self._bev_aug(rng)
         boxes = augment_boxes(self.reader.boxes(row), bda)
         frames = (cur, prev) if self.pairs else (cur,)
@@ -88,8 +100,7 @@ class PairDataset(torch.utils.data.Dataset):
 
     def _images(self, frame: dict, ida: np.ndarray) -> np.ndarray:
         """One frame's six images, warped and normalised: ``N x 3 x H x W``."""
-        return np.stack([normalise_image(warp_image(self.reader.image(p), ida[c], self.cfg.image_size))
-                         for c, p in enumerate(frame["image_path"])])
+        return network_images([self.reader.image(p) for p in frame["image_path"]], ida, self.cfg.image_size)
 
     def _bev_aug(self, rng: np.random.Generator) -> np.ndarray:
         if not self.train:

@@ -70,16 +70,25 @@ def camera_time_offset(rotation: list[float]) -> float:
 @functools.lru_cache(maxsize=8)
 def load_rig(image_scale: float) -> Rig:
     """The nuScenes rig with intrinsics scaled to ``round(1600 s) x round(900 s)`` images."""
-    data = json.loads(open(rig_path()).read())
+    rig = parse_rig(json.loads(open(rig_path()).read()), image_scale)
+    assert len(rig.cameras) == len(CAMERAS), "the embedded rig has all six cameras"
+    return rig
+
+
+def parse_rig(data: dict, image_scale: float = 1.0) -> Rig:
+    """A rig JSON's content (the embedded rig's format: ``image_size``, ``cameras.<name>.translation / rotation /
+    camera_intrinsic``, ``lidar.LIDAR_TOP``) -> :class:`Rig` of the cameras it has, in CAMERAS order, intrinsics
+    scaled by ``image_scale``. A rig without ``lidar`` gets LIDAR_TOP at the ego origin. Raises KeyError /
+    ValueError / TypeError on a malformed file."""
     w0, h0 = data["image_size"]
     width, height = int(round(w0 * image_scale)), int(round(h0 * image_scale))
     cams = []
-    for name in CAMERAS:
+    for name in (c for c in CAMERAS if c in data["cameras"]):
         c = data["cameras"][name]
-        k = scale_intrinsic(np.array(c["camera_intrinsic"]), width / w0, height / h0)
+        k = scale_intrinsic(np.array(c["camera_intrinsic"], dtype=np.float64).reshape(3, 3), width / w0, height / h0)
         cams.append(Camera(name, c["translation"], c["rotation"], k, width, height,
                            camera_time_offset(c["rotation"])))
-    lidar = data["lidar"]["LIDAR_TOP"]
+    lidar = data.get("lidar", {}).get("LIDAR_TOP", {"translation": [0.0, 0.0, 0.0], "rotation": [1.0, 0.0, 0.0, 0.0]})
     return Rig(tuple(cams), lidar["translation"], lidar["rotation"])
 
 

@@ -14,11 +14,11 @@ import cv2
 import numpy as np
 
 from pipelines.core.geometry import box_corners
+from pipelines.data.vocabulary import CAMERA_LAYOUT, CAMERAS
 from pipelines.evaluation.plots import FOOTPRINT, bev_figure
 
-# Camera order of the rig (pipelines.data.vocabulary.CAMERAS): FRONT, FRONT_RIGHT, FRONT_LEFT, BACK, BACK_LEFT,
-# BACK_RIGHT. Tile positions: row 0 = FRONT_LEFT, FRONT, FRONT_RIGHT; row 1 = BACK_LEFT, BACK, BACK_RIGHT.
-TILE_ORDER = ((2, 0, 1), (4, 3, 5))
+# Tiles: the images (in CAMERAS order) placed as the cameras sit around the car (CAMERA_LAYOUT).
+TILE_ORDER = tuple(tuple(CAMERAS.index(c) for c in row) for row in CAMERA_LAYOUT)
 FPS = 2.0                      # keyframes are 0.5 s apart: real time
 BEV_SIZE = 480                 # pixels of the square BEV panel (the camera tiles fill the same height)
 

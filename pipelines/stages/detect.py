@@ -49,9 +49,8 @@ from pipelines.core import stores
 from pipelines.core.config import Config, DataConfig
 from pipelines.core.contract import StageError, StageRun, atomic_dir, claim_output, dir_bytes
 from pipelines.core.geometry import BevGrid
-from pipelines.data.augment import image_aug_matrix, sample_image_aug, warp_image
-from pipelines.data.history import assemble_volume, history_slots, prev_from_curr, slot_ages
-from pipelines.data.pairs import normalise_image
+from pipelines.data.history import assemble_volume, history_slots, slot_ages, slot_transforms
+from pipelines.data.pairs import image_transforms, network_images
 from pipelines.data.reader import IngestReader
 from pipelines.evaluation.decode import decode
 from pipelines.evaluation.submission import DEFAULT_META, write_submission
@@ -86,20 +85,12 @@ class CameraFrame:
     raw: list[np.ndarray]             # N original RGB images H0 x W0 x 3 (for --video)
 
 
-def inference_ida(image_hw: np.ndarray, data: DataConfig) -> np.ndarray:
-    """Test-time image transforms ``[N, 3, 3]`` (float64) of cameras of size ``image_hw`` ``[N, 2]`` (centred crop,
-    no flip or rotation: the ``ida`` that ``features`` stores)."""
-    rng = np.random.default_rng(0)   # unused at test time (sample_image_aug draws nothing with train=False)
-    return np.stack([image_aug_matrix(sample_image_aug(tuple(hw), data, False, rng), data.image_size)
-                     for hw in image_hw])
-
-
 def read_frame(reader: IngestReader, row: int, data: DataConfig, device: torch.device) -> CameraFrame:
     """One keyframe's six images and calibration; a missing or unreadable image is a StageError naming it."""
     s = reader.sample(row)
-    ida = inference_ida(s["image_hw"], data)
+    ida = image_transforms(s["image_hw"], data, False, np.random.default_rng(0))  # the ida features stores
     raw = [reader.image(p) for p in s["image_path"]]
-    images = np.stack([normalise_image(warp_image(img, ida[c], data.image_size)) for c, img in enumerate(raw)])
+    images = network_images(raw, ida, data.image_size)
     as_t = lambda a: torch.from_numpy(np.asarray(a)).float()[None].to(device)  # noqa: E731
     return CameraFrame(row, int(s["scene"]), int(s["timestamp"]), np.asarray(s["lidar_ego2global"], np.float64),
                        as_t(images), as_t(s["cam_intrinsic"]), as_t(s["cam_sensor2ego"]), as_t(ida), s, raw)
@@ -156,8 +147,7 @@ class HistoryRing:
     def volume(self, slots: np.ndarray, grid: BevGrid) -> Tensor:
         """Current map and the kept ones, each warped from its own frame into the current one in one
         :func:`~pipelines.data.history.assemble_volume` call: ``[T+1, C, H, W]`` float16 (as costvolume stores it)."""
-        poses = np.stack(self.poses)                                   # K x 4 x 4
-        transforms = prev_from_curr(poses[slots[1:]], poses[-1])      # T x 4 x 4, bev_prev <- bev_curr
+        transforms = slot_transforms(np.stack(self.poses), slots[None])[0]  # T x 4 x 4, bev_prev <- bev_curr
         return assemble_volume(self.maps, self.history, self.frames, transforms, grid)
 
 

@@ -30,14 +30,14 @@ from rich.table import Table
 from pipelines.analysis import potential as pot
 from pipelines.core import stores
 from pipelines.core.contract import StageError, StageRun, atomic_file, console
-from pipelines.core.geometry import apply_transform, invert_transform, make_transform
-from pipelines.data.rig import rig_path
-from pipelines.data.vocabulary import CAMERAS
+from pipelines.core.geometry import apply_transform, invert_transform
+from pipelines.data.rig import parse_rig, rig_path
+from pipelines.data.vocabulary import CAMERA_LAYOUT, CAMERAS
 from pipelines.evaluation.plots import Axes, draw_frame, fixed, legend_row, text, write_png
 
 PROBE_DEPTHS = (10.0, 30.0, 50.0)
 PROBE_FRAMES = (1, 2, 4, 8, 16)
-PANEL_ORDER = ("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT")
+PANEL_ORDER = sum(CAMERA_LAYOUT, ())   # fronts then backs, each left to right as they sit on the car
 DEPTH_RANGE = (10.0, 60.0)
 DEPTH_STEP = 0.25          # m between grid depths
 COLUMN_STEP = 4            # px between grid columns
@@ -61,19 +61,14 @@ class RigArrays:
 def load_rig_file(path: str | Path) -> RigArrays:
     """A rig JSON (the embedded rig's format) -> :class:`RigArrays`; cameras in CAMERAS order, CAM_FRONT required."""
     try:
-        data = json.loads(Path(path).read_text())
-        w, h = (int(x) for x in data["image_size"])
-        cams = data["cameras"]
-        names = tuple(c for c in CAMERAS if c in cams)
-        s2e = np.stack([make_transform(np.array(cams[c]["translation"]), np.array(cams[c]["rotation"]))
-                        for c in names])
-        k = np.stack([np.array(cams[c]["camera_intrinsic"], dtype=np.float64).reshape(3, 3) for c in names])
+        cams = parse_rig(json.loads(Path(path).read_text())).cameras
+        names, s2e = tuple(c.name for c in cams), np.stack([c.sensor2ego for c in cams])
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise StageError(f"--rig {path}: not a readable rig JSON (image_size, cameras.<name>.translation / "
                          f"rotation / camera_intrinsic): {type(e).__name__}: {e}") from None
     if "CAM_FRONT" not in names:
         raise StageError(f"--rig {path}: no CAM_FRONT camera; the straight motion is given in its frame")
-    return RigArrays(str(path), names, s2e, k, (h, w))
+    return RigArrays(str(path), names, s2e, np.stack([c.intrinsic for c in cams]), (cams[0].height, cams[0].width))
 
 
 def check_options(frames: int, stride: int) -> None:

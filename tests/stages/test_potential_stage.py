@@ -115,19 +115,22 @@ def test_custom_rig_file(tmp_path: Path) -> None:
     (["--rig", "/nonexistent/rig.json"], ["--rig /nonexistent/rig.json", "not a readable rig JSON"]),
 ])
 def test_refusals(tmp_path: Path, args: list[str], needles: list[str]) -> None:
-    one_line_error(run("--out", str(tmp_path), *args), *needles)
+    line = one_line_error(run("--out", str(tmp_path / "out"), *args), *needles)
+    assert len(line) < 400 and not (tmp_path / "out").exists()   # one short line, refused before anything is written
 
 
 def test_refuses_out_file(tmp_path: Path) -> None:
     (tmp_path / "f").write_text("x")
-    one_line_error(run("--out", str(tmp_path / "f")), "--out", "a file is there")
+    line = one_line_error(run("--out", str(tmp_path / "f")), "--out", "a file is there")
+    assert "a file is there" in line and (tmp_path / "f").read_text() == "x"   # the file is left alone
 
 
 def test_refuses_bad_rig(tmp_path: Path) -> None:
     bad = tmp_path / "bad.json"
     bad.write_text("{not json")
-    one_line_error(run("--out", str(tmp_path), "--rig", str(bad)), "--rig", "bad.json")
+    assert "bad.json" in one_line_error(run("--out", str(tmp_path / "out"), "--rig", str(bad)), "--rig", "bad.json")
     data = json.loads(Path(rig_path()).read_text())
     del data["cameras"]["CAM_FRONT"]
     bad.write_text(json.dumps(data))
-    one_line_error(run("--out", str(tmp_path), "--rig", str(bad)), "CAM_FRONT")
+    assert "CAM_FRONT" in one_line_error(run("--out", str(tmp_path / "out"), "--rig", str(bad)), "CAM_FRONT")
+    assert not (tmp_path / "out").exists()
