@@ -20,6 +20,7 @@ from __future__ import annotations
 import numpy as np
 
 from pipelines.core.geometry import apply_transform, invert_transform, make_transform
+from pipelines.data.history import history_counts, history_slots
 
 PAPER_STEP = (0.05, 0.0, 3.19)   # m per 0.5 s keyframe: mean straight motion (paper, appendix), CAM_FRONT frame,
 #                                  the translation of points from the current camera into the one a keyframe back
@@ -155,15 +156,12 @@ def relative_increase(pot: np.ndarray) -> np.ndarray:
 
 # ----------------------------------------------------------------------------- real ego motion, GT centres
 def history_rows(prev: np.ndarray, frames: int) -> np.ndarray:
-    """Row ``k`` keyframes back ``[N, T]`` (column k-1) following ``prev [N]`` (-1: no such frame; scenes never
-    mix because ``prev`` is -1 at every scene start)."""
-    prev = np.asarray(prev, dtype=np.int64)
-    out = np.full((len(prev), frames), -1, dtype=np.int64)
-    cur = np.arange(len(prev))
-    for k in range(frames):
-        cur = np.where(cur >= 0, prev[np.maximum(cur, 0)], -1)
-        out[:, k] = cur
-    return out
+    """Row ``k`` keyframes back ``[N, T]`` (column k-1) for ingest rows whose ``prev [N]`` is -1 at a scene start
+    and ``r - 1`` elsewhere (the ingest store's order): the slots of :func:`pipelines.data.history.history_slots`,
+    -1 past the scene start instead of repeating it (scenes never mix)."""
+    start = np.asarray(prev) < 0
+    slots = history_slots(start, frames)[:, 1:]                                            # N x T
+    return np.where(np.arange(1, frames + 1) <= history_counts(start, frames)[:, None], slots, -1)
 
 
 def visible_centres(centre_bev: np.ndarray, row: np.ndarray, cam2bev: np.ndarray, intrinsic: np.ndarray,
