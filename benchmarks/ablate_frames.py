@@ -28,13 +28,14 @@ import numpy as np
 import torch
 
 from pipelines.core import stores
+from pipelines.core.checkpoint import load_stage_checkpoint
 from pipelines.core.config import Config, config_to_dict, load_config
 from pipelines.core.contract import StageRun
 from pipelines.evaluation import bootstrap
+from pipelines.evaluation.heldout import HeldOutSplit, devkit_box_order
 from pipelines.evaluation.submission import load_submission
-from pipelines.stages.common import load_stage_checkpoint, pick_device
+from pipelines.stages.common import pick_device
 from pipelines.stages.demo import Workdir, detector_steps, evaluate_head, run_steps, schedule_config, upstream_steps
-from pipelines.stages.evaluate import HeldOutSplit, devkit_box_order
 from pipelines.stages.features import depth_report
 
 ROW_KEYS = ("mean_ap", "nd_score", "trans_err", "vel_err")

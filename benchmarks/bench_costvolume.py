@@ -49,8 +49,8 @@ from pipelines.core.contract import StageRun, peak_rss_bytes  # noqa: E402
 from pipelines.core.geometry import BevGrid, make_transform, yaw_to_quat  # noqa: E402
 from pipelines.core.stores import create_store, empty, finalize, open_store, provenance, put  # noqa: E402
 from pipelines.core.trainer import make_optimizer, train_step  # noqa: E402
+from pipelines.core.vocabulary import CAMERAS  # noqa: E402
 from pipelines.data.rig import load_rig, rig_inputs  # noqa: E402
-from pipelines.data.vocabulary import CAMERAS  # noqa: E402
 from pipelines.data.volumes import HistoryReader  # noqa: E402
 from pipelines.model.bev import FrameBevLayers  # noqa: E402
 from pipelines.model.fusion import FusionDetector, phase2_loss  # noqa: E402

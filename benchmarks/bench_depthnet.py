@@ -29,9 +29,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench_splat import interleaved_ms, nuscenes_rig  # noqa: E402
 
 from pipelines.core.config import ModelConfig  # noqa: E402
-from pipelines.core.geometry import make_transform  # noqa: E402
+from pipelines.core.geometry import (
+    curr2prev_transforms,  # noqa: E402
+    make_transform,  # noqa: E402
+)
 from pipelines.model.depthnet import DepthEncoder  # noqa: E402
-from pipelines.model.stereo import PrevFrame, curr2prev_transforms  # noqa: E402
+from pipelines.model.stereo import PrevFrame  # noqa: E402
 
 # ResNet-18 at torchvision width (so its checkpoints load); every width after the backbone halved
 SMALL = ModelConfig(backbone_depth=18, neck_level_channels=64, neck_channels=256, depth_channels=256,

@@ -31,16 +31,11 @@ from pipelines.core import stores  # noqa: E402
 from pipelines.core.checkpoint import save_checkpoint  # noqa: E402
 from pipelines.core.config import config_from_dict, config_to_dict, load_config  # noqa: E402
 from pipelines.data.reader import IngestReader  # noqa: E402
+from pipelines.inference.streaming import PHASES, StreamingDetector, build_detector, timing_report
 from pipelines.model.encoder import EncoderModel  # noqa: E402
 from pipelines.model.fusion import FusionDetector  # noqa: E402
 from pipelines.stages.common import pick_device  # noqa: E402
-from pipelines.stages.detect import (  # noqa: E402
-    PHASES,
-    StreamingDetector,
-    build_detector,
-    timing_report,
-    walked_scenes,
-)
+from pipelines.stages.detect import walked_scenes
 
 PAPER = {"fps_t0": 17.6, "fps_t16": 15.9, "t16_over_t0": round(17.6 / 15.9, 3)}
 

@@ -53,7 +53,7 @@ def main() -> None:
     ours_s = []
     for _ in range(args.repeats):
         t0 = time.perf_counter()
-        ours, _ = M.evaluate(gt, racks, pred, ego, t.CFG)
+        ours, _ = M.score_detections(gt, racks, pred, ego, t.CFG)
         ours_s.append(time.perf_counter() - t0)
     t0 = time.perf_counter()
     theirs, _ = t.devkit_evaluate(gt, racks, pred, ego)

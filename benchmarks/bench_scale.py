@@ -1,6 +1,6 @@
 """Scaling out on one machine: one process against two (torchrun ranks, or two ``--shard i/2`` jobs), side by side.
 
-Builds a small world under ``--workdir`` with the CLI (synth -> ingest -> a 1-step encoder -> features ->
+Builds a small ranks under ``--workdir`` with the CLI (synth -> ingest -> a 1-step encoder -> features ->
 costvolume, from ``--config`` with ``--scenes`` x ``--frames``), then times, each in fresh processes:
 
 - ``features`` and ``costvolume``: one process, ``torchrun --nproc-per-node 2``, and two ``--shard i/2`` jobs
@@ -73,7 +73,7 @@ def max_difference(a: str, b: str) -> float:
 
 
 def setup(w: Path, config: Path, scenes: int, frames: int, steps: int, batch: int) -> Path:
-    """Write the world and the one-process stores; returns the config used."""
+    """Write the ranks and the one-process stores; returns the config used."""
     base = load_config(config)
     cfg = dataclasses.replace(
         base, synth=dataclasses.replace(base.synth, scenes=scenes, val_scenes=1, frames=frames),

@@ -34,8 +34,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from jsonout import emit  # noqa: E402  (benchmarks/, the script's folder)
 
 from pipelines.core.geometry import BevGrid  # noqa: E402
+from pipelines.core.vocabulary import CAMERA_LAYOUT  # noqa: E402
 from pipelines.data.rig import rig_inputs  # noqa: E402
-from pipelines.data.vocabulary import CAMERA_LAYOUT  # noqa: E402
 from pipelines.model.splat import (  # noqa: E402
     SplatPlan,
     SplatPlanCache,

@@ -24,7 +24,8 @@ import numpy as np
 
 from pipelines.core import stores
 from pipelines.core.geometry import apply_transform, invert_transform
-from pipelines.data.vocabulary import CAMERAS, DETECTION_CLASSES
+from pipelines.core.vocabulary import CAMERAS, DETECTION_CLASSES
+from pipelines.evaluation.heldout import HeldOutSplit, devkit_box_order
 from pipelines.evaluation.metrics import (
     DetectionConfig,
     EvalBoxes,
@@ -36,7 +37,6 @@ from pipelines.evaluation.metrics import (
     score_order,
 )
 from pipelines.evaluation.submission import load_submission
-from pipelines.stages.evaluate import HeldOutSplit, devkit_box_order
 
 BANDS = ((0.0, 20.0), (20.0, 30.0), (30.0, 40.0), (40.0, np.inf))
 

@@ -1,1 +1,1 @@
-"""Analyses that need no trained model: the paper's localization potential (:mod:`pipelines.analysis.potential`)."""
+"""Analyses that need no trained model: the paper's localization potential (:mod:`pipelines.analysis.localization`)."""

@@ -32,3 +32,15 @@ def load_checkpoint(path: str | Path) -> dict:
     if not isinstance(ckpt, dict):
         raise StageError(f"{p}: checkpoint holds a {type(ckpt).__name__}, expected a dict of tensors and metadata")
     return ckpt
+
+
+def load_stage_checkpoint(path: Path, stages: str | tuple[str, ...], rerun: str) -> dict:
+    """A complete checkpoint written by one of ``stages`` (the first is its current name, the others old names
+    still read); anything else is refused naming ``rerun``."""
+    names = (stages,) if isinstance(stages, str) else stages
+    ckpt = load_checkpoint(path)
+    if ckpt.get("stage") not in names:
+        raise StageError(f"{path}: is a '{ckpt.get('stage')}' checkpoint, expected '{names[0]}'; run `{rerun}`")
+    if not ckpt.get("complete"):
+        raise StageError(f"{path}: checkpoint is incomplete; run `{rerun} --resume`")
+    return ckpt

@@ -243,6 +243,21 @@ def config_from_dict(data: dict, source: str = "config") -> Config:
     return _build(Config, data, source)  # type: ignore[return-value]
 
 
+def stored_config(data: dict) -> Config:
+    """The resolved config recorded in a checkpoint or store."""
+    return config_from_dict(data, "stored config")
+
+
+def first_difference(a: Config, b: Config, sections: tuple[str, ...] = ("model", "grid")) -> tuple[str, str] | None:
+    """``(section, key)`` of the first value of ``sections`` where ``a`` and ``b`` differ, else None."""
+    for name in sections:
+        x, y = dataclasses.asdict(getattr(a, name)), dataclasses.asdict(getattr(b, name))
+        for key in x:
+            if x[key] != y[key]:
+                return name, key
+    return None
+
+
 DEFAULT_CONFIG = "synthetic.toml"
 
 

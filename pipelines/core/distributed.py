@@ -1,7 +1,7 @@
 """Running on several processes: ``torchrun`` ranks for training, ``--shard i/n`` (or ranks) for data stages.
 
-- :class:`World` reads the ranks ``torchrun`` sets (``RANK``, ``WORLD_SIZE``, ``LOCAL_RANK``); one process is a
-  world of size 1 and every function here is then a no-op or the identity.
+- :class:`Ranks` reads the ranks ``torchrun`` sets (``RANK``, ``WORLD_SIZE``, ``LOCAL_RANK``); one process is
+  one rank and every function here is then a no-op or the identity.
 - Training: :func:`join` starts the process group (gloo on CPU, nccl on CUDA); :func:`mean_denominator` makes a
   loss normaliser global, and :class:`SyncBatchNorm` takes batch statistics over every rank, so that one step
   of W ranks with batch b is one step of one process with batch W * b (gradients are averaged by DDP).
@@ -27,7 +27,7 @@ T = TypeVar("T")
 
 
 @dataclass(frozen=True)
-class World:
+class Ranks:
     """This process's place among the ranks of one job."""
 
     rank: int = 0
@@ -40,16 +40,16 @@ class World:
         return self.rank == 0
 
 
-def world_from_env() -> World:
-    """The ranks set by ``torchrun`` (a world of one when they are absent)."""
+def ranks_from_env() -> Ranks:
+    """The ranks set by ``torchrun`` (one rank when they are absent)."""
     env = os.environ
     try:
-        world = World(int(env.get("RANK", 0)), int(env.get("WORLD_SIZE", 1)), int(env.get("LOCAL_RANK", 0)))
+        ranks = Ranks(int(env.get("RANK", 0)), int(env.get("WORLD_SIZE", 1)), int(env.get("LOCAL_RANK", 0)))
     except ValueError:
         raise StageError("RANK / WORLD_SIZE / LOCAL_RANK must be integers (torchrun sets them)") from None
-    if not 0 <= world.rank < world.size:
-        raise StageError(f"RANK={world.rank} with WORLD_SIZE={world.size}: needs 0 <= RANK < WORLD_SIZE")
-    return world
+    if not 0 <= ranks.rank < ranks.size:
+        raise StageError(f"RANK={ranks.rank} with WORLD_SIZE={ranks.size}: needs 0 <= RANK < WORLD_SIZE")
+    return ranks
 
 
 def active() -> bool:
@@ -57,14 +57,14 @@ def active() -> bool:
     return dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1
 
 
-def join(world: World, device: torch.device) -> None:
-    """Start the process group of a multi-rank ``world`` (nccl for CUDA devices, gloo otherwise)."""
-    if world.size == 1 or dist.is_initialized():
+def join(ranks: Ranks, device: torch.device) -> None:
+    """Start the process group of several ``ranks`` (nccl for CUDA devices, gloo otherwise)."""
+    if ranks.size == 1 or dist.is_initialized():
         return
     backend = "nccl" if device.type == "cuda" else "gloo"
     if device.type == "cuda":
         torch.cuda.set_device(device)
-    dist.init_process_group(backend, rank=world.rank, world_size=world.size)
+    dist.init_process_group(backend, rank=ranks.rank, world_size=ranks.size)
 
 
 def leave() -> None:

@@ -14,6 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
 
 # ----------------------------------------------------------------------------- rotations
@@ -130,7 +131,7 @@ def scale_intrinsic(intrinsic: np.ndarray, sx: float, sy: float) -> np.ndarray:
 # ----------------------------------------------------------------------------- boxes
 # Corner order follows nuscenes-devkit ``Box.corners``: first four face forward (+x local),
 # then the back four; within each face: top-left, top-right, bottom-right, bottom-left seen from outside.
-_CORNER_SIGNS = np.array([
+CORNER_SIGNS = np.array([
     [1, 1, 1], [1, -1, 1], [1, -1, -1], [1, 1, -1],
     [-1, 1, 1], [-1, -1, 1], [-1, -1, -1], [-1, 1, -1],
 ], dtype=np.float64)
@@ -140,7 +141,7 @@ def box_corners(center: np.ndarray, size_wlh: np.ndarray, yaw: np.ndarray) -> np
     """Boxes (centre ``[..., 3]``, size ``[..., 3]`` as w, l, h, heading ``[...]``) -> corners ``[..., 8, 3]``."""
     size = np.asarray(size_wlh, dtype=np.float64)
     half = np.stack([size[..., 1], size[..., 0], size[..., 2]], -1)[..., None, :] / 2  # l, w, h
-    local = _CORNER_SIGNS * half
+    local = CORNER_SIGNS * half
     return np.einsum("...ij,...kj->...ki", rot_z(yaw), local) + np.asarray(center, dtype=np.float64)[..., None, :]
 
 
@@ -195,14 +196,19 @@ class BevGrid:
         uv = np.asarray(uv, dtype=np.float64)
         return np.stack([uv[..., 0] * self.cell + self.x_min, uv[..., 1] * self.cell + self.y_min], -1)
 
-    def cell_index(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Metres ``[..., 2]`` -> integer (row, col) ``[...]`` each, and an inside-grid mask ``[...]``."""
-        uv = np.floor(self.to_cell(xy)).astype(np.int64)
-        col, row = uv[..., 0], uv[..., 1]
-        inside = (col >= 0) & (col < self.nx) & (row >= 0) & (row < self.ny)
-        return row, col, inside
-
     def centres(self) -> np.ndarray:
         """Metric centres of all cells ``[H, W, 2]`` (x, y)."""
         j, i = np.meshgrid(np.arange(self.nx) + 0.5, np.arange(self.ny) + 0.5)
         return self.to_metres(np.stack([j, i], -1))
+
+
+def curr2prev_transforms(ego2global_curr: torch.Tensor, sensor2ego_curr: torch.Tensor,
+                         ego2global_prev: torch.Tensor, sensor2ego_prev: torch.Tensor) -> torch.Tensor:
+    """``cam_curr n -> cam_prev m`` for every pair ``[B, N, M, 4, 4]`` from per-camera ego poses ``[B, N|M, 4, 4]``.
+
+    ``inv(ego2global_prev[m] @ sensor2ego_prev[m]) @ ego2global_curr[n] @ sensor2ego_curr[n]``, computed in
+    float64, returned in the default dtype.
+    """
+    curr2global = ego2global_curr.double() @ sensor2ego_curr.double()  # B x N x 4 x 4
+    global2prev = torch.linalg.inv(ego2global_prev.double() @ sensor2ego_prev.double())  # B x M x 4 x 4
+    return (global2prev[:, None] @ curr2global[:, :, None]).to(torch.get_default_dtype())

@@ -90,6 +90,29 @@ def provenance(group: zarr.Group) -> dict:
     return {"stage": a.get("stage"), "fingerprint": a.get("fingerprint"), "package_version": a.get("package_version")}
 
 
+def upstream_fingerprint(group: zarr.Group, name: str) -> str | None:
+    """The fingerprint of the upstream ``name`` (ingest, features, encoder, ...) a store was built from."""
+    return group.attrs.get("upstream", {}).get(name, {}).get("fingerprint")
+
+
+def require_upstream(group: zarr.Group, url: str, name: str, want: str | None, *, source: str, fix: str) -> None:
+    """Refuse a store built from another ``name`` than ``source`` (whose fingerprint is ``want``); ``fix`` says
+    what to run."""
+    got = upstream_fingerprint(group, name)
+    if got != want:
+        raise StageError(f"{url}: was built from another {name}: {name} fingerprint {got}, but {source} has {want}; "
+                         f"{fix}")
+
+
+def require_same_start(out: str, same: dict[str, tuple[object, object]], rerun: str) -> None:
+    """Refuse to resume or join ``out`` when it was started otherwise: ``same`` maps what must agree to
+    ``(the store's, this run's)``; the first difference is named."""
+    for key, (have, want) in same.items():
+        if have != want:
+            raise StageError(f"{out}: cannot resume or join: its {key} differs from this run's ({have!r}, this run: "
+                             f"{want!r}); rerun `{rerun}` (shards: remove the store first)")
+
+
 def require_complete(url: str | os.PathLike, stage: str, rerun: str) -> zarr.Group:
     """Open an upstream store, insisting it exists, was written by ``stage`` and completed; else say ``rerun``."""
     st = state(url)

@@ -1,14 +1,14 @@
-"""The one training loop both phases use: AdamW, gradient clipping, exact resume, JSONL log, PNG loss curve.
+"""The one training loop both phases use: AdamW, gradient clipping, exact resume, JSONL log (the stage draws it).
 
 Determinism: batch order is a permutation drawn from ``(seed, epoch)`` and every sample's augmentation from
 ``(seed, epoch, index)``, so a resumed run replays the same batches; model/optimizer state and the torch RNG
 are checkpointed. While training, state goes to ``OUT.resume``; ``OUT`` itself is written once, at the end,
 with ``complete = True``.
 
-Under ``torchrun`` (a :class:`~pipelines.core.distributed.World` of W ranks) the model runs in
+Under ``torchrun`` (a :class:`~pipelines.core.distributed.Ranks` of W ranks) the model runs in
 DistributedDataParallel with batch statistics and loss normalisers over every rank; each rank draws its batches
 (``batch_size`` each, so W x ``batch_size`` per step) from its own whole scenes
-(:func:`~pipelines.core.distributed.scene_partition`), and only rank 0 writes checkpoints, the log and the curve.
+(:func:`~pipelines.core.distributed.scene_partition`), and only rank 0 writes checkpoints and the log.
 """
 from __future__ import annotations
 
@@ -25,7 +25,7 @@ import torch
 from pipelines.core import distributed
 from pipelines.core.checkpoint import load_checkpoint, save_checkpoint
 from pipelines.core.contract import StageError, StageRun
-from pipelines.core.distributed import World
+from pipelines.core.distributed import Ranks
 from pipelines.core.precision import (
     AUTOCAST,
     DTYPES,
@@ -35,7 +35,6 @@ from pipelines.core.precision import (
     convolutions_channels_last,
     default_dtype,
 )
-from pipelines.evaluation import plots
 
 LossFn = Callable[[torch.nn.Module, dict], tuple[torch.Tensor, dict[str, float]]]
 Scorer = Callable[[torch.nn.Module], dict[str, float]]   # model -> held-out metrics (mean_ap, nd_score, trans_err...)
@@ -135,15 +134,15 @@ class _Batches(torch.utils.data.Sampler):
         return self.plan.steps - self.start
 
 
-def rank_items(num_items: int, scenes: np.ndarray | None, world: World, batch_size: int) -> np.ndarray:
+def rank_items(num_items: int, scenes: np.ndarray | None, ranks: Ranks, batch_size: int) -> np.ndarray:
     """Dataset indices this rank draws from: all of them in one process, else its whole scenes."""
-    if world.size == 1:
+    if ranks.size == 1:
         return np.arange(num_items)
     if scenes is None or len(scenes) != num_items:
         raise StageError("training on several ranks needs the scene of every sample")
-    items = distributed.scene_partition(scenes, world.size)[world.rank]
+    items = distributed.scene_partition(scenes, ranks.size)[ranks.rank]
     if len(items) < batch_size:
-        raise StageError(f"rank {world.rank} of {world.size} holds {len(items)} samples (whole scenes), fewer than "
+        raise StageError(f"rank {ranks.rank} of {ranks.size} holds {len(items)} samples (whole scenes), fewer than "
                          f"batch_size {batch_size}; use fewer ranks or a smaller batch_size")
     return items
 
@@ -205,7 +204,7 @@ class _Session:
     plan: TrainPlan
     out: Path
     meta: dict
-    world: World
+    ranks: Ranks
     device: torch.device
     dtype: torch.dtype
     scorer: Scorer | None = None
@@ -217,20 +216,20 @@ class _Session:
 
 def fit(model: torch.nn.Module, dataset: torch.utils.data.Dataset, collate: Callable, loss_fn: LossFn,
         plan: TrainPlan, out: Path, *, resume: bool, run: StageRun, meta: dict, workers: int = 0,
-        device: torch.device = torch.device("cpu"), world: World = World(),
+        device: torch.device = torch.device("cpu"), ranks: Ranks = Ranks(),
         scenes: np.ndarray | None = None, scorer: Scorer | None = None) -> dict:
     """Train ``model`` for ``plan.steps`` steps. ``dataset[(index, epoch)]`` gives one sample; ``collate`` a batch.
 
     Batches are loaded by ``workers`` processes ahead of the step (overlapping compute); ``loss_fn(model, batch)``
-    returns the loss and a dict of named parts to log. Writes ``out`` (checkpoint), ``<stem>.log.jsonl`` and
-    ``<stem>.loss.png`` (rank 0). ``scenes`` ``[len(dataset)]``: each sample's scene (needed when ``world`` has
+    returns the loss and a dict of named parts to log. Writes ``out`` (checkpoint) and ``<stem>.log.jsonl``
+    (rank 0). ``scenes`` ``[len(dataset)]``: each sample's scene (needed when ``ranks`` has
     several ranks). ``scorer(model)`` (rank 0, every ``plan.eval_every`` steps and after the last) returns
-    held-out metrics, logged as ``{"step", "eval": {...}}`` records and drawn beside the losses.
+    held-out metrics, logged as ``{"step", "eval": {...}}`` records.
     """
     torch.manual_seed(plan.seed)
-    items = rank_items(len(dataset), scenes, world, plan.batch_size)
+    items = rank_items(len(dataset), scenes, ranks, plan.batch_size)
     dtype = DTYPES[plan.precision]
-    model = distributed.sync_batchnorm(model.to(dtype)) if world.size > 1 else model.to(dtype)
+    model = distributed.sync_batchnorm(model.to(dtype)) if ranks.size > 1 else model.to(dtype)
     if plan.precision in AUTOCAST:
         batchnorm_in_float32(model)
     if plan.channels_last:
@@ -238,9 +237,9 @@ def fit(model: torch.nn.Module, dataset: torch.utils.data.Dataset, collate: Call
     opt = make_optimizer(model, plan)
     ema = Ema(model, plan.ema)
     start = _restore(model, opt, ema, out, resume)
-    trained = _Ddp(model, device_ids=[device] if device.type == "cuda" else None) if world.size > 1 else model
-    s = _Session(model, trained, opt, ema, plan, out, meta, world, device, dtype, scorer)
-    if world.main:
+    trained = _Ddp(model, device_ids=[device] if device.type == "cuda" else None) if ranks.size > 1 else model
+    s = _Session(model, trained, opt, ema, plan, out, meta, ranks, device, dtype, scorer)
+    if ranks.main:
         _truncate_log(s.log_path, start)
     loader = torch.utils.data.DataLoader(dataset, batch_sampler=_Batches(plan, items, start),
                                          collate_fn=collate, num_workers=workers,
@@ -248,11 +247,10 @@ def fit(model: torch.nn.Module, dataset: torch.utils.data.Dataset, collate: Call
     model.train()
     with default_dtype(dtype):
         last = _steps(s, loader, loss_fn, start, run)
-    run.items, run.item_name = world.size * plan.batch_size * (plan.steps - start), "samples"
-    if world.main:
+    run.items, run.item_name = ranks.size * plan.batch_size * (plan.steps - start), "samples"
+    if ranks.main:
         _save(out, model, opt, ema, plan.steps, meta, complete=True)
         resume_path(out).unlink(missing_ok=True)
-        plot_losses(s.log_path, out.with_name(out.stem + ".loss.png"))
     distributed.barrier()
     return {"final_loss": last.get("loss", math.nan), "log": str(s.log_path)}
 
@@ -269,11 +267,11 @@ def _steps(s: _Session, loader, loss_fn: LossFn, start: int, run: StageRun) -> d
             except StageError as e:
                 raise StageError(f"{s.out}: {e} (step {step})") from None
             s.ema.update(s.model)
-        n = s.world.size * s.plan.batch_size * (step + 1 - start)
+        n = s.ranks.size * s.plan.batch_size * (step + 1 - start)
         last = {"step": step + 1, **logged, "grad_norm": gnorm, "lr": s.opt.param_groups[0]["lr"],
                 "samples_per_s": n / max(time.perf_counter() - t0, 1e-9)}
         run.status = f"loss {last['loss']:.3f}  {last['samples_per_s']:.2f} samples/s"
-        if s.world.main:
+        if s.ranks.main:
             _append_log(s.log_path, last, (step + 1) % s.plan.log_every == 0 or step + 1 == s.plan.steps
                         or step == start)
             _held_out(s, step + 1, run)
@@ -308,9 +306,3 @@ def _append_log(path: Path, record: dict, keep: bool) -> None:
     if keep:
         with path.open("a") as f:
             f.write(json.dumps(record) + "\n")
-
-
-def plot_losses(log_path: Path, png_path: Path) -> Path:
-    """The training curves of a JSONL log (:func:`pipelines.evaluation.plots.training_figure`) as a PNG."""
-    records = [json.loads(line) for line in log_path.read_text().splitlines() if line.strip()]
-    return plots.write_png(png_path, plots.training_figure(records))

@@ -11,9 +11,9 @@ import numpy as np
 import torch
 
 from pipelines.core.config import DataConfig
+from pipelines.core.geometry import curr2prev_transforms
 from pipelines.data.augment import augment_boxes, image_aug_matrix, random_bev_augment, sample_image_aug, warp_image
 from pipelines.data.reader import IngestReader
-from pipelines.model.stereo import curr2prev_transforms
 
 IMAGE_MEAN = np.array([123.675, 116.28, 103.53], dtype=np.float32)
 IMAGE_STD = np.array([58.395, 57.12, 57.375], dtype=np.float32)

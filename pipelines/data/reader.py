@@ -29,7 +29,6 @@ class IngestReader:
         self.num_samples = int(group.attrs["num_samples"])
         self.dataroot, self.moved = Path(dataroot or group.attrs["dataroot"]), dataroot is not None
         self.fingerprint = group.attrs["fingerprint"]
-        self.splits = list(group.attrs.get("splits", []))
         self._pid, self._group, self._cache = -1, None, {}
 
     def _open(self):

@@ -15,8 +15,8 @@ import numpy as np
 
 from pipelines.core.config import DataConfig
 from pipelines.core.geometry import make_transform, quat_to_matrix, scale_intrinsic
+from pipelines.core.vocabulary import CAMERAS
 from pipelines.data.augment import image_aug_matrix, sample_image_aug
-from pipelines.data.vocabulary import CAMERAS
 
 LIDAR_PERIOD = 0.05        # s per LIDAR_TOP revolution (20 Hz); its timestamp marks the end of the sweep
 SWEEP_START_YAW = np.pi / 2  # ego-frame azimuth where a sweep begins; it turns clockwise (like nuScenes)

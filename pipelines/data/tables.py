@@ -31,7 +31,7 @@ and says what to do. What is checked:
 Splits. ``splits.json`` (a JSON object ``{split name: [scene names]}``, the devkit's custom-split format) is
 read from ``DATAROOT/VERSION/splits.json`` or else ``DATAROOT/splits.json`` and overrides everything. Without
 one, the devkit's official scene lists, embedded in ``pipelines/data/nuscenes_splits.json`` (written by
-``python -m pipelines.data.make_splits``; the devkit itself pins numpy<2 and is not imported at run time), give
+``python tools/make_splits.py``; the devkit itself pins numpy<2 and is not imported at run time), give
 ``v1.0-mini`` the splits ``mini_train`` / ``mini_val``, ``v1.0-trainval`` ``train`` / ``val`` and ``v1.0-test``
 ``test``; an official split none of whose scenes the dataset has is dropped, and when none is left (or for any
 other version) every scene goes in one split ``all``. Either way scene names the dataset lacks are ignored.
@@ -51,7 +51,7 @@ import numpy as np
 
 from pipelines.core.contract import StageError
 from pipelines.core.geometry import make_transform
-from pipelines.data.vocabulary import ATTRIBUTE_NAMES, BICYCLE_RACK, CAMERAS, CATEGORY_TO_DETECTION, LIDAR, VISIBILITY
+from pipelines.core.vocabulary import ATTRIBUTE_NAMES, BICYCLE_RACK, CAMERAS, CATEGORY_TO_DETECTION, LIDAR, VISIBILITY
 
 TABLE_NAMES: tuple[str, ...] = (
     "category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log",

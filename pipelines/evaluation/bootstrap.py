@@ -2,7 +2,7 @@
 
 Scenes, not samples, are resampled (with replacement): the keyframes of one scene are strongly correlated, so
 the scene is the unit of independent evidence. Every copy of a scene becomes new samples (tokens
-``<token>#<k>``), so the metric itself (:func:`pipelines.evaluation.metrics.evaluate`) runs unchanged. Paired
+``<token>#<k>``), so the metric itself (:func:`pipelines.evaluation.metrics.score_detections`) runs unchanged. Paired
 comparisons (T = 16 vs T = 0) draw the same scenes for both runs.
 """
 from __future__ import annotations
@@ -11,8 +11,7 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
-from pipelines.evaluation.metrics import DetectionConfig, EvalBoxes, RackBoxes
-from pipelines.evaluation.metrics import evaluate as score_detections
+from pipelines.evaluation.metrics import DetectionConfig, EvalBoxes, RackBoxes, score_detections
 
 SCORES = ("mean_ap", "nd_score", "trans_err", "vel_err")
 

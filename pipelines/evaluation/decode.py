@@ -25,11 +25,17 @@ import torch.nn.functional as F
 
 from pipelines.core.geometry import BevGrid, apply_transform, matrix_to_quat, rot_z
 from pipelines.core.precision import full_precision
-from pipelines.data.vocabulary import CLASS_INDEX, DEFAULT_ATTRIBUTE, DETECTION_CLASSES, MOVING_ATTRIBUTE, TASK_GROUPS
+from pipelines.core.vocabulary import (
+    CLASS_INDEX,
+    DEFAULT_ATTRIBUTE,
+    DETECTION_CLASSES,
+    MOVING_ATTRIBUTE,
+    MOVING_SPEED,
+    TASK_GROUPS,
+)
 from pipelines.model.head import gather_code
 
 NMS_RADIUS: tuple[float | None, ...] = (None, None, None, 1.0, None, None)  # per TASK_GROUPS entry
-MOVING_SPEED = 0.2  # m/s: above it a detection gets MOVING_ATTRIBUTE
 
 
 # ----------------------------------------------------------------------------- rotated IoU

@@ -25,7 +25,7 @@ import numpy as np
 
 from pipelines.core.contract import StageError
 from pipelines.core.geometry import quat_to_matrix, quat_to_yaw
-from pipelines.data.vocabulary import ATTRIBUTE_NAMES, CLASS_INDEX, CLASS_RANGE, DETECTION_CLASSES
+from pipelines.core.vocabulary import ATTRIBUTE_NAMES, CLASS_INDEX, CLASS_RANGE, DETECTION_CLASSES
 
 NELEM = 101  # recall operating points 0, 0.01, ..., 1
 TP_METRICS: tuple[str, ...] = ("trans_err", "scale_err", "orient_err", "vel_err", "attr_err")
@@ -110,9 +110,9 @@ class EvalBoxes:
     translation: np.ndarray              # N x 3 float64, box centre (global, m)
     size: np.ndarray                     # N x 3 float64, w, l, h (m)
     rotation: np.ndarray                 # N x 4 float64, quaternion w, x, y, z (global)
-    label: np.ndarray                    # N int64, index into pipelines.data.vocabulary.DETECTION_CLASSES
+    label: np.ndarray                    # N int64, index into pipelines.core.vocabulary.DETECTION_CLASSES
     velocity: np.ndarray | None = None   # N x 2 float64, vx, vy (global, m/s); NaN allowed (unknown GT velocity)
-    attribute: np.ndarray | None = None  # N int64, index into pipelines.data.vocabulary.ATTRIBUTE_NAMES, -1 = none
+    attribute: np.ndarray | None = None  # N int64, index into pipelines.core.vocabulary.ATTRIBUTE_NAMES, -1 = none
     score: np.ndarray | None = None      # N float64, detection score (-1 for GT)
     num_pts: np.ndarray | None = None    # N int64, LiDAR + radar points in the GT box (-1 for predictions)
     ego_dist: np.ndarray | None = None   # N float64, xy distance to the sample's LIDAR_TOP ego (NaN until set)
@@ -550,7 +550,7 @@ def summarise(data: dict[tuple[str, float], MetricData], cfg: DetectionConfig,
     return DetectionMetrics(cfg, aps, tps, eval_time)
 
 
-def evaluate(gt: EvalBoxes, gt_racks: RackBoxes, pred: EvalBoxes, ego_translations: np.ndarray,
+def score_detections(gt: EvalBoxes, gt_racks: RackBoxes, pred: EvalBoxes, ego_translations: np.ndarray,
              cfg: DetectionConfig) -> tuple[DetectionMetrics, dict[tuple[str, float], MetricData]]:
     """The nuScenes detection metric of ``pred`` against ``gt`` (both over the same samples, unfiltered).
 
@@ -559,7 +559,7 @@ def evaluate(gt: EvalBoxes, gt_racks: RackBoxes, pred: EvalBoxes, ego_translatio
     """
     t0 = time.perf_counter()
     if gt.sample_tokens != pred.sample_tokens:
-        raise StageError("evaluate: ground truth and predictions cover different samples")
+        raise StageError("score_detections: ground truth and predictions cover different samples")
     gt = filter_eval_boxes(add_center_dist(gt, ego_translations), gt_racks, cfg.class_range)
     pred = filter_eval_boxes(add_center_dist(pred, ego_translations), gt_racks, cfg.class_range)
     data: dict[tuple[str, float], MetricData] = {}

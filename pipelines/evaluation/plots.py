@@ -11,6 +11,7 @@ corners (m) whose first two corners are the front edge (see :func:`bev_footprint
 """
 from __future__ import annotations
 
+import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -346,3 +347,9 @@ def training_figure(records: Sequence[Mapping]) -> np.ndarray:
         top = max([1.0] + [float(np.nanmax(v)) * 1.1 for _, v in series.values() if np.isfinite(v).any()])
         curve_panel(img, (CURVE_PANEL[1], 0), series, "held-out split", "score / error (m)", y_range=(0.0, top))
     return img
+
+
+def write_training_curves(log_path: Path, png_path: Path) -> Path:
+    """The training curves of a JSONL training log (:func:`training_figure`) as a PNG at ``png_path``."""
+    records = [json.loads(line) for line in Path(log_path).read_text().splitlines() if line.strip()]
+    return write_png(png_path, training_figure(records))

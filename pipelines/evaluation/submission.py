@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from pipelines.core.contract import StageError, atomic_file
-from pipelines.data.vocabulary import ATTRIBUTE_NAMES, CLASS_INDEX, DETECTION_CLASSES
+from pipelines.core.vocabulary import ATTRIBUTE_NAMES, CLASS_INDEX, DETECTION_CLASSES
 from pipelines.evaluation.metrics import ATTRIBUTE_INDEX, DetectionMetrics, EvalBoxes, MetricData, metric_details
 
 DEFAULT_META = {"use_camera": True, "use_lidar": False, "use_radar": False, "use_map": False, "use_external": False}

@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 
 from pipelines.core.geometry import box_corners
-from pipelines.data.vocabulary import CAMERA_LAYOUT, CAMERAS
+from pipelines.core.vocabulary import CAMERA_LAYOUT, CAMERAS
 from pipelines.evaluation.plots import FOOTPRINT, bev_figure
 
 # Tiles: the images (in CAMERAS order) placed as the cameras sit around the car (CAMERA_LAYOUT).

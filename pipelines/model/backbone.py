@@ -19,39 +19,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from pipelines.core.contract import StageError
-
-
-def conv_bn_relu(cin: int, cout: int, kernel: int = 3, stride: int = 1) -> nn.Sequential:
-    """Conv (same padding for odd kernels) + BatchNorm + ReLU."""
-    conv = nn.Conv2d(cin, cout, kernel, stride, kernel // 2, bias=False)
-    return nn.Sequential(conv, nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
-
-
-def _downsample(cin: int, cout: int, stride: int) -> nn.Sequential | None:
-    """The 1x1 projection shortcut (``downsample.0`` conv, ``downsample.1`` BN), None for identity."""
-    if stride == 1 and cin == cout:
-        return None
-    return nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), nn.BatchNorm2d(cout))
-
-
-class BasicBlock(nn.Module):
-    """Two 3x3 convs + shortcut (ResNet-18/34)."""
-
-    expansion = 1
-
-    def __init__(self, cin: int, planes: int, stride: int = 1):
-        super().__init__()
-        self.conv1 = nn.Conv2d(cin, planes, 3, stride, 1, bias=False)
-        self.bn1 = nn.BatchNorm2d(planes)
-        self.conv2 = nn.Conv2d(planes, planes, 3, 1, 1, bias=False)
-        self.bn2 = nn.BatchNorm2d(planes)
-        self.relu = nn.ReLU(inplace=True)
-        self.downsample = _downsample(cin, planes, stride)
-
-    def forward(self, x: Tensor) -> Tensor:
-        out = self.relu(self.bn1(self.conv1(x)))
-        out = self.bn2(self.conv2(out))
-        return self.relu(out + (x if self.downsample is None else self.downsample(x)))
+from pipelines.model.layers import BasicBlock, conv_bn_relu, projection, resample, resize_to
 
 
 class Bottleneck(nn.Module):
@@ -68,7 +36,7 @@ class Bottleneck(nn.Module):
         self.conv3 = nn.Conv2d(planes, planes * 4, 1, bias=False)
         self.bn3 = nn.BatchNorm2d(planes * 4)
         self.relu = nn.ReLU(inplace=True)
-        self.downsample = _downsample(cin, planes * 4, stride)
+        self.downsample = projection(cin, planes * 4, stride)
 
     def forward(self, x: Tensor) -> Tensor:
         out = self.relu(self.bn1(self.conv1(x)))
@@ -153,15 +121,6 @@ def load_backbone_weights(model: ResNet, path: str | Path) -> None:
 
 
 # ----------------------------------------------------------------------------- necks
-def _resample(cin: int, cout: int, factor: float) -> nn.Sequential:
-    """Change resolution by ``factor`` (>= 1: strided conv down, < 1: transposed conv up) + BN + ReLU."""
-    if factor >= 1:
-        conv: nn.Module = nn.Conv2d(cin, cout, int(factor), int(factor), bias=False)
-    else:
-        conv = nn.ConvTranspose2d(cin, cout, int(round(1 / factor)), int(round(1 / factor)), bias=False)
-    return nn.Sequential(conv, nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
-
-
 class Neck(nn.Module):
     """Backbone levels (strides 4, 8, 16, 32) -> one stride-16 map ``[M, out_channels, H/16, W/16]``.
 
@@ -172,7 +131,7 @@ class Neck(nn.Module):
     def __init__(self, in_channels: tuple[int, ...], level_channels: int = 128, out_channels: int = 512,
                  strides: tuple[int, ...] = (4, 8, 16, 32)):
         super().__init__()
-        self.levels = nn.ModuleList([_resample(c, level_channels, 16 / s) for c, s in zip(in_channels, strides)])
+        self.levels = nn.ModuleList([resample(c, level_channels, 16 / s) for c, s in zip(in_channels, strides)])
         self.fuse = conv_bn_relu(level_channels * len(in_channels), out_channels, 1)
 
     def forward(self, feats: list[Tensor]) -> Tensor:
@@ -194,5 +153,5 @@ class StereoNeck(nn.Module):
         x = self.lateral[-1](feats[len(self.lateral) - 1].detach())
         for i in range(len(self.lateral) - 2, -1, -1):
             f = feats[i].detach()
-            x = F.interpolate(x, size=f.shape[-2:], mode="bilinear", align_corners=False) + self.lateral[i](f)
+            x = resize_to(x, f) + self.lateral[i](f)
         return F.normalize(self.out(x), dim=1)

@@ -14,31 +14,9 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
-from pipelines.model.backbone import conv_bn_relu
-
-
-class BasicBlock(nn.Module):
-    """ResNet basic block: two 3x3 convs with a (projected when the shape changes) identity shortcut."""
-
-    def __init__(self, in_ch: int, out_ch: int, stride: int = 1):
-        super().__init__()
-        self.conv1 = nn.Conv2d(in_ch, out_ch, 3, stride=stride, padding=1, bias=False)
-        self.bn1 = nn.BatchNorm2d(out_ch)
-        self.conv2 = nn.Conv2d(out_ch, out_ch, 3, padding=1, bias=False)
-        self.bn2 = nn.BatchNorm2d(out_ch)
-        self.shortcut = nn.Identity()
-        if stride != 1 or in_ch != out_ch:
-            self.shortcut = nn.Sequential(nn.Conv2d(in_ch, out_ch, 1, stride=stride, bias=False),
-                                          nn.BatchNorm2d(out_ch))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """``B x in_ch x H x W`` -> ``B x out_ch x H/stride x W/stride``."""
-        y = F.relu(self.bn1(self.conv1(x)), inplace=True)
-        y = self.bn2(self.conv2(y))
-        return F.relu(y + self.shortcut(x), inplace=True)
+from pipelines.model.layers import BasicBlock, conv_bn_relu, resize_to
 
 
 def residual_stage(in_ch: int, out_ch: int, stride: int, blocks: int) -> nn.Sequential:
@@ -86,5 +64,5 @@ class BevEncoder(nn.Module):
             x = stage(x)  # B x widths[i] x H_i x W_i
             feats.append(x)
         first, last = feats[0], feats[-1]
-        up = F.interpolate(last, size=first.shape[-2:], mode="bilinear", align_corners=False)  # B x w2 x H' x W'
+        up = resize_to(last, first)  # B x w2 x H' x W'
         return self.neck(torch.cat([first, up], dim=1))  # B x out_ch x H' x W'

@@ -17,7 +17,8 @@ from torch import Tensor, nn
 
 from pipelines.core.config import ModelConfig
 from pipelines.core.precision import at_least_float32
-from pipelines.model.backbone import BasicBlock, Neck, ResNet, conv_bn_relu, load_backbone_weights
+from pipelines.model.backbone import Neck, ResNet, load_backbone_weights
+from pipelines.model.layers import BasicBlock, conv_bn_relu
 from pipelines.model.splat import depth_bin_centres
 from pipelines.model.stereo import PrevFrame, TemporalStereo, self_curr2prev
 

@@ -12,6 +12,7 @@ from torch import Tensor, nn
 from pipelines.core.config import Config
 from pipelines.model.bev import BevEncoder
 from pipelines.model.head import CenterPointHead, build_targets, centerpoint_loss
+from pipelines.model.layers import conv_bn_relu, rename_legacy_keys
 
 
 class HistoryFusion(nn.Module):
@@ -23,10 +24,8 @@ class HistoryFusion(nn.Module):
 
     def __init__(self, channels: int, frames: int):
         super().__init__()
-        self.per_frame = nn.Sequential(nn.Conv2d(channels + 1, channels, 1, bias=False), nn.BatchNorm2d(channels),
-                                       nn.ReLU(inplace=True))
-        self.fuse = nn.Sequential(nn.Conv2d((frames + 1) * channels, 2 * channels, 1, bias=False),
-                                  nn.BatchNorm2d(2 * channels), nn.ReLU(inplace=True))
+        self.per_frame = conv_bn_relu(channels + 1, channels, kernel=1)
+        self.fuse = conv_bn_relu((frames + 1) * channels, 2 * channels, kernel=1)
 
     def forward(self, volume: Tensor, ages: Tensor) -> Tensor:
         """volume ``B x (T+1) x C x H x W``, ages ``B x (T+1)`` seconds -> ``B x 2C x H x W``."""
@@ -54,7 +53,7 @@ class FusionDetector(nn.Module):
 
 def init_from(model: nn.Module, state: dict[str, Tensor]) -> list[str]:
     """Copy every tensor of ``state`` whose name and shape match ``model``'s; returns the names copied."""
-    own = model.state_dict()
+    own, state = model.state_dict(), rename_legacy_keys(state)
     same = {k: v for k, v in state.items() if k in own and own[k].shape == v.shape}
     own.update(same)
     model.load_state_dict(own)

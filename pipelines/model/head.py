@@ -22,8 +22,8 @@ from torch import nn
 from pipelines.core.distributed import mean_denominator
 from pipelines.core.geometry import BevGrid
 from pipelines.core.precision import at_least_float32, full_precision
-from pipelines.data.vocabulary import CLASS_INDEX, DETECTION_CLASSES, TASK_GROUPS
-from pipelines.model.backbone import conv_bn_relu
+from pipelines.core.vocabulary import CLASS_INDEX, DETECTION_CLASSES, TASK_GROUPS
+from pipelines.model.layers import conv_bn_relu
 
 HEADS: tuple[tuple[str, int], ...] = (("reg", 2), ("height", 1), ("dim", 3), ("rot", 2), ("vel", 2))
 CODE_NAMES: tuple[str, ...] = ("du", "dv", "z", "log_w", "log_l", "log_h", "sin", "cos", "vx", "vy")

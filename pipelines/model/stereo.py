@@ -12,7 +12,7 @@ Per current-camera pixel (stride 4):
    outside the hypotheses' span), average-pooled to stride 16 and added to the mono logits.
 
 A scene's first frame matches against itself: pass the current frame as previous with
-:func:`curr2prev_transforms` of identical ego poses (:func:`self_curr2prev`).
+:func:`pipelines.core.geometry.curr2prev_transforms` of identical ego poses (:func:`self_curr2prev`).
 Pixel, image-aug and depth-bin conventions are those of :mod:`pipelines.model.splat`.
 """
 from __future__ import annotations
@@ -24,6 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from pipelines.core.geometry import curr2prev_transforms
 from pipelines.core.precision import at_least_float32, full_precision
 from pipelines.model.backbone import StereoNeck
 from pipelines.model.splat import feature_pixels, pixel_rays
@@ -90,18 +91,6 @@ def hypotheses_to_bins(idx: Tensor, scores: Tensor, n_bins: int) -> Tensor:
 
 
 # ----------------------------------------------------------------------------- geometry
-def curr2prev_transforms(ego2global_curr: Tensor, sensor2ego_curr: Tensor,
-                         ego2global_prev: Tensor, sensor2ego_prev: Tensor) -> Tensor:
-    """``cam_curr n -> cam_prev m`` for every pair ``[B, N, M, 4, 4]`` from per-camera ego poses ``[B, N|M, 4, 4]``.
-
-    ``inv(ego2global_prev[m] @ sensor2ego_prev[m]) @ ego2global_curr[n] @ sensor2ego_curr[n]``, computed in
-    float64, returned in the default dtype.
-    """
-    curr2global = ego2global_curr.double() @ sensor2ego_curr.double()  # B x N x 4 x 4
-    global2prev = torch.linalg.inv(ego2global_prev.double() @ sensor2ego_prev.double())  # B x M x 4 x 4
-    return (global2prev[:, None] @ curr2global[:, :, None]).to(torch.get_default_dtype())
-
-
 def self_curr2prev(sensor2ego: Tensor) -> Tensor:
     """First frame of a scene: the current rig as its own previous frame (no motion) ``[B, N, N, 4, 4]``."""
     eye = torch.eye(4, dtype=torch.float64, device=sensor2ego.device).expand_as(sensor2ego)

@@ -9,15 +9,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 import torch
 import zarr
 
 from pipelines.core import stores
-from pipelines.core.checkpoint import load_checkpoint
-from pipelines.core.config import Config, config_from_dict, config_to_toml
+from pipelines.core.config import Config, config_to_toml
 from pipelines.core.contract import StageError, StageRun, claim_output, is_url
-from pipelines.core.distributed import World, join, parse_shard, world_from_env
+from pipelines.core.distributed import Ranks, join, parse_shard, ranks_from_env
 from pipelines.core.trainer import resume_path
 
 # ----------------------------------------------------------------------------- outputs and their configs
@@ -46,15 +44,15 @@ def pick_device(name: str, local_rank: int = 0) -> torch.device:
     return torch.device(name)
 
 
-def join_world(device: str, run: StageRun) -> tuple[World, torch.device]:
+def join_ranks(device: str, run: StageRun) -> tuple[Ranks, torch.device]:
     """The torchrun ranks of this process (one when not under torchrun), its device, the group started;
     ranks other than 0 run quietly."""
-    world = world_from_env()
-    dev = pick_device(device, world.local_rank)
-    join(world, dev)
-    if not world.main:
+    ranks = ranks_from_env()
+    dev = pick_device(device, ranks.local_rank)
+    join(ranks, dev)
+    if not ranks.main:
         run.quiet = True
-    return world, dev
+    return ranks, dev
 
 
 def checkpoint_state(out: Path) -> bool | None:
@@ -65,49 +63,22 @@ def checkpoint_state(out: Path) -> bool | None:
     return False if resume_path(out).is_file() else None
 
 
-def resolve_split(names: list[str], split: str | None, default_suffix: str) -> str:
-    """The split a stage uses: ``split``, by default the store's split whose name ends with ``default_suffix``
-    (``train`` for training, ``val`` for evaluation and the depth report). Anything else is refused, naming the
-    splits the store has."""
-    listed = ", ".join(names) or "none"
-    if split is None:
-        match = [n for n in names if n.endswith(default_suffix)]
-        if not match:
-            raise StageError(f"ingest store: no split named '*{default_suffix}' to use by default; "
-                             f"pass --split (one of: {listed})")
-        return match[0]
-    if split not in names:
-        raise StageError(f"--split {split}: not a split of this ingest store (it has: {listed})")
-    return split
-
-
-def split_rows(ingest: zarr.Group, split: str | None, default_suffix: str) -> np.ndarray:
-    """Store rows ``[S]`` (ascending) of the split :func:`resolve_split` picks; an empty split is refused."""
-    names = list(ingest.attrs.get("splits", []))
-    name = resolve_split(names, split, default_suffix)
-    rows = np.flatnonzero(np.asarray(ingest["samples/split"][:]) == names.index(name))
-    if not len(rows):
-        raise StageError(f"--split {name}: no samples of this split in the ingest store; ingest it with "
-                         f"`sfcli ingest DATAROOT --split {name}`")
-    return rows
-
-
-def data_shard(shard: str | None, device: str, run: StageRun) -> tuple[tuple[int, int], World, torch.device]:
+def data_shard(shard: str | None, device: str, run: StageRun) -> tuple[tuple[int, int], Ranks, torch.device]:
     """Which scenes this process writes: ``(i, n)`` from ``--shard i/n``, or this torchrun rank's; plus the
-    world and the device."""
-    world, dev = join_world(device, run)
+    ranks and the device."""
+    ranks, dev = join_ranks(device, run)
     part = parse_shard(shard)
-    if part and world.size > 1:
+    if part and ranks.size > 1:
         raise StageError(f"--shard {shard}: not under torchrun (its ranks already split the scenes)")
-    return (part or (world.rank, world.size)), world, dev
+    return (part or (ranks.rank, ranks.size)), ranks, dev
 
 
-def claim_shared_output(out: str, overwrite: bool, resume: bool, shard: tuple[int, int], world: World) -> str:
+def claim_shared_output(out: str, overwrite: bool, resume: bool, shard: tuple[int, int], ranks: Ranks) -> str:
     """The :func:`pipelines.core.stores.open_output` mode of this process: one process or torchrun's rank 0 claims
     the output (``--overwrite`` / ``--resume``); other ranks join it; independent shards create or join it."""
-    if not world.main:
+    if not ranks.main:
         return "join"
-    if shard[1] > 1 and world.size == 1:  # one of several independent --shard jobs
+    if shard[1] > 1 and ranks.size == 1:  # one of several independent --shard jobs
         if overwrite:
             raise StageError(f"--overwrite with --shard: shards never delete each other's rows; remove {out} "
                              f"first, then start every shard")
@@ -117,9 +88,9 @@ def claim_shared_output(out: str, overwrite: bool, resume: bool, shard: tuple[in
     return claim_output(out, overwrite, resume, stores.state(out))
 
 
-def ranks_times(world: World) -> str:
+def ranks_times(ranks: Ranks) -> str:
     """``"2 ranks x "`` under torchrun, else nothing (for the training banner)."""
-    return f"{world.size} ranks x " if world.size > 1 else ""
+    return f"{ranks.size} ranks x " if ranks.size > 1 else ""
 
 
 def torch_seed(seed: int) -> None:
@@ -128,31 +99,11 @@ def torch_seed(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def load_stage_checkpoint(path: Path, stage: str, rerun: str) -> dict:
-    """A complete checkpoint written by ``stage``; anything else is refused naming ``rerun``."""
-
-    ckpt = load_checkpoint(path)
-    if ckpt.get("stage") != stage:
-        raise StageError(f"{path}: is a '{ckpt.get('stage')}' checkpoint, expected '{stage}'; run `{rerun}`")
-    if not ckpt.get("complete"):
-        raise StageError(f"{path}: checkpoint is incomplete; run `{rerun} --resume`")
-    return ckpt
-
-
-def stored_config(data: dict) -> Config:
-    """The resolved config recorded in a checkpoint or store."""
-
-    return config_from_dict(data, "stored config")
-
-
 # ----------------------------------------------------------------------------- upstream stores
 def open_costvolume(url: str, ingest_url: str) -> zarr.Group:
     """A complete costvolume store built from this ingest store (else a StageError naming the command)."""
     cv = stores.require_complete(url, "costvolume", "sfcli costvolume --frames T --out " + url)
     ing = stores.require_complete(ingest_url, "ingest", "sfcli ingest DATAROOT --out " + ingest_url)
-    if cv.attrs["upstream"]["ingest"]["fingerprint"] != ing.attrs["fingerprint"]:
-        raise StageError(f"{url}: was built from another ingest store than {ingest_url}; rerun `sfcli features` "
-                         f"and `sfcli costvolume` on it")
+    stores.require_upstream(cv, url, "ingest", ing.attrs["fingerprint"], source=ingest_url,
+                            fix="rerun `sfcli features` and `sfcli costvolume` on it")
     return cv
-
-

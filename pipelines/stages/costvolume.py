@@ -39,24 +39,18 @@ import zarr
 from torch import Tensor
 
 from pipelines.core import stores
-from pipelines.core.config import Config, config_from_dict, config_to_dict
+from pipelines.core.config import Config, config_to_dict, first_difference, stored_config
 from pipelines.core.contract import StageError, StageRun
 from pipelines.core.distributed import shard_scenes
 from pipelines.core.geometry import BevGrid
 from pipelines.data.history import assemble_volume, history_counts, history_slots, slot_ages, slot_transforms
+from pipelines.data.scenes import scene_bounds
 from pipelines.model.bev import FrameBevLayers
-from pipelines.model.splat import SplatPlan, SplatPlanCache, depth_bin_centres, splat
-from pipelines.stages.common import (
-    claim_shared_output,
-    data_shard,
-    load_stage_checkpoint,
-    pick_device,
-    save_config_beside,
-    stored_config,
-)
+from pipelines.model.checkpoints import load_bev_layers, load_encoder_checkpoint, weights_name
+from pipelines.model.lifter import FrameLifter, make_lifter
+from pipelines.stages.common import claim_shared_output, data_shard, pick_device, save_config_beside
 
 STAGE = "costvolume"
-PREFIX = "bev_layers."
 FRAME_BATCH = 4                                      # frames lifted together (one splat plan, one forward)
 WRITERS = max(1, min(8, (os.cpu_count() or 2) // 2))  # threads compressing + writing volumes (zstd drops the GIL)
 LAYOUTS = ("frames", "dense")
@@ -65,60 +59,6 @@ CODEC = zarr.codecs.ZstdCodec(level=1)  # maps / volumes: level 3 packs them no 
 
 
 # ----------------------------------------------------------------------------- per-frame maps
-def load_bev_layers(ckpt: dict, checkpoint: Path) -> tuple[FrameBevLayers, Config, str]:
-    """The per-frame BEV layers (eval mode) of a loaded encoder checkpoint
-    (:func:`pipelines.stages.common.load_stage_checkpoint`), its resolved config and its fingerprint."""
-    cfg = config_from_dict(ckpt["config"], f"{checkpoint} config")
-    weights = {k[len(PREFIX):]: v for k, v in ckpt["model"].items() if k.startswith(PREFIX)}
-    layers = FrameBevLayers(cfg.model.context_channels)
-    try:
-        layers.load_state_dict(weights, strict=True)
-    except RuntimeError as e:
-        raise StageError(f"{checkpoint}: model '{PREFIX}*' weights do not fit FrameBevLayers("
-                         f"{cfg.model.context_channels}): {str(e).splitlines()[0]}; "
-                         f"rerun `sfcli train --stage encoder`") from None
-    return layers.eval(), cfg, str(ckpt["fingerprint"])
-
-
-@dataclasses.dataclass(frozen=True)
-class FrameLifter:
-    """Splat + per-frame BEV layers for batches of frames (geometry from the stores, weights from the encoder).
-
-    Each frame's splat plan comes from ``plans`` (:class:`pipelines.model.splat.SplatPlanCache`): built once per
-    distinct geometry (calibration, image transform, sizes, bins, grid), so a rig whose geometry repeats reuses it.
-    """
-
-    layers: FrameBevLayers
-    grid: BevGrid
-    depths: Tensor                  # [D] bin centres (metres)
-    z_range: tuple[float, float]
-    image_size: tuple[int, int]     # network input (H_in, W_in)
-    feature_hw: tuple[int, int]     # (h, w), stride 16
-    device: torch.device
-    plans: SplatPlanCache = dataclasses.field(default_factory=SplatPlanCache)
-
-    @torch.inference_mode()
-    def __call__(self, context: np.ndarray, depth: np.ndarray, cam2bev: np.ndarray, intrinsic: np.ndarray,
-                 ida: np.ndarray) -> Tensor:
-        """Context ``[B, N, C, h, w]``, depth probs ``[B, N, D, h, w]``, cam2bev ``[B, N, 4, 4]``, intrinsics and
-        ida ``[B, N, 3, 3]`` -> BEV maps ``[B, C, H, W]`` float32 (on ``device``)."""
-        as_t = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float32), device=self.device)  # noqa: E731
-        bev = [splat(as_t(depth[i:i + 1]), as_t(context[i:i + 1]), self.plan(cam2bev[i], intrinsic[i], ida[i]))
-               for i in range(len(context))]  # B x (1 x C x H x W)
-        return self.layers(torch.cat(bev))
-
-    def plan(self, cam2bev: np.ndarray, intrinsic: np.ndarray, ida: np.ndarray) -> SplatPlan:
-        """The splat plan of one frame: cam2bev ``[N, 4, 4]``, intrinsics and ida ``[N, 3, 3]``."""
-        as_t = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float32)[None], device=self.device)  # noqa: E731
-        return self.plans(as_t(cam2bev), as_t(intrinsic), as_t(ida), image_size=self.image_size,
-                          feat_size=self.feature_hw, depths=self.depths, grid=self.grid, z_range=self.z_range)
-
-
-def make_lifter(layers: FrameBevLayers, cfg: Config, features: zarr.Group, device: torch.device) -> FrameLifter:
-    """A :class:`FrameLifter` on ``device`` for the features store's sizes and the encoder config ``cfg``."""
-    a, m = features.attrs, cfg.model
-    return FrameLifter(layers.to(device), cfg.grid, depth_bin_centres(m.depth_min, m.depth_max, m.depth_step,
-                       device), (m.z_min, m.z_max), tuple(a["image_size"]), tuple(a["feature_hw"]), device)
 
 
 def scene_maps(lifter: FrameLifter, features: zarr.Group, ingest: zarr.Group, start: int, stop: int,
@@ -218,45 +158,26 @@ def write_row(group: zarr.Group, name: str, row: int, data: np.ndarray) -> None:
 
 
 # ----------------------------------------------------------------------------- inputs and the store
-def scene_bounds(ingest: zarr.Group, url: str) -> np.ndarray:
-    """Per scene ``[S, 2]`` (first row, end row) from the explicit scene columns, checked for consistency."""
-    s = ingest["samples"]
-    scene, start, prev = np.asarray(s["scene"][:]), np.asarray(s["scene_start"][:]), np.asarray(s["prev"][:])
-    t = np.asarray(s["timestamp"][:])
-    rows = np.arange(len(scene))
-    if len(scene) == 0:
-        raise StageError(f"{url}: ingest store holds no samples; rerun `sfcli ingest`")
-    changed = np.concatenate([[True], scene[1:] != scene[:-1]])
-    if not start[0] or np.any(changed & ~start) or np.any(start & ~changed):
-        raise StageError(f"{url}: samples/scene_start disagrees with samples/scene; rerun `sfcli ingest`")
-    if np.any(prev != np.where(start, -1, rows - 1)) or np.any(np.diff(t)[~start[1:]] <= 0):
-        raise StageError(f"{url}: samples/prev or samples/timestamp out of (scene, time) order; rerun `sfcli ingest`")
-    first = np.flatnonzero(start)
-    return np.stack([first, np.append(first[1:], len(scene))], -1)
 
 
-def require_same_section(name: str, ours: object, encoder: object, checkpoint: Path) -> None:
-    """Refuse when a config section differs from the encoder checkpoint's (names the first differing key)."""
-    a, b = dataclasses.asdict(ours), dataclasses.asdict(encoder)
-    for key in a:
-        if a[key] != b[key]:
-            raise StageError(f"config [{name}] {key} = {a[key]!r} but encoder {checkpoint} was trained with "
-                             f"{b[key]!r}; pass the config the encoder was trained with")
+def require_encoder_config(cfg: Config, encoder: Config, checkpoint: Path) -> None:
+    """Refuse a config whose ``[model]`` or ``[grid]`` differs from the encoder checkpoint's (names the first key)."""
+    diff = first_difference(cfg, encoder)
+    if diff:
+        name, key = diff
+        ours, theirs = getattr(getattr(cfg, name), key), getattr(getattr(encoder, name), key)
+        raise StageError(f"config [{name}] {key} = {ours!r} but encoder {checkpoint} was trained with {theirs!r}; "
+                         f"pass the config the encoder was trained with")
 
 
 def check_features(features: zarr.Group, url: str, ingest: zarr.Group, ingest_url: str, enc_fp: str,
                    checkpoint: Path, cfg: Config) -> None:
     """Refuse a features store built from another ingest store / encoder, or with other sizes."""
     a = features.attrs
-    up = a.get("upstream", {})
-    got, want = up.get("ingest", {}).get("fingerprint"), ingest.attrs.get("fingerprint")
-    if got != want:
-        raise StageError(f"{url}: features were built from ingest fingerprint {got}, but {ingest_url} has {want}; "
-                         f"rerun `sfcli features` on {ingest_url} (--overwrite)")
-    got = up.get("encoder", {}).get("fingerprint")
-    if got != enc_fp:
-        raise StageError(f"{url}: features were built with encoder fingerprint {got}, but {checkpoint} has "
-                         f"{enc_fp}; rerun `sfcli features` with {checkpoint} (--overwrite)")
+    stores.require_upstream(features, url, "ingest", ingest.attrs.get("fingerprint"), source=ingest_url,
+                            fix=f"rerun `sfcli features` on {ingest_url} (--overwrite)")
+    stores.require_upstream(features, url, "encoder", enc_fp, source=str(checkpoint),
+                            fix=f"rerun `sfcli features` with {checkpoint} (--overwrite)")
     m = cfg.model
     sizes = {"num_frames": (a.get("num_frames"), ingest.attrs.get("num_samples")),
              "context_channels": (a.get("context_channels"), m.context_channels),
@@ -274,8 +195,7 @@ def open_inputs(features: str, ingest: str, encoder: dict, checkpoint: Path,
     feat = stores.require_complete(features, "features", "sfcli features")
     ing = stores.require_complete(ingest, "ingest", "sfcli ingest")
     layers, enc_cfg, enc_fp = load_bev_layers(encoder, checkpoint)
-    require_same_section("model", cfg.model, enc_cfg.model, checkpoint)
-    require_same_section("grid", cfg.grid, enc_cfg.grid, checkpoint)
+    require_encoder_config(cfg, enc_cfg, checkpoint)
     check_features(feat, features, ing, ingest, enc_fp, checkpoint, cfg)
     return feat, ing, layers, enc_fp
 
@@ -314,11 +234,7 @@ def reopen_volume_store(out: str, frames: int, cfg: Config, upstream: dict, layo
     same = {"stage": (a.get("stage"), STAGE), "frames": (a.get("frames"), frames),
             "layout": (store_layout(group), layout), "config": (a.get("config"), config_to_dict(cfg)),
             "upstream": (a.get("upstream"), upstream)}
-    for key, (have, want) in same.items():
-        if have != want:
-            raise StageError(f"{out}: cannot resume or join: its {key} differs from this run's ({have!r}, this run: "
-                             f"{want!r}); rerun `sfcli costvolume --frames {frames} --layout {layout} --overwrite` "
-                             f"(shards: remove the store first)")
+    stores.require_same_start(out, same, f"sfcli costvolume --frames {frames} --layout {layout} --overwrite")
     return group
 
 
@@ -351,7 +267,7 @@ def run_costvolume(features: str, ingest: str, checkpoint: Path, frames: int, ou
     Returns counts and speeds.
     """
     check_arguments(frames, layout)
-    encoder = encoder or load_stage_checkpoint(Path(checkpoint), "encoder", "sfcli train --stage encoder")
+    encoder = encoder or load_encoder_checkpoint(Path(checkpoint))
     feat, ing, layers, enc_fp = open_inputs(features, ingest, encoder, Path(checkpoint), cfg)
     bounds, schedule = scene_bounds(ing, ingest), make_schedule(ing, frames)
     n, upstream = len(schedule.history), upstream_record(feat, ing, enc_fp)
@@ -360,7 +276,9 @@ def run_costvolume(features: str, ingest: str, checkpoint: Path, frames: int, ou
                                lambda: reopen_volume_store(out, frames, cfg, upstream, layout), shard[0])
     todo = mine & ~stores.rows_done(group)
     say_size(run, n, frames, cfg, int(todo.sum()), layout)
-    lifter = make_lifter(layers, cfg, feat, pick_device(device))
+    lifter = make_lifter(layers, cfg, image_size=feat.attrs["image_size"], feature_hw=feat.attrs["feature_hw"],
+                         device=pick_device(device))
+    run.extra["weights"] = weights_name(encoder)
     items = dense_items(lifter, feat, ing, bounds, todo, schedule, run) if layout == "dense" \
         else frame_items(lifter, feat, ing, todo, run)
     t0 = time.perf_counter()
@@ -445,12 +363,12 @@ def costvolume(features_url: str, ingest_url: str, checkpoint: Path, frames: int
     """
 
     check_arguments(frames, layout)
-    ckpt = load_stage_checkpoint(Path(checkpoint), "encoder", "sfcli train --stage encoder")
+    ckpt = load_encoder_checkpoint(Path(checkpoint))
     cfg = stored_config(ckpt["config"])
-    part, world, dev = data_shard(shard, device, run)
-    mode = claim_shared_output(out, overwrite, resume, part, world)
+    part, ranks, dev = data_shard(shard, device, run)
+    mode = claim_shared_output(out, overwrite, resume, part, ranks)
     run_costvolume(features_url, ingest_url, Path(checkpoint), frames, out, cfg=cfg, run=run, mode=mode, shard=part,
                    device=str(dev), layout=layout, encoder=ckpt)
-    if world.main:
+    if ranks.main:
         save_config_beside(out, cfg)
     return run.print_summary()

@@ -24,21 +24,16 @@ import zarr
 from rich.table import Table
 
 from pipelines.core import stores
-from pipelines.core.config import Config, config_from_dict, config_to_dict
-from pipelines.core.contract import StageError, StageRun, console, human_bytes, is_url
+from pipelines.core.config import Config, config_to_dict, stored_config
+from pipelines.core.contract import StageRun, console, human_bytes, is_url
 from pipelines.core.distributed import shard_scenes
 from pipelines.data.pairs import PairDataset
 from pipelines.data.reader import IngestReader
+from pipelines.data.splits import split_rows
+from pipelines.model.checkpoints import encoder_model, load_encoder_checkpoint, weights_name
 from pipelines.model.encoder import STRIDE, EncoderModel
 from pipelines.model.stereo import PrevFrame
-from pipelines.stages.common import (
-    claim_shared_output,
-    data_shard,
-    load_stage_checkpoint,
-    save_config_beside,
-    split_rows,
-    stored_config,
-)
+from pipelines.stages.common import claim_shared_output, data_shard, save_config_beside
 
 
 def feature_shape(cfg: Config) -> tuple[int, int]:
@@ -85,13 +80,10 @@ def reopen_features_store(out: str, ckpt: dict, ingest_prov: dict) -> zarr.Group
     """The interrupted (or shared, for shards) store, refused unless started from this ingest store and encoder."""
     group = stores.open_store(out, "r+")
     a = group.attrs
-    same = {"stage": (a.get("stage"), "features"), "encoder": (a["upstream"]["encoder"]["fingerprint"],
+    same = {"stage": (a.get("stage"), "features"), "encoder": (stores.upstream_fingerprint(group, "encoder"),
                                                                ckpt["fingerprint"]),
-            "ingest": (a["upstream"]["ingest"]["fingerprint"], ingest_prov["fingerprint"])}
-    for key, (have, want) in same.items():
-        if have != want:
-            raise StageError(f"{out}: was started with another {key} ({have}, this run: {want}); "
-                             f"rerun `sfcli features` with --overwrite (shards: remove the store first)")
+            "ingest": (stores.upstream_fingerprint(group, "ingest"), ingest_prov["fingerprint"])}
+    stores.require_same_start(out, same, "sfcli features --overwrite")
     return group
 
 
@@ -112,11 +104,9 @@ def run_features(ingest: str, ckpt: dict, out: str, mode: str, run: StageRun,
     Whichever process finds every row done after its own marks the store complete.
     """
 
-    cfg = config_from_dict(ckpt["config"], "checkpoint config")
+    cfg, model = encoder_model(ckpt)
+    model.to(device)
     reader = IngestReader(ingest, dataroot)
-    model = EncoderModel(cfg)
-    model.load_state_dict(ckpt["model"])
-    model.to(device).eval()
     ingest_prov = stores.provenance(stores.open_store(ingest))
     n = reader.num_samples
     run.say(f"{n} frames x {features_bytes(cfg, 1) / 1e6:.1f} MB = "
@@ -165,13 +155,14 @@ def _encode_rows(rows, ds: PairDataset, model: EncoderModel, group, device: torc
 
 
 # ----------------------------------------------------------------------------- depth quality
-DEPTH_BANDS = ((0.0, 20.0), (20.0, 40.0), (40.0, 58.0), (0.0, float("inf")))
+# m: LiDAR depth bands of the depth report (the last holds every point)
+REPORT_DEPTH_BANDS = ((0.0, 20.0), (20.0, 40.0), (40.0, 58.0), (0.0, float("inf")))
 
 
 def depth_metrics(pred: np.ndarray, target: np.ndarray) -> dict[str, dict[str, float]]:
     """abs-rel, RMSE and delta < 1.25 of depths ``[P]`` against LiDAR ``[P]`` (metres), per distance band."""
     out = {}
-    for lo, hi in DEPTH_BANDS:
+    for lo, hi in REPORT_DEPTH_BANDS:
         m = (target >= lo) & (target < hi)
         p, t = pred[m], target[m]
         name = f"{lo:g}-{hi:g} m" if np.isfinite(hi) else "all"
@@ -187,12 +178,10 @@ def depth_report(ingest: str, ckpt: dict, device: torch.device, run: StageRun, s
                  dataroot: str | None = None) -> dict:
     """Depth (centre of the most probable bin) vs LiDAR at stride 16, mono only and mono + stereo, same weights."""
 
-    cfg = config_from_dict(ckpt["config"], "checkpoint config")
+    cfg, model = encoder_model(ckpt)
+    model.to(device)
     reader = IngestReader(ingest, dataroot)
     rows = split_rows(stores.open_store(ingest), split, "val")
-    model = EncoderModel(cfg)
-    model.load_state_dict(ckpt["model"])
-    model.to(device).eval()
     ds = PairDataset(reader, rows, cfg.data, STRIDE, train=False)
     depths = model.depths.cpu().numpy()
     preds = {"mono": [], "mono+stereo": []}
@@ -231,16 +220,17 @@ def features(ingest_url: str, checkpoint: Path, out: str, *, report: bool, overw
     complete and writes the report.
     """
 
-    ckpt = load_stage_checkpoint(Path(checkpoint), "encoder", "sfcli train --stage encoder")
+    ckpt = load_encoder_checkpoint(Path(checkpoint))
+    run.extra["weights"] = weights_name(ckpt)
     stores.require_complete(ingest_url, "ingest", "sfcli ingest DATAROOT --out " + ingest_url)
-    part, world, dev = data_shard(shard, device, run)
+    part, ranks, dev = data_shard(shard, device, run)
     if not (report and not overwrite and stores.state(out)):  # (under --overwrite rank 0 may be deleting out)
-        mode = claim_shared_output(out, overwrite, resume, part, world)
+        mode = claim_shared_output(out, overwrite, resume, part, ranks)
         run_features(ingest_url, ckpt, out, mode, run, dev, part, dataroot=dataroot)
-        if world.main:
+        if ranks.main:
             save_config_beside(out, stored_config(ckpt["config"]))
         run.bytes_written = stores.stored_bytes(stores.open_store(out))
-    if report and world.main and stores.state(out):
+    if report and ranks.main and stores.state(out):
         with run.phase("depth report"):
             table = depth_report(ingest_url, ckpt, dev, run, dataroot=dataroot)
         path = Path(str(out) + ".depth-report.json") if not is_url(out) else None

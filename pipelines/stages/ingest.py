@@ -11,7 +11,7 @@ lists, embedded in ``pipelines/data/nuscenes_splits.json``, give v1.0-trainval `
 ``--split NAME`` keeps only that split's scenes; an unknown name lists the others.
 
 Store layout (zarr v3; ``N`` samples, ``M`` boxes, ``R`` bicycle racks, ``S`` = ``[ingest] cam_sweeps``;
-cameras in ``pipelines.data.vocabulary.CAMERAS`` order; "BEV frame" = the ego frame at the sample's LIDAR_TOP key frame)
+cameras in ``pipelines.core.vocabulary.CAMERAS`` order; "BEV frame" = the ego frame at the sample's LIDAR_TOP key frame)
 
 attributes: ``stage`` = "ingest", ``package_version``, ``config`` (resolved), ``upstream`` =
   {"dataset": {"dataroot", "version", "tables_sha256"}}, ``complete``, ``fingerprint``, ``identity``,
@@ -66,6 +66,7 @@ from pipelines.core.config import Config, config_to_dict
 from pipelines.core.contract import StageError, StageRun, claim_output, human_bytes
 from pipelines.core.geometry import apply_transform, cam2bev, invert_transform, quat_to_matrix, yaw_of_matrix
 from pipelines.core.stores import STRING, RaggedAppender, create_store, finalize, put, put_ragged, stored_bytes
+from pipelines.core.vocabulary import ATTRIBUTE_NAMES, CAMERAS, CATEGORY_TO_DETECTION, CLASS_INDEX, DETECTION_CLASSES
 from pipelines.data.tables import (
     Annotations,
     Dataset,
@@ -78,7 +79,6 @@ from pipelines.data.tables import (
     read_points,
     select_scenes,
 )
-from pipelines.data.vocabulary import ATTRIBUTE_NAMES, CAMERAS, CATEGORY_TO_DETECTION, CLASS_INDEX, DETECTION_CLASSES
 from pipelines.stages.common import save_config_beside
 
 

@@ -2,7 +2,7 @@
 
 Inputs: a rig JSON in the format of the embedded nuScenes rig (``pipelines/data/nuscenes_rig.json``: image size and,
 per camera, sensor -> ego translation, rotation and intrinsics), the paper's mean straight motion
-(:data:`pipelines.analysis.potential.PAPER_STEP`, CAM_FRONT frame, moved into each camera through the rig) and,
+(:data:`pipelines.analysis.localization.PAPER_STEP`, CAM_FRONT frame, moved into each camera through the rig) and,
 with ``--ingest``, an ingest store's real camera poses and GT box centres.
 
 Outputs in ``out``:
@@ -27,12 +27,12 @@ import cv2
 import numpy as np
 from rich.table import Table
 
-from pipelines.analysis import potential as pot
+from pipelines.analysis import localization as pot
 from pipelines.core import stores
 from pipelines.core.contract import StageError, StageRun, atomic_file, console
 from pipelines.core.geometry import apply_transform, invert_transform
+from pipelines.core.vocabulary import CAMERA_LAYOUT, CAMERAS
 from pipelines.data.rig import parse_rig, rig_path
-from pipelines.data.vocabulary import CAMERA_LAYOUT, CAMERAS
 from pipelines.evaluation.plots import Axes, draw_frame, fixed, legend_row, text, write_png
 
 PROBE_DEPTHS = (10.0, 30.0, 50.0)
@@ -191,7 +191,7 @@ def ingest_disparities(data: dict[str, np.ndarray], pairs: dict[str, np.ndarray]
 
 def band_names() -> list[str]:
     """Labels of the depth bands and of all depths."""
-    return [f"{lo:g}-{hi:g} m" for lo, hi in pot.DEPTH_BANDS] + ["all"]
+    return [f"{lo:g}-{hi:g} m" for lo, hi in pot.CENTRE_DEPTH_BANDS] + ["all"]
 
 
 def percent_table(disp: np.ndarray, pairs: dict[str, np.ndarray], names: list[str], pixels: float) -> dict:
@@ -200,7 +200,7 @@ def percent_table(disp: np.ndarray, pairs: dict[str, np.ndarray], names: list[st
     out = {}
     for c, name in [*enumerate(names), (-1, "all cameras")]:
         in_cam = pairs["cam"] == c if c >= 0 else np.ones(len(band), bool)
-        masks = [in_cam & (band == b) for b in range(len(pot.DEPTH_BANDS))] + [in_cam]
+        masks = [in_cam & (band == b) for b in range(len(pot.CENTRE_DEPTH_BANDS))] + [in_cam]
         out[name] = {label: [None if np.isnan(v) else round(float(v), 2) for v in pot.percent_reaching(disp[m], pixels)]
                      for label, m in zip(band_names(), masks)}
     return out

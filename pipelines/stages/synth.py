@@ -9,7 +9,7 @@ from pipelines import __version__
 from pipelines.core.config import Config, config_to_dict, config_to_toml, fingerprint
 from pipelines.core.contract import StageError, StageRun, atomic_dir, claim_output, dir_bytes
 from pipelines.synth.preview import write_preview
-from pipelines.synth.tables import generate
+from pipelines.synth.writer import generate
 
 SYNTH_RECORD = "sfcli-synth.json"
 

@@ -10,27 +10,28 @@ import zarr
 
 from pipelines.core import stores
 from pipelines.core.checkpoint import load_checkpoint
-from pipelines.core.config import Config, TrainConfig, config_to_dict, fingerprint, schedule_steps
+from pipelines.core.config import Config, TrainConfig, config_to_dict, fingerprint, schedule_steps, stored_config
 from pipelines.core.contract import StageRun
 from pipelines.core.precision import autocast
 from pipelines.core.trainer import Scorer, TrainPlan, fit
 from pipelines.data.pairs import PairDataset, collate_pairs
 from pipelines.data.reader import IngestReader
+from pipelines.data.splits import split_rows
 from pipelines.data.volumes import VolumeDataset, collate_volumes
+from pipelines.evaluation.heldout import HeldOutSplit, predict, predict_frames
+from pipelines.evaluation.plots import write_training_curves
+from pipelines.model.checkpoints import ENCODER_STAGE
 from pipelines.model.encoder import STRIDE, EncoderModel, phase1_loss
 from pipelines.model.fusion import FusionDetector, init_from, phase2_loss
 from pipelines.stages.common import (
     checkpoint_state,
     claim_output,
-    join_world,
+    join_ranks,
     open_costvolume,
     ranks_times,
     save_config_beside,
-    split_rows,
-    stored_config,
     torch_seed,
 )
-from pipelines.stages.evaluate import HeldOutSplit, predict, predict_frames
 
 
 def train_plan(t: TrainConfig, steps: int | None = None, eval_every: int | None = None) -> TrainPlan:
@@ -77,26 +78,26 @@ def train_encoder(ingest_url: str, out: Path, cfg: Config, *, split: str | None,
     ``eval_every`` the held-out split is scored every that many steps."""
     out = Path(out)
     mode = claim_output(out, overwrite, resume, checkpoint_state(out))
-    world, dev = join_world(device, run)
+    ranks, dev = join_ranks(device, run)
     reader = IngestReader(ingest_url, dataroot)
     rows = split_rows(stores.open_store(ingest_url), split, "train")
     t = cfg.train_encoder
     torch_seed(t.seed)
     model = EncoderModel(cfg).to(dev)
     ingest_prov = stores.provenance(stores.open_store(ingest_url))
-    meta = {"stage": "encoder", "config": config_to_dict(cfg), "upstream": {"ingest": ingest_prov},
-            "fingerprint": fingerprint({"stage": "encoder", "config": config_to_dict(cfg), "ingest": ingest_prov,
+    meta = {"stage": ENCODER_STAGE, "config": config_to_dict(cfg), "upstream": {"ingest": ingest_prov},
+            "fingerprint": fingerprint({"stage": ENCODER_STAGE, "config": config_to_dict(cfg), "ingest": ingest_prov,
                                         "rows": int(len(rows))})}
-    steps = schedule_steps(t, len(rows), world.size)
-    run.say(f"phase 1 on {len(rows)} samples, {schedule_text(t, steps)} of {ranks_times(world)}{t.batch_size} on "
+    steps = schedule_steps(t, len(rows), ranks.size)
+    run.say(f"phase 1 on {len(rows)} samples, {schedule_text(t, steps)} of {ranks_times(ranks)}{t.batch_size} on "
             f"{dev}")
     ds = PairDataset(reader, rows, cfg.data, STRIDE, train=True, seed=t.seed)
     plan = train_plan(t, steps, eval_every)
-    scorer = frames_scorer(ingest_url, cfg, dev, dataroot=dataroot) if plan.eval_every and world.main else None
+    scorer = frames_scorer(ingest_url, cfg, dev, dataroot=dataroot) if plan.eval_every and ranks.main else None
     result = fit(model, ds, collate_pairs, phase1_loss, plan, out,
-                 resume=mode == "resume", run=run, meta=meta, workers=cfg.data.workers, device=dev, world=world,
+                 resume=mode == "resume", run=run, meta=meta, workers=cfg.data.workers, device=dev, ranks=ranks,
                  scenes=reader.column("scene")[rows], scorer=scorer)
-    return _finish(run, out, cfg, world.main, result)
+    return _finish(run, out, cfg, ranks.main, result)
 
 
 def train_fusion(costvolume_url: str, ingest_url: str, out: Path, *, init: Path | None, cfg: Config,
@@ -109,7 +110,7 @@ def train_fusion(costvolume_url: str, ingest_url: str, out: Path, *, init: Path 
     mode = claim_output(out, overwrite, resume, checkpoint_state(out))
     cfg = _with_model_of(cfg, cv)
     frames = int(cv.attrs["frames"])
-    world, dev = join_world(device, run)
+    ranks, dev = join_ranks(device, run)
     ing = stores.open_store(ingest_url)
     rows = split_rows(ing, split, "train")
     torch_seed(cfg.train.seed)
@@ -120,22 +121,23 @@ def train_fusion(costvolume_url: str, ingest_url: str, out: Path, *, init: Path 
     up = {"costvolume": stores.provenance(cv), "ingest": stores.provenance(ing)}
     meta = {"stage": "head", "frames": frames, "config": config_to_dict(cfg), "upstream": up,
             "fingerprint": fingerprint({"stage": "head", "config": config_to_dict(cfg), "upstream": up})}
-    steps = schedule_steps(cfg.train, len(rows), world.size)
+    steps = schedule_steps(cfg.train, len(rows), ranks.size)
     run.say(f"phase 2 on {len(rows)} samples x {frames + 1} frames, {schedule_text(cfg.train, steps)} of "
-            f"{ranks_times(world)}{cfg.train.batch_size} on {dev}")
+            f"{ranks_times(ranks)}{cfg.train.batch_size} on {dev}")
     ds = VolumeDataset(costvolume_url, ingest_url, rows, cfg, train=True, seed=cfg.train.seed)
     plan = train_plan(cfg.train, steps, eval_every)
-    scorer = volumes_scorer(costvolume_url, ingest_url, cfg, dev) if plan.eval_every and world.main else None
+    scorer = volumes_scorer(costvolume_url, ingest_url, cfg, dev) if plan.eval_every and ranks.main else None
     result = fit(model, ds, collate_volumes, phase2_loss, plan, out,
-                 resume=mode == "resume", run=run, meta=meta, workers=cfg.data.workers, device=dev, world=world,
+                 resume=mode == "resume", run=run, meta=meta, workers=cfg.data.workers, device=dev, ranks=ranks,
                  scenes=np.asarray(ing["samples/scene"][:])[rows], scorer=scorer)
-    return _finish(run, out, cfg, world.main, result)
+    return _finish(run, out, cfg, ranks.main, result)
 
 
 def _finish(run: StageRun, out: Path, cfg: Config, main: bool, result: dict) -> dict:
     """Save the resolved config beside the checkpoint (rank 0) and print the closing summary."""
     if main:
         save_config_beside(str(out), cfg)
+        write_training_curves(Path(result["log"]), out.with_name(out.stem + ".loss.png"))
     run.bytes_written = out.stat().st_size
     run.extra.update({"checkpoint": str(out), "final loss": f"{result['final_loss']:.4f}",
                       "curves": str(out.with_name(out.stem + ".loss.png"))})

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pipelines.core.config import SynthConfig
-from pipelines.data.vocabulary import CLASS_RANGE, DETECTION_CLASSES
+from pipelines.core.vocabulary import CLASS_RANGE, DETECTION_CLASSES
 from pipelines.synth import ground
 from pipelines.synth.road import EXTEND, KEYFRAME_DT, LEAD_IN, CrossSection, Path, Route, Turn, scene_rng
 from pipelines.synth.shapes import SIZE_PRIOR, SIZE_VARIATION

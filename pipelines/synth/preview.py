@@ -15,7 +15,7 @@ import numpy as np
 
 from pipelines.core.contract import StageError
 from pipelines.core.geometry import apply_transform, box_corners, invert_transform, make_transform, quat_to_yaw
-from pipelines.data.vocabulary import CAMERA_LAYOUT, CATEGORY_TO_DETECTION, LIDAR
+from pipelines.core.vocabulary import CAMERA_LAYOUT, CATEGORY_TO_DETECTION, LIDAR
 
 TILE = (480, 270)                 # camera tile width, height (px)
 BEV_SIZE = 540                    # BEV panel side (px)
@@ -28,11 +28,6 @@ COLOURS = {  # BGR per detection class
     "bicycle": (255, 0, 255), "traffic_cone": (50, 205, 50), "barrier": (180, 180, 180), "": (130, 130, 130),
 }
 _EDGES = ((0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4), (0, 4), (1, 5), (2, 6), (3, 7))
-
-
-def preview_size() -> tuple[int, int]:
-    """(width, height) of the contact sheet."""
-    return 3 * TILE[0] + BEV_SIZE, 2 * TILE[1]
 
 
 def _load(root: Path, name: str) -> list[dict]:

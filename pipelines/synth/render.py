@@ -15,12 +15,11 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from pipelines.core.config import SynthConfig
-from pipelines.core.geometry import rot_z
-from pipelines.data.rig import Camera, load_rig
-from pipelines.data.vocabulary import CAMERAS
+from pipelines.core.geometry import CORNER_SIGNS, box_corners, rot_z
+from pipelines.core.vocabulary import CAMERAS
+from pipelines.data.rig import Camera
 from pipelines.synth import ground, shapes
-from pipelines.synth.world import World, build_world, scene_time, sensor_timestamps
+from pipelines.synth.world import World
 
 NEAR = 0.05                      # m, closest hit along a ray
 GROUND, SKY = -1, -2             # hit ids besides part indices
@@ -60,14 +59,12 @@ def lidar_directions(azimuths: int, beams: int) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- windows
-_EDGES = np.array([[0, 1], [2, 3], [4, 5], [6, 7], [0, 2], [1, 3], [4, 6], [5, 7], [0, 4], [1, 5], [2, 6], [3, 7]])
-_SIGNS = np.array(np.meshgrid([-0.5, 0.5], [-0.5, 0.5], [-0.5, 0.5], indexing="ij")).reshape(3, -1).T  # 8 x 3
-
-
-def box_corners_xyz(centres: np.ndarray, yaws: np.ndarray, size_wlh: np.ndarray) -> np.ndarray:
-    """Corners ``[N, 8, 3]`` (order of ``_SIGNS``) of boxes with size (w, l, h)."""
-    lwh = size_wlh[:, [1, 0, 2]]
-    return np.einsum("nij,nkj->nki", rot_z(yaws), _SIGNS[None] * lwh[:, None]) + centres[:, None]
+# The 12 edges of a box as pairs of corner indices of core.geometry.box_corners (corners differing in one sign),
+# each from its corner of lower (x, y, z) sign code to the other.
+_CODE = ((CORNER_SIGNS > 0) * [4, 2, 1]).sum(1)          # 8: corner index -> sign code
+_EDGES = np.array([[int(np.flatnonzero(_CODE == a)[0]), int(np.flatnonzero(_CODE == b)[0])]
+                   for a, b in [[0, 1], [2, 3], [4, 5], [6, 7], [0, 2], [1, 3], [4, 6], [5, 7], [0, 4], [1, 5],
+                                [2, 6], [3, 7]]])
 
 
 def camera_windows(corners: np.ndarray, global2cam: np.ndarray, cam: Camera) -> np.ndarray:
@@ -110,7 +107,7 @@ def lidar_windows(centres: np.ndarray, yaws: np.ndarray, size_wlh: np.ndarray, o
     local = np.stack([c * rel[:, 0] - s * rel[:, 1], s * rel[:, 0] + c * rel[:, 1]], 1)
     gap = np.maximum(np.abs(local) - size_wlh[:, [1, 0]] / 2, 0.0)
     d_min = np.linalg.norm(gap, axis=1)
-    corners = box_corners_xyz(centres, yaws, size_wlh)[..., :2] - origin[:2]     # N x 8 x 2
+    corners = box_corners(centres, size_wlh, yaws)[..., :2] - origin[:2]     # N x 8 x 2
     d_max = np.linalg.norm(corners, axis=-1).max(1)
     z_lo = -size_wlh[:, 2] / 2 + centres[:, 2] - origin[2]
     z_hi = size_wlh[:, 2] / 2 + centres[:, 2] - origin[2]
@@ -402,7 +399,7 @@ def render_camera(world: World, cam: Camera, t: float, with_image: bool = True) 
     _, cam2global = camera_pose(world, cam, t)
     origin, dirs = camera_rays(cam, cam2global)
     centres, yaws = world.poses(t)
-    corners = box_corners_xyz(centres, yaws, world.scenery.size)
+    corners = box_corners(centres, world.scenery.size, yaws)
     win = camera_windows(corners, np.linalg.inv(cam2global), cam)
     cols = [slice(int(a), int(b)) for a, b in win[:, 2:]]
     hits = cast(world, origin, dirs, centres=centres, yaws=yaws, rows=win[:, :2], cols=cols)
@@ -461,10 +458,3 @@ def _intensity(world: World, hits: Hits, keep: np.ndarray, origin: np.ndarray, d
     return np.clip(255.0 * refl * (0.3 + 0.7 * cosine), 0, 255).round()
 
 
-def render_depth(cfg: SynthConfig, scene: int, frame: int, camera: str) -> np.ndarray:
-    """The depth map (H x W float32 camera depth in metres, inf for sky) that ``camera`` saw at keyframe
-    ``frame`` of scene ``scene`` of the dataset generated from ``cfg`` (the world is rebuilt from the seed)."""
-    world = build_world(cfg, scene)
-    cam = load_rig(cfg.image_scale).camera(camera)
-    t = scene_time(scene, sensor_timestamps(scene, frame, cam.time_offset, 0)[0])
-    return render_camera(world, cam, t, with_image=False)["depth"]

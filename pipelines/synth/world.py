@@ -16,7 +16,7 @@ import numpy as np
 
 from pipelines.core.config import SynthConfig
 from pipelines.core.geometry import make_transform, rot_z
-from pipelines.data.vocabulary import CAMERAS, CATEGORY_TO_DETECTION
+from pipelines.core.vocabulary import CAMERAS, CATEGORY_TO_DETECTION
 from pipelines.synth import ground, layout, shapes
 from pipelines.synth.layout import Thing
 from pipelines.synth.road import KEYFRAME_DT, CrossSection, Path, Plan, SpeedProfile, plan_route, scene_rng

@@ -1,6 +1,6 @@
 """Scale-out: torchrun DDP training equals one process on the union batch; shards of a data stage equal one run.
 
-The tiny world has 3 training scenes, so two ranks each hold whole scenes. Ranks run on CPU with gloo.
+The tiny ranks has 3 training scenes, so two ranks each hold whole scenes. Ranks run on CPU with gloo.
 """
 import copy
 import dataclasses
@@ -19,8 +19,8 @@ from pipelines.core import distributed, stores
 from pipelines.core.checkpoint import load_checkpoint
 from pipelines.core.config import config_to_toml, load_config
 from pipelines.core.contract import StageRun
-from pipelines.core.distributed import SyncBatchNorm, World, scene_partition, sync_batchnorm
-from pipelines.stages.common import split_rows
+from pipelines.core.distributed import Ranks, SyncBatchNorm, scene_partition, sync_batchnorm
+from pipelines.data.splits import split_rows
 from pipelines.stages.costvolume import costvolume
 from pipelines.stages.features import features
 from pipelines.stages.ingest import ingest
@@ -93,7 +93,7 @@ def test_parse_shard_and_world_errors(monkeypatch):
     monkeypatch.setenv("WORLD_SIZE", "2")
     monkeypatch.setenv("RANK", "2")
     with pytest.raises(distributed.StageError):
-        distributed.world_from_env()
+        distributed.ranks_from_env()
 
 
 def test_sync_batchnorm_in_one_process_is_batchnorm_forward_and_backward():
@@ -169,7 +169,7 @@ def reference_steps(model, dataset, collate, loss_fn, plan, scenes: np.ndarray, 
     from pipelines.core.trainer import _Batches, make_optimizer, rank_items, train_step
 
     torch.manual_seed(plan.seed)
-    per_rank = [iter(_Batches(plan, rank_items(len(dataset), scenes, World(r, 2), plan.batch_size), 0))
+    per_rank = [iter(_Batches(plan, rank_items(len(dataset), scenes, Ranks(r, 2), plan.batch_size), 0))
                 for r in (0, 1)]
     dtype = DTYPES[plan.precision]
     model.to(dtype).train()

@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 
 from conftest import project_points, wrap_angle
+from oracles import cell_index
 from pipelines.core import geometry as g
 
 pyquaternion = pytest.importorskip("pyquaternion")
@@ -88,7 +89,7 @@ def test_projection_and_intrinsic_scaling():
 def test_bev_grid_mapping():
     grid = g.BevGrid()
     assert grid.shape == (128, 128)
-    row, col, inside = grid.cell_index(np.array([[-51.2, -51.2], [0.0, 0.0], [51.1, -0.1], [51.2, 0.0]]))
+    row, col, inside = cell_index(grid, np.array([[-51.2, -51.2], [0.0, 0.0], [51.1, -0.1], [51.2, 0.0]]))
     assert row.tolist()[:3] == [0, 64, 63] and col.tolist()[:3] == [0, 64, 127]
     assert inside.tolist() == [True, True, True, False]
     centres = grid.centres()

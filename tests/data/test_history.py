@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from conftest import bilinear_reference
+from oracles import cell_index
 from pipelines.core.geometry import BevGrid, apply_transform, invert_transform, make_transform, yaw_to_quat
 from pipelines.data import history as hist
 
@@ -33,7 +34,7 @@ def test_warp_puts_a_world_point_where_the_current_frame_sees_it(motion) -> None
         return np.array(np.unravel_index(int(out.argmax()), out.shape)) if out.max() > 0.2 else np.array([1e9, 1e9])
 
     seen = apply_transform(invert_transform(e_curr), world)[:2]
-    r, c, inside = grid.cell_index(seen)
+    r, c, inside = cell_index(grid, seen)
     assert inside
     assert np.abs(peak(hist.prev_from_curr(e_prev, e_curr)) - [r, c]).max() <= 1
     assert np.abs(peak(hist.prev_from_curr(e_curr, e_prev)) - [r, c]).max() > 4   # the wrong way round

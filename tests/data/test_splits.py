@@ -1,6 +1,7 @@
 """The embedded official nuScenes scene lists equal the devkit's, and load_dataset / select_scenes use them."""
 from __future__ import annotations
 
+import importlib.util
 import json
 from importlib.resources import files
 from pathlib import Path
@@ -8,14 +9,25 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import REPO
 from pipelines.core.contract import StageError
-from pipelines.data import make_splits
 from pipelines.data.tables import (
     TABLE_NAMES,
     load_dataset,
     official_splits,
     select_scenes,
 )
+
+
+def _load_tool(name: str):
+    """A maintainer's script of ``tools/`` as a module (tools/ is not a package)."""
+    spec = importlib.util.spec_from_file_location(name, REPO / "tools" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+make_splits = _load_tool("make_splits")
 
 FIVE = ("mini_train", "mini_val", "test", "train", "val")
 OFFICIAL = official_splits()

@@ -34,7 +34,7 @@ def test_resample_boxes_copies_samples_in_pick_order():
 def test_identity_draw_is_the_metric_itself():
     split, pred = _split()
     full = B.scores(split, pred)
-    m, _ = M.evaluate(split.gt, split.racks, pred, split.ego, M.DetectionConfig.cvpr_2019())
+    m, _ = M.score_detections(split.gt, split.racks, pred, split.ego, M.DetectionConfig.cvpr_2019())
     assert full["mean_ap"] == m.mean_ap and full["nd_score"] == m.nd_score and 0 < m.mean_ap < 1
     assert B.scores(split, pred, np.arange(len(split.ego))) == pytest.approx(full, abs=1e-12)
 

@@ -24,7 +24,7 @@ from pyquaternion import Quaternion
 
 from pipelines.core.contract import StageError
 from pipelines.core.geometry import yaw_to_quat
-from pipelines.data.vocabulary import ATTRIBUTE_NAMES, BICYCLE_RACK, CLASS_INDEX, DETECTION_CLASSES
+from pipelines.core.vocabulary import ATTRIBUTE_NAMES, BICYCLE_RACK, CLASS_INDEX, DETECTION_CLASSES
 from pipelines.evaluation import metrics as M
 from pipelines.evaluation.submission import load_submission, submission_dict, write_metrics, write_submission
 
@@ -112,7 +112,7 @@ def assert_close(ours: object, theirs: object, where: str = "") -> None:
 
 def assert_parity(gt, racks, pred, ego):
     """Every metric and every metric-data curve of ours equals the devkit's."""
-    ours, data = M.evaluate(gt, racks, pred, ego, CFG)
+    ours, data = M.score_detections(gt, racks, pred, ego, CFG)
     theirs, dk_data = devkit_evaluate(gt, racks, pred, ego)
     a, b = ours.serialize(), theirs.serialize()
     a.pop("eval_time"), b.pop("eval_time")
@@ -435,7 +435,7 @@ def hand_ate(r: float) -> float:
 
 
 def test_hand_made_case_exact_numbers():
-    ours, data = M.evaluate(*hand_case(), CFG)
+    ours, data = M.score_detections(*hand_case(), CFG)
     grid = [k / 100 for k in range(11, 101)]                  # recalls above min_recall = 0.1
     for th in CFG.dist_ths:
         ap = sum(max(hand_precision(r, th) - 0.1, 0) for r in grid) / 90 / 0.9
@@ -479,7 +479,7 @@ def test_submission_round_trip_and_devkit_reads_it(tmp_path):
 
 
 def test_metrics_summary_has_the_devkits_keys(tmp_path):
-    ours, data = M.evaluate(*hand_case(), CFG)
+    ours, data = M.score_detections(*hand_case(), CFG)
     theirs, _ = devkit_evaluate(*hand_case())
     write_metrics(tmp_path, ours, data)
     summary = json.loads((tmp_path / "metrics_summary.json").read_text())
@@ -557,5 +557,5 @@ def test_empty_split_round_trips_and_scores_zero(tmp_path):
     write_submission(tmp_path / "results_nusc.json", empty)
     back, _ = load_submission(tmp_path / "results_nusc.json", ("a", "b"))
     assert len(back) == 0
-    metrics, _ = M.evaluate(empty, M.RackBoxes.empty(), back, np.zeros((2, 3)), CFG)
+    metrics, _ = M.score_detections(empty, M.RackBoxes.empty(), back, np.zeros((2, 3)), CFG)
     assert metrics.mean_ap == 0 and metrics.nd_score == 0 and metrics.tp_errors["trans_err"] == 1

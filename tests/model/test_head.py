@@ -7,9 +7,10 @@ import pytest
 import torch
 
 from conftest import wrap_angle
+from oracles import cell_index
 from pipelines.core import geometry as g
+from pipelines.core.vocabulary import CLASS_INDEX, DETECTION_CLASSES, TASK_GROUPS
 from pipelines.data.augment import augment_bev, augment_boxes, bev_augment_matrix
-from pipelines.data.vocabulary import CLASS_INDEX, DETECTION_CLASSES, TASK_GROUPS
 from pipelines.evaluation.decode import (
     _circles_overlap,
     attribute_names,
@@ -69,7 +70,7 @@ def test_head_and_encoder_shapes():
 def test_peak_at_centre_cell_and_offset_target():
     box = _boxes([[10.3, -20.5, 1.2]], [CLASS_INDEX["truck"]], velocity=[[1.0, -2.0]])
     tgt = build_targets([box], GRID)[1]  # truck task
-    row, col, inside = GRID.cell_index(box["center"][0, :2])
+    row, col, inside = cell_index(GRID, box["center"][0, :2])
     assert inside and (row, col) == (38, 76)
     heat = tgt["heatmap"][0, 0]  # truck channel
     assert heat[row, col] == 1.0 and heat.max() == 1.0 and int(heat.argmax()) == row * 128 + col
@@ -97,7 +98,7 @@ def _heatmap_oracle(boxes, grid, task, min_radius=2, overlap=0.1):
     for b, bx in enumerate(boxes):
         for center, size, label in zip(bx["center"], bx["size"], bx["label"]):
             name = [k for k, v in CLASS_INDEX.items() if v == label][0]
-            row, col, inside = grid.cell_index(center[:2])
+            row, col, inside = cell_index(grid, center[:2])
             if name not in task or not inside:
                 continue
             r = max(min_radius, int(_radius_oracle(size[1] / grid.cell, size[0] / grid.cell, overlap)))
@@ -312,12 +313,12 @@ def test_bev_augmentation_keeps_maps_and_boxes_aligned(flip_x, flip_y, rot, scal
     m[:3, 3] = np.array([6.1, -3.3, 0.2]) * shift  # a general 4x4 (e.g. with a translation) works too
     box = _boxes([GRID.to_metres(np.array([80.5, 55.5]))], [0], velocity=[[1.0, 2.0]])
     box["center"] = np.c_[box["center"][:, :2], [0.7]]
-    row, col, _ = GRID.cell_index(box["center"][:, :2])
+    row, col, _ = cell_index(GRID, box["center"][:, :2])
     vol = torch.zeros(2, 3, 4, *GRID.shape)  # B x T x C x H x W
     vol[:, :, :, row[0], col[0]] = torch.arange(1.0, 5.0)
     aug = augment_bev(vol, np.stack([m, np.eye(4)]), GRID)
     new = augment_boxes(box, m)
-    r, c, inside = GRID.cell_index(new["center"][:, :2])
+    r, c, inside = cell_index(GRID, new["center"][:, :2])
     assert inside[0]
     peak = np.unravel_index(int(aug[0, 1, 2].argmax()), GRID.shape)
     assert abs(peak[0] - r[0]) <= 1 and abs(peak[1] - c[0]) <= 1

@@ -8,11 +8,19 @@ import pytest
 import torch
 
 from conftest import project_points
+from oracles import cell_index
 from pipelines.core.config import ModelConfig
 from pipelines.core.contract import StageError
-from pipelines.core.geometry import BevGrid, apply_transform, invert_transform, make_transform, rot_z
+from pipelines.core.geometry import (
+    BevGrid,
+    apply_transform,
+    curr2prev_transforms,
+    invert_transform,
+    make_transform,
+    rot_z,
+)
+from pipelines.core.vocabulary import CAMERA_LAYOUT
 from pipelines.data.rig import rig_inputs
-from pipelines.data.vocabulary import CAMERA_LAYOUT
 from pipelines.model.backbone import ResNet, load_backbone_weights
 from pipelines.model.depthnet import DepthEncoder
 from pipelines.model.splat import (
@@ -29,7 +37,6 @@ from pipelines.model.splat import (
 )
 from pipelines.model.stereo import (
     PrevFrame,
-    curr2prev_transforms,
     gaussian_topk,
     hypotheses_to_bins,
     self_curr2prev,
@@ -261,7 +268,7 @@ def test_bev_cells_and_frustum_geometry():
     grid = BevGrid()
     pts = torch.tensor(np.random.default_rng(0).uniform(-60, 60, size=(500, 3)), dtype=torch.float32)
     cell, kept = bev_cells(pts, grid, (-5.0, 3.0))
-    row, col, inside = grid.cell_index(pts[:, :2].double().numpy())
+    row, col, inside = cell_index(grid, pts[:, :2].double().numpy())
     assert (kept.numpy() == (inside & (pts[:, 2].numpy() >= -5) & (pts[:, 2].numpy() < 3))).all()
     assert (cell[kept].numpy() == (row * grid.nx + col)[kept.numpy()]).all()
     k, s2e, aug = rig((64, 176), n=2)

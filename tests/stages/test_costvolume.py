@@ -79,7 +79,7 @@ def write_checkpoint(path: Path, cfg: Config, stage: str = "encoder") -> Path:
 @pytest.fixture(scope="module")
 def upstream(tmp_path_factory: pytest.TempPathFactory) -> dict:
     from pipelines.stages.ingest import run_ingest
-    from pipelines.synth.tables import generate
+    from pipelines.synth.writer import generate
 
     cfg = small_config()
     root = tmp_path_factory.mktemp("cv")

@@ -19,12 +19,16 @@ from typer.testing import CliRunner
 
 from conftest import REPO, one_line_error
 from pipelines.core import stores
+from pipelines.core.checkpoint import load_stage_checkpoint
 from pipelines.core.config import load_config
 from pipelines.core.contract import StageRun
+from pipelines.data.reader import IngestReader
+from pipelines.data.scenes import scene_bounds
 from pipelines.data.volumes import VolumeDataset
-from pipelines.stages import detect as det
-from pipelines.stages.costvolume import costvolume, scene_bounds
-from pipelines.stages.evaluate import load_stage_checkpoint, predict
+from pipelines.evaluation.heldout import predict
+from pipelines.inference import streaming as det
+from pipelines.model.checkpoints import load_fusion
+from pipelines.stages.costvolume import costvolume
 from pipelines.stages.features import features
 from pipelines.stages.ingest import ingest
 from pipelines.stages.synth import synth
@@ -61,7 +65,7 @@ def w(tmp_path_factory) -> types.SimpleNamespace:
     p.store = stores.open_store(p.ingest)
     p.bounds = scene_bounds(p.store, p.ingest)
     p.timestamp = np.asarray(p.store["samples/timestamp"][:])
-    p.reader = det.IngestReader(p.ingest)
+    p.reader = IngestReader(p.ingest)
     return p
 
 
@@ -90,7 +94,7 @@ def test_streaming_equals_features_costvolume_eval(w, streamed) -> None:
     head = load_stage_checkpoint(w.head, "head", "train")
     assert head["frames"] == FRAMES == streamed[0].volume.shape[0] - 1   # T comes from the head checkpoint
     ds = VolumeDataset(w.cv, w.ingest, rows, w.cfg, train=False)
-    model = det.load_head(w.head, torch.device("cpu"))
+    _, model = load_fusion(w.head, torch.device("cpu"))
     # Batch 1, as the stream runs: the 2-step head scores hundreds of boxes alike (~0.102), so the last-bit
     # differences of another batch size would only reorder those ties.
     staged = predict(model, ds, 1, torch.device("cpu"))

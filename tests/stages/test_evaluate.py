@@ -26,14 +26,15 @@ from pipelines.core.config import load_config
 from pipelines.core.contract import StageError, StageRun
 from pipelines.core.geometry import matrix_to_quat, quat_to_matrix, rot_z
 from pipelines.core.stores import open_store, read_ragged
-from pipelines.data.vocabulary import ATTRIBUTE_NAMES, DETECTION_CLASSES
+from pipelines.core.vocabulary import ATTRIBUTE_NAMES, DETECTION_CLASSES
+from pipelines.data.splits import split_rows
+from pipelines.evaluation.heldout import HeldOutSplit, devkit_box_order, gt_from_ingest
 from pipelines.evaluation.metrics import CYCLES, EvalBoxes
 from pipelines.evaluation.plots import GT_COLOUR
+from pipelines.evaluation.report import run_eval
 from pipelines.evaluation.submission import submission_dict
-from pipelines.stages.common import split_rows
-from pipelines.stages.evaluate import HeldOutSplit, devkit_box_order, gt_from_ingest, run_eval
 from pipelines.stages.ingest import run_ingest
-from pipelines.synth.tables import generate
+from pipelines.synth.writer import generate
 
 TOL = 1e-6
 SUMMARY_KEYS = ("label_aps", "mean_dist_aps", "mean_ap", "label_tp_errors", "tp_errors", "tp_scores", "nd_score",

@@ -16,8 +16,8 @@ from pipelines.core.config import Config, IngestConfig
 from pipelines.core.contract import StageError, StageRun
 from pipelines.core.geometry import scale_intrinsic, yaw_to_quat
 from pipelines.core.stores import open_store, read_ragged, state
+from pipelines.core.vocabulary import ATTRIBUTES, CAMERAS, CATEGORIES, LIDAR, VISIBILITY
 from pipelines.data.rig import rig_path
-from pipelines.data.vocabulary import ATTRIBUTES, CAMERAS, CATEGORIES, LIDAR, VISIBILITY
 from pipelines.stages.ingest import run_ingest
 
 SCALE = 0.02                     # 32 x 18 images
@@ -487,7 +487,7 @@ def test_bad_input(case: str, dataset: Path, tmp_path: Path) -> None:
 @pytest.fixture(scope="module")
 def synth(tmp_path_factory: pytest.TempPathFactory):
     from pipelines.core.config import load_config
-    from pipelines.synth.tables import generate
+    from pipelines.synth.writer import generate
 
     cfg = load_config(REPO / "configs" / "tiny.toml")
     root = tmp_path_factory.mktemp("synth") / "data"
@@ -508,7 +508,7 @@ def test_synth_gt_and_splits_match_devkit(synth) -> None:
 
 
 def test_synth_depth_matches_renderer(synth) -> None:
-    from pipelines.synth.render import render_depth
+    from oracles import render_depth
 
     _, cfg, g = synth
     off = np.asarray(g["depth/uvd/offsets"][:])

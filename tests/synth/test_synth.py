@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from conftest import project_points
+from oracles import preview_size, render_depth
 from pipelines.core.config import SynthConfig
 from pipelines.core.contract import StageError, StageRun
 from pipelines.core.geometry import (
@@ -21,13 +22,12 @@ from pipelines.core.geometry import (
     quat_to_yaw,
     scale_intrinsic,
 )
+from pipelines.core.vocabulary import CAMERAS, CATEGORY_TO_DETECTION, DETECTION_CLASSES
 from pipelines.data.rig import load_rig, rig_path
-from pipelines.data.vocabulary import CAMERAS, CATEGORY_TO_DETECTION, DETECTION_CLASSES
-from pipelines.synth.preview import preview_size, write_preview
-from pipelines.synth.render import render_depth
+from pipelines.synth.preview import write_preview
 from pipelines.synth.shapes import SIZE_PRIOR, SIZE_VARIATION, TEMPLATES, rider_parts, template_parts
-from pipelines.synth.tables import TABLES, generate
 from pipelines.synth.world import build_world, plan_route
+from pipelines.synth.writer import TABLES, generate
 
 TINY = SynthConfig(scenes=2, val_scenes=1, frames=4, image_scale=0.1, sweeps=1, lidar_azimuths=360,
                    objects=24, structures=16)

@@ -1,6 +1,6 @@
 """Write the embedded official nuScenes scene lists (``nuscenes_splits.json``) from the nuscenes-devkit.
 
-``python -m pipelines.data.make_splits [OUT]`` writes ``{split name: [scene names]}`` for the splits named in
+``python tools/make_splits.py [OUT]`` (a maintainer's script, not part of the package) writes ``{split name: [scene names]}`` for the splits named in
 :data:`pipelines.data.tables.VERSION_SPLITS` (train, val, test, mini_train, mini_val), keys sorted, one list
 per line, to ``OUT`` (default: the package's own ``pipelines/data/nuscenes_splits.json``).
 """
@@ -10,10 +10,11 @@ import json
 import sys
 from pathlib import Path
 
+import pipelines.data
 from pipelines.data.tables import SPLITS_FILE, VERSION_SPLITS
 
 SPLIT_NAMES: tuple[str, ...] = tuple(sorted(name for names in VERSION_SPLITS.values() for name in names))
-DEFAULT_OUT = Path(__file__).with_name(SPLITS_FILE)
+DEFAULT_OUT = Path(pipelines.data.__file__).with_name(SPLITS_FILE)
 
 
 def pick(scenes: dict[str, list[str]]) -> dict[str, list[str]]:
@@ -31,7 +32,7 @@ def main(argv: list[str] | None = None) -> int:
     """Write the file to ``argv[0]`` (or :data:`DEFAULT_OUT`); returns the exit code."""
     args = sys.argv[1:] if argv is None else argv
     if len(args) > 1:
-        print("usage: python -m pipelines.data.make_splits [OUT]", file=sys.stderr)
+        print("usage: python tools/make_splits.py [OUT]", file=sys.stderr)
         return 2
     # The devkit is a dev/test-time dependency only (it pins numpy<2); never import it at module level.
     from nuscenes.utils.splits import create_splits_scenes

@@ -23,8 +23,8 @@ import numpy as np
 from pipelines.core.config import SynthConfig
 from pipelines.core.contract import StageError, StageRun
 from pipelines.core.geometry import apply_transform, make_transform, points_in_boxes, quat_to_yaw, yaw_to_quat
+from pipelines.core.vocabulary import ATTRIBUTES, CAMERAS, CATEGORIES, LIDAR, MOVING_SPEED, VISIBILITY
 from pipelines.data.rig import Rig, load_rig
-from pipelines.data.vocabulary import ATTRIBUTES, CAMERAS, CATEGORIES, LIDAR, VISIBILITY
 from pipelines.synth import ground
 from pipelines.synth.render import render_camera, render_lidar
 from pipelines.synth.world import Thing, World, build_world, scene_time, sensor_timestamps
@@ -32,7 +32,6 @@ from pipelines.synth.world import Thing, World, build_world, scene_time, sensor_
 TABLES = ("attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map", "sample",
           "sample_annotation", "sample_data", "scene", "sensor", "visibility")
 ANNOTATION_RANGE = 70.0           # objects within this distance of the ego are annotated (m)
-MOVING_SPEED = 0.2                # m/s above which a thing counts as moving
 _VISIBILITY_DESC = {"1": "visibility of whole object is between 0 and 40%",
                     "2": "visibility of whole object is between 40 and 60%",
                     "3": "visibility of whole object is between 60 and 80%",

@@ -11,12 +11,13 @@ import pytest
 from typer.testing import CliRunner
 
 from conftest import REPO, one_line_error
-from pipelines.analysis import potential as pot
+from oracles import closed_form_potential
+from pipelines.analysis import localization as pot
 from pipelines.core.config import load_config
 from pipelines.core.contract import StageRun
 from pipelines.data.rig import load_rig, rig_path
 from pipelines.stages.ingest import run_ingest
-from pipelines.synth.tables import generate
+from pipelines.synth.writer import generate
 from sfcli.cli import app
 
 PROBE_KEYS = {"camera", "column", "depth", "frames", "px_per_m"}
@@ -69,7 +70,7 @@ def test_probes_schema_and_values(tmp_path: Path) -> None:
             assert v >= by[(col, depth, frames // 2)]
         else:
             tx, _, tz = pot.PAPER_STEP
-            want = pot.closed_form_potential(col, depth, focal=k[0, 0], cx=k[0, 2], tx=tx, tz=tz)
+            want = closed_form_potential(col, depth, focal=k[0, 0], cx=k[0, 2], tx=tx, tz=tz)
             assert v == pytest.approx(float(want), rel=1e-3, abs=1e-4)
     assert by[(1590.0, 50.0, 16)] > 4 * by[(1590.0, 50.0, 1)]
 

@@ -7,10 +7,11 @@ import numpy as np
 import pytest
 
 from conftest import project_points
-from pipelines.analysis import potential as pot
+from oracles import closed_form_potential
+from pipelines.analysis import localization as pot
 from pipelines.core.geometry import invert_transform, make_transform
+from pipelines.core.vocabulary import CAMERAS
 from pipelines.data.rig import load_rig
-from pipelines.data.vocabulary import CAMERAS
 
 K = np.array([[1000.0, 0.0, 800.0], [0.0, 1000.0, 450.0], [0.0, 0.0, 1.0]])
 
@@ -41,7 +42,7 @@ def test_time_form_at_theta_zero(tx: float, tz: float) -> None:
     rays = pot.pixel_rays(K, np.stack([u, np.full(u.shape, 123.0)], -1))
     m = make_transform(np.stack([tx * k, 0 * k, tz * k], -1), np.broadcast_to(np.eye(3), k.shape + (3, 3)))
     _, z, duv = pot.depth_derivative(m, K, rays, d)
-    want = pot.closed_form_potential(u, d, focal=1000.0, cx=800.0, tx=tx, tz=tz, frames=k)
+    want = closed_form_potential(u, d, focal=1000.0, cx=800.0, tx=tx, tz=tz, frames=k)
     ok = z > 0.5
     assert ok.mean() > 0.5
     np.testing.assert_allclose(np.abs(duv[..., 0])[ok], want[ok], rtol=1e-9, atol=1e-12)
@@ -52,7 +53,7 @@ def test_norm_equals_closed_form_on_principal_row() -> None:
     u = np.linspace(0, 1599, 101)
     rays = pot.principal_row_rays(K, u)
     got = pot.potential(paper_rt(0.0, 0.3, 2.0), K, rays, np.full(len(u), 25.0))
-    np.testing.assert_allclose(got, pot.closed_form_potential(u, 25.0, focal=1000.0, cx=800.0, tx=0.3, tz=2.0),
+    np.testing.assert_allclose(got, closed_form_potential(u, 25.0, focal=1000.0, cx=800.0, tx=0.3, tz=2.0),
                                rtol=1e-9)
 
 
@@ -62,7 +63,7 @@ def test_eq3_with_rotation(theta: float) -> None:
     u, d = np.meshgrid(np.linspace(0, 1599, 33), np.linspace(5, 60, 12), indexing="ij")
     rays = pot.pixel_rays(K, np.stack([u, np.full(u.shape, 700.0)], -1))
     _, z, duv = pot.depth_derivative(paper_rt(theta, 0.4, 2.5), K, rays, d)
-    want = pot.closed_form_potential(u, d, focal=1000.0, cx=800.0, tx=0.4, tz=2.5, theta=theta)
+    want = closed_form_potential(u, d, focal=1000.0, cx=800.0, tx=0.4, tz=2.5, theta=theta)
     np.testing.assert_allclose(np.abs(duv[..., 0])[z > 0.5], want[z > 0.5], rtol=1e-9)
 
 

@@ -84,6 +84,8 @@ CLASS_RANGE: dict[str, float] = {
     "pedestrian": 40, "motorcycle": 40, "bicycle": 40, "traffic_cone": 30, "barrier": 30,
 }
 
+MOVING_SPEED = 0.2   # m/s: above it a box is moving (its attribute), for GT written by synth and for detections
+
 # Attribute given to a detection when it is not moving (speed <= 0.2 m/s) / when it is moving.
 DEFAULT_ATTRIBUTE: dict[str, str] = {
     "car": "vehicle.parked", "truck": "vehicle.parked", "bus": "vehicle.moving",

@@ -10,7 +10,7 @@ sensor2ego_curr``, as the stereo module builds it. Pixels are those of the intri
 The potential is the analytic derivative of the full projection (rotation and translation, any intrinsics): with
 ``a = R ray``, ``q = d a + t`` and ``w = K q``, ``d(uv)/dd = (K a)[:2] / w_z - w[:2] (K a)_z / w_z^2``. Its x part
 equals the paper's closed form (eq. 3 and its time form) when B differs from A by a rotation about y and an xz
-translation (:func:`closed_form_potential`, tested); the norm of both image axes is used in general.
+translation (the closed form of the tests' ``oracles.closed_form_potential``); the norm of both image axes is used in general.
 
 Everything is numpy and broadcasts over leading dimensions, so a whole grid of pixels x depths x time differences
 is one call.
@@ -25,7 +25,7 @@ from pipelines.data.history import history_counts, history_slots
 PAPER_STEP = (0.05, 0.0, 3.19)   # m per 0.5 s keyframe: mean straight motion (paper, appendix), CAM_FRONT frame,
 #                                  the translation of points from the current camera into the one a keyframe back
 DEPTH_CHANGE = 0.5               # m: the depth granularity of the object-centre table (the paper's footnote)
-DEPTH_BANDS = ((0.0, 20.0), (20.0, 40.0), (40.0, 60.0))   # m, the paper's bands of the object-centre table
+CENTRE_DEPTH_BANDS = ((0.0, 20.0), (20.0, 40.0), (40.0, 60.0))   # m, the paper's bands of the object-centre table
 MIN_DEPTH = 0.1                  # m: points nearer to (or behind) a camera do not project into it
 
 
@@ -79,20 +79,6 @@ def potential(curr2past: np.ndarray, intrinsic: np.ndarray, rays: np.ndarray, de
     if image_hw is not None:
         valid &= inside(uv, image_hw)
     return np.where(valid, np.linalg.norm(duv, axis=-1), np.nan)
-
-
-def closed_form_potential(u: np.ndarray, depth: np.ndarray, *, focal: float, cx: float, tx: float, tz: float,
-                          theta: float = 0.0, frames: float = 1.0) -> np.ndarray:
-    """The paper's eq. 3 (time form with ``frames`` = t): ``|dx_b/dd_a|`` ``[...]`` for image-A columns ``u``.
-
-    ``f t̄ t cos(a) |sin(a - (theta + b))| / (d cos(a - theta) + t_z t cos(a))^2`` with ``tan a = (u - c_x) / f``,
-    ``t̄ = |(t_x, t_z)|`` and ``tan b = t_x / t_z``: B is A rotated by ``theta`` about y and translated by
-    ``(t_x, 0, t_z)`` per frame (the paper's ``Rt_{A->B}``). A test oracle, not the implementation.
-    """
-    alpha = np.arctan2(np.asarray(u, dtype=np.float64) - cx, focal)
-    tbar, beta = np.hypot(tx, tz), np.arctan2(tx, tz)
-    num = focal * tbar * frames * np.cos(alpha) * np.abs(np.sin(alpha - (theta + beta)))
-    return num / (np.asarray(depth, dtype=np.float64) * np.cos(alpha - theta) + tz * frames * np.cos(alpha)) ** 2
 
 
 # ----------------------------------------------------------------------------- the straight-motion model
@@ -225,7 +211,7 @@ def percent_reaching(disp: np.ndarray, pixels: float) -> np.ndarray:
     return 100.0 * (np.maximum.accumulate(disp, axis=1) >= pixels).mean(0)
 
 
-def depth_band(depth: np.ndarray, bands: tuple[tuple[float, float], ...] = DEPTH_BANDS) -> np.ndarray:
+def depth_band(depth: np.ndarray, bands: tuple[tuple[float, float], ...] = CENTRE_DEPTH_BANDS) -> np.ndarray:
     """Index ``[P]`` of the band ``[lo, hi)`` holding each depth ``[P]`` (-1: none)."""
     out = np.full(len(depth), -1, dtype=np.int64)
     for i, (lo, hi) in enumerate(bands):

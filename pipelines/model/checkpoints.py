@@ -1,0 +1,102 @@
+"""One loader for each kind of trained checkpoint, so every stage reads the same weights the same way.
+
+- encoder (``sfcli train --stage encoder``, stage id ``encoder``): :func:`load_encoder`, :func:`load_bev_layers`;
+- fusion (phase 2, ``sfcli train --costvolume ...``, stage id ``fusion``; ``head`` is its old name, still read):
+  :func:`load_fusion`.
+
+Each takes the EMA weights where the checkpoint has them, else the trained ones (:func:`trained_weights`; which,
+:func:`weights_name`, goes into the stage's provenance), with the parameter names of checkpoints written before
+the blocks had one owner renamed (:func:`pipelines.model.layers.rename_legacy_keys`).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from pipelines.core.checkpoint import load_stage_checkpoint
+from pipelines.core.config import Config, first_difference, stored_config
+from pipelines.core.contract import StageError
+from pipelines.model.bev import FrameBevLayers
+from pipelines.model.encoder import EncoderModel
+from pipelines.model.fusion import FusionDetector
+from pipelines.model.layers import rename_legacy_keys
+
+ENCODER_STAGE = "encoder"
+FUSION_STAGES = ("fusion", "head")            # the id written, then the old one still read
+ENCODER_RERUN = "sfcli train --stage encoder"
+FUSION_RERUN = "sfcli train --costvolume ..."
+BEV_LAYERS_PREFIX = "bev_layers."             # the per-frame BEV layers inside an encoder's weights
+
+
+def weights_name(ckpt: dict) -> str:
+    """``"ema"`` where the checkpoint holds EMA weights, else ``"model"``: the weights the loaders take."""
+    return "ema" if ckpt.get("ema") else "model"
+
+
+def trained_weights(ckpt: dict) -> dict[str, torch.Tensor]:
+    """The state dict to run: the EMA weights where present, else the trained ones; legacy names renamed."""
+    return rename_legacy_keys(ckpt[weights_name(ckpt)])
+
+
+def load_encoder_checkpoint(path: Path) -> dict:
+    """A complete phase-1 checkpoint (anything else is refused naming the command)."""
+    return load_stage_checkpoint(Path(path), ENCODER_STAGE, ENCODER_RERUN)
+
+
+def encoder_model(ckpt: dict) -> tuple[Config, EncoderModel]:
+    """The resolved config of an encoder checkpoint and its model with the trained weights (eval mode, CPU)."""
+    cfg = stored_config(ckpt["config"])
+    model = EncoderModel(cfg)
+    model.load_state_dict(trained_weights(ckpt))
+    return cfg, model.eval()
+
+
+def load_encoder(path: Path, device: torch.device) -> tuple[dict, Config, EncoderModel]:
+    """The phase-1 checkpoint at ``path``, its config and its model (eval mode, on ``device``)."""
+    ckpt = load_encoder_checkpoint(path)
+    cfg, model = encoder_model(ckpt)
+    return ckpt, cfg, model.to(device)
+
+
+def load_bev_layers(ckpt: dict, checkpoint: Path) -> tuple[FrameBevLayers, Config, str]:
+    """The per-frame BEV layers (eval mode) of a loaded encoder checkpoint, its resolved config and its
+    fingerprint."""
+    cfg = stored_config(ckpt["config"])
+    weights = {k[len(BEV_LAYERS_PREFIX):]: v for k, v in trained_weights(ckpt).items()
+               if k.startswith(BEV_LAYERS_PREFIX)}
+    layers = FrameBevLayers(cfg.model.context_channels)
+    try:
+        layers.load_state_dict(weights, strict=True)
+    except RuntimeError as e:
+        raise StageError(f"{checkpoint}: model '{BEV_LAYERS_PREFIX}*' weights do not fit FrameBevLayers("
+                         f"{cfg.model.context_channels}): {str(e).splitlines()[0]}; rerun `{ENCODER_RERUN}`") from None
+    return layers.eval(), cfg, str(ckpt["fingerprint"])
+
+
+def load_fusion_checkpoint(path: Path) -> dict:
+    """A complete phase-2 checkpoint (``fusion``, or ``head`` as older ones are named)."""
+    return load_stage_checkpoint(Path(path), FUSION_STAGES, FUSION_RERUN)
+
+
+def fusion_model(ckpt: dict, device: torch.device) -> FusionDetector:
+    """The phase-2 model of a loaded fusion checkpoint (T from the checkpoint; eval mode, on ``device``)."""
+    model = FusionDetector(stored_config(ckpt["config"]), int(ckpt["frames"]))
+    model.load_state_dict(trained_weights(ckpt))
+    return model.to(device).eval()
+
+
+def load_fusion(path: Path, device: torch.device) -> tuple[dict, FusionDetector]:
+    """The phase-2 checkpoint at ``path`` and its model (eval mode, on ``device``)."""
+    ckpt = load_fusion_checkpoint(path)
+    return ckpt, fusion_model(ckpt, device)
+
+
+def require_same_model(encoder: Config, fusion: Config, encoder_path: Path, fusion_path: Path) -> None:
+    """Refuse a phase-2 model whose ``[model]`` or ``[grid]`` differs from the encoder's (names the first key)."""
+    diff = first_difference(encoder, fusion)
+    if diff:
+        name, key = diff
+        have, want = getattr(getattr(fusion, name), key), getattr(getattr(encoder, name), key)
+        raise StageError(f"{fusion_path}: config [{name}] {key} = {have!r} but encoder {encoder_path} has {want!r}; "
+                         f"pass the phase-2 checkpoint trained on this encoder's costvolume")
