@@ -35,7 +35,7 @@ from pipelines.evaluation import bootstrap
 from pipelines.evaluation.heldout import HeldOutSplit, devkit_box_order
 from pipelines.evaluation.submission import load_submission
 from pipelines.stages.common import pick_device
-from pipelines.stages.demo import Workdir, detector_steps, evaluate_head, run_steps, schedule_config, upstream_steps
+from pipelines.stages.demo import Workdir, detector_steps, evaluate_fusion, run_steps, schedule_config, upstream_steps
 from pipelines.stages.features import depth_report
 
 ROW_KEYS = ("mean_ap", "nd_score", "trans_err", "vel_err")
@@ -49,9 +49,9 @@ def detector(w: Workdir, cfg: Config, frames: int, seed: int, quiet: bool) -> di
     """costvolume (shared by the seeds of a T), phase 2 and eval of one run; its metrics and wall time."""
     t0 = time.perf_counter()
     c = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, seed=seed))
-    head, out = w.detector / f"head-{run_name(frames, seed)}.pt", w.detector / f"eval-{run_name(frames, seed)}"
-    run_steps(detector_steps(w, c, frames, head), quiet)
-    evaluate_head(w, frames, head, out, quiet)
+    fusion, out = w.detector / f"fusion-{run_name(frames, seed)}.pt", w.detector / f"eval-{run_name(frames, seed)}"
+    run_steps(detector_steps(w, c, frames, fusion), quiet)
+    evaluate_fusion(w, frames, fusion, out, quiet)
     s = json.loads((out / "metrics_summary.json").read_text())
     return {"frames": frames, "stereo": c.model.stereo, "seed": seed, "mean_ap": s["mean_ap"],
             "nd_score": s["nd_score"], "trans_err": s["tp_errors"]["trans_err"],

@@ -11,7 +11,7 @@ Heads: trained checkpoints (``--heads T0.pt T16.pt``), or with ``--random-heads`
 ``FusionDetector`` s of the encoder's config for ``--frames`` (the latency does not depend on the weights).
 
     python benchmarks/bench_detect.py --ingest /tmp/abl/w/ingest.zarr --checkpoint /tmp/abl/w/encoder.pt \\
-        --heads /tmp/abl/w/ablation/head-T0-seed0.pt /tmp/abl/w/ablation/head-T16-seed0.pt [--device cuda]
+        --heads /tmp/abl/w/ablation/fusion-T0-seed0.pt /tmp/abl/w/ablation/fusion-T16-seed0.pt [--device cuda]
 """
 from __future__ import annotations
 
@@ -60,7 +60,7 @@ def detectors(args: argparse.Namespace, device: torch.device) -> dict[int, Strea
     """T -> detector, from ``--heads`` or ``--random-heads``."""
     heads = [random_head(args.checkpoint, t) for t in args.frames] if args.random_heads else args.heads
     made = [build_detector(args.checkpoint, h, device) for h in heads]
-    return {d.head.frames: d for d in made}
+    return {d.fusion.frames: d for d in made}
 
 
 def rows_to_walk(ingest: str, split: str | None, max_frames: int) -> list[np.ndarray]:
@@ -124,8 +124,8 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--ingest", default="/tmp/abl/w/ingest.zarr")
     p.add_argument("--checkpoint", type=Path, default=Path("/tmp/abl/w/encoder.pt"))
-    p.add_argument("--heads", type=Path, nargs=2, default=[Path("/tmp/abl/w/ablation/head-T0-seed0.pt"),
-                                                           Path("/tmp/abl/w/ablation/head-T16-seed0.pt")])
+    p.add_argument("--heads", type=Path, nargs=2, default=[Path("/tmp/abl/w/ablation/fusion-T0-seed0.pt"),
+                                                           Path("/tmp/abl/w/ablation/fusion-T16-seed0.pt")])
     p.add_argument("--random-heads", action="store_true", help="random-initialised heads for --frames instead")
     p.add_argument("--config", type=Path, default=None, help="a random encoder and random heads of this config "
                    "(e.g. configs/nuscenes-r50.toml, the paper's sizes) instead of --checkpoint / --heads")
@@ -146,7 +146,7 @@ def main() -> None:
         dets = detectors(args, device)
     scenes = rows_to_walk(args.ingest, args.split, args.max_frames)
     times = interleaved(dets, IngestReader(args.ingest), scenes, args.passes)
-    cfg = next(iter(dets.values())).head.cfg
+    cfg = next(iter(dets.values())).fusion.cfg
     result = {"benchmark": "bench_detect", "device": str(device),
               "device_name": torch.cuda.get_device_name(device) if device.type == "cuda" else cpu_name(),
               "threads": torch.get_num_threads(), "torch": torch.__version__,

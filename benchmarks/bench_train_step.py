@@ -1,18 +1,18 @@
-"""One training step of each phase at the embedded (synthetic) config: float32 vs bfloat16 autocast vs bfloat16 +
-channels_last, measured side by side in one run (variants interleaved, so machine load hits them alike).
+"""One training step of each phase at the embedded (synthetic) config: float32 (+ channels_last) vs bfloat16
+autocast (+ channels_last), measured side by side in one run (variants interleaved, so machine load hits them alike).
 
-    python benchmarks/bench_train_step.py [--steps 6] [--batch 2] [--config configs/synthetic.toml]
+    python benchmarks/bench_train_step.py [--steps 6] [--batch 2] [--config configs/synthetic.toml] [--json OUT]
 
 Builds its own one-scene world (synth + ingest, about 20 s) for real phase-1 batches; phase 2 gets volumes of the
 config's shape (random, T = 16) with the same GT boxes. Prints JSON: median seconds per step of every variant and
-their ratios to float32.
+their ratios to float32, the CPU's capability (``AVX2``, ``AVX512``, ``... + AMX``) and what ``precision = "auto"``
+picks on it.
 """
 from __future__ import annotations
 
 import argparse
 import copy
 import dataclasses
-import json
 import statistics
 import tempfile
 import time
@@ -21,9 +21,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from jsonout import emit  # (benchmarks/, the script's folder)
 from pipelines.core.config import load_config
 from pipelines.core.contract import StageRun
-from pipelines.core.precision import batchnorm_in_float32, convolutions_channels_last
+from pipelines.core.precision import (
+    batchnorm_in_float32,
+    convolutions_channels_last,
+    cpu_capability,
+    resolve_precision,
+)
 from pipelines.core.trainer import make_optimizer, train_step
 from pipelines.data.pairs import PairDataset, collate_pairs
 from pipelines.data.reader import IngestReader
@@ -33,7 +39,7 @@ from pipelines.stages.ingest import ingest
 from pipelines.stages.synth import synth
 from pipelines.stages.train import train_plan
 
-VARIANTS = ("float32", "bfloat16", "bfloat16+channels_last")
+VARIANTS = ("float32", "float32+channels_last", "bfloat16", "bfloat16+channels_last")
 FRAMES = 16
 
 
@@ -95,6 +101,7 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=2, help="timed steps per variant per round (3 rounds)")
     p.add_argument("--batch", type=int, default=2)
     p.add_argument("--config", default=None)
+    p.add_argument("--json", type=Path, default=None, help="also write the JSON here")
     a = p.parse_args()
     cfg = load_config(a.config)
     torch.manual_seed(0)
@@ -102,11 +109,12 @@ def main() -> None:
         pairs, volumes = batches(world(Path(tmp), cfg), cfg, a.batch)
         enc, fus = EncoderModel(cfg).train(), FusionDetector(cfg, FRAMES).train()
         out = {"config": a.config or "embedded synthetic", "batch": a.batch, "threads": torch.get_num_threads(),
+               "cpu_capability": cpu_capability(), "auto_picks": resolve_precision("auto", torch.device("cpu")),
                "phase1": measure({v: variant_model(enc, v) for v in VARIANTS}, pairs, phase1_loss,
                                  cfg.train_encoder, a.steps),
                "phase2": measure({v: variant_model(fus, v) for v in VARIANTS}, volumes, phase2_loss, cfg.train,
                                  a.steps)}
-    print(json.dumps(out, indent=2))
+    emit(out, a.json)
 
 
 if __name__ == "__main__":

@@ -95,6 +95,8 @@ def synth(
     seed: Optional[int] = typer.Option(None, help="Random seed."),
     image_scale: Optional[float] = typer.Option(None, help="Image size as a fraction of 1600x900."),
     preview: bool = typer.Option(False, "--preview", help="Also write OUT/preview.png (a contact sheet)."),
+    workers: Optional[int] = typer.Option(None, "--workers", min=1, help="Rendering processes, one scene each at a "
+                                          "time (default: one per core); the files are the same for any number."),
     overwrite: bool = OverwriteOpt,
     resume: bool = ResumeOpt,
     debug: bool = DebugOpt,
@@ -105,7 +107,8 @@ def synth(
 
     cfg = replace_section(resolved_config(config, set_), "synth", scenes=scenes, frames=frames, seed=seed,
                           image_scale=image_scale)
-    stage.synth(out, cfg, preview=preview, overwrite=overwrite, resume=resume, run=StageRun("synth", quiet))
+    stage.synth(out, cfg, preview=preview, overwrite=overwrite, resume=resume, run=StageRun("synth", quiet),
+                workers=workers)
 
 
 @app.command()
@@ -143,7 +146,7 @@ def train(
                                              "encoder + head on cached volumes; 'head' is its old name)."),
     ingest: str = typer.Option("work/ingest.zarr", help="ingest store."),
     costvolume: Optional[str] = typer.Option(None, help="costvolume store (phase 2)."),
-    out: Path = typer.Option(None, help="Checkpoint to write (default work/encoder.pt, or work/head.pt for phase 2)."),
+    out: Path = typer.Option(None, help="Checkpoint to write (default work/encoder.pt, or work/fusion.pt for phase 2)."),
     init: Optional[Path] = typer.Option(None, help="Phase 2: initialise matching weights from this checkpoint."),
     split: Optional[str] = typer.Option(None, help="Training split (default: the store's *train split)."),
     dataroot: Optional[str] = DatarootOpt,
@@ -164,7 +167,7 @@ def train(
 
     if stage not in ("encoder", "fusion", "head"):
         raise StageError(f"--stage {stage}: expected 'encoder' or 'fusion'")
-    out = out or Path("work/encoder.pt" if stage == "encoder" else "work/head.pt")
+    out = out or Path("work/encoder.pt" if stage == "encoder" else "work/fusion.pt")
     with maybe_profile(profile, trace_path(out) if profile else ""):
         if stage == "encoder":
             train_stage.train_encoder(ingest, out, resolved_config(config, set_), split=split, overwrite=overwrite,
@@ -254,7 +257,7 @@ def potential(
 def eval_(
     ingest: str = typer.Option("work/ingest.zarr", help="ingest store (GT)."),
     costvolume: Optional[str] = typer.Option(None, help="costvolume store to predict from."),
-    checkpoint: Optional[Path] = typer.Option(None, help="Phase-2 head checkpoint."),
+    checkpoint: Optional[Path] = typer.Option(None, help="Phase-2 (fusion) checkpoint."),
     submission: Optional[Path] = typer.Option(None, help="Evaluate this submission JSON instead (any tool's)."),
     out: Path = typer.Option(Path("work/eval"), help="Output folder."),
     split: Optional[str] = typer.Option(None, help="Evaluated split (default: the store's *val split)."),
@@ -267,8 +270,7 @@ def eval_(
     from pipelines.stages import evaluate as stage
 
     stage.evaluate(ingest, out, split=split, costvolume_url=costvolume, checkpoint=checkpoint, submission=submission,
-                   device=device, run=StageRun("eval", quiet),
-                    overwrite=overwrite)
+                   device=device, run=StageRun("eval", quiet), overwrite=overwrite)
 
 
 @app.command()
@@ -276,7 +278,8 @@ def eval_(
 def detect(
     ingest: str = typer.Option("work/ingest.zarr", help="ingest store (calibration, poses, scene order; GT)."),
     checkpoint: Path = typer.Option(Path("work/encoder.pt"), help="Phase-1 encoder checkpoint."),
-    head: Path = typer.Option(Path("work/head.pt"), help="Phase-2 head checkpoint (its T sets the history)."),
+    fusion: Path = typer.Option(Path("work/fusion.pt"), "--fusion", "--head", help="Phase-2 (fusion) checkpoint (its T "
+                                "sets the history; --head is its old name)."),
     out: Path = typer.Option(Path("work/detect"), help="Output folder."),
     split: Optional[str] = typer.Option(None, help="Walked split (default: the store's *val split)."),
     scene: Optional[list[str]] = typer.Option(None, "--scene", help="Only this scene of the split (repeatable; "
@@ -291,7 +294,7 @@ def detect(
     """Streaming detection from the camera images, frame by frame, keeping its own history (no cache stores)."""
     from pipelines.stages import detect as stage
 
-    stage.detect(ingest, checkpoint, head, out, split=split, scenes=scene, device=device, video=video,
+    stage.detect(ingest, checkpoint, fusion, out, split=split, scenes=scene, device=device, video=video,
                  overwrite=overwrite, dataroot=dataroot, run=StageRun("detect", quiet))
 
 
@@ -316,7 +319,7 @@ def inspect(
 @stage_command
 def demo(
     workdir: Path = typer.Argument(Path("work/demo"), help="Work directory; completed stages are reused."),
-    schedule: Optional[str] = typer.Option(None, "--schedule", help="Shipped recipe: demo (the default, ~13 min on "
+    schedule: Optional[str] = typer.Option(None, "--schedule", help="Shipped recipe: demo (the default, ~15 min on "
                                            "2 CPU cores) or long (~1 h; README)."),
     config: Optional[Path] = ConfigOpt,
     set_: Optional[list[str]] = SetOpt,

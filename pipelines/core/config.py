@@ -91,8 +91,9 @@ class TrainConfig:
     depth_weight: float = 3.0           # BCE depth loss weight (phase 1)
     velocity_weight: float = 1.0        # velocity channels of the L1 regression loss
     ema: float = 0.0                    # EMA decay of the weights (0: off)
-    precision: Literal["float32", "float64", "bfloat16"] = "float32"  # float64: exactness checks (DDP vs one
-                                        # process); bfloat16: autocast (pipelines/core/precision.py)
+    precision: Literal["auto", "float32", "float64", "bfloat16"] = "auto"  # auto: bfloat16 where the device has it
+                                        # natively, else float32; float64: exactness checks (DDP vs one process);
+                                        # bfloat16: autocast (pipelines/core/precision.py)
     eval_every: int = 0                 # > 0: score the held-out *val split every this many steps and at the end
                                         # (mAP, NDS, mATE, drawn beside the losses); --eval-every overrides
     channels_last: bool = False         # 2D convolution weights in channels_last memory format (faster with bf16 on

@@ -1,6 +1,8 @@
-"""Numeric precision of training: float32 (the default), float64 (exactness checks, e.g. DDP against one
-process) or bfloat16 (autocast: parameters, optimiser and gradients stay float32, convolutions and matrix products
-run in bfloat16 where the CPU or GPU has it). Float16 features read from stores are computed on in at least
+"""Numeric precision of training: ``auto`` (the shipped default: bfloat16 where the device runs it natively, else
+float32; :func:`resolve_precision`), float32, float64 (exactness checks, e.g. DDP against one process) or bfloat16
+(autocast: parameters, optimiser and gradients stay float32, convolutions and matrix products run in bfloat16).
+Natively means CUDA with bf16, or a CPU with AVX512-BF16 or AMX; elsewhere (AVX2 or plain AVX-512) bf16 is
+emulated and a step costs several times a float32 one, so ``auto`` picks float32 there. Float16 features read from stores are computed on in at least
 float32, and so are the parts that accumulate: splat sums, stereo correlation and the losses
 (:func:`full_precision`); batch norm keeps float32 weights and running statistics."""
 from __future__ import annotations
@@ -12,8 +14,57 @@ from typing import Callable, Iterator
 import torch
 from torch import Tensor
 
+PRECISIONS = ("auto", "float32", "float64", "bfloat16")
 DTYPES = {"float32": torch.float32, "float64": torch.float64, "bfloat16": torch.float32}  # parameter dtype
 AUTOCAST = {"bfloat16": torch.bfloat16}  # precisions that run the forward pass under autocast
+
+
+def cpu_capability() -> str:
+    """torch's SIMD level of this CPU (``AVX2``, ``AVX512``, ...) and its native bf16 units, for banners and
+    provenance: ``"AVX512"``, ``"AVX512 + AVX512_BF16 + AMX"``."""
+    extra = [name for name, probe in (("AVX512_BF16", "_is_avx512_bf16_supported"), ("AMX", "_is_amx_tile_supported"))
+             if _probe(probe)]
+    return " + ".join([torch.backends.cpu.get_cpu_capability(), *extra])
+
+
+def _probe(name: str) -> bool:
+    """One of torch's CPU feature probes (``torch.cpu._is_*_supported``); False where this torch lacks it."""
+    fn = getattr(torch.cpu, name, None)
+    return bool(fn()) if fn is not None else False
+
+
+def cpu_has_native_bf16() -> bool:
+    """Whether this CPU runs bfloat16 natively: AVX512-BF16 or AMX."""
+    return _probe("_is_avx512_bf16_supported") or _probe("_is_amx_tile_supported")
+
+
+def native_bf16(device: torch.device) -> bool:
+    """Whether ``device`` runs bfloat16 natively (CUDA with bf16, or :func:`cpu_has_native_bf16`)."""
+    if device.type == "cuda":
+        return bool(torch.cuda.is_bf16_supported())
+    return device.type == "cpu" and cpu_has_native_bf16()
+
+
+def resolve_precision(precision: str, device: torch.device) -> str:
+    """The precision a run uses: ``auto`` -> ``bfloat16`` where ``device`` runs it natively, else ``float32``;
+    anything else as given."""
+    if precision != "auto":
+        return precision
+    return "bfloat16" if native_bf16(device) else "float32"
+
+
+def precision_line(requested: str, device: torch.device) -> str:
+    """One line for the banner: what ``requested`` resolves to on ``device`` and why; for an explicit bfloat16
+    without native support, what it costs."""
+    resolved = resolve_precision(requested, device)
+    where = f"CUDA {torch.cuda.get_device_name(device)}" if device.type == "cuda" else f"CPU {cpu_capability()}"
+    if requested == "auto":
+        why = "native bf16" if resolved == "bfloat16" else "no native bf16"
+        return f"precision auto -> {resolved} ({where}: {why})"
+    if requested == "bfloat16" and not native_bf16(device):
+        return (f"precision bfloat16 on {where}, which has no native bf16: autocast emulates it and a step takes "
+                f"several times a float32 one (6-12x measured on AVX2); set precision = \"auto\" or \"float32\"")
+    return f"precision {resolved} ({where})"
 
 
 def autocast(precision: str, device: torch.device) -> contextlib.AbstractContextManager:

@@ -43,7 +43,13 @@ from pipelines.data.history import assemble_volume, history_slots, slot_ages, sl
 from pipelines.data.pairs import image_transforms, network_images
 from pipelines.data.reader import IngestReader
 from pipelines.evaluation.decode import decode
-from pipelines.model.checkpoints import load_bev_layers, load_encoder, load_fusion, require_same_model
+from pipelines.model.checkpoints import (
+    load_bev_layers,
+    load_encoder,
+    load_fusion,
+    require_same_encoder,
+    require_same_model,
+)
 from pipelines.model.depthnet import DepthEncoder
 from pipelines.model.encoder import STRIDE
 from pipelines.model.fusion import FusionDetector
@@ -186,17 +192,17 @@ class FrameResult:
 
 
 class StreamingDetector:
-    """Encoder + stereo -> lift -> history ring -> phase-2 head -> decode, one keyframe at a time (batch 1).
+    """Encoder + stereo -> lift -> history ring -> phase-2 fusion + head -> decode, one keyframe at a time (batch 1).
 
-    ``encoder``: the phase-1 depth encoder (eval mode); ``lifter``: splat + per-frame BEV layers; ``head``: the
+    ``encoder``: the phase-1 depth encoder (eval mode); ``lifter``: splat + per-frame BEV layers; ``fusion``: the
     phase-2 model, whose ``frames`` is T. State: the scene, the previous keyframe's matching features and the ring.
     """
 
-    def __init__(self, encoder: DepthEncoder, lifter: FrameLifter, head: FusionDetector, *, data: DataConfig,
+    def __init__(self, encoder: DepthEncoder, lifter: FrameLifter, fusion: FusionDetector, *, data: DataConfig,
                  device: torch.device, keep_volume: bool = False) -> None:
-        self.encoder, self.lifter, self.head = encoder.eval(), lifter, head.eval()
+        self.encoder, self.lifter, self.fusion = encoder.eval(), lifter, fusion.eval()
         self.data, self.device, self.keep_volume = data, device, keep_volume
-        self.ring = HistoryRing(head.frames)
+        self.ring = HistoryRing(fusion.frames)
         self.scene: int | None = None
         self.prev: tuple[Tensor, CameraFrame] | None = None
 
@@ -220,9 +226,9 @@ class StreamingDetector:
         with clock("history warp"):
             volume, ages, history = self.remember(bev, frame)
         with clock("head"):
-            maps = self.head({"volume": volume[None], "ages": torch.from_numpy(ages)[None].to(self.device)})
+            maps = self.fusion({"volume": volume[None], "ages": torch.from_numpy(ages)[None].to(self.device)})
         with clock("decode"):
-            boxes = {k: v.cpu().numpy() for k, v in decode(maps, self.head.grid)[0].items()}
+            boxes = {k: v.cpu().numpy() for k, v in decode(maps, self.fusion.grid)[0].items()}
         kept = volume.half().cpu().numpy() if self.keep_volume else None
         return FrameResult(row, boxes, ages, history, clock.ms, kept), frame
 
@@ -275,7 +281,11 @@ def build_detector(checkpoint: Path, fusion: Path | FusionDetector, device: torc
     """A :class:`StreamingDetector` from an encoder checkpoint and a phase-2 checkpoint (or a phase-2 model);
     a phase-2 model of another ``[model]`` / ``[grid]`` than the encoder's is refused."""
     ckpt, cfg, encoder = load_encoder(checkpoint, device)
-    model = fusion if isinstance(fusion, FusionDetector) else load_fusion(fusion, device)[1]
+    if isinstance(fusion, FusionDetector):
+        model = fusion
+    else:
+        fusion_ckpt, model = load_fusion(fusion, device)
+        require_same_encoder(fusion_ckpt, Path(fusion), str(ckpt["fingerprint"]), str(checkpoint))
     require_same_model(cfg, model.cfg, Path(checkpoint), Path("-" if isinstance(fusion, FusionDetector) else fusion))
     layers, _, _ = load_bev_layers(ckpt, Path(checkpoint))
     h, w = cfg.data.image_size

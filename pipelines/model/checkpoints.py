@@ -100,3 +100,18 @@ def require_same_model(encoder: Config, fusion: Config, encoder_path: Path, fusi
         have, want = getattr(getattr(fusion, name), key), getattr(getattr(encoder, name), key)
         raise StageError(f"{fusion_path}: config [{name}] {key} = {have!r} but encoder {encoder_path} has {want!r}; "
                          f"pass the phase-2 checkpoint trained on this encoder's costvolume")
+
+
+def trained_on_encoder(ckpt: dict) -> str | None:
+    """The fingerprint of the encoder whose maps a phase-2 checkpoint was trained on (None: written before it was
+    recorded)."""
+    return ckpt.get("upstream", {}).get("encoder", {}).get("fingerprint")
+
+
+def require_same_encoder(ckpt: dict, path: Path, encoder: str | None, source: str) -> None:
+    """Refuse a phase-2 checkpoint trained on another encoder's maps than ``source``'s (fingerprint ``encoder``);
+    checkpoints from before the record pass unchecked."""
+    trained = trained_on_encoder(ckpt)
+    if trained is not None and trained != encoder:
+        raise StageError(f"{path}: was trained on the maps of encoder {trained}, but {source} is encoder {encoder}; "
+                         f"pass the phase-2 checkpoint trained on this encoder's costvolume")

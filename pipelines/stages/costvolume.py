@@ -54,7 +54,7 @@ STAGE = "costvolume"
 FRAME_BATCH = 4                                      # frames lifted together (one splat plan, one forward)
 WRITERS = max(1, min(8, (os.cpu_count() or 2) // 2))  # threads compressing + writing volumes (zstd drops the GIL)
 LAYOUTS = ("frames", "dense")
-DEFAULT_LAYOUT = "frames"                            # README "costvolume-T.zarr": why
+DEFAULT_LAYOUT = "frames"                            # why: docs/DESIGN.md section 4.4
 CODEC = zarr.codecs.ZstdCodec(level=1)  # maps / volumes: level 3 packs them no smaller, slower (bench_costvolume)
 
 

@@ -1,7 +1,7 @@
 """``sfcli demo``: every stage end to end on the embedded default config, reusing the stages already complete.
 
 The work directory's layout (``data/``, ``ingest.zarr``, ``encoder.pt``, ``features.zarr``, then one detector's
-``costvolume-<T>.zarr``, ``head.pt``, ``eval/``) is shared with ``benchmarks/ablate_frames.py``, which runs the
+``costvolume-<T>.zarr``, ``fusion.pt``, ``eval/``) is shared with ``benchmarks/ablate_frames.py``, which runs the
 same upstream stages and one detector per history length.
 """
 from __future__ import annotations
@@ -21,7 +21,7 @@ from pipelines.stages.ingest import ingest
 from pipelines.stages.synth import synth, synth_state
 from pipelines.stages.train import train_encoder, train_fusion
 
-# ``sfcli demo --schedule NAME``: the shipped config each schedule runs (README, "The demo's recipes").
+# ``sfcli demo --schedule NAME``: the shipped config each schedule runs (README, "The demo" and "The long recipe").
 SCHEDULES = {"demo": "synthetic.toml", "long": "synthetic-long.toml"}
 
 Step = tuple[str, Callable[[], object], Callable[[StageRun, bool], dict]]  # name, state, run(run, resume)
@@ -78,15 +78,15 @@ def upstream_steps(w: Workdir, cfg: Config) -> list[Step]:
     ]
 
 
-def detector_steps(w: Workdir, cfg: Config, frames: int, head: Path) -> list[Step]:
-    """costvolume over ``frames`` history frames and phase 2 into ``head``."""
+def detector_steps(w: Workdir, cfg: Config, frames: int, fusion: Path) -> list[Step]:
+    """costvolume over ``frames`` history frames and phase 2 into ``fusion``."""
     cv = w.costvolume(frames)
     return [
         ("costvolume", lambda: stores.state(cv),
          lambda r, res: costvolume(w.features, w.ingest, w.encoder, frames, cv, overwrite=False, resume=res,
                                    device="auto", run=r)),
-        ("train", lambda: checkpoint_state(head),
-         lambda r, res: train_fusion(cv, w.ingest, head, init=w.encoder, cfg=cfg, split=None, overwrite=False,
+        ("train", lambda: checkpoint_state(fusion),
+         lambda r, res: train_fusion(cv, w.ingest, fusion, init=w.encoder, cfg=cfg, split=None, overwrite=False,
                                      resume=res, device="auto", run=r)),
     ]
 
@@ -104,17 +104,17 @@ def run_steps(steps: list[Step], quiet: bool) -> dict:
     return summaries
 
 
-def evaluate_head(w: Workdir, frames: int, head: Path, out: Path, quiet: bool) -> dict:
-    """``sfcli eval`` of ``head`` on its costvolume, into ``out`` (rewritten)."""
-    return evaluate(w.ingest, out, split=None, costvolume_url=w.costvolume(frames), checkpoint=head,
+def evaluate_fusion(w: Workdir, frames: int, fusion: Path, out: Path, quiet: bool) -> dict:
+    """``sfcli eval`` of ``fusion`` on its costvolume, into ``out`` (rewritten)."""
+    return evaluate(w.ingest, out, split=None, costvolume_url=w.costvolume(frames), checkpoint=fusion,
                     submission=None, device="auto", run=StageRun("eval", quiet), overwrite=True)
 
 
 def demo(workdir: Path, cfg: Config, quiet: bool = False, frames: int = 16) -> dict:
     """``sfcli demo``: every stage on ``cfg``, reusing stages already complete in ``workdir``."""
     w = Workdir(Path(workdir), Path(workdir))
-    head = w.root / "head.pt"
-    summaries = run_steps(upstream_steps(w, cfg) + detector_steps(w, cfg, frames, head), quiet)
-    summaries["eval"] = evaluate_head(w, frames, head, w.root / "eval", quiet)
+    fusion = w.root / "fusion.pt"
+    summaries = run_steps(upstream_steps(w, cfg) + detector_steps(w, cfg, frames, fusion), quiet)
+    summaries["eval"] = evaluate_fusion(w, frames, fusion, w.root / "eval", quiet)
     StageRun("demo", quiet).say(f"preview {w.data / 'preview.png'}; metrics, plots and renders in {w.root / 'eval'}")
     return summaries

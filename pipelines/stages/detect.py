@@ -106,7 +106,7 @@ def say_latency(run: StageRun, timing: dict) -> None:
 
 
 # ----------------------------------------------------------------------------- the stage
-def detect(ingest_url: str, checkpoint: Path, head: Path, out: Path, *, split: str | None = None,
+def detect(ingest_url: str, checkpoint: Path, fusion: Path, out: Path, *, split: str | None = None,
            scenes: Sequence[str] | None = None, device: str = "auto", video: bool = False, overwrite: bool = False,
            dataroot: str | None = None, run: StageRun) -> dict:
     """``sfcli detect``: walk the scenes of a split frame by frame and write the outputs of the module docstring.
@@ -119,10 +119,10 @@ def detect(ingest_url: str, checkpoint: Path, head: Path, out: Path, *, split: s
     dev = pick_device(device)
     ingest = stores.require_complete(ingest_url, "ingest", f"sfcli ingest DATAROOT --out {ingest_url}")
     walked = walked_scenes(ingest, ingest_url, split, scenes)
-    detector = build_detector(Path(checkpoint), Path(head), dev)
+    detector = build_detector(Path(checkpoint), Path(fusion), dev)
     reader = IngestReader(ingest_url, dataroot)
     n = sum(len(r) for r in walked)
-    run.say(f"{len(walked)} scenes, {n} keyframes, T = {detector.head.frames} history frames, device {dev}")
+    run.say(f"{len(walked)} scenes, {n} keyframes, T = {detector.fusion.frames} history frames, device {dev}")
     with atomic_dir(out) as tmp:
         names = scene_names(ingest)
         recorder = VideoRecorder(tmp, reader, detector.lifter.grid, names) if video else None
@@ -132,7 +132,7 @@ def detect(ingest_url: str, checkpoint: Path, head: Path, out: Path, *, split: s
         if recorder:
             recorder.close()
             run.extra["videos"] = str(len(recorder.written))
-        timing = timing_report([r.ms for r in results], frames=detector.head.frames, device=dev)
+        timing = timing_report([r.ms for r in results], frames=detector.fusion.frames, device=dev)
         say_latency(run, timing)
         summary = write_outputs(tmp, results, ingest_url=ingest_url, split=split, whole_split=not scenes,
                                 timing=timing, run=run)

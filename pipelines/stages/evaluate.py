@@ -15,7 +15,7 @@ from pipelines.data.splits import split_rows
 from pipelines.data.volumes import VolumeDataset
 from pipelines.evaluation.heldout import DEFAULT_SPLIT_SUFFIX, predict
 from pipelines.evaluation.report import run_eval
-from pipelines.model.checkpoints import fusion_model, load_fusion_checkpoint, weights_name
+from pipelines.model.checkpoints import fusion_model, load_fusion_checkpoint, require_same_encoder, weights_name
 from pipelines.stages.common import open_costvolume, pick_device
 
 
@@ -35,6 +35,7 @@ def evaluate(ingest_url: str, out_dir: Path, *, split: str | None, costvolume_ur
     cv = open_costvolume(costvolume_url, ingest_url)
     ckpt = load_fusion_checkpoint(Path(checkpoint))
     check_frames(ckpt, checkpoint, cv.attrs["frames"], costvolume_url)
+    require_same_encoder(ckpt, Path(checkpoint), stores.upstream_fingerprint(cv, "encoder"), costvolume_url)
     dev = pick_device(device)
     model = fusion_model(ckpt, dev)
     run.extra["weights"] = weights_name(ckpt)

@@ -28,8 +28,10 @@ def synth_state(out: Path) -> bool | None:
     return None
 
 
-def synth(out: Path, cfg: Config, *, preview: bool, overwrite: bool, resume: bool, run: StageRun) -> dict:
-    """``sfcli synth``: render the world into ``out`` (atomically), optionally with ``out/preview.png``."""
+def synth(out: Path, cfg: Config, *, preview: bool, overwrite: bool, resume: bool, run: StageRun,
+          workers: int | None = None) -> dict:
+    """``sfcli synth``: render the world into ``out`` (atomically) on ``workers`` processes (default: one per
+    core), optionally with ``out/preview.png``."""
     out = Path(out)
     state = synth_state(out)
 
@@ -38,7 +40,7 @@ def synth(out: Path, cfg: Config, *, preview: bool, overwrite: bool, resume: boo
     else:
         claim_output(out, overwrite, resume, state)
         with atomic_dir(out) as tmp:  # generate prints the size it is about to write
-            stats = generate(tmp, cfg.synth, run)
+            stats = generate(tmp, cfg.synth, run, workers=workers)
             record = {"stage": "synth", "package_version": __version__, "config": config_to_dict(cfg),
                       "stats": stats, "fingerprint": fingerprint({"synth": config_to_dict(cfg.synth),
                                                                    "version": __version__})}

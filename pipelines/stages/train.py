@@ -6,13 +6,13 @@ import dataclasses
 from pathlib import Path
 
 import numpy as np
+import torch
 import zarr
 
 from pipelines.core import stores
-from pipelines.core.checkpoint import load_checkpoint
 from pipelines.core.config import Config, TrainConfig, config_to_dict, fingerprint, schedule_steps, stored_config
 from pipelines.core.contract import StageRun
-from pipelines.core.precision import autocast
+from pipelines.core.precision import autocast, cpu_capability, precision_line, resolve_precision
 from pipelines.core.trainer import Scorer, TrainPlan, fit
 from pipelines.data.pairs import PairDataset, collate_pairs
 from pipelines.data.reader import IngestReader
@@ -20,7 +20,7 @@ from pipelines.data.splits import split_rows
 from pipelines.data.volumes import VolumeDataset, collate_volumes
 from pipelines.evaluation.heldout import HeldOutSplit, predict, predict_frames
 from pipelines.evaluation.plots import write_training_curves
-from pipelines.model.checkpoints import ENCODER_STAGE
+from pipelines.model.checkpoints import ENCODER_STAGE, FUSION_STAGES, load_encoder_checkpoint, trained_weights
 from pipelines.model.encoder import STRIDE, EncoderModel, phase1_loss
 from pipelines.model.fusion import FusionDetector, init_from, phase2_loss
 from pipelines.stages.common import (
@@ -34,13 +34,20 @@ from pipelines.stages.common import (
 )
 
 
-def train_plan(t: TrainConfig, steps: int | None = None, eval_every: int | None = None) -> TrainPlan:
+def train_plan(t: TrainConfig, steps: int | None = None, eval_every: int | None = None, *,
+               device: torch.device = torch.device("cpu")) -> TrainPlan:
     """The loop settings of a ``TrainConfig`` section (``steps``: from :func:`schedule_steps`, else ``t.steps``;
-    ``eval_every``: the ``--eval-every`` flag, else the section's)."""
+    ``eval_every``: the ``--eval-every`` flag, else the section's; the precision resolved for ``device``)."""
     every = t.eval_every if eval_every is None else eval_every
     return TrainPlan(t.steps if steps is None else steps, t.batch_size, t.lr, t.weight_decay, t.grad_clip, t.seed,
-                     t.log_every, t.checkpoint_every, t.ema, t.precision, every, t.channels_last, t.lr_schedule,
-                     t.warmup_steps)
+                     t.log_every, t.checkpoint_every, t.ema, resolve_precision(t.precision, device), every,
+                     t.channels_last, t.lr_schedule, t.warmup_steps)
+
+
+def precision_record(t: TrainConfig, plan: TrainPlan, device: torch.device, run: StageRun) -> dict:
+    """Say the precision a run uses (and why); its provenance record ``{requested, resolved, device, cpu}``."""
+    run.say(precision_line(t.precision, device))
+    return {"requested": t.precision, "resolved": plan.precision, "device": str(device), "cpu": cpu_capability()}
 
 
 def schedule_text(t: TrainConfig, steps: int) -> str:
@@ -65,9 +72,9 @@ def volumes_scorer(costvolume_url: str, ingest_url: str, cfg: Config, device) ->
 
 def _scorer(split: HeldOutSplit, t: TrainConfig, device, predictions) -> Scorer:
     """``split``'s metrics of ``predictions(model)`` (decoded boxes per row), the forward pass in ``t``'s
-    precision."""
+    precision (resolved for ``device``)."""
     def score(model) -> dict[str, float]:
-        with autocast(t.precision, device):
+        with autocast(resolve_precision(t.precision, device), device):
             return split.scores(predictions(model))
     return score
 
@@ -92,7 +99,8 @@ def train_encoder(ingest_url: str, out: Path, cfg: Config, *, split: str | None,
     run.say(f"phase 1 on {len(rows)} samples, {schedule_text(t, steps)} of {ranks_times(ranks)}{t.batch_size} on "
             f"{dev}")
     ds = PairDataset(reader, rows, cfg.data, STRIDE, train=True, seed=t.seed)
-    plan = train_plan(t, steps, eval_every)
+    plan = train_plan(t, steps, eval_every, device=dev)
+    meta["precision"] = precision_record(t, plan, dev, run)
     scorer = frames_scorer(ingest_url, cfg, dev, dataroot=dataroot) if plan.eval_every and ranks.main else None
     result = fit(model, ds, collate_pairs, phase1_loss, plan, out,
                  resume=mode == "resume", run=run, meta=meta, workers=cfg.data.workers, device=dev, ranks=ranks,
@@ -116,16 +124,18 @@ def train_fusion(costvolume_url: str, ingest_url: str, out: Path, *, init: Path 
     torch_seed(cfg.train.seed)
     model = FusionDetector(cfg, frames).to(dev)
     if init is not None:
-        copied = init_from(model, load_checkpoint(init)["model"])
+        copied = init_from(model, trained_weights(load_encoder_checkpoint(init)))
         run.say(f"initialised {len(copied)} tensors from {init}")
-    up = {"costvolume": stores.provenance(cv), "ingest": stores.provenance(ing)}
-    meta = {"stage": "head", "frames": frames, "config": config_to_dict(cfg), "upstream": up,
-            "fingerprint": fingerprint({"stage": "head", "config": config_to_dict(cfg), "upstream": up})}
+    up = {"costvolume": stores.provenance(cv), "ingest": stores.provenance(ing),
+          "encoder": {"fingerprint": stores.upstream_fingerprint(cv, "encoder")}}
+    meta = {"stage": FUSION_STAGES[0], "frames": frames, "config": config_to_dict(cfg), "upstream": up,
+            "fingerprint": fingerprint({"stage": FUSION_STAGES[0], "config": config_to_dict(cfg), "upstream": up})}
     steps = schedule_steps(cfg.train, len(rows), ranks.size)
     run.say(f"phase 2 on {len(rows)} samples x {frames + 1} frames, {schedule_text(cfg.train, steps)} of "
             f"{ranks_times(ranks)}{cfg.train.batch_size} on {dev}")
     ds = VolumeDataset(costvolume_url, ingest_url, rows, cfg, train=True, seed=cfg.train.seed)
-    plan = train_plan(cfg.train, steps, eval_every)
+    plan = train_plan(cfg.train, steps, eval_every, device=dev)
+    meta["precision"] = precision_record(cfg.train, plan, dev, run)
     scorer = volumes_scorer(costvolume_url, ingest_url, cfg, dev) if plan.eval_every and ranks.main else None
     result = fit(model, ds, collate_volumes, phase2_loss, plan, out,
                  resume=mode == "resume", run=run, meta=meta, workers=cfg.data.workers, device=dev, ranks=ranks,

@@ -11,9 +11,14 @@ timestamp; annotations are boxes in the global frame at the LIDAR_TOP (= sample)
 """
 from __future__ import annotations
 
+import concurrent.futures
 import hashlib
+import itertools
 import json
+import multiprocessing
+import os
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -316,40 +321,69 @@ def estimate_bytes(cfg: SynthConfig) -> int:
     return int(images * pixels * 0.3 + keyframes * cfg.lidar_azimuths * cfg.lidar_beams * 20 * 0.95)
 
 
-def generate(out_dir: Path, cfg: SynthConfig, run: StageRun) -> dict:
-    """Write the whole dataset into ``out_dir`` (an empty directory); returns stats for the summary."""
+def render_scene(out_dir: Path, cfg: SynthConfig, scene: int) -> tuple[dict[str, list[dict]], dict, dict]:
+    """Render scene ``scene`` and write its files under ``out_dir``: its table records (in the order a sequential
+    run appends them), its stats and the seconds of each phase."""
+    run = StageRun("synth", quiet=True)
+    tables: dict[str, list[dict]] = {name: [] for name in TABLES}
+    with run.phase("world"):
+        writer = SceneWriter(out_dir, cfg, build_world(cfg, scene), load_rig(cfg.image_scale), tables)
+        writer.start()
+        writer.world.ground_colour()
+    for frame in range(cfg.frames):
+        writer.keyframe(frame, run)
+    writer.finish()
+    return tables, writer.stats, run.phases
+
+
+def _single_threaded() -> None:
+    """A rendering worker's set-up: one OpenCV thread (the workers are the parallelism)."""
+    cv2.setNumThreads(1)
+
+
+def scene_results(out_dir: Path, cfg: SynthConfig, workers: int) -> Iterator[tuple[dict, dict, dict]]:
+    """:func:`render_scene` of every scene, in scene order, on ``workers`` processes (1: in this process)."""
+    if workers <= 1 or cfg.scenes == 1:
+        yield from (render_scene(out_dir, cfg, s) for s in range(cfg.scenes))
+        return
+    ctx = multiprocessing.get_context("spawn")  # no fork of a process that may hold torch / OpenCV thread pools
+    with concurrent.futures.ProcessPoolExecutor(min(workers, cfg.scenes), mp_context=ctx,
+                                                initializer=_single_threaded) as pool:
+        yield from pool.map(render_scene, itertools.repeat(out_dir), itertools.repeat(cfg), range(cfg.scenes))
+
+
+def generate(out_dir: Path, cfg: SynthConfig, run: StageRun, *, workers: int | None = None) -> dict:
+    """Write the whole dataset into ``out_dir`` (an empty directory) with ``workers`` processes (default: one per
+    core), scene by scene; the files are the same bytes for any number of workers. Returns stats for the summary."""
     check_config(cfg)
     out_dir = Path(out_dir)
     rig = load_rig(cfg.image_scale)
+    workers = workers or os.cpu_count() or 1
     run.item_name = "keyframes"
     run.say(f"{cfg.scenes} scenes x {cfg.frames} keyframes, 6 cameras at {rig.cameras[0].width}x"
-            f"{rig.cameras[0].height} + LIDAR_TOP, ~{estimate_bytes(cfg) / 1e6:.0f} MB")
+            f"{rig.cameras[0].height} + LIDAR_TOP, ~{estimate_bytes(cfg) / 1e6:.0f} MB, "
+            f"{min(workers, cfg.scenes)} rendering processes")
     tables = {name: [] for name in TABLES}
     tables.update(vocabulary(cfg.seed))
     t0 = time.perf_counter()
     stats = {"images": 0, "lidar_points": 0, "bytes": 0}
-    writer = None
-    jobs = [(s, f) for s in range(cfg.scenes) for f in range(cfg.frames)]
-    for scene, frame in run.track(jobs, total=len(jobs), description="keyframes"):
-        if frame == 0:
-            with run.phase("world"):
-                writer = SceneWriter(out_dir, cfg, build_world(cfg, scene), rig, tables)
-                writer.start()
-                writer.world.ground_colour()
-        writer.keyframe(frame, run)
-        run.items += 1
-        if frame == cfg.frames - 1:
-            writer.finish()
-            for k in stats:
-                stats[k] += writer.stats[k]
+    for scene_tables, scene_stats, phases in run.track(scene_results(out_dir, cfg, workers), cfg.scenes, "scenes"):
+        for name, records in scene_tables.items():
+            tables[name] += records
+        for k in stats:
+            stats[k] += scene_stats[k]
+        for k, v in phases.items():
+            run.phases[k] = run.phases.get(k, 0.0) + v
+        run.items += cfg.frames
     with run.phase("tables"):
         stats["bytes"] += write_tables(out_dir, cfg, tables)
     elapsed = time.perf_counter() - t0
     run.bytes_written = stats["bytes"]
-    return {"scenes": cfg.scenes, "keyframes": len(jobs), "images": stats["images"],
+    keyframes = cfg.scenes * cfg.frames
+    return {"scenes": cfg.scenes, "keyframes": keyframes, "images": stats["images"],
             "lidar_points": stats["lidar_points"], "annotations": len(tables["sample_annotation"]),
-            "instances": len(tables["instance"]), "frames_per_s": round(len(jobs) / elapsed, 3),
-            "seconds": round(elapsed, 3), "bytes": stats["bytes"]}
+            "instances": len(tables["instance"]), "frames_per_s": round(keyframes / elapsed, 3),
+            "seconds": round(elapsed, 3), "bytes": stats["bytes"], "workers": min(workers, cfg.scenes)}
 
 
 def write_tables(out_dir: Path, cfg: SynthConfig, tables: dict[str, list[dict]]) -> int:

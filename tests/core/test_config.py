@@ -110,7 +110,7 @@ def test_synthetic_and_tiny_resolve_to_their_cpu_scale():
     assert (syn.synth.scenes, syn.synth.val_scenes, syn.synth.frames, syn.data.image_size) == (22, 2, 20, (128, 320))
     assert (syn.model.backbone_depth, syn.model.context_channels, syn.model.depth_bins) == (18, 32, 112)
     assert (syn.train_encoder.steps, syn.train.steps, syn.train.lr, syn.train.epochs) == (800, 200, 2e-3, 0.0)
-    assert (syn.grid.shape, syn.train.precision, syn.train_encoder.channels_last) == ((64, 64), "bfloat16", True)
+    assert (syn.grid.shape, syn.train.precision, syn.train_encoder.channels_last) == ((64, 64), "auto", True)
     assert (syn.train_encoder.lr_schedule, syn.train.lr_schedule, syn.train.warmup_steps) == ("constant", "constant", 0)
     assert (tiny.synth.scenes, tiny.synth.frames, tiny.data.image_size, tiny.train_encoder.steps) == (2, 4, (64, 160), 6)
     assert (tiny.model.context_channels, tiny.model.bev_widths, tiny.train.steps) == (16, (16, 32, 64), 20)

@@ -8,6 +8,7 @@ import torch
 from pipelines.core.checkpoint import load_checkpoint
 from pipelines.core.contract import StageRun
 from pipelines.core.trainer import TrainPlan, batch_order, fit, learning_rate, resume_path, schedule
+from pipelines.evaluation.plots import write_training_curves
 
 
 class Toy(torch.utils.data.Dataset):
@@ -93,6 +94,7 @@ def test_resume_continues_exactly(tmp_path, lr_schedule):
     log = [json.loads(x) for x in (tmp_path / "run.log.jsonl").read_text().splitlines()]
     assert [r["step"] for r in log] == [1, 2, 3, 4, 5, 6, 7]  # step 4 was logged, dropped on resume, replayed
     assert [r["lr"] for r in log] == pytest.approx([learning_rate(plan, s) for s in range(7)])
+    write_training_curves(tmp_path / "run.log.jsonl", tmp_path / "run.loss.png")  # what sfcli train draws after fit
     assert (tmp_path / "run.loss.png").stat().st_size > 1000
 
 
