@@ -29,10 +29,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench_splat import interleaved_ms, nuscenes_rig  # noqa: E402
 
 from pipelines.core.config import ModelConfig  # noqa: E402
-from pipelines.core.geometry import (
-    curr2prev_transforms,  # noqa: E402
-    make_transform,  # noqa: E402
-)
+from pipelines.core.geometry import make_transform  # noqa: E402
+from pipelines.core.transforms import curr2prev_transforms  # noqa: E402
 from pipelines.model.depthnet import DepthEncoder  # noqa: E402
 from pipelines.model.stereo import PrevFrame  # noqa: E402
 

@@ -13,6 +13,7 @@ import math
 import tomllib
 import types
 import typing
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib.resources import files
 from pathlib import Path
@@ -249,14 +250,15 @@ def stored_config(data: dict) -> Config:
     return config_from_dict(data, "stored config")
 
 
-def first_difference(a: Config, b: Config, sections: tuple[str, ...] = ("model", "grid")) -> tuple[str, str] | None:
-    """``(section, key)`` of the first value of ``sections`` where ``a`` and ``b`` differ, else None."""
+def require_same_sections(a: Config, b: Config, refusal: Callable[[str, str, object, object], str], *,
+                          sections: tuple[str, ...] = ("model", "grid")) -> None:
+    """Refuse (a StageError of ``refusal(section, key, a's value, b's value)``) the first value of ``sections``
+    where ``a`` and ``b`` differ."""
     for name in sections:
         x, y = dataclasses.asdict(getattr(a, name)), dataclasses.asdict(getattr(b, name))
         for key in x:
             if x[key] != y[key]:
-                return name, key
-    return None
+                raise StageError(refusal(name, key, x[key], y[key]))
 
 
 DEFAULT_CONFIG = "synthetic.toml"

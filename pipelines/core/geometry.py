@@ -14,7 +14,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
 
 # ----------------------------------------------------------------------------- rotations
@@ -200,15 +199,3 @@ class BevGrid:
         """Metric centres of all cells ``[H, W, 2]`` (x, y)."""
         j, i = np.meshgrid(np.arange(self.nx) + 0.5, np.arange(self.ny) + 0.5)
         return self.to_metres(np.stack([j, i], -1))
-
-
-def curr2prev_transforms(ego2global_curr: torch.Tensor, sensor2ego_curr: torch.Tensor,
-                         ego2global_prev: torch.Tensor, sensor2ego_prev: torch.Tensor) -> torch.Tensor:
-    """``cam_curr n -> cam_prev m`` for every pair ``[B, N, M, 4, 4]`` from per-camera ego poses ``[B, N|M, 4, 4]``.
-
-    ``inv(ego2global_prev[m] @ sensor2ego_prev[m]) @ ego2global_curr[n] @ sensor2ego_curr[n]``, computed in
-    float64, returned in the default dtype.
-    """
-    curr2global = ego2global_curr.double() @ sensor2ego_curr.double()  # B x N x 4 x 4
-    global2prev = torch.linalg.inv(ego2global_prev.double() @ sensor2ego_prev.double())  # B x M x 4 x 4
-    return (global2prev[:, None] @ curr2global[:, :, None]).to(torch.get_default_dtype())

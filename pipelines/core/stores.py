@@ -109,8 +109,9 @@ def require_same_start(out: str, same: dict[str, tuple[object, object]], rerun: 
     ``(the store's, this run's)``; the first difference is named."""
     for key, (have, want) in same.items():
         if have != want:
-            raise StageError(f"{out}: cannot resume or join: its {key} differs from this run's ({have!r}, this run: "
-                             f"{want!r}); rerun `{rerun}` (shards: remove the store first)")
+            raise StageError(f"{out}: cannot resume or join: it was started with another {key} (its {key} differs from "
+                             f"this run's: {have!r}, this run: {want!r}); rerun `{rerun}` (shards: remove the store "
+                             f"first)")
 
 
 def require_complete(url: str | os.PathLike, stage: str, rerun: str) -> zarr.Group:

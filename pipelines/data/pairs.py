@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from pipelines.core.config import DataConfig
-from pipelines.core.geometry import curr2prev_transforms
+from pipelines.core.transforms import curr2prev_transforms
 from pipelines.data.augment import augment_boxes, image_aug_matrix, random_bev_augment, sample_image_aug, warp_image
 from pipelines.data.reader import IngestReader
 

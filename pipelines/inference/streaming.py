@@ -38,7 +38,8 @@ import torch
 from torch import Tensor
 
 from pipelines.core.config import DataConfig
-from pipelines.core.geometry import BevGrid, curr2prev_transforms
+from pipelines.core.geometry import BevGrid
+from pipelines.core.transforms import curr2prev_transforms
 from pipelines.data.history import assemble_volume, history_slots, slot_ages, slot_transforms
 from pipelines.data.pairs import image_transforms, network_images
 from pipelines.data.reader import IngestReader

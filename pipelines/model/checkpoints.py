@@ -15,7 +15,7 @@ from pathlib import Path
 import torch
 
 from pipelines.core.checkpoint import load_stage_checkpoint
-from pipelines.core.config import Config, first_difference, stored_config
+from pipelines.core.config import Config, require_same_sections, stored_config
 from pipelines.core.contract import StageError
 from pipelines.model.bev import FrameBevLayers
 from pipelines.model.encoder import EncoderModel
@@ -94,12 +94,9 @@ def load_fusion(path: Path, device: torch.device) -> tuple[dict, FusionDetector]
 
 def require_same_model(encoder: Config, fusion: Config, encoder_path: Path, fusion_path: Path) -> None:
     """Refuse a phase-2 model whose ``[model]`` or ``[grid]`` differs from the encoder's (names the first key)."""
-    diff = first_difference(encoder, fusion)
-    if diff:
-        name, key = diff
-        have, want = getattr(getattr(fusion, name), key), getattr(getattr(encoder, name), key)
-        raise StageError(f"{fusion_path}: config [{name}] {key} = {have!r} but encoder {encoder_path} has {want!r}; "
-                         f"pass the phase-2 checkpoint trained on this encoder's costvolume")
+    require_same_sections(fusion, encoder, lambda name, key, have, want: (
+        f"{fusion_path}: config [{name}] {key} = {have!r} but encoder {encoder_path} has {want!r}; "
+        f"pass the phase-2 checkpoint trained on this encoder's costvolume"))
 
 
 def trained_on_encoder(ckpt: dict) -> str | None:

@@ -12,7 +12,7 @@ Per current-camera pixel (stride 4):
    outside the hypotheses' span), average-pooled to stride 16 and added to the mono logits.
 
 A scene's first frame matches against itself: pass the current frame as previous with
-:func:`pipelines.core.geometry.curr2prev_transforms` of identical ego poses (:func:`self_curr2prev`).
+:func:`pipelines.core.transforms.curr2prev_transforms` of identical ego poses (:func:`self_curr2prev`).
 Pixel, image-aug and depth-bin conventions are those of :mod:`pipelines.model.splat`.
 """
 from __future__ import annotations
@@ -24,8 +24,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from pipelines.core.geometry import curr2prev_transforms
 from pipelines.core.precision import at_least_float32, full_precision
+from pipelines.core.transforms import curr2prev_transforms
 from pipelines.model.backbone import StereoNeck
 from pipelines.model.splat import feature_pixels, pixel_rays
 

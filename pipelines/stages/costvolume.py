@@ -39,7 +39,7 @@ import zarr
 from torch import Tensor
 
 from pipelines.core import stores
-from pipelines.core.config import Config, config_to_dict, first_difference, stored_config
+from pipelines.core.config import Config, config_to_dict, require_same_sections, stored_config
 from pipelines.core.contract import StageError, StageRun
 from pipelines.core.distributed import shard_scenes
 from pipelines.core.geometry import BevGrid
@@ -162,12 +162,9 @@ def write_row(group: zarr.Group, name: str, row: int, data: np.ndarray) -> None:
 
 def require_encoder_config(cfg: Config, encoder: Config, checkpoint: Path) -> None:
     """Refuse a config whose ``[model]`` or ``[grid]`` differs from the encoder checkpoint's (names the first key)."""
-    diff = first_difference(cfg, encoder)
-    if diff:
-        name, key = diff
-        ours, theirs = getattr(getattr(cfg, name), key), getattr(getattr(encoder, name), key)
-        raise StageError(f"config [{name}] {key} = {ours!r} but encoder {checkpoint} was trained with {theirs!r}; "
-                         f"pass the config the encoder was trained with")
+    require_same_sections(cfg, encoder, lambda name, key, ours, theirs: (
+        f"config [{name}] {key} = {ours!r} but encoder {checkpoint} was trained with {theirs!r}; "
+        f"pass the config the encoder was trained with"))
 
 
 def check_features(features: zarr.Group, url: str, ingest: zarr.Group, ingest_url: str, enc_fp: str,

@@ -14,11 +14,11 @@ from pipelines.core.contract import StageError
 from pipelines.core.geometry import (
     BevGrid,
     apply_transform,
-    curr2prev_transforms,
     invert_transform,
     make_transform,
     rot_z,
 )
+from pipelines.core.transforms import curr2prev_transforms
 from pipelines.core.vocabulary import CAMERA_LAYOUT
 from pipelines.data.rig import rig_inputs
 from pipelines.model.backbone import ResNet, load_backbone_weights
