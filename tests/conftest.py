@@ -1,16 +1,33 @@
-"""Helpers shared by the test files (imported as ``from conftest import ...``; pytest puts ``tests/`` on the path)."""
+"""Helpers and fixtures shared by the test files (helpers imported as ``from conftest import ...``; pytest puts
+``tests/`` on the path).
+
+The session builds ONE tiny world (``tiny_world``: synth -> ingest of ``configs/tiny.toml``'s world) and ONE tiny
+pipeline on it (``tiny_pipeline``: train --stage encoder -> features -> costvolume T = 2 -> phase 2 ``fusion.pt``),
+with the demo's own stage list (``pipelines.stages.demo``) and ``small_config`` of tiny.toml. Both are read-only:
+a test that writes (overwrite, resume, kill, shards, a corrupted chunk) copies what it needs into its own
+``tmp_path`` or writes new outputs there; the session fails at teardown (and the pipeline at set-up) if a file under
+the shared folder was added, changed or removed.
+"""
 from __future__ import annotations
 
+import dataclasses
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
 
 from pipelines.core import stores
+from pipelines.core.config import Config, config_to_toml, load_config
 from pipelines.core.geometry import BevGrid
+from pipelines.stages.demo import Workdir, detector_steps, run_steps, upstream_steps
 
 REPO = Path(__file__).resolve().parents[1]
+TINY_TOML = REPO / "configs" / "tiny.toml"
+FRAMES = 2  # history frames of the shared costvolume and fusion checkpoint
 
 
 def sfcli(*args: str, cwd: Path | None = None, timeout: float = 300) -> subprocess.CompletedProcess:
@@ -41,6 +58,123 @@ def assert_same_stores(a: str, b: str) -> None:
     for name in names:
         np.testing.assert_array_equal(np.asarray(ga[name][:]), np.asarray(gb[name][:]), err_msg=name)
     assert ga.attrs["fingerprint"] == gb.attrs["fingerprint"]
+
+
+# ----------------------------------------------------------------------------- the shared tiny world and pipeline
+def small_sizes(base: Config) -> Config:
+    """``base`` (tiny.toml) with small images (32 x 96) and a coarser BEV grid (1.6 m cells, 64 x 64): a few times
+    cheaper to train on a CPU than tiny.toml's 64 x 160 images and 128 x 128 grid."""
+    return dataclasses.replace(base, data=dataclasses.replace(base.data, image_size=(32, 96)),
+                               grid=dataclasses.replace(base.grid, cell=1.6))
+
+
+def small_config(base: Config) -> Config:
+    """``base`` (tiny.toml) with small_sizes and short trainings (phase 1 checkpoints every 2 steps). The synth world
+    is left alone, so it renders the same world as tiny.toml."""
+    cfg = small_sizes(base)
+    return dataclasses.replace(
+        cfg, train_encoder=dataclasses.replace(cfg.train_encoder, steps=4, batch_size=1, checkpoint_every=2),
+        train=dataclasses.replace(cfg.train, steps=2, batch_size=1))
+
+
+@dataclasses.dataclass(frozen=True)
+class TinyWorld:
+    """tiny.toml's synthetic world (2 scenes x 4 keyframes, one per split), generated and ingested (read-only)."""
+
+    root: Path      # the demo's work directory (``pipelines.stages.demo.Workdir`` layout)
+    cfg: Config     # small_config(tiny.toml): what every shared stage ran with
+    config: Path    # ``cfg`` as TOML, for the CLI's ``-c``
+    data: Path      # the synthetic nuScenes dataroot
+    ingest: str     # ingest.zarr
+
+
+@dataclasses.dataclass(frozen=True)
+class TinyPipeline(TinyWorld):
+    """``TinyWorld`` plus phase 1, features, a costvolume of ``frames`` history frames and phase 2 (read-only)."""
+
+    encoder: Path   # encoder.pt
+    features: str   # features.zarr
+    cv: str         # costvolume-<frames>.zarr (frames layout)
+    fusion: Path    # fusion.pt (phase 2, initialised from the encoder as in the demo)
+    frames: int
+
+
+def _files(root: Path) -> dict[str, tuple[int, int]]:
+    return {str(p.relative_to(root)): (p.stat().st_size, p.stat().st_mtime_ns) for p in root.rglob("*")
+            if p.is_file()}
+
+
+class _ReadOnly:
+    """What the shared folder held after its last build; ``check`` fails naming what a test added, changed or
+    removed since."""
+
+    def __init__(self, root: Path) -> None:
+        self.root, self.files = root, _files(root)
+
+    def check(self) -> None:
+        now = _files(self.root)
+        touched = sorted(k for k in now.keys() | self.files.keys() if now.get(k) != self.files.get(k))
+        assert not touched, f"tests wrote into the shared tiny world {self.root} (read-only): {touched[:20]}"
+
+    def retake(self) -> None:
+        self.files = _files(self.root)
+
+
+def _run_demo_steps(steps) -> None:
+    """The demo's steps run on device ``auto``; here that must be the CPU even where a GPU is present, as the tests
+    compare the shared outputs with ``--device cpu`` runs."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(torch.cuda, "is_available", lambda: False)
+        run_steps(steps, quiet=True)
+
+
+@pytest.fixture(scope="session")
+def _tiny_workdir(tmp_path_factory: pytest.TempPathFactory):
+    base = load_config(TINY_TOML)
+    cfg = small_config(base)
+    assert cfg.synth == base.synth and cfg.ingest == base.ingest  # the world of every module on tiny.toml
+    root = tmp_path_factory.mktemp("tiny")
+    (root / "small.toml").write_text(config_to_toml(cfg))
+    return Workdir(root, root), cfg
+
+
+@pytest.fixture(scope="session")
+def _tiny_guard(_tiny_workdir):
+    w, cfg = _tiny_workdir
+    _run_demo_steps(upstream_steps(w, cfg)[:2])  # synth, ingest
+    guard = _ReadOnly(w.root)
+    yield guard
+    guard.check()
+
+
+@pytest.fixture(scope="session")
+def tiny_world(_tiny_workdir, _tiny_guard) -> TinyWorld:
+    """synth -> ingest of tiny.toml's world, with the demo's steps (read-only)."""
+    w, cfg = _tiny_workdir
+    assert stores.state(w.ingest) is True
+    return TinyWorld(root=w.root, cfg=cfg, config=w.root / "small.toml", data=w.data, ingest=w.ingest)
+
+
+@pytest.fixture(scope="session")
+def tiny_pipeline(_tiny_workdir, _tiny_guard, tiny_world) -> TinyPipeline:
+    """``tiny_world`` -> train --stage encoder -> features -> costvolume (T = 2) -> phase 2, with the demo's steps
+    (``upstream_steps`` + ``detector_steps``: synth and ingest are reused) (read-only)."""
+    w, cfg = _tiny_workdir
+    fusion = w.root / "fusion.pt"
+    _tiny_guard.check()  # no test before this one wrote into the world
+    _run_demo_steps(upstream_steps(w, cfg) + detector_steps(w, cfg, FRAMES, fusion))
+    _tiny_guard.retake()
+    for store in (w.ingest, w.features, w.costvolume(FRAMES)):
+        assert stores.state(store) is True, store
+    world = {f.name: getattr(tiny_world, f.name) for f in dataclasses.fields(TinyWorld)}
+    return TinyPipeline(**world, encoder=w.encoder, features=w.features,
+                        cv=w.costvolume(FRAMES), fusion=fusion, frames=FRAMES)
+
+
+@pytest.fixture(scope="session")
+def cli() -> CliRunner:
+    """typer's in-process runner of ``sfcli``."""
+    return CliRunner()
 
 
 # ----------------------------------------------------------------------------- geometry only tests use

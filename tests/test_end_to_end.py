@@ -7,7 +7,7 @@ import json
 
 import pytest
 
-from conftest import REPO
+from conftest import TINY_TOML, small_sizes
 from pipelines.core.config import load_config
 from pipelines.core.contract import StageRun
 from pipelines.stages.costvolume import costvolume
@@ -18,11 +18,13 @@ from pipelines.stages.synth import synth
 from pipelines.stages.train import train_encoder, train_fusion
 
 
+# Not the shared tiny pipeline: a learnability check needs its own config (no augmentation, train = eval, long runs).
 @pytest.fixture(scope="module")
 def pipeline(tmp_path_factory) -> dict:
-    base = load_config(REPO / "configs" / "tiny.toml")
     # Overfitting: no augmentation, both scenes for training and evaluation, enough steps for phase 1 to make the BEV
-    # features informative (measured: 40 + 200 steps give mAP 0.67) and for the head to memorise the scenes.
+    # features informative and for the head to memorise the scenes, on small_sizes (2.3x faster than tiny.toml's).
+    # Measured: 40 + 160 steps give mAP 0.56 (40 + 120: 0.65; 24 + 120 only 0.34).
+    base = small_sizes(load_config(TINY_TOML))
     cfg = dataclasses.replace(
         base, synth=dataclasses.replace(base.synth, val_scenes=0),  # both scenes in synth_train: train = eval
         data=dataclasses.replace(base.data, flip=False, rotate_deg=0.0, resize_jitter=(0.0, 0.0),

@@ -19,54 +19,36 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import REPO, assert_same_stores, one_line_error, sfcli
+from conftest import assert_same_stores, one_line_error, sfcli
 from pipelines.core import stores
 from pipelines.core.checkpoint import load_checkpoint, save_checkpoint
-from pipelines.core.config import config_to_toml, load_config
+from pipelines.core.config import config_to_toml
 from pipelines.core.contract import StageRun
 from pipelines.core.geometry import BevGrid
 from pipelines.data.volumes import HistoryReader
 from pipelines.stages.costvolume import costvolume
-from pipelines.stages.features import features
 from pipelines.stages.ingest import ingest
 from pipelines.stages.synth import synth
-from pipelines.stages.train import train_encoder, train_fusion
 
 Q = dict(quiet=True)
 
 
-def small_config(base):
-    """tiny.toml with small images, a coarser BEV grid and short trainings (phase 1 checkpoints every 2 steps)."""
-    return dataclasses.replace(
-        base, data=dataclasses.replace(base.data, image_size=(32, 96)), grid=dataclasses.replace(base.grid, cell=1.6),
-        train_encoder=dataclasses.replace(base.train_encoder, steps=4, batch_size=1, checkpoint_every=2),
-        train=dataclasses.replace(base.train, steps=2, batch_size=1))
-
-
 @pytest.fixture(scope="module")
-def w(tmp_path_factory) -> dict:
-    """synth -> ingest -> encoder -> features -> costvolume (T=2 and T=1) -> head; plus a second dataset."""
-    base = load_config(REPO / "configs" / "tiny.toml")
-    cfg = small_config(base)
+def w(tiny_pipeline, tmp_path_factory) -> dict:
+    """The shared tiny pipeline (synth -> ingest -> encoder -> features -> costvolume T=2 -> fusion, read-only) plus,
+    in this module's own folder ``root`` (where the tests write), a costvolume of T=1 and a second dataset."""
+    t = tiny_pipeline
+    cfg = t.cfg
     root = tmp_path_factory.mktemp("reliability")
-    p = {"root": root, "cfg": cfg, "config": root / "small.toml", "ingest": str(root / "ingest.zarr"),
-         "ingest2": str(root / "ingest2.zarr"), "encoder": root / "encoder.pt", "features": str(root / "features.zarr"),
-         "cv": str(root / "cv.zarr"), "cv1": str(root / "cv1.zarr"), "head": root / "head.pt"}
-    p["config"].write_text(config_to_toml(cfg))
+    p = {"root": root, "cfg": cfg, "config": t.config, "data": t.data, "ingest": t.ingest,
+         "ingest2": str(root / "ingest2.zarr"), "encoder": t.encoder, "features": t.features, "cv": t.cv,
+         "cv1": str(root / "cv1.zarr"), "fusion": t.fusion}
     other = dataclasses.replace(cfg, synth=dataclasses.replace(cfg.synth, seed=cfg.synth.seed + 1, scenes=1))
-    for data, ingest_url, c in ((root / "data", p["ingest"], cfg), (root / "data2", p["ingest2"], other)):
-        synth(data, c, preview=False, overwrite=False, resume=False, run=StageRun("synth", **Q))
-        ingest(data, version=None, split=None, out=ingest_url, cfg=c, overwrite=False, resume=False,
-               run=StageRun("ingest", **Q))
-    train_encoder(p["ingest"], p["encoder"], cfg, split=None, overwrite=False, resume=False, device="cpu",
-                  run=StageRun("t", **Q))
-    features(p["ingest"], p["encoder"], p["features"], report=False, overwrite=False, resume=False, device="cpu",
-             run=StageRun("f", **Q))
-    for frames, out in ((2, p["cv"]), (1, p["cv1"])):
-        costvolume(p["features"], p["ingest"], p["encoder"], frames, out, overwrite=False, resume=False, device="cpu",
-                          run=StageRun("cv", **Q))
-    train_fusion(p["cv"], p["ingest"], p["head"], init=None, cfg=cfg, split=None, overwrite=False, resume=False,
-               device="cpu", run=StageRun("h", **Q))
+    synth(root / "data2", other, preview=False, overwrite=False, resume=False, run=StageRun("synth", **Q))
+    ingest(root / "data2", version=None, split=None, out=p["ingest2"], cfg=other, overwrite=False, resume=False,
+           run=StageRun("ingest", **Q))
+    costvolume(p["features"], p["ingest"], p["encoder"], 1, p["cv1"], overwrite=False, resume=False, device="cpu",
+               run=StageRun("cv", **Q))
     return p
 
 
@@ -131,7 +113,7 @@ def test_features_sigkill_then_resume_equals_uninterrupted(w):
 
 def test_a_moved_dataset_is_read_with_dataroot(w, tmp_path):
     """An ingest store whose dataset moved: features name --dataroot, and with it give the same arrays."""
-    shutil.copytree(w["root"] / "data", tmp_path / "before")
+    shutil.copytree(w["data"], tmp_path / "before")
     ingest_url = str(tmp_path / "ingest.zarr")
     ingest(tmp_path / "before", version=None, split=None, out=ingest_url, cfg=w["cfg"], overwrite=False, resume=False,
            run=StageRun("ingest", **Q))
@@ -181,7 +163,7 @@ def test_train_encoder_sigkill_then_resume_equals_uninterrupted(w):
 # ----------------------------------------------------------------------------- 2. provenance, each edge
 def test_features_refuses_a_head_checkpoint(w):
     out = w["root"] / "f-head.zarr"
-    one_line_error(sfcli("features", "--ingest", w["ingest"], "--checkpoint", str(w["head"]), "--out", str(out),
+    one_line_error(sfcli("features", "--ingest", w["ingest"], "--checkpoint", str(w["fusion"]), "--out", str(out),
                          "--device", "cpu"), "expected 'encoder'", "sfcli train --stage encoder")
     assert not out.exists()
 
@@ -214,7 +196,7 @@ def test_train_refuses_a_costvolume_of_another_ingest(w):
 
 def test_eval_refuses_a_costvolume_with_other_frames(w):
     out = w["root"] / "eval-t1"
-    one_line_error(sfcli("eval", "--costvolume", w["cv1"], "--ingest", w["ingest"], "--checkpoint", str(w["head"]),
+    one_line_error(sfcli("eval", "--costvolume", w["cv1"], "--ingest", w["ingest"], "--checkpoint", str(w["fusion"]),
                          "--out", str(out), "--split", "synth_val", "--device", "cpu"),
                    "2 history frames", "sfcli costvolume --frames 2")
     assert not (out / "metrics_summary.json").exists()
@@ -266,7 +248,7 @@ def test_missing_upstream_stores(w):
     one_line_error(sfcli("costvolume", "--frames", "2", "--features", missing, "--ingest", w["ingest"], "--checkpoint",
                          str(w["encoder"]), "--out", str(w["root"] / "cv-missing.zarr"), "--device", "cpu"),
                    missing, "sfcli features")
-    one_line_error(sfcli("eval", "--costvolume", missing, "--ingest", w["ingest"], "--checkpoint", str(w["head"]),
+    one_line_error(sfcli("eval", "--costvolume", missing, "--ingest", w["ingest"], "--checkpoint", str(w["fusion"]),
                          "--out", str(w["root"] / "eval-missing"), "--device", "cpu"), missing, "sfcli costvolume")
     one_line_error(sfcli("features", "--ingest", w["ingest"], "--checkpoint", str(w["root"] / "absent.pt"), "--out",
                          str(w["root"] / "f-missing.zarr"), "--device", "cpu"), "absent.pt")
@@ -351,5 +333,5 @@ def test_nothing_written_was_damaged(w):
     """Runs last in this module: every fixture output is still complete and loads."""
     for key in ("ingest", "ingest2", "features", "cv", "cv1"):
         assert stores.state(w[key]) is True, key
-    for key in ("encoder", "head"):
+    for key in ("encoder", "fusion"):
         assert load_checkpoint(w[key])["complete"] is True

@@ -1,13 +1,12 @@
 """Stores given as fsspec URLs (``file://`` and ``memory://``) through every stage, in-process.
 
-The tiny world of ``tests/test_reliability.py`` is built once with plain local paths (the reference); then, per URL
+The session's shared tiny pipeline (``tiny_pipeline`` in conftest.py) is the plain-path reference; then, per URL
 kind, ingest -> train --stage encoder -> features -> costvolume -> train -> eval run with every *store* (ingest,
 features, costvolume) given as a URL, while checkpoints and the eval folder stay local paths (they are files, not
 stores). ``memory://`` is process-local, so everything here runs in this process (stage functions, and the CLI
 through typer's CliRunner). Each URL store must complete and equal, array for array, the one built from local paths
 with the same encoder checkpoint.
 """
-import dataclasses
 import json
 import uuid
 from pathlib import Path
@@ -17,18 +16,15 @@ import numpy as np
 import pytest
 import torch
 import zarr
-from typer.testing import CliRunner
 
-from conftest import REPO, one_line_error
+from conftest import one_line_error
 from pipelines.core import stores
 from pipelines.core.checkpoint import load_checkpoint
-from pipelines.core.config import load_config
 from pipelines.core.contract import StageRun
 from pipelines.stages.costvolume import costvolume
 from pipelines.stages.evaluate import evaluate
 from pipelines.stages.features import features
 from pipelines.stages.ingest import ingest
-from pipelines.stages.synth import synth
 from pipelines.stages.train import train_encoder, train_fusion
 from sfcli.cli import app
 
@@ -40,14 +36,6 @@ ORDER = ["ingest", "train-encoder", "features", "costvolume", "train", "eval"]
 
 def run(name: str) -> StageRun:
     return StageRun(name, quiet=True)
-
-
-def small_config(base):
-    """tiny.toml with small images, a coarser BEV grid and short trainings (as in tests/test_reliability.py)."""
-    return dataclasses.replace(
-        base, data=dataclasses.replace(base.data, image_size=(32, 96)), grid=dataclasses.replace(base.grid, cell=1.6),
-        train_encoder=dataclasses.replace(base.train_encoder, steps=4, batch_size=1, checkpoint_every=2),
-        train=dataclasses.replace(base.train, steps=2, batch_size=1))
 
 
 def all_arrays(group: zarr.Group, prefix: str = "") -> dict[str, np.ndarray]:
@@ -73,26 +61,16 @@ def assert_same_store(url: str, ref: str, min_arrays: int) -> None:
 
 
 @pytest.fixture(scope="module")
-def ref(tmp_path_factory) -> dict:
-    """The plain-path world: synth, ingest, encoder, features, costvolume (T = FRAMES), head, eval."""
-    cfg = small_config(load_config(REPO / "configs" / "tiny.toml"))
+def ref(tiny_pipeline, tmp_path_factory) -> dict:
+    """The plain-path world: the shared synth, ingest, encoder, features, costvolume (T = FRAMES) and fusion (all
+    read-only), and their eval in this module's own folder ``root``."""
+    t = tiny_pipeline
+    assert t.frames == FRAMES
     root = tmp_path_factory.mktemp("urls")
-    p = {"root": root, "cfg": cfg, "data": root / "data", "ingest": str(root / "ingest.zarr"),
-         "encoder": root / "encoder.pt", "features": str(root / "features.zarr"), "cv": str(root / "cv.zarr"),
-         "head": root / "head.pt", "eval": root / "eval"}
-    synth(p["data"], cfg, preview=False, overwrite=False, resume=False, run=run("synth"))
-    ingest(p["data"], version=None, split=None, out=p["ingest"], cfg=cfg, overwrite=False, resume=False,
-           run=run("ingest"))
-    train_encoder(p["ingest"], p["encoder"], cfg, split=None, overwrite=False, resume=False, device="cpu",
-                  run=run("train-encoder"))
-    features(p["ingest"], p["encoder"], p["features"], report=False, overwrite=False, resume=False, device="cpu",
-             run=run("features"))
-    costvolume(p["features"], p["ingest"], p["encoder"], FRAMES, p["cv"], overwrite=False, resume=False, device="cpu",
-                      run=run("costvolume"))
-    train_fusion(p["cv"], p["ingest"], p["head"], init=None, cfg=cfg, split=None, overwrite=False, resume=False,
-               device="cpu", run=run("train"))
-    evaluate(p["ingest"], p["eval"], split="synth_val", costvolume_url=p["cv"], checkpoint=p["head"], submission=None,
-             device="cpu", run=run("eval"))
+    p = {"root": root, "cfg": t.cfg, "data": t.data, "ingest": t.ingest, "encoder": t.encoder,
+         "features": t.features, "cv": t.cv, "fusion": t.fusion, "eval": root / "eval"}
+    evaluate(p["ingest"], p["eval"], split="synth_val", costvolume_url=p["cv"], checkpoint=p["fusion"],
+             submission=None, device="cpu", run=run("eval"))
     for key in STORES:
         assert stores.state(p[key]) is True, key
     return p
@@ -117,8 +95,8 @@ def url_world(request, ref) -> dict:
     local = ref["root"] / f"{kind}-local"
     local.mkdir()
     p = {"kind": kind, "base": base, "ingest": f"{base}/ingest.zarr", "features": f"{base}/features.zarr",
-         "cv": f"{base}/cv.zarr", "encoder": local / "encoder.pt", "head": local / "head.pt", "eval": local / "eval",
-         "errors": {}, "summaries": {}}
+         "cv": f"{base}/cv.zarr", "encoder": local / "encoder.pt", "fusion": local / "fusion.pt",
+         "eval": local / "eval", "errors": {}, "summaries": {}}
     cfg = ref["cfg"]
     steps = [
         ("ingest", lambda: ingest(ref["data"], version=None, split=None, out=p["ingest"], cfg=cfg, overwrite=False,
@@ -132,11 +110,11 @@ def url_world(request, ref) -> dict:
                                              run=run("features"))),
         ("costvolume", lambda: costvolume(p["features"], p["ingest"], ref["encoder"], FRAMES, p["cv"], overwrite=False,
                                                  resume=False, device="cpu", run=run("costvolume"))),
-        ("train", lambda: train_fusion(p["cv"], p["ingest"], p["head"], init=None, cfg=cfg, split=None, overwrite=False,
-                                     resume=False, device="cpu",
-                                            run=run("train"))),
+        # phase 2 initialised from the shared encoder, as the demo's (and so the reference's) phase 2
+        ("train", lambda: train_fusion(p["cv"], p["ingest"], p["fusion"], init=ref["encoder"], cfg=cfg, split=None,
+                                       overwrite=False, resume=False, device="cpu", run=run("train"))),
         ("eval", lambda: evaluate(p["ingest"], p["eval"], split="synth_val", costvolume_url=p["cv"],
-                                  checkpoint=p["head"], submission=None, device="cpu",
+                                  checkpoint=p["fusion"], submission=None, device="cpu",
                                          run=run("eval"))),
     ]
     for name, step in steps:
@@ -202,8 +180,8 @@ def test_costvolume_at_url_equals_local(url_world, ref):
 
 def test_train_head_on_url_stores_equals_local(url_world, ref):
     require_stage(url_world, "train")
-    a, b = load_checkpoint(url_world["head"]), load_checkpoint(ref["head"])
-    assert a["complete"] is True and a["stage"] == "head" and a["frames"] == FRAMES
+    a, b = load_checkpoint(url_world["fusion"]), load_checkpoint(ref["fusion"])
+    assert a["complete"] is True and a["stage"] == "fusion" and a["frames"] == FRAMES
     assert a["fingerprint"] == b["fingerprint"]
     for k in b["model"]:
         assert torch.equal(a["model"][k], b["model"][k]), k
@@ -227,11 +205,6 @@ def test_every_url_store_is_complete(url_world):
 
 
 # ----------------------------------------------------------------------------- the CLI, in-process
-@pytest.fixture(scope="module")
-def cli() -> CliRunner:
-    return CliRunner()
-
-
 @pytest.mark.parametrize("key, stage", [("ingest", "ingest"), ("features", "features"), ("cv", "costvolume")])
 def test_cli_inspect_describes_url_store(cli, url_world, key, stage):
     require_stage(url_world, "costvolume")
@@ -262,7 +235,7 @@ def test_cli_missing_url_store_is_one_line_exit_2(cli, url_world, ref):
     for args in (["train", "--costvolume", missing_cv, "--ingest", url_world["ingest"], "--out",
                   str(ref["root"] / "head-from-absent.pt")],
                  ["eval", "--costvolume", missing_cv, "--ingest", url_world["ingest"], "--checkpoint",
-                  str(ref["head"]), "--out", str(ref["root"] / "eval-from-absent")]):
+                  str(ref["fusion"]), "--out", str(ref["root"] / "eval-from-absent")]):
         one_line_error(cli.invoke(app, [*args, "--device", "cpu", "-q"]), missing_cv, "sfcli costvolume")
     assert not (ref["root"] / "head-from-absent.pt").exists()
     assert not (ref["root"] / "eval-from-absent" / "metrics_summary.json").exists()

@@ -1,15 +1,19 @@
-"""benchmarks/ablate_frames.py from nothing on the tiny config, then `sfcli demo` reusing its upstream stages."""
+"""benchmarks/ablate_frames.py from nothing on the tiny config (small_sizes), then `sfcli demo` reusing its upstream
+stages."""
 import json
 import subprocess
 import sys
 
-from conftest import REPO, one_line_error, sfcli
+from conftest import REPO, TINY_TOML, one_line_error, sfcli, small_sizes
+from pipelines.core.config import config_to_toml, load_config
 
 
 def test_ablation_runs_from_nothing_and_the_demo_reuses_its_upstream(tmp_path):
     w, out = tmp_path / "w", tmp_path / "w" / "ablation.json"
+    config = tmp_path / "small.toml"  # tiny.toml's world and trainings on small_sizes (phase 2 of T = 16 included)
+    config.write_text(config_to_toml(small_sizes(load_config(TINY_TOML))))
     cmd = [sys.executable, str(REPO / "benchmarks" / "ablate_frames.py"), "--workdir", str(w), "--out", str(out),
-           "--config", str(REPO / "configs" / "tiny.toml"), "--frames", "0", "1", "--draws", "5", "--quiet"]
+           "--config", str(config), "--frames", "0", "1", "--draws", "5", "--quiet"]
     res = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO)
     assert res.returncode == 0, res.stderr[-3000:]
     doc = json.loads(out.read_text())
@@ -23,10 +27,10 @@ def test_ablation_runs_from_nothing_and_the_demo_reuses_its_upstream(tmp_path):
     assert {"mono", "mono+stereo"} == set(doc["depth"]) and "20-40 m" in doc["depth"]["mono"]
     assert "| T | seed |" in res.stdout and 0 < doc["upstream_wall_s"] < doc["wall_s"]
 
-    demo = sfcli("demo", str(w), "--config", str(REPO / "configs" / "tiny.toml"))
+    demo = sfcli("demo", str(w), "--config", str(config))
     assert demo.returncode == 0, demo.stderr[-3000:]
     assert demo.stderr.count("complete, reusing it") == 4  # synth, ingest, encoder, features
-    assert (w / "head.pt").is_file() and (w / "eval" / "metrics_summary.json").is_file()
+    assert (w / "fusion.pt").is_file() and (w / "eval" / "metrics_summary.json").is_file()
 
 
 def test_demo_refuses_a_schedule_it_does_not_ship_and_two_recipes(tmp_path):

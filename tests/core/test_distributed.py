@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import REPO, assert_same_stores
+from conftest import REPO, TINY_TOML, assert_same_stores, small_config
 from pipelines.core import distributed, stores
 from pipelines.core.checkpoint import load_checkpoint
 from pipelines.core.config import config_to_toml, load_config
@@ -31,14 +31,14 @@ Q = dict(quiet=True)
 B = 2  # batch per rank
 
 
-def small_config(base, steps: int):
-    """tiny.toml with small images, a coarse grid, 4 scenes (1 val) and ``steps`` steps of B in both phases."""
+def ranks_config(base, steps: int):
+    """small_config of tiny.toml with 4 scenes (1 val) of 3 frames and ``steps`` float64 steps of B in both phases."""
+    cfg = small_config(base)
     return dataclasses.replace(
-        base, synth=dataclasses.replace(base.synth, scenes=4, frames=3),
-        data=dataclasses.replace(base.data, image_size=(32, 96)), grid=dataclasses.replace(base.grid, cell=1.6),
-        train_encoder=dataclasses.replace(base.train_encoder, steps=steps, batch_size=B, checkpoint_every=100,
+        cfg, synth=dataclasses.replace(cfg.synth, scenes=4, frames=3),
+        train_encoder=dataclasses.replace(cfg.train_encoder, steps=steps, batch_size=B, checkpoint_every=100,
                                           precision="float64"),
-        train=dataclasses.replace(base.train, steps=steps, batch_size=B, checkpoint_every=100, precision="float64"))
+        train=dataclasses.replace(cfg.train, steps=steps, batch_size=B, checkpoint_every=100, precision="float64"))
 
 
 def run_cli(*args: str, ranks: int = 1, env: dict | None = None) -> subprocess.CompletedProcess:
@@ -50,16 +50,17 @@ def run_cli(*args: str, ranks: int = 1, env: dict | None = None) -> subprocess.C
     return proc
 
 
+# Not the shared tiny world: DDP needs 3 training scenes (two ranks of whole scenes) and float64 for exact equality.
 @pytest.fixture(scope="module")
 def w(tmp_path_factory) -> dict:
     """synth -> ingest -> encoder -> features -> costvolume (T=1), all in one process."""
-    cfg = small_config(load_config(REPO / "configs" / "tiny.toml"), steps=2)
+    cfg = ranks_config(load_config(TINY_TOML), steps=2)
     root = tmp_path_factory.mktemp("distributed")
     p = {"root": root, "cfg": cfg, "config": root / "small.toml", "ingest": str(root / "ingest.zarr"),
          "encoder": root / "encoder.pt", "features": str(root / "features.zarr"), "cv": str(root / "cv.zarr")}
     p["config"].write_text(config_to_toml(cfg))
     p["one_step"] = root / "one-step.toml"
-    p["one_step"].write_text(config_to_toml(small_config(load_config(REPO / "configs" / "tiny.toml"), steps=1)))
+    p["one_step"].write_text(config_to_toml(ranks_config(load_config(TINY_TOML), steps=1)))
     synth(root / "data", cfg, preview=False, overwrite=False, resume=False, run=StageRun("synth", **Q))
     ingest(root / "data", version=None, split=None, out=p["ingest"], cfg=cfg, overwrite=False, resume=False,
            run=StageRun("ingest", **Q))

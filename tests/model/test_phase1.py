@@ -1,13 +1,17 @@
-"""Phase 1 end to end on the tiny world: train --stage encoder, features (resumable), depth report."""
+"""Phase 1 end to end on the tiny world: train --stage encoder, features (resumable), depth report.
+
+The encoder and features are the session's shared ones (``tiny_pipeline`` in conftest.py, small_config of
+tiny.toml, read-only); the learning and precision checks train on the same world with tiny.toml itself."""
 import dataclasses
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from conftest import REPO
+from conftest import TINY_TOML
 from pipelines.core import stores
 from pipelines.core.checkpoint import load_checkpoint
 from pipelines.core.config import load_config
@@ -19,27 +23,19 @@ from pipelines.data.reader import IngestReader
 from pipelines.model.encoder import STRIDE, EncoderModel, depth_loss, phase1_loss
 from pipelines.model.splat import plan_splat, splat
 from pipelines.stages.features import features as features_stage
-from pipelines.stages.ingest import ingest
-from pipelines.stages.synth import synth
 from pipelines.stages.train import train_encoder
 
 
 @pytest.fixture(scope="module")
-def world(tmp_path_factory) -> dict:
-    cfg = load_config(REPO / "configs" / "tiny.toml")
-    root = tmp_path_factory.mktemp("phase1")
-    synth(root / "data", cfg, preview=False, overwrite=False, resume=False, run=StageRun("synth", quiet=True))
-    ingest(root / "data", version=None, split=None, out=str(root / "ingest.zarr"), cfg=cfg, overwrite=False,
-           resume=False, run=StageRun("i", quiet=True))
-    return {"root": root, "cfg": cfg, "ingest": str(root / "ingest.zarr")}
+def world(tiny_world) -> dict:
+    """The shared tiny world (read-only): ``cfg`` is what the shared stages ran with, ``tiny`` tiny.toml itself."""
+    return {"root": tiny_world.root, "cfg": tiny_world.cfg, "tiny": load_config(TINY_TOML),
+            "ingest": tiny_world.ingest}
 
 
 @pytest.fixture(scope="module")
-def encoder(world) -> Path:
-    out = world["root"] / "encoder.pt"
-    train_encoder(world["ingest"], out, world["cfg"], split=None, overwrite=False, resume=False, device="cpu",
-                  run=StageRun("t", quiet=True))
-    return out
+def encoder(tiny_pipeline) -> Path:
+    return tiny_pipeline.encoder
 
 
 def test_encoder_checkpoint_records_its_provenance(world, encoder):
@@ -53,23 +49,20 @@ def test_encoder_checkpoint_records_its_provenance(world, encoder):
                              run=StageRun("t", quiet=True))
 
 
-def test_short_training_lowers_the_depth_loss(world):
+def test_short_training_lowers_the_depth_loss(world, tmp_path):
     cfg = dataclasses.replace(world["cfg"], train_encoder=dataclasses.replace(
         world["cfg"].train_encoder, steps=16, lr=3e-3, log_every=1, checkpoint_every=1000))
-    out = world["root"] / "longer.pt"
+    out = tmp_path / "longer.pt"
     train_encoder(world["ingest"], out, cfg, split=None, overwrite=False, resume=False, device="cpu",
                   run=StageRun("t", quiet=True))
-    log = [json.loads(x) for x in (world["root"] / "longer.log.jsonl").read_text().splitlines()]
+    log = [json.loads(x) for x in (tmp_path / "longer.log.jsonl").read_text().splitlines()]
     depth = np.array([r["loss_depth"] for r in log])
     assert len(depth) == 16 and depth[-4:].mean() < 0.9 * depth[:4].mean()
 
 
 @pytest.fixture(scope="module")
-def features(world, encoder) -> str:
-    out = str(world["root"] / "features.zarr")
-    features_stage(world["ingest"], encoder, out, report=False, overwrite=False, resume=False, device="cpu",
-                   run=StageRun("f", quiet=True))
-    return out
+def features(tiny_pipeline) -> str:
+    return tiny_pipeline.features
 
 
 def test_features_store_layout(world, features):
@@ -85,7 +78,7 @@ def test_features_store_layout(world, features):
         "fingerprint"]
 
 
-def test_features_resume_equals_an_uninterrupted_run(world, encoder, features, monkeypatch):
+def test_features_resume_equals_an_uninterrupted_run(world, encoder, features, monkeypatch, tmp_path):
     import pipelines.stages.features as feat
 
     calls = {"n": 0}
@@ -97,7 +90,7 @@ def test_features_resume_equals_an_uninterrupted_run(world, encoder, features, m
             raise KeyboardInterrupt
         return real(*a, **k)
 
-    out = str(world["root"] / "features-resumed.zarr")
+    out = str(tmp_path / "features-resumed.zarr")
     monkeypatch.setattr(feat, "encode_frame", dies_at_5)
     with pytest.raises(KeyboardInterrupt):
         features_stage(world["ingest"], encoder, out, report=False, overwrite=False, resume=False, device="cpu",
@@ -114,10 +107,12 @@ def test_features_resume_equals_an_uninterrupted_run(world, encoder, features, m
         np.testing.assert_array_equal(np.asarray(a[key][:]), np.asarray(b[key][:]))
 
 
-def test_depth_report_has_every_band(world, encoder, features):
-    features_stage(world["ingest"], encoder, features, report=True, overwrite=False, resume=False, device="cpu",
+def test_depth_report_has_every_band(world, encoder, features, tmp_path):
+    copy = str(tmp_path / "features.zarr")  # the report is written beside the store: a copy of the shared one
+    shutil.copytree(features, copy)
+    features_stage(world["ingest"], encoder, copy, report=True, overwrite=False, resume=False, device="cpu",
                    run=StageRun("f", quiet=True))
-    report = json.loads(Path(features + ".depth-report.json").read_text())
+    report = json.loads(Path(copy + ".depth-report.json").read_text())
     assert set(report) == {"mono", "mono+stereo"}
     for bands in report.values():
         assert set(bands) == {"0-20 m", "20-40 m", "40-58 m", "all"}
@@ -133,11 +128,11 @@ def test_features_refuses_a_non_encoder_checkpoint(world, tmp_path):
                        resume=False, device="cpu", run=StageRun("f", quiet=True))
 
 
-def test_features_cli_with_profile_trace(world, encoder):
+def test_features_cli_with_profile_trace(world, encoder, tmp_path):
     import subprocess
     import sys
 
-    out = world["root"] / "features-cli.zarr"
+    out = tmp_path / "features-cli.zarr"
     proc = subprocess.run([sys.executable, "-m", "sfcli", "features", "--ingest", world["ingest"], "--checkpoint",
                            str(encoder), "--out", str(out), "--device", "cpu", "--profile", "-q"],
                           capture_output=True, text=True, timeout=300)
@@ -169,7 +164,7 @@ def test_a_bfloat16_step_matches_float32(world):
     condition number near 4e4), so bf16's 0.4 % rounding leaves them at cosine 0.1-0.4 (measured; training still
     learns, see the README's learning curves). What stays fp32 is checked exactly: parameters, gradients, batch-norm
     statistics, and the splat, stereo correlation and losses, which run with autocast off."""
-    cfg = world["cfg"]
+    cfg = world["tiny"]
     ds = PairDataset(IngestReader(world["ingest"]), np.arange(2), cfg.data, STRIDE, train=True, seed=0)
     batch = collate_pairs([ds[(0, 0)], ds[(1, 0)]])
     torch.manual_seed(0)

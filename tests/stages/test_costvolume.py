@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import REPO, bilinear_reference
+from conftest import TINY_TOML, bilinear_reference
 from pipelines.core.checkpoint import save_checkpoint
 from pipelines.core.config import Config, config_to_dict, load_config, replace_section
 from pipelines.core.contract import StageError, StageRun
@@ -23,8 +23,9 @@ ENCODER_FP = "enc-0123456789ab"
 
 
 # ----------------------------------------------------------------------------- tiny upstream stores
-def small_config() -> Config:
-    cfg = load_config(REPO / "configs" / "tiny.toml")
+def cv_config() -> Config:
+    """tiny.toml shrunk to 2 scenes x 6 frames, a 64 x 64 grid and random features (no trained encoder)."""
+    cfg = load_config(TINY_TOML)
     cfg = replace_section(cfg, "synth", scenes=2, val_scenes=1, frames=6, image_scale=0.05, objects=4,
                           distractors=0, structures=4, lidar_beams=4, lidar_azimuths=90)
     cfg = replace_section(cfg, "model", context_channels=8, depth_min=2.0, depth_max=34.0, depth_step=1.0)
@@ -76,12 +77,13 @@ def write_checkpoint(path: Path, cfg: Config, stage: str = "encoder") -> Path:
     return path
 
 
+# Not the shared tiny world: brute force needs scenes longer than T = 4 (6 frames) and a cheap 64 x 64 grid.
 @pytest.fixture(scope="module")
 def upstream(tmp_path_factory: pytest.TempPathFactory) -> dict:
     from pipelines.stages.ingest import run_ingest
     from pipelines.synth.writer import generate
 
-    cfg = small_config()
+    cfg = cv_config()
     root = tmp_path_factory.mktemp("cv")
     generate(root / "data", cfg.synth, StageRun("synth", quiet=True))
     run_ingest(root / "data", cfg.synth.version, None, str(root / "ingest.zarr"), cfg, StageRun("ingest", quiet=True))

@@ -1,12 +1,12 @@
 """`sfcli detect`: streaming detection equals features -> costvolume -> eval; history at scene starts and over
 dropped keyframes; a missing image, a killed run, the outputs.
 
-One tiny world per module (2 scenes of 4 keyframes, one per split): synth -> ingest -> a 2-step encoder ->
-features -> costvolume (T = 2) -> a 2-step head, the staged path the streaming detector must reproduce.
+The session's shared tiny pipeline (``tiny_pipeline`` in conftest.py: 2 scenes of 4 keyframes, one per split;
+synth -> ingest -> a 4-step encoder -> features -> costvolume (T = 2) -> a 2-step fusion) is the staged path the
+streaming detector must reproduce.
 """
 from __future__ import annotations
 
-import dataclasses
 import json
 import shutil
 import types
@@ -15,53 +15,29 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from typer.testing import CliRunner
 
-from conftest import REPO, one_line_error
+from conftest import one_line_error
 from pipelines.core import stores
-from pipelines.core.checkpoint import load_stage_checkpoint
-from pipelines.core.config import load_config
-from pipelines.core.contract import StageRun
+from pipelines.core.checkpoint import load_checkpoint, load_stage_checkpoint, save_checkpoint
 from pipelines.data.reader import IngestReader
 from pipelines.data.scenes import scene_bounds
 from pipelines.data.volumes import VolumeDataset
 from pipelines.evaluation.heldout import predict
 from pipelines.inference import streaming as det
-from pipelines.model.checkpoints import load_fusion
-from pipelines.stages.costvolume import costvolume
-from pipelines.stages.features import features
-from pipelines.stages.ingest import ingest
-from pipelines.stages.synth import synth
-from pipelines.stages.train import train_encoder, train_fusion
+from pipelines.model.checkpoints import FUSION_STAGES, load_fusion
 from sfcli.cli import app
 
 FRAMES = 2
-Q = dict(quiet=True)
 BOX_KEYS = ("center", "size", "yaw", "velocity", "label", "score")
 
 
 @pytest.fixture(scope="module")
-def w(tmp_path_factory) -> types.SimpleNamespace:
-    base = load_config(REPO / "configs" / "tiny.toml")
-    cfg = dataclasses.replace(
-        base, data=dataclasses.replace(base.data, image_size=(32, 96)), grid=dataclasses.replace(base.grid, cell=1.6),
-        train_encoder=dataclasses.replace(base.train_encoder, steps=2, batch_size=1, checkpoint_every=100),
-        train=dataclasses.replace(base.train, steps=2, batch_size=1, checkpoint_every=100))
-    root = tmp_path_factory.mktemp("detect")
-    p = types.SimpleNamespace(root=root, data=root / "data", ingest=str(root / "ingest.zarr"),
-                              encoder=root / "encoder.pt", features=str(root / "features.zarr"),
-                              cv=str(root / "cv.zarr"), head=root / "head.pt", cfg=cfg)
-    synth(p.data, cfg, preview=False, overwrite=False, resume=False, run=StageRun("synth", **Q))
-    ingest(p.data, version=None, split=None, out=p.ingest, cfg=cfg, overwrite=False, resume=False,
-           run=StageRun("ingest", **Q))
-    train_encoder(p.ingest, p.encoder, cfg, split=None, overwrite=False, resume=False, device="cpu",
-                  run=StageRun("t", **Q))
-    features(p.ingest, p.encoder, p.features, report=False, overwrite=False, resume=False, device="cpu",
-             run=StageRun("f", **Q))
-    costvolume(p.features, p.ingest, p.encoder, FRAMES, p.cv, overwrite=False, resume=False, device="cpu",
-               run=StageRun("cv", **Q))
-    train_fusion(p.cv, p.ingest, p.head, init=None, cfg=cfg, split=None, overwrite=False, resume=False,
-                 device="cpu", run=StageRun("h", **Q))
+def w(tiny_pipeline) -> types.SimpleNamespace:
+    """The shared tiny pipeline (read-only) and what the tests read of its ingest store."""
+    t = tiny_pipeline
+    assert t.frames == FRAMES
+    p = types.SimpleNamespace(data=t.data, ingest=t.ingest, encoder=t.encoder, features=t.features, cv=t.cv,
+                              fusion=t.fusion, cfg=t.cfg)
     p.store = stores.open_store(p.ingest)
     p.bounds = scene_bounds(p.store, p.ingest)
     p.timestamp = np.asarray(p.store["samples/timestamp"][:])
@@ -70,7 +46,7 @@ def w(tmp_path_factory) -> types.SimpleNamespace:
 
 
 def detector(w, **kw) -> det.StreamingDetector:
-    return det.build_detector(w.encoder, w.head, torch.device("cpu"), **kw)
+    return det.build_detector(w.encoder, w.fusion, torch.device("cpu"), **kw)
 
 
 @pytest.fixture(scope="module")
@@ -91,10 +67,10 @@ def same_boxes(a: dict, b: dict, where: str) -> None:
 def test_streaming_equals_features_costvolume_eval(w, streamed) -> None:
     rows = np.arange(len(w.timestamp))
     assert [r.row for r in streamed] == rows.tolist()
-    head = load_stage_checkpoint(w.head, "head", "train")
+    head = load_stage_checkpoint(w.fusion, FUSION_STAGES, "train")
     assert head["frames"] == FRAMES == streamed[0].volume.shape[0] - 1   # T comes from the head checkpoint
     ds = VolumeDataset(w.cv, w.ingest, rows, w.cfg, train=False)
-    _, model = load_fusion(w.head, torch.device("cpu"))
+    _, model = load_fusion(w.fusion, torch.device("cpu"))
     # Batch 1, as the stream runs: the 2-step head scores hundreds of boxes alike (~0.102), so the last-bit
     # differences of another batch size would only reorder those ties.
     staged = predict(model, ds, 1, torch.device("cpu"))
@@ -129,8 +105,8 @@ def test_a_dropped_keyframe_gets_its_true_age(w, monkeypatch) -> None:
     kept = [a0, a0 + 1, a0 + 3]                                # keyframe a0 + 2 is missing
     d = detector(w)
     seen = []
-    forward = d.head.forward
-    monkeypatch.setattr(d.head, "forward", lambda batch: seen.append(batch["ages"][0].numpy().copy())
+    forward = d.fusion.forward
+    monkeypatch.setattr(d.fusion, "forward", lambda batch: seen.append(batch["ages"][0].numpy().copy())
                         or forward(batch))
     results = det.walk(d, w.reader, [np.array(kept)])
     t = w.timestamp
@@ -142,13 +118,8 @@ def test_a_dropped_keyframe_gets_its_true_age(w, monkeypatch) -> None:
 
 
 # ----------------------------------------------------------------------------- the command
-@pytest.fixture(scope="module")
-def cli() -> CliRunner:
-    return CliRunner()
-
-
 def args(w, out: Path, *extra: str) -> list[str]:
-    return ["detect", "--ingest", w.ingest, "--checkpoint", str(w.encoder), "--head", str(w.head), "--out", str(out),
+    return ["detect", "--ingest", w.ingest, "--checkpoint", str(w.encoder), "--fusion", str(w.fusion), "--out", str(out),
             "--device", "cpu", "-q", *extra]
 
 
@@ -207,3 +178,18 @@ def test_a_killed_run_is_not_taken_as_complete(w, cli, tmp_path, monkeypatch) ->
     result = cli.invoke(app, args(w, out))
     assert result.exit_code == 0, (result.output, result.exception)
     assert not partial.exists() and json.loads((out / "timing.json").read_text())["frames"] > 0
+
+
+def test_phase2_checkpoints_under_their_old_name_still_load(w, cli, tmp_path) -> None:
+    """A phase-2 checkpoint written as stage 'head' (before 'fusion') loads in eval and detect; --head still works."""
+    old = load_checkpoint(w.fusion)
+    assert old["stage"] == "fusion"
+    save_checkpoint(tmp_path / "head.pt", {**old, "stage": "head"})
+    _, model = load_fusion(tmp_path / "head.pt", torch.device("cpu"))
+    _, new = load_fusion(w.fusion, torch.device("cpu"))
+    assert all(torch.equal(a, b) for a, b in zip(model.state_dict().values(), new.state_dict().values()))
+    out = tmp_path / "detect"
+    result = cli.invoke(app, ["detect", "--ingest", w.ingest, "--checkpoint", str(w.encoder), "--head",
+                              str(tmp_path / "head.pt"), "--out", str(out), "--device", "cpu", "-q"])
+    assert result.exit_code == 0, (result.output, result.exception)
+    assert (out / "timing.json").is_file()

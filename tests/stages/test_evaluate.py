@@ -1,6 +1,7 @@
 """`sfcli eval`: end-to-end parity with nuscenes-devkit 1.2.0 on a synthetic dataset, outputs, refusals.
 
-One tiny synthetic world is generated and ingested per module. Each submission is written as a devkit JSON
+The session's shared tiny world (``tiny_world`` in conftest.py: tiny.toml's world, generated and ingested) is the
+dataset. Each submission is written as a devkit JSON
 file and evaluated twice: by ``run_eval(..., submission=path)`` and by the devkit's own ``DetectionEval`` on
 the dataset's tables (custom split from ``splits.json``); every summary metric and every metric-data curve
 must agree to 1e-6.
@@ -21,8 +22,6 @@ from nuscenes.eval.common.loaders import load_prediction
 from nuscenes.eval.detection.data_classes import DetectionBox
 from nuscenes.eval.detection.evaluate import DetectionEval
 
-from conftest import REPO
-from pipelines.core.config import load_config
 from pipelines.core.contract import StageError, StageRun
 from pipelines.core.geometry import matrix_to_quat, quat_to_matrix, rot_z
 from pipelines.core.stores import open_store, read_ragged
@@ -33,8 +32,6 @@ from pipelines.evaluation.metrics import CYCLES, EvalBoxes
 from pipelines.evaluation.plots import GT_COLOUR
 from pipelines.evaluation.report import run_eval
 from pipelines.evaluation.submission import submission_dict
-from pipelines.stages.ingest import run_ingest
-from pipelines.synth.writer import generate
 
 TOL = 1e-6
 SUMMARY_KEYS = ("label_aps", "mean_dist_aps", "mean_ap", "label_tp_errors", "tp_errors", "tp_scores", "nd_score",
@@ -43,12 +40,9 @@ SUMMARY_KEYS = ("label_aps", "mean_dist_aps", "mean_ap", "label_tp_errors", "tp_
 
 # ----------------------------------------------------------------------------- the world
 @pytest.fixture(scope="module")
-def world(tmp_path_factory: pytest.TempPathFactory) -> types.SimpleNamespace:
-    cfg = load_config(REPO / "configs" / "tiny.toml")
-    root = tmp_path_factory.mktemp("evalworld") / "data"
-    generate(root, cfg.synth, StageRun("synth", quiet=True))
-    url = str(root.parent / "ingest.zarr")
-    run_ingest(root, cfg.synth.version, None, url, cfg, StageRun("ingest", quiet=True))
+def world(tiny_world) -> types.SimpleNamespace:
+    """The shared tiny world (read-only), its val rows, GT and devkit tables."""
+    cfg, root, url = tiny_world.cfg, tiny_world.data, tiny_world.ingest
     store = open_store(url)
     rows = split_rows(store, None, "val")
     gt, racks, ego, tokens = gt_from_ingest(store, rows)

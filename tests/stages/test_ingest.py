@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 from pyquaternion import Quaternion
 
-from conftest import REPO
 from pipelines.core.config import Config, IngestConfig
 from pipelines.core.contract import StageError, StageRun
 from pipelines.core.geometry import scale_intrinsic, yaw_to_quat
@@ -485,16 +484,9 @@ def test_bad_input(case: str, dataset: Path, tmp_path: Path) -> None:
 
 
 @pytest.fixture(scope="module")
-def synth(tmp_path_factory: pytest.TempPathFactory):
-    from pipelines.core.config import load_config
-    from pipelines.synth.writer import generate
-
-    cfg = load_config(REPO / "configs" / "tiny.toml")
-    root = tmp_path_factory.mktemp("synth") / "data"
-    generate(root, cfg.synth, StageRun("synth", quiet=True))
-    out = root.parent / "ingest.zarr"
-    ingest(root, out, version=cfg.synth.version, cfg=cfg)
-    return root, cfg, open_store(out)
+def synth(tiny_world):
+    """The session's shared tiny world (tiny.toml's synth settings), generated and ingested (read-only)."""
+    return tiny_world.data, tiny_world.cfg, open_store(tiny_world.ingest)
 
 
 def test_synth_gt_and_splits_match_devkit(synth) -> None:

@@ -1,5 +1,5 @@
-"""`sfcli potential` end to end through the CLI: the embedded rig, a tiny synthetic ingest store, the probes and
-the refusals."""
+"""`sfcli potential` end to end through the CLI: the embedded rig, a tiny synthetic ingest store (the session's
+shared ``tiny_world``), the probes and the refusals."""
 from __future__ import annotations
 
 import json
@@ -10,28 +10,19 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from conftest import REPO, one_line_error
+from conftest import one_line_error
 from oracles import closed_form_potential
 from pipelines.analysis import localization as pot
-from pipelines.core.config import load_config
-from pipelines.core.contract import StageRun
 from pipelines.data.rig import load_rig, rig_path
-from pipelines.stages.ingest import run_ingest
-from pipelines.synth.writer import generate
 from sfcli.cli import app
 
 PROBE_KEYS = {"camera", "column", "depth", "frames", "px_per_m"}
 
 
 @pytest.fixture(scope="module")
-def ingest_url(tmp_path_factory: pytest.TempPathFactory) -> str:
-    """A tiny synthetic world (2 scenes x 4 keyframes), ingested."""
-    cfg = load_config(REPO / "configs" / "tiny.toml")
-    root = tmp_path_factory.mktemp("potworld") / "data"
-    generate(root, cfg.synth, StageRun("synth", quiet=True))
-    url = str(root.parent / "ingest.zarr")
-    run_ingest(root, cfg.synth.version, None, url, cfg, StageRun("ingest", quiet=True))
-    return url
+def ingest_url(tiny_world) -> str:
+    """A tiny synthetic world (2 scenes x 4 keyframes), ingested: the session's shared one (read-only)."""
+    return tiny_world.ingest
 
 
 def run(*args: str):
