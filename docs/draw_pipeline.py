@@ -79,13 +79,13 @@ STORES: tuple[Node, ...] = (
     Node("encoder.pt", 2, ("encoder.pt", "checkpoint"), CKPT_FILL),
     Node("features.zarr", 3, ("features.zarr", "zarr store"), STORE_FILL),
     Node("costvolume", 4, ("costvolume-T.zarr", "zarr store"), STORE_FILL),
-    Node("head.pt", 5, ("head.pt", "checkpoint"), CKPT_FILL),
+    Node("fusion.pt", 5, ("fusion.pt", "checkpoint"), CKPT_FILL),
     Node("eval", 6, ("eval/", "metrics, plots"), FOLDER_FILL),
 )
 
 LANES: tuple[Lane, ...] = (  # highest lane first: stores further right
-    Lane("head.pt", (60, 60, 200), (6,),
-         "head.pt: FusionDetector weights (stage id 'head') -> eval"),
+    Lane("fusion.pt", (60, 60, 200), (6,),
+         "fusion.pt: FusionDetector weights (stage id 'fusion') -> eval"),
     Lane("costvolume", (40, 140, 40), (5, 6),
          "costvolume-T.zarr: volume [N, T+1, C, H, W] float16, ages [N, T+1] -> train (phase 2), eval"),
     Lane("features.zarr", (150, 60, 150), (4,),
