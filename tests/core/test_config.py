@@ -15,6 +15,7 @@ from pipelines.core.config import (
     fingerprint,
     load_config,
     replace_section,
+    require_same_sections,
     schedule_steps,
     shipped_config,
 )
@@ -159,3 +160,14 @@ def test_cli_set_is_saved_beside_the_output(tmp_path):
     assert saved.model == load_config(CONFIGS / "tiny.toml").model
     line = one_line_error(sfcli("synth", str(tmp_path / "x"), "--set", "synth.scenes=many"), "--set", "scenes")
     assert "expected an integer" in line and not (tmp_path / "x").exists()
+
+
+def test_require_same_sections_names_the_first_difference():
+    a = load_config(CONFIGS / "tiny.toml")
+    b = dataclasses.replace(a, model=dataclasses.replace(a.model, context_channels=a.model.context_channels + 1))
+    said = lambda name, key, x, y: f"[{name}] {key}: {x} vs {y}"  # noqa: E731
+    require_same_sections(a, a, said)
+    with pytest.raises(StageError, match=rf"^\[model\] context_channels: {a.model.context_channels} vs "
+                                         rf"{a.model.context_channels + 1}$"):
+        require_same_sections(a, b, said)
+    require_same_sections(a, b, said, sections=("grid",))  # other sections are not compared

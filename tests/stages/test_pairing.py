@@ -2,13 +2,17 @@
 encoder whose maps it was trained on, and eval / detect check it; --init takes only a phase-1 encoder."""
 from __future__ import annotations
 
+import dataclasses
 import shutil
 
+import pytest
 import zarr
 
-from conftest import one_line_error, sfcli
+from conftest import TINY_TOML, one_line_error, sfcli
 from pipelines.core.checkpoint import load_checkpoint, save_checkpoint
-from pipelines.model.checkpoints import trained_on_encoder
+from pipelines.core.config import load_config
+from pipelines.core.contract import StageError
+from pipelines.model.checkpoints import require_same_model, trained_on_encoder
 
 
 def test_the_fusion_checkpoint_records_its_encoder(tiny_pipeline):
@@ -46,3 +50,11 @@ def test_init_takes_only_a_phase1_encoder(tiny_pipeline, tmp_path):
                    "--device", "cpu")
     one_line_error(result, str(tiny_pipeline.fusion), "'fusion'", "'encoder'")
     assert not (tmp_path / "f.pt").exists()
+
+
+def test_a_phase2_model_of_another_model_section_is_refused(tmp_path):
+    enc = load_config(TINY_TOML)
+    fus = dataclasses.replace(enc, grid=dataclasses.replace(enc.grid, cell=enc.grid.cell * 2))
+    require_same_model(enc, enc, tmp_path / "e.pt", tmp_path / "f.pt")
+    with pytest.raises(StageError, match=r"f\.pt: config \[grid\] cell = .* but encoder .*e\.pt has"):
+        require_same_model(enc, fus, tmp_path / "e.pt", tmp_path / "f.pt")
