@@ -7,11 +7,15 @@ stereo, lift, history warp, head, decode. Reported per detector: median / p90 ms
 frame of each pass, which builds the splat plan, left out), FPS, and ``t16_over_t0``, the ratio of the median
 per-frame latencies.
 
+With ``--onnx`` the T = 16 pair is also exported (``sfcli export``'s code, into a temporary folder) and its graphs,
+run by ONNX Runtime on the CPU with the same thread count (``sfcli detect --runtime onnx``), walk the same frames
+in the same rotation: ``onnx_over_torch`` is the ratio of its median per-frame latency to the torch runtime's.
+
 Heads: trained checkpoints (``--heads T0.pt T16.pt``), or with ``--random-heads`` random-initialised
 ``FusionDetector`` s of the encoder's config for ``--frames`` (the latency does not depend on the weights).
 
     python benchmarks/bench_detect.py --ingest /tmp/abl/w/ingest.zarr --checkpoint /tmp/abl/w/encoder.pt \\
-        --heads /tmp/abl/w/ablation/fusion-T0-seed0.pt /tmp/abl/w/ablation/fusion-T16-seed0.pt [--device cuda]
+        --heads /tmp/abl/w/ablation/fusion-T0-seed0.pt /tmp/abl/w/ablation/fusion-T16-seed0.pt [--device cuda] [--onnx]
 """
 from __future__ import annotations
 
@@ -26,16 +30,23 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from jsonout import emit  # noqa: E402  (benchmarks/, the script's folder)
-
 from pipelines.core import stores  # noqa: E402
 from pipelines.core.checkpoint import save_checkpoint  # noqa: E402
-from pipelines.core.config import config_from_dict, config_to_dict, load_config  # noqa: E402
+from pipelines.core.config import (  # noqa: E402
+    config_from_dict,
+    config_to_dict,
+    load_config,
+    stored_config,  # noqa: E402
+)
 from pipelines.data.reader import IngestReader  # noqa: E402
-from pipelines.inference.streaming import PHASES, StreamingDetector, build_detector, timing_report
+from pipelines.inference.export import Sources, export_model  # noqa: E402
+from pipelines.inference.onnx_runtime import build_onnx_detector  # noqa: E402
+from pipelines.inference.streaming import PHASES, StreamingLoop, build_detector, timing_report  # noqa: E402
+from pipelines.model.checkpoints import load_encoder_checkpoint  # noqa: E402
 from pipelines.model.encoder import EncoderModel  # noqa: E402
 from pipelines.model.fusion import FusionDetector  # noqa: E402
 from pipelines.stages.common import pick_device  # noqa: E402
-from pipelines.stages.detect import walked_scenes
+from pipelines.stages.detect import walked_scenes  # noqa: E402
 
 PAPER = {"fps_t0": 17.6, "fps_t16": 15.9, "t16_over_t0": round(17.6 / 15.9, 3)}
 
@@ -56,11 +67,20 @@ def random_encoder(config: Path, out: Path, seed: int = 0) -> Path:
     return out
 
 
-def detectors(args: argparse.Namespace, device: torch.device) -> dict[int, StreamingDetector]:
-    """T -> detector, from ``--heads`` or ``--random-heads``."""
+def detectors(args: argparse.Namespace, device: torch.device, tmp: Path) -> dict[str, StreamingLoop]:
+    """``T<frames>`` -> torch detector, from ``--heads`` or ``--random-heads``; with ``--onnx`` also
+    ``T<frames> onnx``, the longest-history pair exported into ``tmp`` and run by ONNX Runtime."""
     heads = [random_head(args.checkpoint, t) for t in args.frames] if args.random_heads else args.heads
-    made = [build_detector(args.checkpoint, h, device) for h in heads]
-    return {d.fusion.frames: d for d in made}
+    made = {f"T{d.frames}": d for d in (build_detector(args.checkpoint, h, device) for h in heads)}
+    if args.onnx:
+        longest = max(made.values(), key=lambda d: d.frames)
+        (tmp / "onnx").mkdir()
+        cfg = stored_config(load_encoder_checkpoint(args.checkpoint)["config"])
+        export_model(longest, tmp / "onnx", cfg=cfg, sources=Sources(str(args.checkpoint), "-", "-", "-"))
+        for module in (longest.encoder, longest.lifter.layers, longest.fusion):  # the export ran them on the CPU
+            module.to(device)
+        made[f"T{longest.frames} onnx"] = build_onnx_detector(tmp / "onnx", threads=torch.get_num_threads())
+    return made
 
 
 def rows_to_walk(ingest: str, split: str | None, max_frames: int) -> list[np.ndarray]:
@@ -74,11 +94,11 @@ def rows_to_walk(ingest: str, split: str | None, max_frames: int) -> list[np.nda
     return scenes
 
 
-def interleaved(dets: dict[int, StreamingDetector], reader: IngestReader, scenes: list[np.ndarray],
-                passes: int) -> dict[int, list[dict[str, float]]]:
+def interleaved(dets: dict[str, StreamingLoop], reader: IngestReader, scenes: list[np.ndarray],
+                passes: int) -> dict[str, list[dict[str, float]]]:
     """Per detector the per-frame phase times (ms); each pass walks every scene, detectors alternating first."""
-    times: dict[int, list[dict[str, float]]] = {t: [] for t in dets}
-    order = sorted(dets)
+    times: dict[str, list[dict[str, float]]] = {t: [] for t in dets}
+    order = list(dets)
     for p in range(passes):
         for rows in scenes:
             for d in dets.values():
@@ -87,28 +107,39 @@ def interleaved(dets: dict[int, StreamingDetector], reader: IngestReader, scenes
                 for t in (order if k % 2 == 0 else order[::-1]):
                     times[t].append(dets[t].step(reader, int(row))[0].ms)
             print(f"pass {p + 1}/{passes}: scene of {len(rows)} frames: " + ", ".join(
-                f"T{t} {np.median([sum(m.values()) for m in times[t]]):.0f} ms" for t in order), file=sys.stderr)
+                f"{t} {np.median([sum(m.values()) for m in times[t]]):.0f} ms" for t in order), file=sys.stderr)
     return times
 
 
-def summary(times: dict[int, list[dict[str, float]]], device: torch.device, scene_lengths: list[int]) -> dict:
-    """Per-T timing reports (warm-up = the first frame of each pass) and the T16 / T0 ratios."""
+def summary(times: dict[str, list[dict[str, float]]], dets: dict[str, StreamingLoop], device: torch.device,
+            scene_lengths: list[int]) -> dict:
+    """Per-detector timing reports (warm-up = the first frame of each pass), the T16 / T0 ratios of the torch
+    runtime and, with an ONNX detector, its ratio to the torch one of the same T."""
     per_pass = sum(scene_lengths)
     reports = {}
     for t, ms in times.items():
         warm = {i for i in range(0, len(ms), per_pass)}
         kept = [m for i, m in enumerate(ms) if i not in warm]
-        rep = timing_report(kept, frames=t, device=device, warmup=0)
+        runtime = "onnx" if t.endswith("onnx") else "torch"
+        rep = timing_report(kept, frames=dets[t].frames, device=device, runtime=runtime, warmup=0)
         rep.pop("per_frame_ms")
         rep["warmup_frames"] = len(warm)
-        reports[f"T{t}"] = rep
-    lo, hi = min(times), max(times)
-    a, b = reports[f"T{lo}"], reports[f"T{hi}"]
-    ratio = {p: round(b["phases_ms"][p]["median"] / max(a["phases_ms"][p]["median"], 1e-9), 3) for p in PHASES}
-    return {"reports": reports, f"t{hi}_over_t{lo}": round(b["total_ms"]["median"] / a["total_ms"]["median"], 4),
-            f"t{hi}_over_t{lo}_mean": round(b["total_ms"]["mean"] / a["total_ms"]["mean"], 4),
-            "phase_ratio_median": ratio,
-            "extra_ms_median": round(b["total_ms"]["median"] - a["total_ms"]["median"], 3)}
+        reports[t] = rep
+    torch_t = sorted(dets[t].frames for t in dets if not t.endswith("onnx"))
+    lo, hi = torch_t[0], torch_t[-1]
+    out = {"reports": reports, **ratios(reports[f"T{hi}"], reports[f"T{lo}"], f"t{hi}_over_t{lo}")}
+    if f"T{hi} onnx" in reports:
+        out.update(ratios(reports[f"T{hi} onnx"], reports[f"T{hi}"], "onnx_over_torch"))
+    return out
+
+
+def ratios(b: dict, a: dict, name: str) -> dict:
+    """Median (and mean) per-frame latency of report ``b`` over ``a``, per phase, and the extra milliseconds."""
+    per_phase = {p: round(b["phases_ms"][p]["median"] / max(a["phases_ms"][p]["median"], 1e-9), 3) for p in PHASES}
+    return {name: round(b["total_ms"]["median"] / a["total_ms"]["median"], 4),
+            f"{name}_mean": round(b["total_ms"]["mean"] / a["total_ms"]["mean"], 4),
+            f"{name}_phase_ratio_median": per_phase,
+            f"{name}_extra_ms_median": round(b["total_ms"]["median"] - a["total_ms"]["median"], 3)}
 
 
 def cpu_name() -> str:
@@ -135,6 +166,8 @@ def main() -> None:
     p.add_argument("--passes", type=int, default=2)
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--onnx", action="store_true", help="also the longest-history pair exported to ONNX and run by "
+                   "ONNX Runtime (needs the export extra)")
     p.add_argument("--out", type=Path, default=None, help="also write the JSON here")
     args = p.parse_args()
     if args.threads:
@@ -143,9 +176,9 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="bench-detect-") as tmp:
         if args.config is not None:  # everything random, at the config's sizes
             args.checkpoint, args.random_heads = random_encoder(args.config, Path(tmp) / "encoder.pt"), True
-        dets = detectors(args, device)
-    scenes = rows_to_walk(args.ingest, args.split, args.max_frames)
-    times = interleaved(dets, IngestReader(args.ingest), scenes, args.passes)
+        dets = detectors(args, device, Path(tmp))
+        scenes = rows_to_walk(args.ingest, args.split, args.max_frames)
+        times = interleaved(dets, IngestReader(args.ingest), scenes, args.passes)
     cfg = next(iter(dets.values())).fusion.cfg
     result = {"benchmark": "bench_detect", "device": str(device),
               "device_name": torch.cuda.get_device_name(device) if device.type == "cuda" else cpu_name(),
@@ -155,7 +188,7 @@ def main() -> None:
               "heads": "random" if args.random_heads else [str(h) for h in args.heads],
               "image_size": list(cfg.data.image_size), "grid": [cfg.grid.ny, cfg.grid.nx],
               "context_channels": cfg.model.context_channels, "frames_per_pass": int(sum(len(r) for r in scenes)),
-              "passes": args.passes, **summary(times, device, [len(r) for r in scenes]), "paper": PAPER}
+              "passes": args.passes, **summary(times, dets, device, [len(r) for r in scenes]), "paper": PAPER}
     emit(result, args.out)
 
 

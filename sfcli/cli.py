@@ -277,14 +277,19 @@ def eval_(
 @stage_command
 def detect(
     ingest: str = typer.Option("work/ingest.zarr", help="ingest store (calibration, poses, scene order; GT)."),
-    checkpoint: Path = typer.Option(Path("work/encoder.pt"), help="Phase-1 encoder checkpoint."),
-    fusion: Path = typer.Option(Path("work/fusion.pt"), "--fusion", "--head", help="Phase-2 (fusion) checkpoint (its T "
-                                "sets the history; --head is its old name)."),
+    checkpoint: Optional[Path] = typer.Option(None, help="Phase-1 encoder checkpoint [torch runtime default: "
+                                              "work/encoder.pt; with --runtime onnx: checked against the export]."),
+    fusion: Optional[Path] = typer.Option(None, "--fusion", "--head", help="Phase-2 (fusion) checkpoint, its T sets "
+                                          "the history [torch runtime default: work/fusion.pt; --head is its old "
+                                          "name]."),
     out: Path = typer.Option(Path("work/detect"), help="Output folder."),
     split: Optional[str] = typer.Option(None, help="Walked split (default: the store's *val split)."),
     scene: Optional[list[str]] = typer.Option(None, "--scene", help="Only this scene of the split (repeatable; "
                                               "no metric then)."),
     video: bool = typer.Option(False, "--video", help="One MP4 per scene: BEV predictions + GT beside the cameras."),
+    runtime: str = typer.Option("torch", help="torch, or onnx: the graphs of an `sfcli export` folder (--model) run "
+                                "by ONNX Runtime on the CPU."),
+    model: Optional[Path] = typer.Option(None, help="With --runtime onnx: the `sfcli export` folder."),
     dataroot: Optional[str] = DatarootOpt,
     device: str = DeviceOpt,
     overwrite: bool = OverwriteOpt,
@@ -295,7 +300,27 @@ def detect(
     from pipelines.stages import detect as stage
 
     stage.detect(ingest, checkpoint, fusion, out, split=split, scenes=scene, device=device, video=video,
-                 overwrite=overwrite, dataroot=dataroot, run=StageRun("detect", quiet))
+                 runtime=runtime, model=model, overwrite=overwrite, dataroot=dataroot, run=StageRun("detect", quiet))
+
+
+@app.command()
+@stage_command
+def export(
+    checkpoint: Path = typer.Option(Path("work/encoder.pt"), help="Phase-1 encoder checkpoint."),
+    fusion: Path = typer.Option(Path("work/fusion.pt"), "--fusion", "--head", help="Phase-2 (fusion) checkpoint "
+                                "trained on this encoder's maps (--head is its old name)."),
+    out: Path = typer.Option(Path("work/onnx"), help="Output folder: frame.onnx, fusion.onnx, config.toml, "
+                             "manifest.json."),
+    opset: int = typer.Option(18, help="ONNX opset (18 or newer)."),
+    overwrite: bool = OverwriteOpt,
+    debug: bool = DebugOpt,
+    quiet: bool = QuietOpt,
+) -> None:
+    """Export the per-frame and fusion graphs to ONNX with the manifest of the streaming loop (needs the export
+    extra)."""
+    from pipelines.stages.export import export as stage
+
+    stage(checkpoint, fusion, out, opset=opset, overwrite=overwrite, run=StageRun("export", quiet))
 
 
 @app.command()
@@ -323,16 +348,19 @@ def demo(
                                            "2 CPU cores) or long (~1 h; README)."),
     config: Optional[Path] = ConfigOpt,
     set_: Optional[list[str]] = SetOpt,
+    dataroot: Optional[Path] = typer.Option(None, help="A real nuScenes copy to run on instead of the synthetic "
+                                            "world (recipe: configs/nuscenes-mini.toml unless --config)."),
+    version: str = typer.Option("v1.0-mini", help="With --dataroot: the table version (trains on its *train "
+                                "split, evaluates on its *val split)."),
     debug: bool = DebugOpt,
     quiet: bool = QuietOpt,
 ) -> None:
-    """Everything, end to end, on the embedded default config (or a --schedule's)."""
+    """Everything, end to end, on the embedded default config (or a --schedule's), or on a real nuScenes copy."""
     from pipelines.stages import demo as stage
 
-    if schedule is not None and config is not None:
-        raise StageError("demo: pass --schedule or --config, not both")
-    cfg = stage.schedule_config(schedule or "demo") if config is None else load_config(config)
-    stage.demo(workdir, apply_overrides(cfg, set_ or ()), quiet=quiet)
+    dataset = stage.Dataset(dataroot, version) if dataroot is not None else None
+    cfg = stage.choose_config(schedule, config, dataset)
+    stage.demo(workdir, apply_overrides(cfg, set_ or ()), quiet=quiet, dataset=dataset)
 
 
 def main() -> None:

@@ -21,6 +21,7 @@ from typing import Literal
 
 from pipelines.core.contract import StageError
 from pipelines.core.geometry import BevGrid
+from pipelines.core.vocabulary import TASK_GROUPS
 
 
 @dataclass(frozen=True)
@@ -72,6 +73,7 @@ class DataConfig:
     bev_rotate_deg: float = 22.5                    # random BEV rotation +-deg (training)
     bev_scale: tuple[float, float] = (0.95, 1.05)   # random BEV scale range (training)
     max_boxes: int = 500                            # GT boxes kept per sample
+    seen_boxes_only: bool = True                    # training GT: only boxes with LiDAR + radar points (reference)
     workers: int = 0                                # DataLoader worker processes
 
 
@@ -144,6 +146,33 @@ class ModelConfig:
 
 
 @dataclass(frozen=True)
+class DecodeConfig:
+    """Test-time decoding of the CenterPoint maps (docs/DESIGN.md section 3.6). The defaults are the reference's
+    (SOLOFusion's R50 ``test_cfg``); one value per task group (``vocabulary.TASK_GROUPS``) where a tuple."""
+
+    max_pool: bool = False              # 3 x 3 max-pool peak filter on the heatmaps before the top-k (CenterPoint)
+    score_threshold: float = 0.1        # boxes scoring above it are kept
+    topk: int = 500                     # per task, before NMS
+    post_max_size: int = 83             # per task, after NMS
+    max_boxes: int = 500                # per sample, all tasks merged
+    nms_iou: tuple[float, ...] = (0.2, 0.2, 0.2, 0.2, 0.2, 0.5)   # rotated NMS: remove IoU above it
+    circle_radius: tuple[float, ...] = (0.0, 0.0, 0.0, 1.0, 0.0, 0.0)  # > 0: circle NMS of this radius (m) instead
+    nms_scale: tuple[tuple[float, ...], ...] = ((1.0,), (0.7, 0.7), (0.4, 0.55), (1.1,), (1.0, 1.0), (4.5, 9.0))
+    # ^ per task and class: the box's w and l scaled by it for rotated NMS only (BEVDet's Scale-NMS)
+
+    def __post_init__(self) -> None:
+        sizes = tuple(len(t) for t in TASK_GROUPS)
+        for key in ("nms_iou", "circle_radius", "nms_scale"):
+            if len(getattr(self, key)) != len(sizes):
+                raise StageError(f"[decode] {key}: one value per task group ({len(sizes)}), got "
+                                 f"{len(getattr(self, key))}")
+        got = tuple(len(s) for s in self.nms_scale)
+        if got != sizes:
+            raise StageError(f"[decode] nms_scale: one factor per class of each task group {list(sizes)}, got "
+                             f"{list(got)}")
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole resolved configuration; stages read the sections they need."""
 
@@ -154,6 +183,7 @@ class Config:
     data: DataConfig = field(default_factory=DataConfig)
     train_encoder: TrainConfig = field(default_factory=lambda: TrainConfig(velocity_weight=0.2))
     train: TrainConfig = field(default_factory=TrainConfig)
+    decode: DecodeConfig = field(default_factory=DecodeConfig)
 
 
 # ----------------------------------------------------------------------------- loading

@@ -80,7 +80,7 @@ class PairDataset(torch.utils.data.Dataset):
         n = len(cur["image_path"])
         ida = image_transforms(cur["image_hw"], self.cfg, self.train, rng)  # N x 3 x 3
         bda = self._bev_aug(rng)
-        boxes = augment_boxes(self.reader.boxes(row), bda)
+        boxes = augment_boxes(self.reader.boxes(row, seen_only=self.train and self.cfg.seen_boxes_only), bda)
         frames = (cur, prev) if self.pairs else (cur,)
         return {
             "images": torch.from_numpy(np.stack([self._images(f, ida) for f in frames])),  # F x N x 3 x H x W

@@ -38,7 +38,8 @@ class IngestReader:
             self._group, self._pid = stores.open_store(self.url), os.getpid()
             self._cache = {k: stores.ragged_offsets(self._group, k) for k in ("boxes/center", "depth/uvd")}
             self._columns = {k: np.asarray(self._group[f"samples/{k}"][:]) for k in SAMPLE_KEYS}
-            self._values = {k: self._group[f"{k}/values"] for k in (*(f"boxes/{b}" for b in BOX_KEYS), "depth/uvd")}
+            keys = (*(f"boxes/{b}" for b in BOX_KEYS), "boxes/num_pts", "depth/uvd")
+            self._values = {k: self._group[f"{k}/values"] for k in keys}
         return self._group
 
     def column(self, key: str) -> np.ndarray:
@@ -51,11 +52,16 @@ class IngestReader:
         self._open()
         return {k: self._columns[k][row].copy() for k in SAMPLE_KEYS}
 
-    def boxes(self, row: int) -> dict[str, np.ndarray]:
-        """GT boxes (BEV frame) of one row: center [M,3], size [M,3], yaw [M], velocity [M,2], label [M]."""
+    def boxes(self, row: int, *, seen_only: bool = False) -> dict[str, np.ndarray]:
+        """GT boxes (BEV frame) of one row: center [M,3], size [M,3], yaw [M], velocity [M,2], label [M]; with
+        ``seen_only`` only those with LiDAR + radar points (the reference's training ``valid_flag``)."""
         self._open()
-        off = self._cache["boxes/center"]
-        return {k: np.asarray(self._values[f"boxes/{k}"][int(off[row]):int(off[row + 1])]) for k in BOX_KEYS}
+        a, b = (int(x) for x in self._cache["boxes/center"][row:row + 2])
+        boxes = {k: np.asarray(self._values[f"boxes/{k}"][a:b]) for k in BOX_KEYS}
+        if not seen_only:
+            return boxes
+        seen = np.asarray(self._values["boxes/num_pts"][a:b]) > 0
+        return {k: v[seen] for k, v in boxes.items()}
 
     def lidar_depths(self, row: int, num_cams: int) -> list[np.ndarray]:
         """LiDAR depth targets ``[P_c, 3]`` (u, v, depth) of each camera ``c`` of one row, in one read."""

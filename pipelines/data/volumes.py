@@ -104,7 +104,7 @@ class VolumeDataset(torch.utils.data.Dataset):
         index, epoch = key
         row = int(self.rows[index])
         volume = self._history.volume(row).float()  # (T+1) x C x H x W
-        boxes = self.reader.boxes(row)
+        boxes = self.reader.boxes(row, seen_only=self.train and self.data_cfg.seen_boxes_only)
         if self.train:
             m = self._bev_aug(np.random.default_rng([self.seed, epoch, row]))
             volume, boxes = augment_bev(volume, m, self.grid), augment_boxes(boxes, m)

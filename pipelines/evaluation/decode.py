@@ -1,16 +1,15 @@
 """CenterPoint maps -> BEV boxes -> NMS -> global-frame detections (docs/DESIGN.md section 3, "Decoding").
 
-Per task group: sigmoid heatmap, 3x3 max-pool peaks, the ``topk`` best (class, cell) peaks, score >= 0.1, then
-NMS and at most ``post_max_size`` (83) boxes; the tasks' boxes are merged and the ``max_boxes`` (500) best kept.
-A box's centre is ``(col + du, row + dv)`` cells -> metres by the :class:`~pipelines.core.geometry.BevGrid` map
-(``x = u * cell + x_min``), ``z`` = height, size = ``exp(dim)`` (w, l, h), yaw = ``atan2(sin, cos)``.
-
-NMS choice (documented deviation). CenterPoint's nuScenes config uses circle NMS on every task with radii
-``[4, 12, 10, 1, 0.85, 0.175]``; BEVDet/SOLOFusion-style configs use rotated BEV-IoU NMS (IoU 0.2,
-post-max-size 83) and circle NMS only for barriers. We follow the latter without per-class box rescaling:
-rotated NMS (suppress IoU > ``nms_iou`` = 0.2) for all tasks but barrier, circle NMS for barrier with a 1.0 m
-centre-distance radius (CenterPoint's barrier value). :data:`NMS_RADIUS` holds the per-task choice: ``None`` =
-rotated NMS, a number = circle NMS radius in metres.
+The settings are the ``[decode]`` section (:class:`pipelines.core.config.DecodeConfig`), whose defaults are the
+reference's (SOLOFusion's R50 ``test_cfg``). Per task group: sigmoid heatmap, the ``topk`` (500) best (class, cell)
+scores (no 3x3 max-pool peak filter unless ``max_pool``), score > 0.1, then NMS and at most ``post_max_size`` (83)
+boxes; the tasks' boxes are merged and the ``max_boxes`` (500) best kept. NMS per task: rotated BEV-IoU NMS
+(remove IoU > ``nms_iou``: 0.2, and 0.5 for pedestrian / traffic cone) on rectangles whose w and l are scaled by the
+class's Scale-NMS factor (``nms_scale``: car 1.0; truck, construction vehicle 0.7; bus 0.4, trailer 0.55; bicycle,
+motorcycle 1.0; pedestrian 4.5, traffic cone 9.0), or, where ``circle_radius`` > 0 (barrier: 1 m), circle NMS on
+the centres. A box's centre is ``(col + du, row + dv)`` cells -> metres by the
+:class:`~pipelines.core.geometry.BevGrid` map (``x = u * cell + x_min``), ``z`` = height, size = ``exp(dim)``
+(w, l, h), yaw = ``atan2(sin, cos)``.
 
 Boxes here are mappings of tensors ``center [N, 3]``, ``size [N, 3]`` (w, l, h), ``yaw [N]``, ``velocity [N, 2]``,
 ``label [N]`` (DETECTION_CLASSES index), ``score [N]``; for NMS, BEV rectangles ``[N, 5]`` = (x, y, w, l, yaw).
@@ -23,6 +22,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from pipelines.core.config import DecodeConfig
 from pipelines.core.geometry import BevGrid, apply_transform, matrix_to_quat, rot_z
 from pipelines.core.precision import full_precision
 from pipelines.core.vocabulary import (
@@ -34,8 +34,6 @@ from pipelines.core.vocabulary import (
     TASK_GROUPS,
 )
 from pipelines.model.head import gather_code
-
-NMS_RADIUS: tuple[float | None, ...] = (None, None, None, 1.0, None, None)  # per TASK_GROUPS entry
 
 
 # ----------------------------------------------------------------------------- rotated IoU
@@ -146,28 +144,32 @@ def circle_nms(centres: torch.Tensor, scores: torch.Tensor, radius: float = 1.0,
 
 
 # ----------------------------------------------------------------------------- decoding
-def topk_peaks(heatmap: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Heatmap logits ``B x K x H x W`` -> the ``k`` best 3x3-max-pool peaks: score, class, flat cell ``B x k``."""
+def topk_peaks(heatmap: torch.Tensor, k: int, *, max_pool: bool = False) -> tuple[torch.Tensor, torch.Tensor,
+                                                                                    torch.Tensor]:
+    """Heatmap logits ``B x K x H x W`` -> the ``k`` best (class, cell) scores, classes and flat cells ``B x k``;
+    with ``max_pool`` only 3x3 local maxima count (CenterPoint's peak filter; the reference decodes without it)."""
     prob = torch.sigmoid(heatmap.float())
-    peak = F.max_pool2d(prob, 3, stride=1, padding=1) == prob
+    if max_pool:
+        prob = prob * (F.max_pool2d(prob, 3, stride=1, padding=1) == prob)
     _, classes, h, w = prob.shape
-    score, flat = (prob * peak).flatten(1).topk(min(k, classes * h * w), dim=1)
+    score, flat = prob.flatten(1).topk(min(k, classes * h * w), dim=1)
     return score, flat // (h * w), flat % (h * w)
 
 
-def decode_task(pred: Mapping[str, torch.Tensor], grid: BevGrid, task: Sequence[str],
-                k: int = 500) -> dict[str, torch.Tensor]:
-    """One task's maps -> its ``k`` best peaks as boxes, each field ``B x k (x n)``, float64 (label: long)."""
+def decode_task(pred: Mapping[str, torch.Tensor], grid: BevGrid, task: Sequence[str], k: int = 500, *,
+                max_pool: bool = False) -> dict[str, torch.Tensor]:
+    """One task's maps -> its ``k`` best peaks as boxes, each field ``B x k (x n)``, float64 (label: long;
+    ``task_class``: the class's index within the task)."""
     if tuple(pred["heatmap"].shape[-2:]) != grid.shape:
         raise ValueError(f"decode: heatmap is {tuple(pred['heatmap'].shape[-2:])}, the BEV grid is {grid.shape}")
-    score, cls, ind = topk_peaks(pred["heatmap"], k)
+    score, cls, ind = topk_peaks(pred["heatmap"], k, max_pool=max_pool)
     code = gather_code(pred, ind).double()  # B x k x 10
     w = pred["heatmap"].shape[-1]
     u, v = (ind % w).double() + code[..., 0], (ind // w).double() + code[..., 1]
     center = torch.stack([u * grid.cell + grid.x_min, v * grid.cell + grid.y_min, code[..., 2]], -1)
     labels = torch.tensor([CLASS_INDEX[c] for c in task], device=cls.device)
     return {"center": center, "size": torch.exp(code[..., 3:6]), "yaw": torch.atan2(code[..., 6], code[..., 7]),
-            "velocity": code[..., 8:10], "label": labels[cls], "score": score.double()}
+            "velocity": code[..., 8:10], "label": labels[cls], "score": score.double(), "task_class": cls}
 
 
 def _select(boxes: Mapping[str, torch.Tensor], index: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -175,37 +177,42 @@ def _select(boxes: Mapping[str, torch.Tensor], index: torch.Tensor) -> dict[str,
     return {key: value[index] for key, value in boxes.items()}
 
 
-def _nms_boxes(boxes: Mapping[str, torch.Tensor], score_threshold: float, nms_iou: float,
-               radius: float | None, post_max_size: int) -> dict[str, torch.Tensor]:
-    """One sample's, one task's boxes ``[k, ...]``: threshold, then rotated (radius None) or circle NMS."""
-    boxes = _select(boxes, torch.nonzero(boxes["score"] >= score_threshold).squeeze(1))
-    if radius is None:
-        rect = torch.cat([boxes["center"][:, :2], boxes["size"][:, :2], boxes["yaw"][:, None]], -1)
-        keep = rotated_nms(rect, boxes["score"], nms_iou, post_max_size)
+def nms_rectangles(boxes: Mapping[str, torch.Tensor], scale: Sequence[float]) -> torch.Tensor:
+    """BEV rectangles ``[N, 5]`` for rotated NMS, w and l multiplied by the class's Scale-NMS factor ``scale``
+    (indexed by ``task_class``)."""
+    factor = torch.tensor(scale, dtype=boxes["size"].dtype, device=boxes["size"].device)[boxes["task_class"]]
+    return torch.cat([boxes["center"][:, :2], boxes["size"][:, :2] * factor[:, None], boxes["yaw"][:, None]], -1)
+
+
+def _nms_boxes(boxes: Mapping[str, torch.Tensor], cfg: DecodeConfig, task: int) -> dict[str, torch.Tensor]:
+    """One sample's, one task's boxes ``[k, ...]``: threshold, then rotated NMS (Scale-NMS rectangles) or, for a
+    task with a circle radius, circle NMS."""
+    boxes = _select(boxes, torch.nonzero(boxes["score"] > cfg.score_threshold).squeeze(1))
+    radius = cfg.circle_radius[task]
+    if radius > 0:
+        keep = circle_nms(boxes["center"][:, :2], boxes["score"], radius, cfg.post_max_size)
     else:
-        keep = circle_nms(boxes["center"][:, :2], boxes["score"], radius, post_max_size)
+        keep = rotated_nms(nms_rectangles(boxes, cfg.nms_scale[task]), boxes["score"], cfg.nms_iou[task],
+                           cfg.post_max_size)
     return _select(boxes, keep)
 
 
 @full_precision  # decoded boxes in float32 even when the head ran under bf16 autocast
-def decode(preds: Sequence[Mapping[str, torch.Tensor]], grid: BevGrid, *, tasks: Sequence[Sequence[str]] = TASK_GROUPS,
-           score_threshold: float = 0.1, topk: int = 500, max_boxes: int = 500, nms_iou: float = 0.2,
-           post_max_size: int = 83,
-           nms_radius: Sequence[float | None] = NMS_RADIUS) -> list[dict[str, torch.Tensor]]:
+def decode(preds: Sequence[Mapping[str, torch.Tensor]], grid: BevGrid, cfg: DecodeConfig = DecodeConfig(), *,
+           tasks: Sequence[Sequence[str]] = TASK_GROUPS) -> list[dict[str, torch.Tensor]]:
     """Head outputs (per task dicts of ``B x n x H x W`` maps) -> per sample BEV-frame boxes, best first.
 
     Each sample's dict has ``center [N, 3]``, ``size [N, 3]``, ``yaw [N]``, ``velocity [N, 2]``, ``label [N]``,
-    ``score [N]`` with ``N <= max_boxes``; NMS runs per sample and task (see module docstring).
+    ``score [N]`` with ``N <= cfg.max_boxes``; NMS runs per sample and task (see module docstring).
     """
-    if not len(preds) == len(tasks) == len(nms_radius):
-        raise ValueError(f"decode: {len(preds)} task outputs, {len(tasks)} tasks, {len(nms_radius)} NMS radii")
-    per_task = [decode_task(p, grid, t, topk) for p, t in zip(preds, tasks)]
+    if len(preds) != len(tasks):
+        raise ValueError(f"decode: {len(preds)} task outputs, {len(tasks)} tasks")
+    per_task = [decode_task(p, grid, t, cfg.topk, max_pool=cfg.max_pool) for p, t in zip(preds, tasks)]
     out = []
     for b in range(len(per_task[0]["score"])):
-        kept = [_nms_boxes({k: v[b] for k, v in d.items()}, score_threshold, nms_iou, r, post_max_size)
-                for d, r in zip(per_task, nms_radius)]
-        merged = {key: torch.cat([d[key] for d in kept]) for key in kept[0]}
-        best = torch.argsort(merged["score"], descending=True, stable=True)[:max_boxes]
+        kept = [_nms_boxes({k: v[b] for k, v in d.items()}, cfg, i) for i, d in enumerate(per_task)]
+        merged = {key: torch.cat([d[key] for d in kept]) for key in kept[0] if key != "task_class"}
+        best = torch.argsort(merged["score"], descending=True, stable=True)[:cfg.max_boxes]
         out.append(_select(merged, best))
     return out
 

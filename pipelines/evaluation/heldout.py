@@ -133,7 +133,7 @@ def _decoded(model: torch.nn.Module, dataset: torch.utils.data.Dataset, batch_si
     starts = range(0, len(dataset), batch_size)
     for s in progress(starts, len(starts)):
         maps = head_maps([dataset[(i, 0)] for i in range(s, min(s + batch_size, len(dataset)))])
-        out += [{k: v.cpu().numpy() for k, v in d.items()} for d in decode(maps, model.grid)]
+        out += [{k: v.cpu().numpy() for k, v in d.items()} for d in decode(maps, model.grid, model.cfg.decode)]
     return out
 
 

@@ -26,6 +26,7 @@ code itself. ``sfcli detect`` (:mod:`pipelines.stages.detect`) drives it and wri
 """
 from __future__ import annotations
 
+import abc
 import dataclasses
 import time
 from collections import deque
@@ -37,7 +38,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from pipelines.core.config import DataConfig
+from pipelines.core.config import DataConfig, DecodeConfig
 from pipelines.core.geometry import BevGrid
 from pipelines.core.transforms import curr2prev_transforms
 from pipelines.data.history import assemble_volume, history_slots, slot_ages, slot_transforms
@@ -60,6 +61,8 @@ from pipelines.model.stereo import PrevFrame
 PHASES = ("images", "encoder + stereo", "lift", "history warp", "head", "decode")
 
 
+RUNTIME_PHASE_NOTES = {"onnx": {"lift": "host geometry: the cached splat plan and the stereo inputs",
+                                "encoder + stereo": "frame.onnx: encoder, stereo, splat and the per-frame BEV layers"}}
 WARMUP_FRAMES = 1        # the first frame builds the splat plan and allocates: left out of the latency statistics
 
 
@@ -167,13 +170,14 @@ def stats(values: Sequence[float]) -> dict[str, float]:
             "mean": round(float(v.mean()), 3)}
 
 
-def timing_report(per_frame: Sequence[dict[str, float]], *, frames: int, device: torch.device,
+def timing_report(per_frame: Sequence[dict[str, float]], *, frames: int, device: torch.device, runtime: str = "torch",
                   warmup: int = WARMUP_FRAMES) -> dict:
     """``timing.json``: per phase and total median / p90 / mean ms over the frames after the first ``warmup``,
-    FPS (1000 / median total)."""
+    FPS (1000 / median total); ``phase_notes`` says what a phase covers where a runtime draws it otherwise."""
     timed = list(per_frame[warmup:]) or list(per_frame)
     total = [sum(f[p] for p in PHASES) for f in timed]
-    return {"history_frames": frames, "device": str(device), "frames": len(per_frame),
+    return {"history_frames": frames, "device": str(device), "runtime": runtime,
+            "phase_notes": RUNTIME_PHASE_NOTES.get(runtime, {}), "frames": len(per_frame),
             "timed_frames": len(timed), "warmup_frames": len(per_frame) - len(timed),
             "phases_ms": {p: stats([f[p] for f in timed]) for p in PHASES}, "total_ms": stats(total),
             "fps": round(1e3 / float(np.median(total)), 3), "fps_mean": round(1e3 / float(np.mean(total)), 3),
@@ -192,20 +196,22 @@ class FrameResult:
     volume: np.ndarray | None = None  # [T+1, C, H, W] float16, only with keep_volume
 
 
-class StreamingDetector:
-    """Encoder + stereo -> lift -> history ring -> phase-2 fusion + head -> decode, one keyframe at a time (batch 1).
+class StreamingLoop(abc.ABC):
+    """The frame-by-frame loop (batch 1) every runtime shares: read the frame, make its BEV map
+    (:meth:`frame_map`, per runtime), push it into the history ring and warp the kept maps
+    (:meth:`remember`), run the fusion + head (:meth:`run_head`, per runtime), decode.
 
-    ``encoder``: the phase-1 depth encoder (eval mode); ``lifter``: splat + per-frame BEV layers; ``fusion``: the
-    phase-2 model, whose ``frames`` is T. State: the scene, the previous keyframe's matching features and the ring.
+    State: the scene, the previous keyframe's matching features and the ring. ``grid`` is the BEV grid,
+    ``frames`` the history length T.
     """
 
-    def __init__(self, encoder: DepthEncoder, lifter: FrameLifter, fusion: FusionDetector, *, data: DataConfig,
-                 device: torch.device, keep_volume: bool = False) -> None:
-        self.encoder, self.lifter, self.fusion = encoder.eval(), lifter, fusion.eval()
-        self.data, self.device, self.keep_volume = data, device, keep_volume
-        self.ring = HistoryRing(fusion.frames)
+    def __init__(self, *, frames: int, grid: BevGrid, data: DataConfig, decode: DecodeConfig, device: torch.device,
+                 keep_volume: bool = False) -> None:
+        self.frames, self.grid, self.data, self.decode = frames, grid, data, decode
+        self.device, self.keep_volume = device, keep_volume
+        self.ring = HistoryRing(frames)
         self.scene: int | None = None
-        self.prev: tuple[Tensor, CameraFrame] | None = None
+        self.prev: tuple[object, CameraFrame] | None = None
 
     def reset(self, scene: int | None = None) -> None:
         """A new scene: no history, no previous keyframe for stereo."""
@@ -220,18 +226,54 @@ class StreamingDetector:
             frame = read_frame(reader, row, self.data, self.device)
         if frame.scene != self.scene:
             self.reset(frame.scene)
-        with clock("encoder + stereo"):
-            context, depth = self.encode(frame)
-        with clock("lift"):
-            bev = self.lift(context, depth, frame)
+        bev = self.frame_map(frame, clock)
         with clock("history warp"):
             volume, ages, history = self.remember(bev, frame)
         with clock("head"):
-            maps = self.fusion({"volume": volume[None], "ages": torch.from_numpy(ages)[None].to(self.device)})
+            maps = self.run_head(volume, ages)
         with clock("decode"):
-            boxes = {k: v.cpu().numpy() for k, v in decode(maps, self.fusion.grid)[0].items()}
+            boxes = {k: v.cpu().numpy() for k, v in decode(maps, self.grid, self.decode)[0].items()}
         kept = volume.half().cpu().numpy() if self.keep_volume else None
         return FrameResult(row, boxes, ages, history, clock.ms, kept), frame
+
+    @abc.abstractmethod
+    def frame_map(self, frame: CameraFrame, clock: FrameClock) -> Tensor:
+        """The frame's BEV map ``[C, H, W]`` (float32), timing the "encoder + stereo" and "lift" phases."""
+
+    @abc.abstractmethod
+    def run_head(self, volume: Tensor, ages: np.ndarray) -> list[dict[str, Tensor]]:
+        """Volume ``[T+1, C, H, W]`` and ages ``[T+1]`` -> the head's per-task maps (batch 1)."""
+
+    def remember(self, bev: Tensor, frame: CameraFrame) -> tuple[Tensor, np.ndarray, int]:
+        """Push the map; the volume ``[T+1, C, H, W]`` (float16 values, as costvolume stores them, in float32 as
+        the head reads them), the ages ``[T+1]`` and the real history count."""
+        self.ring.push(bev, frame.ego2global, frame.timestamp)
+        slots = self.ring.slots()
+        volume = self.ring.volume(slots, self.grid)  # float16, as the costvolume store holds it
+        return volume.float(), self.ring.ages(slots), self.ring.history
+
+
+class StreamingDetector(StreamingLoop):
+    """The torch runtime: encoder + stereo -> lift -> history ring -> phase-2 fusion + head -> decode.
+
+    ``encoder``: the phase-1 depth encoder (eval mode); ``lifter``: splat + per-frame BEV layers; ``fusion``: the
+    phase-2 model, whose ``frames`` is T.
+    """
+
+    def __init__(self, encoder: DepthEncoder, lifter: FrameLifter, fusion: FusionDetector, *, data: DataConfig,
+                 device: torch.device, keep_volume: bool = False) -> None:
+        super().__init__(frames=fusion.frames, grid=lifter.grid, data=data, decode=fusion.cfg.decode, device=device,
+                         keep_volume=keep_volume)
+        self.encoder, self.lifter, self.fusion = encoder.eval(), lifter, fusion.eval()
+
+    def frame_map(self, frame: CameraFrame, clock: FrameClock) -> Tensor:
+        with clock("encoder + stereo"):
+            context, depth = self.encode(frame)
+        with clock("lift"):
+            return self.lift(context, depth, frame)
+
+    def run_head(self, volume: Tensor, ages: np.ndarray) -> list[dict[str, Tensor]]:
+        return self.fusion({"volume": volume[None], "ages": torch.from_numpy(ages)[None].to(self.device)})
 
     def encode(self, frame: CameraFrame) -> tuple[np.ndarray, np.ndarray]:
         """Context ``[1, N, C, h, w]`` and depth probabilities ``[1, N, D, h, w]``, float16 as features stores them;
@@ -250,16 +292,8 @@ class StreamingDetector:
         ida = frame.ida.cpu().numpy()  # 1 x N x 3 x 3 float32, as features.zarr stores it
         return self.lifter(context, depth, s["cam2bev"][None], s["cam_intrinsic"][None], ida)[0]
 
-    def remember(self, bev: Tensor, frame: CameraFrame) -> tuple[Tensor, np.ndarray, int]:
-        """Push the map; the volume ``[T+1, C, H, W]`` (float16 values, as costvolume stores them, in float32 as
-        the head reads them), the ages ``[T+1]`` and the real history count."""
-        self.ring.push(bev, frame.ego2global, frame.timestamp)
-        slots = self.ring.slots()
-        volume = self.ring.volume(slots, self.lifter.grid)  # float16, as the costvolume store holds it
-        return volume.float(), self.ring.ages(slots), self.ring.history
 
-
-def walk(detector: StreamingDetector, reader: IngestReader, scenes: Iterable[np.ndarray], *,
+def walk(detector: StreamingLoop, reader: IngestReader, scenes: Iterable[np.ndarray], *,
          on_frame: Callable[[FrameResult, CameraFrame], None] | None = None,
          progress: Callable[[list, int], Iterable] = lambda it, n: it) -> list[FrameResult]:
     """Run the detector over each scene's rows in order (state reset at every scene start); ``on_frame`` sees each

@@ -228,6 +228,23 @@ def splat(depth_probs: Tensor, context: Tensor, plan: SplatPlan) -> Tensor:
     return bev.view(b, ny, nx, c).permute(0, 3, 1, 2).contiguous()
 
 
+def splat_scatter(depth_probs: Tensor, context: Tensor, point_depth: Tensor, point_pair: Tensor, pair_cell: Tensor,
+                  pair_pixel: Tensor, *, bev_shape: tuple[int, int, int]) -> Tensor:
+    """:func:`splat` from the plan's index tensors with two scatter-adds (no sparse matrix): the form a graph
+    exporter can write (``sfcli export``; the host passes a :class:`SplatPlan`'s ``point_depth``, ``point_pair``,
+    ``rows`` and ``col``). The same sums, added in another order.
+
+    depth ``[B, N, D, h, w]``, context ``[B, N, C, h, w]``, point_* ``[P]``, pair_* ``[U]`` -> ``[B, C, ny, nx]``.
+    """
+    b, ny, nx = bev_shape
+    c = context.shape[2]
+    depth_flat = at_least_float32(depth_probs).reshape(-1)
+    context_flat = at_least_float32(context).permute(0, 1, 3, 4, 2).reshape(-1, c)  # (B N h w) x C
+    pair_vals = depth_flat.new_zeros(pair_cell.shape[0]).index_add(0, point_pair, depth_flat[point_depth])  # U
+    bev = context_flat.new_zeros(b * ny * nx, c).index_add(0, pair_cell, pair_vals[:, None] * context_flat[pair_pixel])
+    return bev.view(b, ny, nx, c).permute(0, 3, 1, 2)
+
+
 def splat_naive(depth_probs: Tensor, context: Tensor, cam2bev: Tensor, intrinsics: Tensor, img_aug: Tensor,
                 *, image_size: tuple[int, int], depths: Tensor, grid: BevGrid, z_range: tuple[float, float]) -> Tensor:
     """Oracle for :func:`splat`: materialise the ``B x N x D x h x w x C`` frustum and ``index_add_`` it."""

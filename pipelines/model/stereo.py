@@ -46,7 +46,7 @@ def gaussian_topk(log_probs: Tensor, k: int = 7, sigma: float = 2.0, dim: int = 
         raise ValueError(f"gaussian_topk: k = {k} must be in [1, {n_bins}]")
     lp = log_probs.detach().movedim(dim, -1).to(torch.promote_types(log_probs.dtype, torch.float32))
     lp = lp.clamp(min=LOG_FLOOR).contiguous()  # ... x D, a fresh tensor updated in place
-    damping = _log_damping(n_bins, sigma, lp.device).to(lp.dtype)  # D x D, row = picked bin
+    damping = log_damping(n_bins, sigma, lp.device).to(lp.dtype)  # D x D, row = picked bin
     rows = torch.empty_like(lp).view(-1, n_bins)  # reused: no fresh allocation per pick
     picks = []
     for _ in range(k):
@@ -56,7 +56,7 @@ def gaussian_topk(log_probs: Tensor, k: int = 7, sigma: float = 2.0, dim: int = 
     return torch.stack(picks, -1).movedim(-1, dim)
 
 
-def _log_damping(n_bins: int, sigma: float, device: torch.device) -> Tensor:
+def log_damping(n_bins: int, sigma: float, device: torch.device) -> Tensor:
     """``[p, d] = log(1 - exp(-(d - p)^2 / (2 sigma^2)))`` floored at LOG_FLOOR, -inf on the diagonal ``[D, D]``."""
     d = torch.arange(n_bins, device=device, dtype=torch.float64)
     gauss = torch.exp(-(d[None] - d[:, None]) ** 2 / (2 * sigma ** 2))
@@ -156,6 +156,31 @@ def stereo_correlation(curr: Tensor, prev: Tensor, depth: Tensor, intrinsics: Te
         count.index_add_(0, flat, torch.ones_like(flat, dtype=curr.dtype))
     corr = total / count.clamp(min=1)[:, None]  # (B N k P) x G
     return corr.view(b, n, k, h, w, groups).permute(0, 1, 5, 2, 3, 4)
+
+
+def dense_stereo_correlation(curr: Tensor, prev: Tensor, depth: Tensor, rays: Tensor, prev_proj: Tensor,
+                             curr2prev: Tensor, *, groups: int = 8) -> Tensor:
+    """:func:`stereo_correlation` with every (point, previous camera) sample taken and the unseen ones masked out:
+    no data-dependent shapes, so it exports to a static graph (``sfcli export``); the same values.
+
+    curr ``[B, N, C, h, w]``, prev ``[B, M, C, h, w]``, depth ``[B, N, k, h, w]`` metres, rays ``[B, N, h*w, 3]``
+    (:func:`pixel_rays` of the current cameras at this stride), prev_proj ``[B, M, 3, 3]`` (:func:`grid_matrix`
+    @ img_aug @ intrinsics of the previous cameras), curr2prev ``[B, N, M, 4, 4]`` -> ``[B, N, G, k, h, w]``.
+    """
+    b, n, c, h, w = curr.shape
+    k, p = depth.shape[2], h * w
+    mine = curr.reshape(b, n, c, p).transpose(1, 2).reshape(b, groups, c // groups, n, 1, p)  # B G C/G N 1 P
+    total = curr.new_zeros(b, groups, n, k, p)
+    count = curr.new_zeros(b, 1, n, k, p)
+    for j in range(prev.shape[1]):
+        grid, z = warp_to_prev(rays, depth.reshape(b, n, k, p), curr2prev[:, :, j], prev_proj[:, j, None])
+        seen = ((grid.abs().amax(-1) <= 1) & (z > MIN_Z)).to(curr.dtype)[:, None]  # B x 1 x N x k x P
+        sampled = F.grid_sample(prev[:, j], grid.reshape(b, 1, n * k * p, 2), align_corners=False)  # B C 1 NkP
+        sampled = sampled.reshape(b, groups, c // groups, n, k, p)
+        total = total + (sampled * mine).mean(2) * seen
+        count = count + seen
+    corr = total / count.clamp(min=1)  # B x G x N x k x P
+    return corr.view(b, groups, n, k, h, w).transpose(1, 2)
 
 
 def _pack(mask: Tensor) -> tuple[Tensor, Tensor, Tensor]:

@@ -1,5 +1,9 @@
 """``sfcli demo``: every stage end to end on the embedded default config, reusing the stages already complete.
 
+With ``--dataroot D [--version v1.0-mini]`` the same chain runs on a real nuScenes copy: ingest D (no synth), train
+on its ``*train`` split (``mini_train``), evaluate on its ``*val`` split (``mini_val``), with the recipe of
+``configs/nuscenes-mini.toml`` unless ``--config`` names another.
+
 The work directory's layout (``data/``, ``ingest.zarr``, ``encoder.pt``, ``features.zarr``, then one detector's
 ``costvolume-<T>.zarr``, ``fusion.pt``, ``eval/``) is shared with ``benchmarks/ablate_frames.py``, which runs the
 same upstream stages and one detector per history length.
@@ -17,12 +21,13 @@ from pipelines.stages.common import checkpoint_state
 from pipelines.stages.costvolume import costvolume
 from pipelines.stages.evaluate import evaluate
 from pipelines.stages.features import features
-from pipelines.stages.ingest import ingest
+from pipelines.stages.ingest import ingest, require_version
 from pipelines.stages.synth import synth, synth_state
 from pipelines.stages.train import train_encoder, train_fusion
 
 # ``sfcli demo --schedule NAME``: the shipped config each schedule runs (README, "The demo" and "The long recipe").
 SCHEDULES = {"demo": "synthetic.toml", "long": "synthetic-long.toml"}
+DATASET_CONFIG = "nuscenes-mini.toml"   # ``sfcli demo --dataroot D``: the recipe for a real nuScenes copy
 
 Step = tuple[str, Callable[[], object], Callable[[StageRun, bool], dict]]  # name, state, run(run, resume)
 
@@ -61,14 +66,42 @@ class Workdir:
         return str(self.detector / f"costvolume-{frames}.zarr")
 
 
-def upstream_steps(w: Workdir, cfg: Config) -> list[Step]:
-    """synth, ingest, phase 1 and features: what every detector of a work directory shares."""
-    return [
+@dataclass(frozen=True)
+class Dataset:
+    """A nuScenes-format copy the demo ingests instead of rendering the synthetic world."""
+
+    root: Path
+    version: str
+
+
+def choose_config(schedule: str | None, config: Path | None, dataset: Dataset | None) -> Config:
+    """``--config``, else ``configs/nuscenes-mini.toml`` with a dataset, else the ``--schedule``'s (default demo)."""
+    if schedule is not None and config is not None:
+        raise StageError("demo: pass --schedule or --config, not both")
+    if dataset is not None and schedule is not None:
+        raise StageError(f"demo: --schedule picks a synthetic recipe; with --dataroot pass --config (default "
+                         f"configs/{DATASET_CONFIG})")
+    if config is not None:
+        return load_config(config)
+    return load_config(shipped_config(DATASET_CONFIG)) if dataset is not None else schedule_config(schedule or "demo")
+
+
+def source_steps(w: Workdir, cfg: Config, dataset: Dataset | None) -> list[Step]:
+    """synth + ingest of the synthetic world into ``w``, or ingest of ``dataset``."""
+    root, version = (w.data, cfg.synth.version) if dataset is None else (dataset.root, dataset.version)
+    steps: list[Step] = [] if dataset is not None else [
         ("synth", lambda: synth_state(w.data),
-         lambda r, res: synth(w.data, cfg, preview=True, overwrite=False, resume=res, run=r)),
+         lambda r, res: synth(w.data, cfg, preview=True, overwrite=False, resume=res, run=r))]
+    return steps + [
         ("ingest", lambda: stores.state(w.ingest),
-         lambda r, res: ingest(w.data, version=cfg.synth.version, split=None, out=w.ingest, cfg=cfg,
-                               overwrite=False, resume=res, run=r)),
+         lambda r, res: ingest(root, version=version, split=None, out=w.ingest, cfg=cfg, overwrite=False,
+                               resume=res, run=r))]
+
+
+def upstream_steps(w: Workdir, cfg: Config, dataset: Dataset | None = None) -> list[Step]:
+    """synth and ingest (or ingest of ``dataset``), phase 1 and features: what every detector of a work directory
+    shares."""
+    return source_steps(w, cfg, dataset) + [
         ("train-encoder", lambda: checkpoint_state(w.encoder),
          lambda r, res: train_encoder(w.ingest, w.encoder, cfg, split=None, overwrite=False, resume=res,
                                       device="auto", run=r)),
@@ -110,11 +143,15 @@ def evaluate_fusion(w: Workdir, frames: int, fusion: Path, out: Path, quiet: boo
                     submission=None, device="auto", run=StageRun("eval", quiet), overwrite=True)
 
 
-def demo(workdir: Path, cfg: Config, quiet: bool = False, frames: int = 16) -> dict:
-    """``sfcli demo``: every stage on ``cfg``, reusing stages already complete in ``workdir``."""
+def demo(workdir: Path, cfg: Config, quiet: bool = False, frames: int = 16, dataset: Dataset | None = None) -> dict:
+    """``sfcli demo``: every stage on ``cfg``, reusing stages already complete in ``workdir``; with ``dataset`` on
+    that nuScenes copy (trained on its ``*train`` split, evaluated on its ``*val`` split) instead of synth's world."""
+    if dataset is not None:
+        require_version(dataset.root, dataset.version)
     w = Workdir(Path(workdir), Path(workdir))
     fusion = w.root / "fusion.pt"
-    summaries = run_steps(upstream_steps(w, cfg) + detector_steps(w, cfg, frames, fusion), quiet)
+    summaries = run_steps(upstream_steps(w, cfg, dataset) + detector_steps(w, cfg, frames, fusion), quiet)
     summaries["eval"] = evaluate_fusion(w, frames, fusion, w.root / "eval", quiet)
-    StageRun("demo", quiet).say(f"preview {w.data / 'preview.png'}; metrics, plots and renders in {w.root / 'eval'}")
+    shown = f"preview {w.data / 'preview.png'}; " if dataset is None else ""
+    StageRun("demo", quiet).say(f"{shown}metrics, plots and renders in {w.root / 'eval'}")
     return summaries

@@ -17,9 +17,11 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+import torch
 import zarr
 
 from pipelines.core import stores
+from pipelines.core.checkpoint import load_stage_checkpoint
 from pipelines.core.contract import StageError, StageRun, atomic_dir, claim_output, dir_bytes
 from pipelines.core.geometry import BevGrid
 from pipelines.data.reader import IngestReader
@@ -29,8 +31,12 @@ from pipelines.evaluation.heldout import DEFAULT_SPLIT_SUFFIX, predictions_to_bo
 from pipelines.evaluation.report import SUBMISSION_NAME, run_eval
 from pipelines.evaluation.submission import DEFAULT_META, write_submission
 from pipelines.evaluation.video import SceneVideo, compose_frame
-from pipelines.inference.streaming import CameraFrame, FrameResult, build_detector, timing_report, walk
+from pipelines.inference.onnx_runtime import build_onnx_detector
+from pipelines.inference.streaming import CameraFrame, FrameResult, StreamingLoop, build_detector, timing_report, walk
+from pipelines.model.checkpoints import ENCODER_RERUN, ENCODER_STAGE, FUSION_RERUN, FUSION_STAGES
 from pipelines.stages.common import pick_device
+
+DEFAULT_ENCODER, DEFAULT_FUSION = Path("work/encoder.pt"), Path("work/fusion.pt")
 
 
 # ----------------------------------------------------------------------------- which keyframes
@@ -106,9 +112,28 @@ def say_latency(run: StageRun, timing: dict) -> None:
 
 
 # ----------------------------------------------------------------------------- the stage
-def detect(ingest_url: str, checkpoint: Path, fusion: Path, out: Path, *, split: str | None = None,
-           scenes: Sequence[str] | None = None, device: str = "auto", video: bool = False, overwrite: bool = False,
-           dataroot: str | None = None, run: StageRun) -> dict:
+def make_detector(runtime: str, checkpoint: Path | None, fusion: Path | None, model: Path | None,
+                  device: torch.device) -> StreamingLoop:
+    """The torch runtime's detector from the checkpoint pair (defaults ``work/encoder.pt``, ``work/fusion.pt``), or
+    the ONNX Runtime one from an export folder (the checkpoints, when given, must be the ones it was exported from)."""
+    if runtime == "torch":
+        return build_detector(Path(checkpoint or DEFAULT_ENCODER), Path(fusion or DEFAULT_FUSION), device)
+    if runtime != "onnx":
+        raise StageError(f"--runtime {runtime}: unknown; choose torch or onnx")
+    if model is None:
+        raise StageError("--runtime onnx needs --model DIR, a folder written by `sfcli export`")
+    if device.type != "cpu":
+        raise StageError(f"--runtime onnx runs on the CPU (ONNX Runtime's CPU provider), not {device}; "
+                         f"pass --device cpu")
+    prints = [None if p is None else str(load_stage_checkpoint(Path(p), stages, rerun)["fingerprint"])
+              for p, stages, rerun in ((checkpoint, ENCODER_STAGE, ENCODER_RERUN),
+                                       (fusion, FUSION_STAGES, FUSION_RERUN))]
+    return build_onnx_detector(Path(model), encoder=prints[0], fusion=prints[1])
+
+
+def detect(ingest_url: str, checkpoint: Path | None, fusion: Path | None, out: Path, *, split: str | None = None,
+           scenes: Sequence[str] | None = None, device: str = "auto", video: bool = False, runtime: str = "torch",
+           model: Path | None = None, overwrite: bool = False, dataroot: str | None = None, run: StageRun) -> dict:
     """``sfcli detect``: walk the scenes of a split frame by frame and write the outputs of the module docstring.
 
     An existing ``out`` is refused without ``overwrite``; everything is written into ``<out>.partial`` and renamed
@@ -116,23 +141,23 @@ def detect(ingest_url: str, checkpoint: Path, fusion: Path, out: Path, *, split:
     """
     out = Path(out)
     claim_output(out, overwrite, False, True if out.exists() else None)
-    dev = pick_device(device)
+    dev = pick_device("cpu" if runtime == "onnx" and device == "auto" else device)
     ingest = stores.require_complete(ingest_url, "ingest", f"sfcli ingest DATAROOT --out {ingest_url}")
     walked = walked_scenes(ingest, ingest_url, split, scenes)
-    detector = build_detector(Path(checkpoint), Path(fusion), dev)
+    detector = make_detector(runtime, checkpoint, fusion, model, dev)
     reader = IngestReader(ingest_url, dataroot)
     n = sum(len(r) for r in walked)
-    run.say(f"{len(walked)} scenes, {n} keyframes, T = {detector.fusion.frames} history frames, device {dev}")
+    run.say(f"{len(walked)} scenes, {n} keyframes, T = {detector.frames} history frames, device {dev}")
     with atomic_dir(out) as tmp:
         names = scene_names(ingest)
-        recorder = VideoRecorder(tmp, reader, detector.lifter.grid, names) if video else None
+        recorder = VideoRecorder(tmp, reader, detector.grid, names) if video else None
         with run.phase("detect"):
             results = walk(detector, reader, walked, on_frame=recorder,
                            progress=lambda it, k: run.track(it, k, "frames"))
         if recorder:
             recorder.close()
             run.extra["videos"] = str(len(recorder.written))
-        timing = timing_report([r.ms for r in results], frames=detector.fusion.frames, device=dev)
+        timing = timing_report([r.ms for r in results], frames=detector.frames, device=dev, runtime=runtime)
         say_latency(run, timing)
         summary = write_outputs(tmp, results, ingest_url=ingest_url, split=split, whole_split=not scenes,
                                 timing=timing, run=run)

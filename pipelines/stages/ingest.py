@@ -258,11 +258,24 @@ def write_depth(group: zarr.Group, ds: Dataset, frames: Frames, cfg: Config, run
     return writer.close()
 
 
-def detect_version(dataroot: Path) -> str:
-    """The one table version under ``dataroot`` (a folder holding scene.json); several or none is an error."""
+def present_versions(dataroot: Path) -> list[str]:
+    """The table versions under ``dataroot`` (folders holding scene.json), sorted; a missing root is an error."""
     if not dataroot.is_dir():
         raise StageError(f"{dataroot}: dataset root not found")
-    found = sorted(p.name for p in dataroot.iterdir() if (p / "scene.json").is_file())
+    return sorted(p.name for p in dataroot.iterdir() if (p / "scene.json").is_file())
+
+
+def require_version(dataroot: Path, version: str) -> None:
+    """Refuse (one line naming the versions present) a dataroot without ``version``."""
+    found = present_versions(Path(dataroot))
+    if version not in found:
+        have = ", ".join(found) if found else "no table folder (<version>/scene.json)"
+        raise StageError(f"{dataroot}: no {version} tables there (it has: {have}); pass --version with one of them")
+
+
+def detect_version(dataroot: Path) -> str:
+    """The one table version under ``dataroot`` (a folder holding scene.json); several or none is an error."""
+    found = present_versions(dataroot)
     if len(found) != 1:
         what = "no table folder (<version>/scene.json)" if not found else f"several versions {found}"
         raise StageError(f"{dataroot}: {what}; pass --version")

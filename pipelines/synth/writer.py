@@ -30,6 +30,7 @@ from pipelines.core.contract import StageError, StageRun
 from pipelines.core.geometry import apply_transform, make_transform, points_in_boxes, quat_to_yaw, yaw_to_quat
 from pipelines.core.vocabulary import ATTRIBUTES, CAMERAS, CATEGORIES, LIDAR, MOVING_SPEED, VISIBILITY
 from pipelines.data.rig import Rig, load_rig
+from pipelines.data.tables import VERSION_SPLITS, official_splits
 from pipelines.synth import ground
 from pipelines.synth.render import render_camera, render_lidar
 from pipelines.synth.world import Thing, World, build_world, scene_time, sensor_timestamps
@@ -75,6 +76,24 @@ def check_config(cfg: SynthConfig) -> None:
     for name, ok, why in rules:
         if not ok:
             raise StageError(f"[synth] {name} = {getattr(cfg, name)!r}: {why}")
+    check_official_version(cfg)
+
+
+def check_official_version(cfg: SynthConfig) -> None:
+    """Under an official version the splits are the official ones: the split names must be that version's and the
+    scene counts fit its lists (one line naming the key otherwise)."""
+    official = VERSION_SPLITS.get(cfg.version, ())
+    if len(official) != 2:
+        return
+    lists = official_splits()
+    for key, want, count in (("train_split", official[0], cfg.scenes - cfg.val_scenes),
+                             ("val_split", official[1], cfg.val_scenes)):
+        if getattr(cfg, key) != want:
+            raise StageError(f"[synth] {key} = {getattr(cfg, key)!r}: version {cfg.version} has the official splits "
+                             f"{official[0]} / {official[1]}; set {key} = {want!r}")
+        if count > len(lists[want]):
+            raise StageError(f"[synth] scenes = {cfg.scenes}, val_scenes = {cfg.val_scenes}: {want} of "
+                             f"{cfg.version} has {len(lists[want])} scenes, this world would put {count} there")
 
 
 # ----------------------------------------------------------------------------- static tables
@@ -271,12 +290,25 @@ class SceneWriter:
         self.tables["scene"].append({
             "token": token(self.seed, "scene", self.scene), "log_token": token(self.seed, "log", self.scene),
             "nbr_samples": len(self.samples), "first_sample_token": self.samples[0]["token"],
-            "last_sample_token": self.samples[-1]["token"], "name": scene_name(self.scene),
+            "last_sample_token": self.samples[-1]["token"], "name": scene_names(self.cfg)[self.scene],
             "description": self.world.description})
 
 
-def scene_name(scene: int) -> str:
-    return f"scene-{scene:04d}"
+def official_names(cfg: SynthConfig) -> tuple[tuple[str, ...], tuple[str, ...]] | None:
+    """For a world written under an official version with a train and a val split (``v1.0-mini``,
+    ``v1.0-trainval``): the first official scene names of each (train, val); None for any other version."""
+    official = VERSION_SPLITS.get(cfg.version, ())
+    if len(official) != 2:
+        return None
+    lists = official_splits()
+    return lists[official[0]][:cfg.scenes - cfg.val_scenes], lists[official[1]][:cfg.val_scenes]
+
+
+def scene_names(cfg: SynthConfig) -> list[str]:
+    """The scenes' names: ``scene-0000``, ... ; under an official version (:func:`official_names`) that version's
+    own scene names, training scenes first, so the official split lists apply without a splits.json."""
+    names = official_names(cfg)
+    return [f"scene-{s:04d}" for s in range(cfg.scenes)] if names is None else [*names[0], *names[1]]
 
 
 def _link(records: list[dict]) -> None:
@@ -307,7 +339,7 @@ def lidar_counts(points: np.ndarray, calib: dict, pose: dict, boxes: list[tuple]
 # ----------------------------------------------------------------------------- the stage
 def splits(cfg: SynthConfig) -> dict[str, list[str]]:
     """splits.json: the last ``cfg.val_scenes`` scenes are the val split, the others train."""
-    names = [scene_name(s) for s in range(cfg.scenes)]
+    names = scene_names(cfg)
     n_train = cfg.scenes - cfg.val_scenes
     return {cfg.train_split: names[:n_train], cfg.val_split: names[n_train:]}
 
@@ -395,6 +427,8 @@ def write_tables(out_dir: Path, cfg: SynthConfig, tables: dict[str, list[dict]])
         blob = json.dumps(tables[name], indent=1).encode()
         (root / f"{name}.json").write_bytes(blob)
         total += len(blob)
+    if official_names(cfg) is not None:  # as the real version: the official split lists, no splits.json
+        return total
     blob = json.dumps(splits(cfg), indent=1).encode()
     (root / "splits.json").write_bytes(blob)
     return total + len(blob)

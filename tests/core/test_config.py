@@ -31,7 +31,10 @@ def _write(tmp_path: Path, text: str) -> Path:
     return p
 
 
-@pytest.mark.parametrize("name", ["tiny.toml", "synthetic.toml", "synthetic-long.toml", "nuscenes-r50.toml"])
+SHIPPED = ["tiny.toml", "synthetic.toml", "synthetic-long.toml", "nuscenes-r50.toml", "nuscenes-mini.toml"]
+
+
+@pytest.mark.parametrize("name", SHIPPED)
 def test_shipped_configs_load_and_round_trip(name, tmp_path):
     cfg = load_config(CONFIGS / name)
     again = load_config(_write(tmp_path, config_to_toml(cfg)))
@@ -88,7 +91,7 @@ def test_a_section_keeps_its_own_defaults_for_keys_left_out(tmp_path):
 
 
 # ----------------------------------------------------------------------------- shipped configs, schedules, --set
-@pytest.mark.parametrize("name", ["tiny.toml", "synthetic.toml", "synthetic-long.toml", "nuscenes-r50.toml"])
+@pytest.mark.parametrize("name", SHIPPED)
 def test_shipped_configs_spell_out_every_key(name):
     raw = tomllib.loads((CONFIGS / name).read_text())
     assert raw == config_to_dict(load_config(CONFIGS / name))

@@ -9,6 +9,8 @@ import torch
 from conftest import wrap_angle
 from oracles import cell_index
 from pipelines.core import geometry as g
+from pipelines.core.config import DecodeConfig
+from pipelines.core.contract import StageError
 from pipelines.core.vocabulary import CLASS_INDEX, DETECTION_CLASSES, TASK_GROUPS
 from pipelines.data.augment import augment_bev, augment_boxes, bev_augment_matrix
 from pipelines.evaluation.decode import (
@@ -168,7 +170,8 @@ def test_decode_inverts_targets_and_goes_global():
     boxes["size"][:, :2] = rng.uniform(0.4, 6.0, (len(xy), 2))
     boxes["velocity"][::3] = [0.1, 0.05]
     other = _random_boxes(1, 9, spread=10)
-    out = decode(_perfect_preds(build_targets([boxes, other], GRID), GRID), GRID)
+    peaks_only = DecodeConfig(max_pool=True)  # the perfect maps' Gaussian shoulders are not boxes here
+    out = decode(_perfect_preds(build_targets([boxes, other], GRID), GRID), GRID, peaks_only)
     assert len(out) == 2 and len(out[1]["score"]) == 1
     got, want = _sort({k: v.numpy() for k, v in out[0].items()}), _sort(boxes)
     assert len(got["score"]) == len(xy) and (got["score"] > 0.99).all()
@@ -220,25 +223,71 @@ def _random_preds(b, h, w, seed, scale=3.0):
              **{name: torch.randn(b, n, h, w, generator=gen) * 0.5 for name, n in HEADS}} for t in TASK_GROUPS]
 
 
-def test_score_threshold_and_500_cap():
+NO_NMS = {"nms_iou": (2.0,) * 6, "circle_radius": (0.0,) * 6, "post_max_size": 10_000}
+
+
+@pytest.mark.parametrize("max_pool", [False, True])
+def test_score_threshold_and_500_cap(max_pool):
     grid = g.BevGrid(-25.6, 25.6, -25.6, 25.6, 0.8)
     preds = _random_preds(2, 64, 64, 0)
-    out = decode(preds, grid, nms_iou=2.0, nms_radius=(None,) * 6, post_max_size=10_000)  # no NMS
+    out = decode(preds, grid, DecodeConfig(max_pool=max_pool, **NO_NMS))
     for b, res in enumerate(out):
-        assert len(res["score"]) == 500 and (res["score"] >= 0.1).all()
+        assert len(res["score"]) == 500 and (res["score"] > 0.1).all()
         assert (res["score"][:-1] >= res["score"][1:]).all()
-        # the 500 best of every task's (<= topk) peaks, all tasks pooled
+        # the 500 best of every task's (<= topk) scores (only its 3x3 peaks with max_pool), all tasks pooled
         pooled = []
         for p in preds:
             prob = torch.sigmoid(p["heatmap"][b:b + 1])
-            peak = prob * (torch.nn.functional.max_pool2d(prob, 3, 1, 1) == prob)
-            pooled.append(peak.flatten().topk(500).values)
+            if max_pool:
+                prob = prob * (torch.nn.functional.max_pool2d(prob, 3, 1, 1) == prob)
+            pooled.append(prob.flatten().topk(500).values)
         best = torch.cat(pooled).sort(descending=True).values[:500]
         np.testing.assert_allclose(res["score"].numpy(), best.double().numpy(), rtol=1e-6)
     default = decode(preds, grid)
     assert all(len(r["score"]) <= 6 * 83 for r in default)
     cold = [{**p, "heatmap": torch.full_like(p["heatmap"], -2.2)} for p in preds]  # sigmoid 0.0998 < 0.1
     assert all(len(r["score"]) == 0 for r in decode(cold, grid))
+
+
+def _pair_maps(task: int, cls: int, size: float, gap_cells: int = 1) -> list[dict]:
+    """Maps with two boxes of task ``task``, class ``cls`` (within the task), ``size`` m square, ``gap_cells`` apart
+    along x on a 0.8 m grid (scores 0.9 and 0.8), nothing else."""
+    h = w = 32
+    preds = []
+    for i, t in enumerate(TASK_GROUPS):
+        p = {"heatmap": torch.full((1, len(t), h, w), -9.0), **{n: torch.zeros(1, c, h, w) for n, c in HEADS}}
+        p["dim"][:] = float(np.log(size))
+        p["rot"][:, 1] = 1.0  # cos = 1: yaw 0
+        if i == task:
+            p["heatmap"][0, cls, 16, 16], p["heatmap"][0, cls, 16, 16 + gap_cells] = 2.197, 1.386
+        preds.append(p)
+    return preds
+
+
+def test_scale_nms_and_per_task_iou_follow_the_reference():
+    grid = g.BevGrid(-12.8, 12.8, -12.8, 12.8, 0.8)
+    ped, cone = TASK_GROUPS.index(("pedestrian", "traffic_cone")), 1
+    # two 0.6 m pedestrians 0.8 m apart do not overlap; scaled x4.5 (2.7 m) their IoU is 0.54 > 0.5: one is left
+    unscaled = DecodeConfig(nms_scale=tuple((1.0,) * len(t) for t in TASK_GROUPS))
+    assert len(decode(_pair_maps(ped, 0, 0.6), grid, unscaled)[0]["score"]) == 2
+    assert len(decode(_pair_maps(ped, 0, 0.6), grid)[0]["score"]) == 1
+    # traffic cones (x9.0) 2 cells apart: 5.4 m squares 1.6 m apart, IoU 0.54 > 0.5
+    assert len(decode(_pair_maps(ped, cone, 0.6, gap_cells=2), grid)[0]["score"]) == 1
+    # cars (x1.0) of 2 m, 0.8 m apart: IoU 0.43 > 0.2, one left; with the pedestrian task's 0.5 both would stay
+    car = TASK_GROUPS.index(("car",))
+    assert len(decode(_pair_maps(car, 0, 2.0), grid)[0]["score"]) == 1
+    assert len(decode(_pair_maps(car, 0, 2.0), grid, DecodeConfig(nms_iou=(0.5,) * 6))[0]["score"]) == 2
+    # barriers: circle NMS, 1 m: 0.8 m apart -> one; 2 cells (1.6 m) apart -> both
+    barrier = TASK_GROUPS.index(("barrier",))
+    assert len(decode(_pair_maps(barrier, 0, 0.5), grid)[0]["score"]) == 1
+    assert len(decode(_pair_maps(barrier, 0, 0.5, gap_cells=2), grid)[0]["score"]) == 2
+
+
+def test_decode_config_needs_one_value_per_task_and_class():
+    with pytest.raises(StageError, match=r"\[decode\] nms_iou: one value per task group \(6\), got 2"):
+        DecodeConfig(nms_iou=(0.2, 0.5))
+    with pytest.raises(StageError, match=r"nms_scale: one factor per class of each task group \[1, 2, 2, 1, 2, 2\]"):
+        DecodeConfig(nms_scale=((1.0,),) * 6)
 
 
 # ----------------------------------------------------------------------------- IoU and NMS

@@ -1,0 +1,164 @@
+"""The two graphs a deployment runs (``sfcli export`` writes them to ONNX), as torch modules over the trained ones.
+
+- :class:`FrameGraph`, once per keyframe: the six images, their calibration, the previous keyframe's matching
+  features and the frame's splat plan -> the frame's BEV map after the per-frame BEV layers and this frame's
+  matching features (kept by the host for the next keyframe).
+- :class:`FusionGraph`, once per keyframe: the current map and the T kept maps, already warped into the current
+  frame, with their ages -> the raw CenterPoint maps (decoded by the host).
+
+They run the trained modules themselves (backbone, neck, depth net, stereo neck and cost head, BEV layers, fusion,
+BEV encoder, head) and differ from :class:`~pipelines.inference.streaming.StreamingDetector`'s torch path only where a
+static graph needs it: the stereo correlation samples every (point, previous camera) pair and masks the unseen ones
+(:func:`~pipelines.model.stereo.dense_stereo_correlation`), the splat is two scatter-adds over the host's plan
+(:func:`~pipelines.model.splat.splat_scatter`), and the Gaussian top-k is written without in-place buffers.
+
+What depends on the calibration only, and needs a matrix inverse or a sort of the frustum, is computed by the host
+(:mod:`pipelines.inference.onnx_runtime`): the splat plan (it changes only with the calibration, so the host
+caches it), the stereo pixel rays ``K^-1 A^-1 [u, v, 1]`` (ONNX has no matrix inverse), the previous cameras'
+projections and the ``cam_curr -> cam_prev`` transforms (products of 4 x 4 poses in float64, as the torch path
+computes them).
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from pipelines.core.geometry import BevGrid
+from pipelines.model.bev import FrameBevLayers
+from pipelines.model.depthnet import DepthEncoder, camera_params
+from pipelines.model.fusion import FusionDetector
+from pipelines.model.splat import SplatPlan, splat_scatter
+from pipelines.model.stereo import LOG_FLOOR, TemporalStereo, dense_stereo_correlation, hypotheses_to_bins, log_damping
+
+PLAN_INPUTS = ("point_depth", "point_pair", "pair_cell", "pair_pixel")
+STEREO_INPUTS = ("stereo_rays", "prev_match", "prev_proj", "curr2prev", "self_match")
+CAMERA_INPUTS = ("images", "intrinsics", "sensor2ego", "ida")
+
+
+# ----------------------------------------------------------------------------- stereo, graph form
+def gaussian_topk_static(log_probs: Tensor, damping: Tensor, k: int) -> Tensor:
+    """:func:`~pipelines.model.stereo.gaussian_topk` without in-place buffers: ``[M, D, h, w]`` log-probs and the
+    ``[D, D]`` damping table -> ``[M, k, h, w]`` picked bins (int64), in pick order."""
+    lp = log_probs.float().clamp(min=LOG_FLOOR).permute(0, 2, 3, 1)  # M x h x w x D
+    picks = []
+    for _ in range(k):
+        pick = lp.argmax(-1)
+        lp = lp + damping[pick]
+        picks.append(pick)
+    return torch.stack(picks, 1)
+
+
+class StereoGraph(nn.Module):
+    """:class:`~pipelines.model.stereo.TemporalStereo`'s forward with the host's geometry as inputs."""
+
+    def __init__(self, stereo: TemporalStereo):
+        super().__init__()
+        if stereo.uniform:
+            raise ValueError("export: uniform stereo hypotheses (an ablation setting) are not exported")
+        self.stereo = stereo
+        self.register_buffer("damping", log_damping(stereo.depths.numel(), stereo.sigma, stereo.depths.device).float())
+
+    def hypotheses(self, mono_logits: Tensor, size: tuple[int, int]) -> Tensor:
+        """Mono logits ``[B, N, D, h16, w16]`` -> ascending hypothesis bins ``[B, N, k, h4, w4]``."""
+        b, n = mono_logits.shape[:2]
+        probs = mono_logits.flatten(0, 1).float().softmax(1)
+        probs = F.interpolate(probs, size=size, mode="bilinear", align_corners=False)  # M x D x h4 x w4
+        idx = gaussian_topk_static(probs.clamp(min=1e-30).log(), self.damping, self.stereo.k)
+        return idx.sort(dim=1).values.view(b, n, self.stereo.k, *size)
+
+    def forward(self, mono_logits: Tensor, curr: Tensor, prev: Tensor, rays: Tensor, prev_proj: Tensor,
+                curr2prev: Tensor) -> Tensor:
+        """Stereo-refined depth logits ``[B, N, D, h16, w16]`` (see :meth:`TemporalStereo.forward`)."""
+        b, n, d, h16, w16 = mono_logits.shape
+        h4, w4 = curr.shape[-2:]
+        idx = self.hypotheses(mono_logits, (h4, w4))  # B x N x k x h4 x w4
+        corr = dense_stereo_correlation(curr, prev, self.stereo.depths[idx], rays, prev_proj, curr2prev,
+                                        groups=self.stereo.groups)  # B x N x G x k x h4 x w4
+        scores = self.stereo.head(corr.flatten(0, 1)).view(b, n, self.stereo.k, h4, w4)
+        cost = hypotheses_to_bins(idx, scores, d)  # B x N x D x h4 x w4
+        cost = F.avg_pool2d(cost.flatten(0, 1), (h4 // h16, w4 // w16)).view(b, n, d, h16, w16)
+        return mono_logits + cost
+
+
+# ----------------------------------------------------------------------------- the graphs
+class FrameGraph(nn.Module):
+    """Per-keyframe graph: encoder (+ stereo) -> float16-rounded depth and context -> splat -> BEV layers.
+
+    Rounds context and depth probabilities to float16 where ``features.zarr`` stores them, as the torch path does.
+    Inputs are :data:`CAMERA_INPUTS`, then :data:`STEREO_INPUTS` (only with stereo), then :data:`PLAN_INPUTS`;
+    outputs ``bev [1, C, ny, nx]`` and, with stereo, ``match [1, N, C_match, H/4, W/4]``.
+    """
+
+    def __init__(self, encoder: DepthEncoder, layers: FrameBevLayers, grid: BevGrid):
+        super().__init__()
+        self.encoder, self.layers, self.grid = encoder.eval(), layers.eval(), grid
+        self.stereo = StereoGraph(encoder.stereo) if encoder.stereo is not None else None
+
+    @property
+    def input_names(self) -> tuple[str, ...]:
+        return CAMERA_INPUTS + (STEREO_INPUTS if self.stereo is not None else ()) + PLAN_INPUTS
+
+    @property
+    def output_names(self) -> tuple[str, ...]:
+        return ("bev", "match") if self.stereo is not None else ("bev",)
+
+    def forward(self, *inputs: Tensor) -> tuple[Tensor, ...]:
+        named = dict(zip(self.input_names, inputs))
+        depth, context, match = self.encode(named)
+        probs = depth.softmax(2).half().float()  # 1 x N x D x h x w, as features.zarr stores it
+        bev = splat_scatter(probs, context.half().float(), *(named[k] for k in PLAN_INPUTS),
+                            bev_shape=(1, self.grid.ny, self.grid.nx))  # 1 x C x ny x nx
+        return (self.layers(bev),) + ((match,) if match is not None else ())
+
+    def encode(self, x: dict[str, Tensor]) -> tuple[Tensor, Tensor, Tensor | None]:
+        """Depth logits ``[1, N, D, h, w]``, context ``[1, N, C, h, w]`` and matching features (None without stereo)."""
+        images = x["images"]
+        b, n = images.shape[:2]
+        enc = self.encoder
+        feats = enc.backbone(images.flatten(0, 1))
+        params = camera_params(x["intrinsics"], x["sensor2ego"], x["ida"]).flatten(0, 1)
+        depth, context = enc.depthnet(enc.neck(feats), params)
+        depth, context = depth.view(b, n, *depth.shape[1:]), context.view(b, n, *context.shape[1:])
+        if self.stereo is None:
+            return depth, context, None
+        match = enc.stereo.features(feats)
+        match = match.view(b, n, *match.shape[1:])  # 1 x N x C_match x h4 x w4
+        prev = torch.where(x["self_match"].view(1, 1, 1, 1, 1) > 0, match, x["prev_match"])
+        depth = self.stereo(depth, match, prev, x["stereo_rays"], x["prev_proj"], x["curr2prev"])
+        return depth, context, match
+
+
+class FusionGraph(nn.Module):
+    """Per-keyframe graph: ``volume [1, T+1, C, H, W]`` (warped maps) and ``ages [1, T+1]`` -> the head's maps, one
+    output per task and map (:meth:`output_names`: ``task<i>.<map>``)."""
+
+    def __init__(self, fusion: FusionDetector):
+        super().__init__()
+        self.fusion = fusion.eval()
+        self.names = [(i, name) for i, head in enumerate(fusion.head.task_heads) for name in head.branches]
+
+    @property
+    def output_names(self) -> tuple[str, ...]:
+        return tuple(f"task{i}.{name}" for i, name in self.names)
+
+    def forward(self, volume: Tensor, ages: Tensor) -> tuple[Tensor, ...]:
+        maps = self.fusion({"volume": volume, "ages": ages})
+        return tuple(maps[i][name] for i, name in self.names)
+
+
+def task_maps(outputs: dict[str, np.ndarray | Tensor], tasks: int) -> list[dict[str, Tensor]]:
+    """:class:`FusionGraph` outputs by name -> the head's per-task dicts of ``[1, n, H, W]`` tensors (for decode)."""
+    maps: list[dict[str, Tensor]] = [{} for _ in range(tasks)]
+    for key, value in outputs.items():
+        task, name = key.split(".", 1)
+        maps[int(task[len("task"):])][name] = torch.as_tensor(np.asarray(value))
+    return maps
+
+
+# ----------------------------------------------------------------------------- what the host computes
+def plan_inputs(plan: SplatPlan) -> dict[str, np.ndarray]:
+    """A frame's :class:`SplatPlan` as :data:`PLAN_INPUTS` (int64)."""
+    tensors = (plan.point_depth, plan.point_pair, plan.rows, plan.col)
+    return {k: t.cpu().numpy().astype(np.int64) for k, t in zip(PLAN_INPUTS, tensors)}
