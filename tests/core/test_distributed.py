@@ -50,6 +50,16 @@ def run_cli(*args: str, ranks: int = 1, env: dict | None = None) -> subprocess.C
     return proc
 
 
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """This module's in-process runs use one thread, as every process run_cli starts does (OMP_NUM_THREADS=1):
+    another thread count splits the convolutions' sums otherwise and may change a last bit."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 # Not the shared tiny world: DDP needs 3 training scenes (two ranks of whole scenes) and float64 for exact equality.
 @pytest.fixture(scope="module")
 def w(tmp_path_factory) -> dict:
