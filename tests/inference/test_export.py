@@ -114,14 +114,18 @@ def test_a_manifest_of_another_history_length_is_refused(exported, tiny_pipeline
 def test_a_manifest_of_another_grid_is_refused(exported, tiny_pipeline, tmp_path):
     grid = json.loads((exported / "manifest.json").read_text())["grid"]
     folder = edited_copy(exported, tmp_path, grid={**grid, "cell": grid["cell"] * 2})
-    one_line_error(detect_onnx(tiny_pipeline, folder, tmp_path), "(32, 32)", "(64, 64)")
+    line = one_line_error(detect_onnx(tiny_pipeline, folder, tmp_path), "(32, 32)", "(64, 64)")
+    assert line.startswith("error:") and "manifest grid (32, 32)" in line
+    assert not (tmp_path / "detect").exists()
 
 
 def test_graphs_of_another_encoder_are_refused(exported, tiny_pipeline, tmp_path):
     other = tmp_path / "other-encoder.pt"
     save_checkpoint(other, {**load_checkpoint(tiny_pipeline.encoder), "fingerprint": "another-encoder"})
     result = detect_onnx(tiny_pipeline, exported, tmp_path, "--checkpoint", str(other))
-    one_line_error(result, "another-encoder", "exported from encoder")
+    line = one_line_error(result, "another-encoder", "exported from encoder")
+    assert load_checkpoint(tiny_pipeline.encoder)["fingerprint"] in line  # names the one exported from
+    assert not (tmp_path / "detect").exists()
 
 
 def test_export_refuses_a_fusion_checkpoint_of_another_encoder(tiny_pipeline, tmp_path):
