@@ -352,6 +352,9 @@ def demo(
                                             "world (recipe: configs/nuscenes-mini.toml unless --config)."),
     version: str = typer.Option("v1.0-mini", help="With --dataroot: the table version (trains on its *train "
                                 "split, evaluates on its *val split)."),
+    budget: Optional[str] = typer.Option(None, help="Wall-clock budget (15m, 900s, 1h) the training phases are "
+                                         "sized to on this machine, or none for the recipe's steps. Default: 15m "
+                                         "for the demo schedule, none for --schedule long, --config, --dataroot."),
     debug: bool = DebugOpt,
     quiet: bool = QuietOpt,
 ) -> None:
@@ -360,7 +363,8 @@ def demo(
 
     dataset = stage.Dataset(dataroot, version) if dataroot is not None else None
     cfg = stage.choose_config(schedule, config, dataset)
-    stage.demo(workdir, apply_overrides(cfg, set_ or ()), quiet=quiet, dataset=dataset)
+    budget_s = stage.budget_for(budget, schedule, config, dataset)
+    stage.demo(workdir, apply_overrides(cfg, set_ or ()), quiet=quiet, dataset=dataset, budget_s=budget_s)
 
 
 def main() -> None:

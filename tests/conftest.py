@@ -11,6 +11,7 @@ the shared folder was added, changed or removed.
 from __future__ import annotations
 
 import dataclasses
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -25,6 +26,19 @@ from pipelines.core.config import Config, config_to_toml, load_config
 from pipelines.core.geometry import BevGrid
 from pipelines.stages.demo import Workdir, detector_steps, run_steps, upstream_steps
 
+
+def _share_the_cores() -> None:
+    """Under pytest-xdist (pyproject's addopts) the workers share the cores: each worker, and every process it starts
+    (``OMP_NUM_THREADS`` is inherited), computes on ``cores // workers`` threads. Oversubscribed OpenMP threads spin
+    against each other: with 2 workers of 2 threads on 2 cores a tiny phase 2 ran 3-4x slower than alone."""
+    workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+    if workers > 1:
+        threads = max(1, (os.cpu_count() or 1) // workers)
+        os.environ["OMP_NUM_THREADS"] = str(threads)
+        torch.set_num_threads(threads)
+
+
+_share_the_cores()
 REPO = Path(__file__).resolve().parents[1]
 TINY_TOML = REPO / "configs" / "tiny.toml"
 FRAMES = 2  # history frames of the shared costvolume and fusion checkpoint

@@ -93,7 +93,8 @@ class TrainConfig:
     checkpoint_every: int = 50
     depth_weight: float = 3.0           # BCE depth loss weight (phase 1)
     velocity_weight: float = 1.0        # velocity channels of the L1 regression loss
-    ema: float = 0.0                    # EMA decay of the weights (0: off)
+    ema: float = 0.0                    # EMA decay of the weights (0: off; the reference: 0.999, its momentum
+                                        # 0.001); eval, detect, features and costvolume load the averaged weights
     precision: Literal["auto", "float32", "float64", "bfloat16"] = "auto"  # auto: bfloat16 where the device has it
                                         # natively, else float32; float64: exactness checks (DDP vs one process);
                                         # bfloat16: autocast (pipelines/core/precision.py)
@@ -104,6 +105,8 @@ class TrainConfig:
     lr_schedule: Literal["constant", "cosine"] = "constant"  # constant: the paper's; cosine: decay to 0 at the last
                                         # step (a deviation for short CPU schedules, README)
     warmup_steps: int = 0               # linear warm-up from 0 over this many steps (either schedule)
+    ema_warmup: int = 0                 # > 0: the EMA's exponential warm-up in steps (the reference's
+                                        # ExpMomentumEMA: 2000); 0: a constant decay from the first step
 
 
 @dataclass(frozen=True)

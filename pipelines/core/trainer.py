@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterator
@@ -59,22 +60,47 @@ class TrainPlan:
     channels_last: bool = False     # 2D convolution weights channels_last
     lr_schedule: str = "constant"   # "constant" or "cosine" (to 0 at plan.steps)
     warmup_steps: int = 0           # linear warm-up over the first steps
+    ema_warmup: int = 0             # > 0: the EMA's exponential warm-up (Ema), in steps
 
 
 class Ema:
-    """Exponential moving average of a model's floating-point state (``decay`` per step; 0 disables)."""
+    """Exponential moving average of a model's floating-point state (``decay`` per step; 0 disables).
 
-    def __init__(self, model: torch.nn.Module, decay: float) -> None:
-        self.decay = decay
+    With ``warmup`` > 0 the weight on the new state starts near 1 and decays exponentially to ``1 - decay``:
+    ``momentum(step) = decay * exp(-(step + 1) / warmup) + (1 - decay)`` (the reference's ExpMomentumEMA with
+    momentum ``1 - decay`` and ``total_iter = warmup``), so the average does not drag the random init along.
+    """
+
+    def __init__(self, model: torch.nn.Module, decay: float, warmup: int = 0) -> None:
+        self.decay, self.warmup = decay, warmup
         self.state = {k: v.detach().clone() for k, v in model.state_dict().items()} if decay > 0 else {}
 
+    def momentum(self, step: int) -> float:
+        """The weight on the new state after optimiser step ``step`` (0-based)."""
+        m = 1.0 - self.decay
+        return self.decay * math.exp(-(step + 1) / self.warmup) + m if self.warmup > 0 else m
+
     @torch.no_grad()
-    def update(self, model: torch.nn.Module) -> None:
+    def update(self, model: torch.nn.Module, step: int) -> None:
+        momentum = self.momentum(step)
         for k, v in model.state_dict().items() if self.decay > 0 else ():
             if v.dtype.is_floating_point:
-                self.state[k].mul_(self.decay).add_(v.detach(), alpha=1 - self.decay)
+                self.state[k].mul_(1.0 - momentum).add_(v.detach(), alpha=momentum)
             else:
                 self.state[k].copy_(v)
+
+    @contextmanager
+    def applied(self, model: torch.nn.Module) -> Iterator[torch.nn.Module]:
+        """``model`` with the averaged state loaded (what ``eval`` and ``detect`` load), restored afterwards."""
+        if self.decay <= 0:
+            yield model
+            return
+        own = {k: v.detach().clone() for k, v in model.state_dict().items()}
+        model.load_state_dict(self.state)
+        try:
+            yield model
+        finally:
+            model.load_state_dict(own)
 
 
 def batch_order(num_items: int, batch_size: int, seed: int, epoch: int) -> list[np.ndarray]:
@@ -235,7 +261,7 @@ def fit(model: torch.nn.Module, dataset: torch.utils.data.Dataset, collate: Call
     if plan.channels_last:
         convolutions_channels_last(model)
     opt = make_optimizer(model, plan)
-    ema = Ema(model, plan.ema)
+    ema = Ema(model, plan.ema, plan.ema_warmup)
     start = _restore(model, opt, ema, out, resume)
     trained = _Ddp(model, device_ids=[device] if device.type == "cuda" else None) if ranks.size > 1 else model
     s = _Session(model, trained, opt, ema, plan, out, meta, ranks, device, dtype, scorer)
@@ -266,7 +292,7 @@ def _steps(s: _Session, loader, loss_fn: LossFn, start: int, run: StageRun) -> d
                 _, logged, gnorm = train_step(s.trained, s.opt, cast_batch(batch, s.device, s.dtype), loss_fn, s.plan)
             except StageError as e:
                 raise StageError(f"{s.out}: {e} (step {step})") from None
-            s.ema.update(s.model)
+            s.ema.update(s.model, step)
         n = s.ranks.size * s.plan.batch_size * (step + 1 - start)
         last = {"step": step + 1, **logged, "grad_norm": gnorm, "lr": s.opt.param_groups[0]["lr"],
                 "samples_per_s": n / max(time.perf_counter() - t0, 1e-9)}
@@ -287,8 +313,8 @@ def _held_out(s: _Session, step: int, run: StageRun) -> None:
     due = s.plan.eval_every > 0 and (step % s.plan.eval_every == 0 or step == s.plan.steps)
     if s.scorer is None or not due:
         return
-    with run.phase("held-out eval"):
-        scores = s.scorer(s.model)
+    with run.phase("held-out eval"), s.ema.applied(s.model) as model:
+        scores = s.scorer(model)
     s.model.train()
     _append_log(s.log_path, {"step": step, "eval": scores}, True)
     run.say(f"step {step}: held-out " + ", ".join(f"{k} {v:.4f}" for k, v in scores.items() if k in HELD_OUT_KEYS))

@@ -82,7 +82,13 @@ def load_fusion_checkpoint(path: Path) -> dict:
 def fusion_model(ckpt: dict, device: torch.device) -> FusionDetector:
     """The phase-2 model of a loaded fusion checkpoint (T from the checkpoint; eval mode, on ``device``)."""
     model = FusionDetector(stored_config(ckpt["config"]), int(ckpt["frames"]))
-    model.load_state_dict(trained_weights(ckpt))
+    try:
+        model.load_state_dict(trained_weights(ckpt))
+    except RuntimeError as e:
+        first = next((ln.strip() for ln in str(e).splitlines() if "size mismatch" in ln or "Missing" in ln), "")
+        raise StageError(f"phase-2 checkpoint: its weights do not fit this version's FusionDetector ({first}); one "
+                         f"from before the residual history fusion (docs/DESIGN.md 3.2) needs phase 2 retrained: "
+                         f"`{FUSION_RERUN}`") from None
     return model.to(device).eval()
 
 

@@ -16,23 +16,28 @@ from pipelines.model.layers import conv_bn_relu, rename_legacy_keys
 
 
 class HistoryFusion(nn.Module):
-    """[current, T previous] maps + their ages -> one fused map (SOLOFusion's long-term fusion).
+    """[current, T previous] maps + their ages -> the current map plus what the history adds (SOLOFusion's
+    long-term fusion, as a residual).
 
-    Each frame gets its age in seconds as an extra channel, a shared 1x1 conv (C+1 -> C), then a 1x1 conv over
-    the (T+1) C stacked channels -> 2C.
+    Each frame gets its age in seconds as an extra channel and a shared 1x1 conv (C+1 -> C, BN, ReLU); a 1x1 conv
+    over the (T+1) C stacked channels (-> C) is the history's correction, added to the current map. That conv
+    starts at zero, so an untrained fusion passes the current map through: with the BEV encoder and head copied from
+    phase 1, phase 2 at step 0 is phase 1's single-frame detector (docs/DESIGN.md 3.2). Every one of its weights has
+    a gradient from the first step (no normalisation or ReLU after it), so the correction grows at once.
     """
 
     def __init__(self, channels: int, frames: int):
         super().__init__()
         self.per_frame = conv_bn_relu(channels + 1, channels, kernel=1)
-        self.fuse = conv_bn_relu((frames + 1) * channels, 2 * channels, kernel=1)
+        self.fuse = nn.Conv2d((frames + 1) * channels, channels, 1, bias=False)
+        nn.init.zeros_(self.fuse.weight)
 
     def forward(self, volume: Tensor, ages: Tensor) -> Tensor:
-        """volume ``B x (T+1) x C x H x W``, ages ``B x (T+1)`` seconds -> ``B x 2C x H x W``."""
+        """volume ``B x (T+1) x C x H x W``, ages ``B x (T+1)`` seconds -> ``B x C x H x W``."""
         b, f, c, h, w = volume.shape
         age = ages.to(volume.dtype)[:, :, None, None, None].expand(b, f, 1, h, w)
         x = self.per_frame(torch.cat([volume, age], 2).flatten(0, 1))  # (B F) x C x H x W
-        return self.fuse(x.view(b, f * c, h, w))
+        return volume[:, 0] + self.fuse(x.view(b, f * c, h, w))
 
 
 class FusionDetector(nn.Module):
@@ -43,7 +48,7 @@ class FusionDetector(nn.Module):
         m = cfg.model
         self.cfg, self.grid, self.frames = cfg, cfg.grid, frames
         self.fusion = HistoryFusion(m.context_channels, frames)
-        self.bev_encoder = BevEncoder(2 * m.context_channels, widths=tuple(m.bev_widths), out_ch=m.bev_out_channels)
+        self.bev_encoder = BevEncoder(m.context_channels, widths=tuple(m.bev_widths), out_ch=m.bev_out_channels)
         self.head = CenterPointHead(m.bev_out_channels, share_ch=m.head_channels, head_ch=m.head_channels)
 
     def forward(self, batch: dict) -> list[dict[str, Tensor]]:

@@ -17,10 +17,12 @@ from typing import Callable
 from pipelines.core import stores
 from pipelines.core.config import Config, load_config, shipped_config
 from pipelines.core.contract import StageError, StageRun
-from pipelines.stages.common import checkpoint_state
+from pipelines.model.checkpoints import load_encoder_checkpoint
+from pipelines.stages.budget import DEMO_BUDGET_S, Budget, parse_budget
+from pipelines.stages.common import checkpoint_state, pick_device
 from pipelines.stages.costvolume import costvolume
 from pipelines.stages.evaluate import evaluate
-from pipelines.stages.features import features
+from pipelines.stages.features import features, frame_seconds
 from pipelines.stages.ingest import ingest, require_version
 from pipelines.stages.synth import synth, synth_state
 from pipelines.stages.train import train_encoder, train_fusion
@@ -98,29 +100,76 @@ def source_steps(w: Workdir, cfg: Config, dataset: Dataset | None) -> list[Step]
                                resume=res, run=r))]
 
 
-def upstream_steps(w: Workdir, cfg: Config, dataset: Dataset | None = None) -> list[Step]:
+def budget_for(text: str | None, schedule: str | None, config: Path | None, dataset: Dataset | None) -> float | None:
+    """``--budget``'s seconds: as given, else 15 min for the demo schedule and none for a fixed recipe (``--schedule
+    long``, ``--config``, ``--dataroot``)."""
+    if text is not None:
+        return parse_budget(text)
+    return DEMO_BUDGET_S if schedule in (None, "demo") and config is None and dataset is None else None
+
+
+def budgeted(cfg: Config, budget: Budget | None, section: str, resume: bool, run: StageRun,
+             plan: Callable[[Config, StageRun], Config]) -> Config:
+    """``cfg`` with ``section``'s steps from ``plan`` under a budget; unchanged without one, or when resuming a
+    phase the budget did not size (it keeps the steps it started with)."""
+    if budget is None:
+        return cfg
+    if resume and section not in budget.chosen:
+        run.say(f"budget: resuming {section} with the recipe's steps it started with")
+        return cfg
+    return plan(cfg, run)
+
+
+def probe_run() -> StageRun:
+    return StageRun("budget probe", True)
+
+
+def encoder_config(w: Workdir, cfg: Config, budget: Budget | None, r: StageRun, res: bool) -> Config:
+    """Phase 1's config: the recipe's, or sized to ``budget`` by a probe of phase 1 on this machine."""
+    def train(c: Config, out: Path) -> dict:
+        return train_encoder(w.ingest, out, c, split=None, overwrite=True, resume=False, device="auto",
+                             run=probe_run())
+
+    def frame(ckpt: Path, out: Path) -> float:
+        return frame_seconds(w.ingest, load_encoder_checkpoint(ckpt), str(out), device=pick_device("auto", 0))
+
+    return budgeted(cfg, budget, "train_encoder", res, r,
+                    lambda c, run: budget.phase1(c, w.ingest, train, frame, run))
+
+
+def upstream_steps(w: Workdir, cfg: Config, dataset: Dataset | None = None, budget: Budget | None = None) -> list[Step]:
     """synth and ingest (or ingest of ``dataset``), phase 1 and features: what every detector of a work directory
-    shares."""
+    shares. Under ``budget`` phase 1's steps are sized to it."""
     return source_steps(w, cfg, dataset) + [
         ("train-encoder", lambda: checkpoint_state(w.encoder),
-         lambda r, res: train_encoder(w.ingest, w.encoder, cfg, split=None, overwrite=False, resume=res,
-                                      device="auto", run=r)),
+         lambda r, res: train_encoder(w.ingest, w.encoder, encoder_config(w, cfg, budget, r, res), split=None,
+                                      overwrite=False, resume=res, device="auto", run=r)),
         ("features", lambda: stores.state(w.features),
          lambda r, res: features(w.ingest, w.encoder, w.features, report=False, overwrite=False, resume=res,
                                  device="auto", run=r)),
     ]
 
 
-def detector_steps(w: Workdir, cfg: Config, frames: int, fusion: Path) -> list[Step]:
-    """costvolume over ``frames`` history frames and phase 2 into ``fusion``."""
+def fusion_config(w: Workdir, cfg: Config, frames: int, budget: Budget | None, r: StageRun, res: bool) -> Config:
+    """Phase 2's config: the recipe's, or sized to ``budget`` by a probe of phase 2 on this machine."""
+    def train(c: Config, out: Path) -> dict:
+        return train_fusion(w.costvolume(frames), w.ingest, out, init=w.encoder, cfg=c, split=None, overwrite=True,
+                            resume=False, device="auto", run=probe_run())
+
+    return budgeted(cfg, budget, "train", res, r, lambda c, run: budget.phase2(c, w.ingest, train, run))
+
+
+def detector_steps(w: Workdir, cfg: Config, frames: int, fusion: Path, budget: Budget | None = None) -> list[Step]:
+    """costvolume over ``frames`` history frames and phase 2 into ``fusion`` (its steps sized to ``budget``)."""
     cv = w.costvolume(frames)
     return [
         ("costvolume", lambda: stores.state(cv),
          lambda r, res: costvolume(w.features, w.ingest, w.encoder, frames, cv, overwrite=False, resume=res,
                                    device="auto", run=r)),
         ("train", lambda: checkpoint_state(fusion),
-         lambda r, res: train_fusion(cv, w.ingest, fusion, init=w.encoder, cfg=cfg, split=None, overwrite=False,
-                                     resume=res, device="auto", run=r)),
+         lambda r, res: train_fusion(cv, w.ingest, fusion, init=w.encoder,
+                                     cfg=fusion_config(w, cfg, frames, budget, r, res), split=None,
+                                     overwrite=False, resume=res, device="auto", run=r)),
     ]
 
 
@@ -143,15 +192,24 @@ def evaluate_fusion(w: Workdir, frames: int, fusion: Path, out: Path, quiet: boo
                     submission=None, device="auto", run=StageRun("eval", quiet), overwrite=True)
 
 
-def demo(workdir: Path, cfg: Config, quiet: bool = False, frames: int = 16, dataset: Dataset | None = None) -> dict:
+def demo(workdir: Path, cfg: Config, quiet: bool = False, frames: int = 16, dataset: Dataset | None = None, *,
+         budget_s: float | None = None) -> dict:
     """``sfcli demo``: every stage on ``cfg``, reusing stages already complete in ``workdir``; with ``dataset`` on
-    that nuScenes copy (trained on its ``*train`` split, evaluated on its ``*val`` split) instead of synth's world."""
+    that nuScenes copy (trained on its ``*train`` split, evaluated on its ``*val`` split) instead of synth's world;
+    with ``budget_s`` both training phases sized to finish within that many seconds (``budget.json``)."""
     if dataset is not None:
         require_version(dataset.root, dataset.version)
     w = Workdir(Path(workdir), Path(workdir))
+    w.root.mkdir(parents=True, exist_ok=True)
+    budget = Budget(budget_s, w.root / "budget.json") if budget_s is not None else None
     fusion = w.root / "fusion.pt"
-    summaries = run_steps(upstream_steps(w, cfg, dataset) + detector_steps(w, cfg, frames, fusion), quiet)
+    steps = upstream_steps(w, cfg, dataset, budget) + detector_steps(w, cfg, frames, fusion, budget)
+    summaries = run_steps(steps, quiet)
     summaries["eval"] = evaluate_fusion(w, frames, fusion, w.root / "eval", quiet)
     shown = f"preview {w.data / 'preview.png'}; " if dataset is None else ""
-    StageRun("demo", quiet).say(f"{shown}metrics, plots and renders in {w.root / 'eval'}")
+    say = StageRun("demo", quiet).say
+    say(f"{shown}metrics, plots and renders in {w.root / 'eval'}")
+    if budget is not None:
+        say(f"{budget.seconds - budget.left():.0f} s of a {budget.seconds:.0f} s budget ({budget.record})")
+        summaries["budget"] = budget.finish()
     return summaries

@@ -16,6 +16,7 @@ features are kept from the previous step (a scene's first frame matches against 
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -152,6 +153,28 @@ def _encode_rows(rows, ds: PairDataset, model: EncoderModel, group, device: torc
         group["frames/depth"][row] = out.depth_logits[0].softmax(1).half().cpu().numpy()
         group["frames/ida"][row] = batch["ida"][0].cpu().numpy()
         stores.mark_done(group, [row])
+
+
+@torch.no_grad()
+def frame_seconds(ingest: str, ckpt: dict, out: str, *, frames: int = 3,
+                  device: torch.device = torch.device("cpu")) -> float:
+    """Seconds this stage spends on one frame (encode, stereo against the previous, write), timed over the first
+    scene's frames 2 .. ``frames + 1`` into a scratch store ``out``: a probe for ``sfcli demo --budget``."""
+    cfg, model = encoder_model(ckpt)
+    reader = IngestReader(ingest)
+    group = create_features_store(out, reader, ckpt, cfg, stores.provenance(stores.open_store(ingest)))
+    ds = PairDataset(reader, np.arange(reader.num_samples), cfg.data, STRIDE, train=False, pairs=False)
+    rows = scene_runs(reader.column("scene"))[0][:frames + 1]
+    stamps: list[float] = []
+
+    def timed():
+        for i, r in enumerate(rows):
+            stamps.append(time.perf_counter())
+            yield int(r), (int(rows[i - 1]) if i > 0 else -1)
+        stamps.append(time.perf_counter())
+
+    _encode_rows(timed(), ds, model.to(device), group, device)
+    return (stamps[-1] - stamps[1]) / max(1, len(rows) - 1)
 
 
 # ----------------------------------------------------------------------------- depth quality

@@ -41,7 +41,7 @@ def train_plan(t: TrainConfig, steps: int | None = None, eval_every: int | None 
     every = t.eval_every if eval_every is None else eval_every
     return TrainPlan(t.steps if steps is None else steps, t.batch_size, t.lr, t.weight_decay, t.grad_clip, t.seed,
                      t.log_every, t.checkpoint_every, t.ema, resolve_precision(t.precision, device), every,
-                     t.channels_last, t.lr_schedule, t.warmup_steps)
+                     t.channels_last, t.lr_schedule, t.warmup_steps, t.ema_warmup)
 
 
 def precision_record(t: TrainConfig, plan: TrainPlan, device: torch.device, run: StageRun) -> dict:

@@ -106,7 +106,8 @@ def test_nuscenes_r50_resolves_to_the_papers_settings():
     assert cfg.grid == BevGrid(-51.2, 51.2, -51.2, 51.2, 0.8) and cfg.grid.shape == (128, 128)
     assert (p1.epochs, p1.velocity_weight, p2.epochs, p2.velocity_weight) == (6.0, 0.2, 18.0, 1.0)
     for t in (p1, p2):
-        assert (t.lr, t.weight_decay, t.batch_size * 8, t.ema) == (2e-4, 1e-2, 64, 0.0)
+        assert (t.lr, t.weight_decay, t.batch_size * 8) == (2e-4, 1e-2, 64)
+        assert (t.ema, t.ema_warmup) == (0.999, 2000)  # the reference's ExpMomentumEMA, momentum 0.001
 
 
 def test_synthetic_and_tiny_resolve_to_their_cpu_scale():

@@ -1,5 +1,6 @@
 """The shared training loop: deterministic batches, exact resume, logs and loss curve."""
 import json
+import math
 
 import numpy as np
 import pytest
@@ -7,7 +8,7 @@ import torch
 
 from pipelines.core.checkpoint import load_checkpoint
 from pipelines.core.contract import StageRun
-from pipelines.core.trainer import TrainPlan, batch_order, fit, learning_rate, resume_path, schedule
+from pipelines.core.trainer import Ema, TrainPlan, batch_order, fit, learning_rate, resume_path, schedule
 from pipelines.evaluation.plots import write_training_curves
 
 
@@ -119,3 +120,31 @@ def test_ema_tracks_the_weights_and_is_checkpointed(tmp_path):
     # The average lags the trained weight but has moved most of the way from the initial one.
     assert not torch.equal(ema["weight"], model.weight.detach())
     assert abs(float(ema["weight"]) - float(model.weight)) < 0.5
+
+
+def test_the_ema_warm_up_is_the_references_exponential_momentum():
+    model = torch.nn.Linear(1, 1)
+    ema = Ema(model, 0.999, 2000)
+    # momentum(x) = (1 - m) exp(-(1 + x) / 2000) + m with m = 0.001: ~1 at the start, -> 0.001
+    assert ema.momentum(0) == pytest.approx(0.999 * math.exp(-1 / 2000) + 0.001)
+    assert ema.momentum(1999) == pytest.approx(0.999 * math.exp(-1) + 0.001)
+    assert ema.momentum(10 ** 6) == pytest.approx(0.001)
+    assert Ema(model, 0.9).momentum(0) == pytest.approx(0.1)  # no warm-up: the constant decay
+    with torch.no_grad():
+        model.weight.fill_(2.0)
+    before = float(ema.state["weight"])
+    ema.update(model, 0)
+    assert float(ema.state["weight"]) == pytest.approx(before + ema.momentum(0) * (2.0 - before))
+
+
+def test_held_out_scores_are_of_the_averaged_weights(tmp_path):
+    import dataclasses
+
+    torch.manual_seed(0)
+    model, seen = torch.nn.Linear(1, 1), []
+    plan = dataclasses.replace(_plan(6), ema=0.5, eval_every=3)
+    fit(model, Toy(), collate, loss_fn, plan, tmp_path / "e.pt", resume=False, run=StageRun("t", quiet=True),
+        meta={}, scorer=lambda m: seen.append(float(m.weight)) or {"mean_ap": 0.0})
+    ckpt = load_checkpoint(tmp_path / "e.pt")
+    assert seen[-1] == float(ckpt["ema"]["weight"]) != float(ckpt["model"]["weight"])
+    assert float(model.weight) == float(ckpt["model"]["weight"])  # the trained weights are back after scoring

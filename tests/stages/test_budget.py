@@ -1,0 +1,103 @@
+"""``sfcli demo --budget``: the steps each training phase gets from a measured step time and the time left (exact
+numbers on made-up timings), the probe's reading of a training log and the record a rerun reuses. A budgeted demo
+end to end (real probes, its phases ordinary runs of the steps it printed): tests/stages/test_demo.py."""
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import pytest
+
+from pipelines.core.contract import StageError, StageRun
+from pipelines.stages import budget as b
+from pipelines.stages.demo import budget_for, budgeted
+
+WORK = b.Workload(samples=440, val_samples=40, evals=5)
+
+
+@pytest.mark.parametrize("text, seconds", [("15m", 900.0), ("900", 900.0), ("900s", 900.0), ("1.5h", 5400.0),
+                                           ("none", None), (" NONE ", None)])
+def test_a_budget_is_read_as_seconds_or_none(text, seconds):
+    assert b.parse_budget(text) == seconds
+
+
+@pytest.mark.parametrize("text", ["abc", "0", "-3m", "15 min", ""])
+def test_a_budget_that_is_not_a_duration_is_refused_in_one_line(text):
+    with pytest.raises(StageError, match=r"--budget .*15m, 900s, 1h or 900, or none") as e:
+        b.parse_budget(text)
+    assert "\n" not in str(e.value)
+
+
+def test_the_default_budget_is_the_demo_schedules_only():
+    assert budget_for(None, None, None, None) == 900.0 and budget_for(None, "demo", None, None) == 900.0
+    assert budget_for(None, "long", None, None) is None
+    assert budget_for(None, None, "x.toml", None) is None
+    assert budget_for("20m", "long", None, None) == 1200.0 and budget_for("none", None, None, None) is None
+
+
+def test_the_probe_counts_steps_after_the_first(tmp_path):
+    log = tmp_path / "probe.log.jsonl"
+    elapsed = {1: 3.0, 2: 4.5, 3: 6.0, 4: 7.5}  # a 3 s first step, then 1.5 s a step; batch 2
+    log.write_text("".join(json.dumps({"step": k, "loss": 1.0, "samples_per_s": 2 * k / t}) + "\n"
+                           for k, t in elapsed.items()) + json.dumps({"step": 4, "eval": {}}) + "\n")
+    assert b.probe_step_seconds(log, 2) == pytest.approx(1.5)
+    log.write_text(json.dumps({"step": 1, "samples_per_s": 1.0}) + "\n")
+    with pytest.raises(StageError, match="at least 2 logged steps, it has 1"):
+        b.probe_step_seconds(log, 2)
+
+
+def test_phase_one_gets_what_is_left_after_the_rest_at_the_recipes_ratio():
+    # probes 2.0 s a step, 0.25 s a frame -> real 2.3 s, 0.3 s. Features + costvolume 440 x 0.3 x 1.35 = 178.2 s,
+    # 5 evals of 40 samples at 1.4 frames = 84 s, the set-ups 12 x 2.3 x (1 + 0.75) = 48.3 s; the recipe's
+    # 800 + 200 steps cost 800 x 2.3 + 200 x 0.75 x 2.3 = 2185 s; (700 - 310.5) / 2185 of 800 = 142.6
+    assert b.phase1_steps(700.0, 2.0, 0.25, recipe=(800, 200), work=WORK) == 142
+    assert b.after_phase1_s(2.3, 0.3, WORK, 200) == pytest.approx(310.5 + 345.0)
+    assert b.phase1_steps(100.0, 2.0, 0.25, recipe=(800, 200), work=WORK) == b.MIN_STEPS
+    assert b.phase1_steps(1e6, 2.0, 0.25, recipe=(800, 200), work=WORK) == 3200  # at most 4x the recipe
+    assert b.phase1_steps(0.0, 2.0, 0.25, recipe=(6, 20), work=WORK) == 6        # never fewer than a short recipe
+
+
+def test_phase_two_fits_before_the_final_eval_and_never_grows():
+    # probe 0.7 s -> 0.805 s a step, 12 of them for the set-up: (60 - 20 - 9.66) / 0.805 = 37.7
+    assert b.phase2_steps(300.0, 0.7, planned=47, eval_s=20.0) == 47
+    assert b.phase2_steps(60.0, 0.7, planned=47, eval_s=20.0) == 37
+    assert b.phase2_steps(5.0, 0.7, planned=47, eval_s=20.0) == b.MIN_STEPS
+    assert b.phase2_steps(5.0, 0.7, planned=4, eval_s=20.0) == 4
+
+
+def test_the_held_out_evaluations_keep_their_number(tiny_world):
+    t = dataclasses.replace(tiny_world.cfg.train_encoder, steps=800, eval_every=400)
+    assert b.scaled_eval_every(t, 189) == 95 and b.scaled_eval_every(t, 800) == 400
+    assert b.scaled_eval_every(dataclasses.replace(t, eval_every=0), 189) == 0
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.now = 100.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def test_a_choice_is_kept_and_a_rerun_reuses_it(tiny_world, tmp_path):
+    clock, record, run = Clock(), tmp_path / "budget.json", StageRun("t", True)
+    first = b.Budget(900.0, record, clock=clock)
+    clock.now += 300.0
+    assert first.left() == 600.0
+    cfg = first.choose(tiny_world.cfg, "train_encoder", 189, 2.0, run)
+    assert (cfg.train_encoder.steps, cfg.train_encoder.epochs) == (189, 0.0)
+    kept = json.loads(record.read_text())
+    assert kept["budget_s"] == 900.0
+    assert kept["train_encoder"]["steps"] == 189 and kept["train_encoder"]["left_s"] == 600
+    assert "--set train_encoder.steps=189" in kept["train_encoder"]["set"]
+    again = b.Budget(300.0, record, clock=clock)
+    assert again.reused(tiny_world.cfg, "train_encoder", run).train_encoder.steps == 189
+    assert again.reused(tiny_world.cfg, "train", run) is None
+
+
+def test_a_phase_resumed_without_a_recorded_choice_keeps_its_recipe(tiny_world, tmp_path):
+    budget = b.Budget(900.0, tmp_path / "budget.json")
+    never = lambda c, r: pytest.fail("a resumed phase must not be re-planned")  # noqa: E731
+    cfg = tiny_world.cfg
+    assert budgeted(cfg, budget, "train_encoder", True, StageRun("t", True), never) is cfg
+    assert budgeted(cfg, None, "train_encoder", False, StageRun("t", True), never) is cfg
