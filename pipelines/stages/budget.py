@@ -8,10 +8,10 @@ given the steps that fit:
 
 - phase 1, after ingest: the time left, less an estimate of what follows it (features, costvolume, the held-out and
   final evals, phase 2 at the recipe's ratio of steps), all in units of the measured phase-1 step;
-- phase 2, after costvolume: timed itself, its steps what fits before the final eval, never more than planned.
+- phase 2, after costvolume: timed itself, its steps what fits before the final eval, never more than its recipe's
+  (phase 2 memorises small training sets past them), so time the estimate left over goes to phase 2.
 
-Both phases keep the recipe's ratio of steps (phase 2 memorises small training sets past its recipe's steps, so it
-never grows beyond them) and its number of held-out evaluations. The choice is printed with the ``--set`` flags
+Both phases keep the recipe's number of held-out evaluations. The choice is printed with the ``--set`` flags
 that reproduce it (a budgeted phase is an ordinary run of those steps) and kept in ``budget.json`` in the work
 directory, which a rerun reuses so that an interrupted phase resumes with the steps it started with.
 """
@@ -221,12 +221,9 @@ class Budget:
         return self.choose(cfg, "train", steps, s2, run)
 
     def planned_phase2(self, cfg: Config) -> int:
-        """Phase 2's steps at phase 1's scale of its recipe (the recipe's, if phase 1 was not budgeted)."""
-        e1 = self.chosen.get("train_encoder")
-        if e1 is None:
-            return cfg.train.steps
-        steps = cfg.train.steps
-        return max(min(MIN_STEPS, steps), min(steps, round(steps * e1["steps"] / e1["recipe_steps"])))
+        """Phase 2's most steps: its recipe's (time left after phase 1 goes to phase 2, never past the steps at which
+        it starts to memorise the training set)."""
+        return cfg.train.steps
 
     @staticmethod
     def phase2_evals(cfg: Config) -> int:
