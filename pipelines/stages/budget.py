@@ -143,10 +143,15 @@ def probe(train: Callable[[Config, Path], object], cfg: Config, section: str, sc
     return probe_step_seconds(out.with_name(out.stem + ".log.jsonl"), getattr(cfg, section).batch_size)
 
 
+def held_out_evals(t: TrainConfig) -> int:
+    """How many held-out evaluations a training section's recipe runs."""
+    return t.steps // t.eval_every if t.eval_every > 0 else 0
+
+
 def workload(ingest_url: str, cfg: Config) -> Workload:
     """The demo's work after phase 1 on this ingest store and recipe."""
     store = stores.open_store(ingest_url)
-    evals = sum(t.steps // t.eval_every for t in (cfg.train_encoder, cfg.train) if t.eval_every > 0) + 1
+    evals = held_out_evals(cfg.train_encoder) + held_out_evals(cfg.train) + 1
     return Workload(int(store["samples/split"].shape[0]), int(len(split_rows(store, None, "val"))), evals)
 
 
@@ -216,16 +221,7 @@ class Budget:
         with scratch_dir(self.scratch) as d:
             s2 = probe(train, cfg, "train", d)
         f = self.chosen.get("train_encoder", {}).get("frame_s", 0.0)
-        eval_s = (1 + self.phase2_evals(cfg)) * workload(ingest_url, cfg).val_samples * EVAL_SHARE * FRAME_SLACK * f
-        steps = phase2_steps(self.left() - MARGIN * self.seconds, s2, planned=self.planned_phase2(cfg), eval_s=eval_s)
+        eval_s = (1 + held_out_evals(cfg.train)) * workload(ingest_url, cfg).val_samples * EVAL_SHARE * FRAME_SLACK * f
+        # at most the recipe's steps: past them phase 2 memorises small training sets
+        steps = phase2_steps(self.left() - MARGIN * self.seconds, s2, planned=cfg.train.steps, eval_s=eval_s)
         return self.choose(cfg, "train", steps, s2, run)
-
-    def planned_phase2(self, cfg: Config) -> int:
-        """Phase 2's most steps: its recipe's (time left after phase 1 goes to phase 2, never past the steps at which
-        it starts to memorise the training set)."""
-        return cfg.train.steps
-
-    @staticmethod
-    def phase2_evals(cfg: Config) -> int:
-        t = cfg.train
-        return t.steps // t.eval_every if t.eval_every > 0 else 0
