@@ -36,7 +36,7 @@ from pipelines.model.stereo import PrevFrame  # noqa: E402
 
 # ResNet-18 at torchvision width (so its checkpoints load); every width after the backbone halved
 SMALL = ModelConfig(backbone_depth=18, neck_level_channels=64, neck_channels=256, depth_channels=256,
-                    context_channels=40, stereo_channels=32, stereo_head_channels=8)
+                    context_channels=40, stereo_channels=32, stereo_cost_widths=(16, 8))
 MEAN_MOTION = make_transform([3.19, -0.05, 0.0], [1.0, 0.0, 0.0, 0.0])  # ego at t relative to t - 0.5 s
 
 

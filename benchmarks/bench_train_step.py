@@ -1,12 +1,20 @@
-"""One training step of each phase at the embedded (synthetic) config: float32 (+ channels_last) vs bfloat16
-autocast (+ channels_last), measured side by side in one run (variants interleaved, so machine load hits them alike).
+"""One training step of each phase at the embedded (synthetic) config, measured side by side in one run.
 
-    python benchmarks/bench_train_step.py [--steps 6] [--batch 2] [--config configs/synthetic.toml] [--json OUT]
+    python benchmarks/bench_train_step.py [--steps 2] [--batch 2] [--config configs/synthetic.toml]
+                                          [--baseline-rev a16a2c9] [--json OUT]
+
+1. ``phase1_baseline_s`` vs ``phase1_step_s``: the phase-1 step of the code at ``--baseline-rev`` (the pair path
+   before the reference's stereo cost net and the fused optimiser, from this repository's history: ``git archive``
+   into a temporary folder, imported beside this checkout) against this checkout's, each with its own shipped
+   demo config at the precision and memory format ``precision = "auto"`` picks on this CPU, alternating step by
+   step (``--paired-steps`` each) on the same batch of the same world: this machine's speed drifts by up to 40 %
+   over minutes, so only steps taken side by side compare.
+2. Variants of this checkout's step, float32 (+ channels_last) vs bfloat16 autocast (+ channels_last), for both
+   phases, interleaved in this process.
 
 Builds its own one-scene world (synth + ingest, about 20 s) for real phase-1 batches; phase 2 gets volumes of the
-config's shape (random, T = 16) with the same GT boxes. Prints JSON: median seconds per step of every variant and
-their ratios to float32, the CPU's capability (``AVX2``, ``AVX512``, ``... + AMX``) and what ``precision = "auto"``
-picks on it.
+config's shape (random, T = 16) with the same GT boxes. Prints JSON: median seconds per step, the ratios, the CPU's
+capability (``AVX2``, ``AVX512``, ``... + AMX``) and what ``precision = "auto"`` picks on it.
 """
 from __future__ import annotations
 
@@ -14,8 +22,11 @@ import argparse
 import copy
 import dataclasses
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -41,6 +52,8 @@ from pipelines.stages.train import train_plan
 
 VARIANTS = ("float32", "float32+channels_last", "bfloat16", "bfloat16+channels_last")
 FRAMES = 16
+BASELINE_REV = "a16a2c9"  # the last commit before the phase-1 step was made cheaper
+REPO = Path(__file__).resolve().parents[1]
 
 
 def world(root: Path, cfg) -> str:
@@ -96,20 +109,90 @@ def measure(models: dict, batch: dict, loss_fn, t_cfg, steps: int, rounds: int =
             "ratio_to_float32": {k: round(v / med["float32"], 3) for k, v in med.items()}}
 
 
+def shipped_stepper(ingest_url: str, batch: int) -> Callable[[], float]:
+    """One phase-1 step of whichever ``pipelines`` is imported, set up as its ``fit`` sets the model up for its
+    shipped demo config (precision ``auto`` resolved here, batch norm in float32 under autocast, channels_last):
+    a callable that runs a step and returns its seconds."""
+    from pipelines.core.config import load_config
+    from pipelines.core.precision import batchnorm_in_float32, convolutions_channels_last
+    from pipelines.core.trainer import make_optimizer, train_step
+    from pipelines.model.encoder import EncoderModel, phase1_loss
+    from pipelines.stages.train import train_plan
+    cfg = load_config(None)
+    plan = train_plan(cfg.train_encoder)
+    torch.manual_seed(0)
+    model = EncoderModel(cfg).train()
+    if plan.precision == "bfloat16":
+        batchnorm_in_float32(model)
+    if plan.channels_last:
+        convolutions_channels_last(model)
+    pairs, _ = batches(ingest_url, cfg, batch)
+    opt = make_optimizer(model, plan)
+    train_step(model, opt, pairs, phase1_loss, plan)  # warm-up
+
+    def step() -> float:
+        t0 = time.perf_counter()
+        train_step(model, opt, pairs, phase1_loss, plan)
+        return time.perf_counter() - t0
+    return step
+
+
+def baseline_tree(rev: str, into: Path) -> Path:
+    """``pipelines/`` and ``configs/`` of commit ``rev`` of this repository, extracted into ``into``."""
+    into.mkdir(parents=True)
+    archive = subprocess.run(["git", "-C", str(REPO), "archive", rev, "pipelines", "configs"], capture_output=True,
+                             check=True).stdout
+    subprocess.run(["tar", "-x", "-C", str(into)], input=archive, check=True)
+    return into
+
+
+def stepper_of(tree: Path, ingest_url: str, batch: int) -> Callable[[], float]:
+    """:func:`shipped_stepper` of the ``pipelines`` package in ``tree``, imported beside this checkout's: its modules
+    live only in the objects it builds (their functions keep their own globals), and this checkout's are put back."""
+    ours = {name: mod for name, mod in sys.modules.items() if name == "pipelines" or name.startswith("pipelines.")}
+    for name in ours:
+        del sys.modules[name]
+    sys.path.insert(0, str(tree))
+    try:
+        return shipped_stepper(ingest_url, batch)
+    finally:
+        sys.path.remove(str(tree))
+        for name in [n for n in sys.modules if n == "pipelines" or n.startswith("pipelines.")]:
+            del sys.modules[name]
+        sys.modules.update(ours)
+
+
+def baseline_vs_new(ingest_url: str, rev: str, tmp: Path, batch: int, steps: int) -> dict:
+    """Median phase-1 step of commit ``rev`` and of this checkout, the two alternating step by step."""
+    steppers = {"phase1_baseline_s": stepper_of(baseline_tree(rev, tmp / "baseline"), ingest_url, batch),
+                "phase1_step_s": shipped_stepper(ingest_url, batch)}
+    times = {key: [] for key in steppers}
+    for _ in range(steps):
+        for key, step in steppers.items():
+            times[key].append(step())
+    med = {key: round(statistics.median(t), 4) for key, t in times.items()}
+    return {"baseline_rev": rev, "alternated_steps": steps, **med,
+            "ratio": round(med["phase1_step_s"] / med["phase1_baseline_s"], 3)}
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--steps", type=int, default=2, help="timed steps per variant per round (3 rounds)")
     p.add_argument("--batch", type=int, default=2)
     p.add_argument("--config", default=None)
+    p.add_argument("--baseline-rev", default=BASELINE_REV, help="the commit whose phase-1 step is the baseline")
     p.add_argument("--json", type=Path, default=None, help="also write the JSON here")
+    p.add_argument("--paired-steps", type=int, default=12, help="alternated steps of the baseline and this checkout")
     a = p.parse_args()
     cfg = load_config(a.config)
     torch.manual_seed(0)
     with tempfile.TemporaryDirectory() as tmp:
-        pairs, volumes = batches(world(Path(tmp), cfg), cfg, a.batch)
+        ingest_url = world(Path(tmp), cfg)
+        pairs, volumes = batches(ingest_url, cfg, a.batch)
         enc, fus = EncoderModel(cfg).train(), FusionDetector(cfg, FRAMES).train()
         out = {"config": a.config or "embedded synthetic", "batch": a.batch, "threads": torch.get_num_threads(),
                "cpu_capability": cpu_capability(), "auto_picks": resolve_precision("auto", torch.device("cpu")),
+               **baseline_vs_new(ingest_url, a.baseline_rev, Path(tmp), a.batch, a.paired_steps),
                "phase1": measure({v: variant_model(enc, v) for v in VARIANTS}, pairs, phase1_loss,
                                  cfg.train_encoder, a.steps),
                "phase2": measure({v: variant_model(fus, v) for v in VARIANTS}, volumes, phase2_loss, cfg.train,

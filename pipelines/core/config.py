@@ -29,6 +29,7 @@ class SynthConfig:
     """The procedural nuScenes-format world (``sfcli synth``)."""
 
     version: str = "v1.0-synth"
+    world: int = 2                      # shapes' version: 2 adds lights, a bus windscreen, hair (front/back cues)
     scenes: int = 4                     # scenes in total
     val_scenes: int = 1                 # of which the last ones form the val split
     frames: int = 12                    # keyframes per scene (2 Hz)
@@ -49,6 +50,11 @@ class SynthConfig:
     noise_std: float = 2.0              # Gaussian sensor noise, 8-bit levels
     train_split: str = "synth_train"
     val_split: str = "synth_val"
+
+    def __post_init__(self) -> None:
+        if self.world not in (1, 2):
+            raise StageError(f"[synth] world = {self.world}: the world versions are 1 (as first written) and 2 "
+                             f"(with front/back cues)")
 
 
 @dataclass(frozen=True)
@@ -135,7 +141,7 @@ class ModelConfig:
     stereo_k: int = 7                   # depth hypotheses per pixel
     stereo_sigma: float = 2.0           # Gaussian-spaced top-k damping width (bins)
     stereo_uniform: bool = False        # ablation: k uniformly spaced bins (k = D: all bins) instead of top-k
-    stereo_head_channels: int = 16      # 3D-conv cost head width
+    stereo_cost_widths: tuple[int, ...] = (16, 8)  # the pointwise cost net's hidden widths (the reference's)
     z_min: float = -5.0                 # BEV-frame height range kept by lift-splat (metres)
     z_max: float = 3.0
     bev_widths: tuple[int, ...] = (160, 320, 640)  # BEV encoder stage widths (strides 1, 2, 2)
@@ -253,11 +259,20 @@ def _field_default(f: dataclasses.Field) -> object:
     return None if f.default is dataclasses.MISSING else f.default
 
 
+RETIRED_KEYS = {  # keys of earlier versions, each with what replaced it (a stored config naming one needs a rerun)
+    "stereo_head_channels": "its 3D-conv stereo cost head is now the reference's pointwise cost net "
+                            "(stereo_cost_widths); retrain phase 1 (`sfcli train --stage encoder`) and what follows it",
+}
+
+
 def _build(cls: type, table: dict, where: str) -> object:
     """Instance of ``cls`` from ``table``; keys left out keep the field defaults (a section's own defaults too)."""
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(table) - set(fields))
+    retired = [k for k in unknown if k in RETIRED_KEYS]
+    if retired:
+        raise StageError(f"{where}: '{retired[0]}' is from an earlier version of the model: {RETIRED_KEYS[retired[0]]}")
     if unknown:
         raise StageError(f"{where}: unknown key '{unknown[0]}' (known: {', '.join(fields)})")
     kwargs = {}

@@ -1,7 +1,8 @@
 """The report of ``sfcli eval`` (and of ``sfcli detect`` on a whole split): metric files, figures, tables.
 
 Outputs in ``out_dir``: ``results_nusc.json`` (decoded predictions only), ``metrics_summary.json`` and
-``metrics_details.json`` (devkit keys), ``plots/pr_curves.png`` and ``plots/tp_errors.png``,
+``metrics_details.json`` (devkit keys), ``heading_errors.json`` (:mod:`pipelines.evaluation.heading`),
+``plots/pr_curves.png`` and ``plots/tp_errors.png``,
 ``renders/<k>_<sample token>.png`` (BEV renders of predictions vs GT).
 """
 from __future__ import annotations
@@ -17,6 +18,7 @@ from rich.table import Table
 from pipelines.core.contract import StageError, StageRun, console, dir_bytes
 from pipelines.core.stores import require_complete
 from pipelines.evaluation import plots
+from pipelines.evaluation.heading import heading_errors
 from pipelines.evaluation.heldout import HeldOutSplit, check_box_counts, devkit_box_order, predictions_to_boxes
 from pipelines.evaluation.metrics import (
     TP_METRICS,
@@ -99,6 +101,9 @@ def load_predictions(ingest: zarr.Group, rows: np.ndarray, tokens: list[str], cf
     return pred, dict(DEFAULT_META)
 
 
+HEADING_NAME = "heading_errors.json"  # per class: matched pairs, mean yaw error, share of front/back flips
+
+
 def run_eval(ingest_url: str, out_dir: Path, split: str | None, run: StageRun,
              preds: Sequence[Mapping] | None = None, submission: Path | None = None, renders: int = 4) -> dict:
     """Evaluate decoded ``preds`` (one dict per split sample, store row order) or a ``submission`` file on a split.
@@ -121,6 +126,7 @@ def run_eval(ingest_url: str, out_dir: Path, split: str | None, run: StageRun,
     with run.phase("metric"):
         metrics, data = score_detections(gt, racks, pred, ego, cfg)
         write_metrics(out_dir, metrics, data, meta)
+        (out_dir / HEADING_NAME).write_text(json.dumps(heading_errors(gt, racks, pred, ego, cfg), indent=2))
     with run.phase("plots"):
         write_plots(out_dir, metrics, data)
     with run.phase("renders"):

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from pipelines.core.geometry import BevGrid
@@ -30,7 +29,7 @@ from pipelines.model.bev import FrameBevLayers
 from pipelines.model.depthnet import DepthEncoder, camera_params
 from pipelines.model.fusion import FusionDetector
 from pipelines.model.splat import SplatPlan, splat_scatter
-from pipelines.model.stereo import LOG_FLOOR, TemporalStereo, dense_stereo_correlation, hypotheses_to_bins, log_damping
+from pipelines.model.stereo import LOG_FLOOR, TemporalStereo, dense_stereo_correlation, log_damping, upsample_nearest
 
 PLAN_INPUTS = ("point_depth", "point_pair", "pair_cell", "pair_pixel")
 STEREO_INPUTS = ("stereo_rays", "prev_match", "prev_proj", "curr2prev", "self_match")
@@ -60,26 +59,22 @@ class StereoGraph(nn.Module):
         self.stereo = stereo
         self.register_buffer("damping", log_damping(stereo.depths.numel(), stereo.sigma, stereo.depths.device).float())
 
-    def hypotheses(self, mono_logits: Tensor, size: tuple[int, int]) -> Tensor:
-        """Mono logits ``[B, N, D, h16, w16]`` -> ascending hypothesis bins ``[B, N, k, h4, w4]``."""
-        b, n = mono_logits.shape[:2]
-        probs = mono_logits.flatten(0, 1).float().softmax(1)
-        probs = F.interpolate(probs, size=size, mode="bilinear", align_corners=False)  # M x D x h4 x w4
-        idx = gaussian_topk_static(probs.clamp(min=1e-30).log(), self.damping, self.stereo.k)
-        return idx.sort(dim=1).values.view(b, n, self.stereo.k, *size)
+    def hypotheses(self, mono_logits: Tensor) -> Tensor:
+        """Mono logits ``[B, N, D, h16, w16]`` -> ascending hypothesis bins ``[B, N, k, h16, w16]``."""
+        b, n, _, h, w = mono_logits.shape
+        log_probs = mono_logits.flatten(0, 1).float().log_softmax(1)  # M x D x h16 x w16
+        idx = gaussian_topk_static(log_probs, self.damping, self.stereo.k)
+        return idx.sort(dim=1).values.view(b, n, self.stereo.k, h, w)
 
     def forward(self, mono_logits: Tensor, curr: Tensor, prev: Tensor, rays: Tensor, prev_proj: Tensor,
                 curr2prev: Tensor) -> Tensor:
         """Stereo-refined depth logits ``[B, N, D, h16, w16]`` (see :meth:`TemporalStereo.forward`)."""
-        b, n, d, h16, w16 = mono_logits.shape
-        h4, w4 = curr.shape[-2:]
-        idx = self.hypotheses(mono_logits, (h4, w4))  # B x N x k x h4 x w4
-        corr = dense_stereo_correlation(curr, prev, self.stereo.depths[idx], rays, prev_proj, curr2prev,
+        idx = self.hypotheses(mono_logits)  # B x N x k x h16 x w16
+        depth = upsample_nearest(self.stereo.depths[idx], curr.shape[-2:])  # B x N x k x h4 x w4
+        corr = dense_stereo_correlation(curr, prev, depth, rays, prev_proj, curr2prev,
                                         groups=self.stereo.groups)  # B x N x G x k x h4 x w4
-        scores = self.stereo.head(corr.flatten(0, 1)).view(b, n, self.stereo.k, h4, w4)
-        cost = hypotheses_to_bins(idx, scores, d)  # B x N x D x h4 x w4
-        cost = F.avg_pool2d(cost.flatten(0, 1), (h4 // h16, w4 // w16)).view(b, n, d, h16, w16)
-        return mono_logits + cost
+        scores = self.stereo.head(corr.flatten(0, 1)).view_as(depth)  # B x N x k x h4 x w4
+        return self.stereo.fuse(mono_logits, idx, scores)
 
 
 # ----------------------------------------------------------------------------- the graphs

@@ -93,7 +93,7 @@ class DepthEncoder(nn.Module):
         self.stereo = TemporalStereo(self.backbone.channels[:3], depths, channels=cfg.stereo_channels,
                                      groups=cfg.stereo_groups,
                                      k=cfg.stereo_k, sigma=cfg.stereo_sigma, uniform=cfg.stereo_uniform,
-                                     head_channels=cfg.stereo_head_channels) if cfg.stereo else None
+                                     head_widths=cfg.stereo_cost_widths) if cfg.stereo else None
 
     def matching_features(self, images: Tensor) -> Tensor:
         """Matching features of a frame ``[B, N, 3, H, W]`` -> ``[B, N, C_match, H/4, W/4]`` (the previous keyframe's)."""

@@ -1,15 +1,17 @@
 """Short-term temporal stereo at stride 4 against the previous keyframe's cameras (docs/DESIGN.md section 3).
 
-Per current-camera pixel (stride 4):
-1. hypotheses: Gaussian-spaced top-k bins of the mono depth distribution (upsampled 16 -> 4),
-   :func:`gaussian_topk`; or k uniformly spaced bins (k = D: every bin), :func:`uniform_hypotheses`;
+The reference's order of operations (Divadi/SOLOFusion's ``view_transformer_solofusion.py``):
+1. hypotheses at stride 16: Gaussian-spaced top-k bins of the mono depth distribution,
+   :func:`gaussian_topk`, sorted; or k uniformly spaced bins (k = D: every bin), :func:`uniform_hypotheses`;
+   their depths nearest-upsampled to stride 4 (:func:`upsample_nearest`);
 2. warp: back-project at each hypothesis' bin centre with the current camera (undoing its image aug),
    move into every previous camera with ``cam_curr -> cam_prev`` (``[B, N, M, 4, 4]``), project
    (applying that camera's image aug): :func:`warp_to_prev` (:func:`pixel_rays` for the first step);
 3. group-wise correlation with bilinearly sampled previous matching features, averaged over the
    previous cameras that see the point (zero where none): :func:`stereo_correlation`;
-4. a small 3D-conv cost head -> one score per hypothesis, linearly interpolated onto all D bins (zero
-   outside the hypotheses' span), average-pooled to stride 16 and added to the mono logits.
+4. a pointwise cost net (1x1x1 convs G -> 16 -> 8 -> 1) -> one score per hypothesis and stride-4 pixel,
+   average-pooled to stride 16, then linearly interpolated onto all D bins (zero outside the hypotheses'
+   span) and added to the mono logits.
 
 A scene's first frame matches against itself: pass the current frame as previous with
 :func:`pipelines.core.transforms.curr2prev_transforms` of identical ego poses (:func:`self_curr2prev`).
@@ -27,6 +29,7 @@ from torch import Tensor, nn
 from pipelines.core.precision import at_least_float32, full_precision
 from pipelines.core.transforms import curr2prev_transforms
 from pipelines.model.backbone import StereoNeck
+from pipelines.model.layers import conv_bn_relu
 from pipelines.model.splat import feature_pixels, pixel_rays
 
 MIN_Z = 0.1  # metres: projections closer than this to the previous camera count as unseen
@@ -202,30 +205,42 @@ class PrevFrame(NamedTuple):
 
 
 class CostHead(nn.Module):
-    """3D convs over the correlation volume ``[M, G, k, h, w]`` -> one score per hypothesis ``[M, k, h, w]``."""
+    """The reference's pointwise cost net: 1x1x1 conv-BN-ReLU layers over the correlation volume
+    ``[M, G, k, h, w]`` -> one score per hypothesis ``[M, k, h, w]`` (``widths`` the hidden layers, e.g. 16, 8).
 
-    def __init__(self, groups: int = 8, channels: int = 16):
+    A 1x1x1 conv does not look at neighbours, so the volume runs as a 2D map ``[M, G, k h, w]`` (the same maths,
+    and the fast 2D kernels).
+    """
+
+    def __init__(self, groups: int = 8, widths: tuple[int, ...] = (16, 8)):
         super().__init__()
-        self.net = nn.Sequential(
-            nn.Conv3d(groups, channels, 3, 1, 1, bias=False), nn.BatchNorm3d(channels), nn.ReLU(inplace=True),
-            nn.Conv3d(channels, channels, 3, 1, 1, bias=False), nn.BatchNorm3d(channels), nn.ReLU(inplace=True),
-            nn.Conv3d(channels, 1, 1),
-        )
+        chans = (groups, *widths)
+        layers = [conv_bn_relu(chans[i], chans[i + 1], kernel=1) for i in range(len(widths))]
+        self.net = nn.Sequential(*layers, nn.Conv2d(chans[-1], 1, 1))
 
     def forward(self, corr: Tensor) -> Tensor:
-        return self.net(corr).squeeze(1)
+        m, g, k, h, w = corr.shape
+        return self.net(corr.reshape(m, g, k * h, w)).view(m, k, h, w)
+
+
+def upsample_nearest(x: Tensor, size: tuple[int, int]) -> Tensor:
+    """``[..., h, w]`` -> ``[..., H, W]`` by repeating each cell over its ``H/h x W/w`` block (integer factors)."""
+    (h, w), (big_h, big_w) = x.shape[-2:], size
+    if big_h % h or big_w % w:
+        raise ValueError(f"stereo: stride-4 size {size} is not a whole multiple of the stride-16 size {(h, w)}")
+    return x.repeat_interleave(big_h // h, -2).repeat_interleave(big_w // w, -1)
 
 
 class TemporalStereo(nn.Module):
-    """Matching features, hypotheses, correlation, cost head and fusion into the mono depth logits."""
+    """Matching features, hypotheses, correlation, cost net and fusion into the mono depth logits."""
 
     def __init__(self, in_channels: tuple[int, int, int], depths: Tensor, *, channels: int = 64, groups: int = 8,
-                 k: int = 7, sigma: float = 2.0, uniform: bool = False, head_channels: int = 16):
+                 k: int = 7, sigma: float = 2.0, uniform: bool = False, head_widths: tuple[int, ...] = (16, 8)):
         super().__init__()
         if channels % groups or not 2 <= k <= depths.numel():
             raise ValueError(f"stereo: need channels % groups == 0 and 2 <= k <= D, got {channels}, {groups}, {k}")
         self.neck = StereoNeck(in_channels, channels)
-        self.head = CostHead(groups, head_channels)
+        self.head = CostHead(groups, tuple(head_widths))
         self.register_buffer("depths", at_least_float32(depths), persistent=False)
         self.groups, self.k, self.sigma, self.uniform = groups, k, sigma, uniform
 
@@ -234,16 +249,22 @@ class TemporalStereo(nn.Module):
         return self.neck(feats[:3])
 
     @torch.no_grad()
-    def hypotheses(self, mono_logits: Tensor, size: tuple[int, int]) -> Tensor:
-        """Mono logits ``[B, N, D, h16, w16]`` -> ascending hypothesis bins ``[B, N, k, h4, w4]`` at ``size``."""
-        b, n, d = mono_logits.shape[:3]
+    def hypotheses(self, mono_logits: Tensor) -> Tensor:
+        """Mono logits ``[B, N, D, h16, w16]`` -> ascending hypothesis bins ``[B, N, k, h16, w16]``."""
+        b, n, d, h, w = mono_logits.shape
         if self.uniform:
             idx = uniform_hypotheses(d, self.k, mono_logits.device).view(1, 1, -1, 1, 1)
-            return idx.expand(b, n, self.k, *size)
-        probs = mono_logits.flatten(0, 1).float().softmax(1).contiguous(memory_format=torch.channels_last)
-        probs = F.interpolate(probs, size=size, mode="bilinear", align_corners=False)  # M x D x h4 x w4, D innermost
-        idx = gaussian_topk(probs.clamp_(min=1e-30).log_(), self.k, self.sigma, dim=1)  # M x k x h4 x w4
-        return idx.sort(dim=1).values.view(b, n, self.k, *size)
+            return idx.expand(b, n, self.k, h, w)
+        log_probs = mono_logits.float().log_softmax(2)
+        return gaussian_topk(log_probs, self.k, self.sigma, dim=2).sort(dim=2).values
+
+    def fuse(self, mono_logits: Tensor, idx: Tensor, scores: Tensor) -> Tensor:
+        """Scores per hypothesis at stride 4 ``[B, N, k, h4, w4]`` -> pooled to stride 16, interpolated onto the
+        D bins between hypotheses ``idx [B, N, k, h16, w16]`` and added to ``mono_logits [B, N, D, h16, w16]``."""
+        b, n, d, h16, w16 = mono_logits.shape
+        h4, w4 = scores.shape[-2:]
+        pooled = F.avg_pool2d(scores.flatten(0, 1), (h4 // h16, w4 // w16)).view(b, n, self.k, h16, w16)
+        return mono_logits + hypotheses_to_bins(idx, pooled, d)
 
     def forward(self, mono_logits: Tensor, curr: Tensor, intrinsics: Tensor, img_aug: Tensor, prev: PrevFrame,
                 image_size: tuple[int, int]) -> Tensor:
@@ -252,13 +273,10 @@ class TemporalStereo(nn.Module):
         mono_logits ``[B, N, D, h16, w16]``, curr matching features ``[B, N, C, h4, w4]``, current cameras
         ``[B, N, 3, 3]``, image_size (H, W) of the augmented images.
         """
-        b, n, d, h16, w16 = mono_logits.shape
-        h4, w4 = curr.shape[-2:]
-        idx = self.hypotheses(mono_logits, (h4, w4))  # B x N x k x h4 x w4
-        corr = stereo_correlation(curr, prev.match, self.depths[idx], intrinsics, img_aug,
+        idx = self.hypotheses(mono_logits)  # B x N x k x h16 x w16
+        depth = upsample_nearest(self.depths[idx], curr.shape[-2:])  # B x N x k x h4 x w4
+        corr = stereo_correlation(curr, prev.match, depth, intrinsics, img_aug,
                                   prev_intrinsics=prev.intrinsics, prev_img_aug=prev.img_aug, curr2prev=prev.curr2prev,
                                   image_size=image_size, groups=self.groups)  # B x N x G x k x h4 x w4
-        scores = self.head(corr.flatten(0, 1)).view(b, n, self.k, h4, w4)
-        cost = hypotheses_to_bins(idx, scores, d)  # B x N x D x h4 x w4
-        cost = F.adaptive_avg_pool2d(cost.flatten(0, 1), (h16, w16)).view(b, n, d, h16, w16)
-        return mono_logits + cost
+        scores = self.head(corr.flatten(0, 1)).view_as(depth)  # B x N x k x h4 x w4
+        return self.fuse(mono_logits, idx, scores)

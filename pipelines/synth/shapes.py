@@ -4,6 +4,11 @@ A template is a list of axis-aligned parts in the object's own frame, normalised
 exactly the unit box (x = length in [-0.5, 0.5], y = width in [-0.5, 0.5], z = height in [0, 1]); scaled by
 an instance's (w, l, h) the union is the tight annotation box. Each part names a material slot that an
 instance fills with a colour (see :func:`materials`).
+
+World versions (``[synth] world``): 1 is the world as first written; 2 (the default) adds, per class, the
+front/back cues its real counterpart has (:data:`CUES`): vehicles' headlights and red tail lights, a bus's
+windscreen, the hair on the back of a person's head. Classes, sizes, layouts, motion, colours and noise are the
+same in both; a vehicle's lights stand 1.2 % of its length proud of its body, and the box stays tight to the union.
 """
 from __future__ import annotations
 
@@ -82,14 +87,44 @@ TEMPLATES: dict[str, list[tuple]] = {
                      (-0.01, 0.01, -0.02, 0.02, 0, 0.5, "metal"), (0.48, 0.5, -0.02, 0.02, 0, 0.5, "metal")],
 }
 
+# World 2: front (+x, the heading) and back cues, appended to the template's parts. Slots named here draw no
+# random numbers (fixed materials, no texture offset), so the rest of a world is drawn exactly as in world 1.
+WORLD_VERSION = 2
+CUE_SLOTS = ("headlight", "taillight", "windscreen", "hair")
+
+
+def _pair(x0: float, x1: float, y0: float, y1: float, z0: float, z1: float, slot: str) -> list[tuple]:
+    """A part and its mirror image across the length axis (y -> -y)."""
+    return [(x0, x1, y0, y1, z0, z1, slot), (x0, x1, -y1, -y0, z0, z1, slot)]
+
+
+CUES: dict[str, list[tuple]] = {
+    "car": _pair(0.5, 0.512, 0.26, 0.44, 0.36, 0.47, "headlight") + _pair(-0.512, -0.5, 0.3, 0.46, 0.4, 0.52,
+                                                                            "taillight"),
+    "truck": _pair(0.5, 0.512, 0.3, 0.45, 0.14, 0.24, "headlight") + _pair(-0.512, -0.5, 0.34, 0.48, 0.24, 0.32,
+                                                                             "taillight"),
+    "bus": [(0.5, 0.508, -0.46, 0.46, 0.32, 0.92, "windscreen")] + _pair(0.5, 0.512, 0.3, 0.44, 0.13, 0.22, "headlight")
+    + _pair(-0.512, -0.5, 0.32, 0.46, 0.14, 0.3, "taillight"),
+    "trailer": _pair(-0.512, -0.5, 0.32, 0.46, 0.3, 0.36, "taillight"),
+    "motorcycle": [(0.5, 0.512, -0.08, 0.08, 0.62, 0.72, "headlight"), (-0.512, -0.5, -0.07, 0.07, 0.56, 0.64,
+                                                                          "taillight")],
+    "bicycle": [(0.5, 0.512, -0.04, 0.04, 0.6, 0.66, "headlight"), (-0.512, -0.5, -0.04, 0.04, 0.58, 0.64,
+                                                                      "taillight")],
+    "pedestrian": [(-0.19, 0.0, -0.17, 0.17, 0.85, 0.99, "hair")],
+    "pedestrian_walking": [(-0.15, 0.0, -0.17, 0.17, 0.85, 0.99, "hair")],
+    "pedestrian_sitting": [(-0.23, -0.06, -0.17, 0.17, 0.81, 0.99, "hair")],
+    "rider": [(-0.23, -0.08, -0.19, 0.19, 0.87, 0.995, "hair")],
+}
+
 # Templates whose parts already sit where they belong in their box (a rack's box holds its bicycles, a rider
 # sits on top of a cycle): not normalised.
 _UNNORMALISED = ("lamp_post", "tree", "bicycle_rack", "rider")
 
 
-def template_parts(name: str) -> tuple[np.ndarray, np.ndarray, list[str]]:
-    """Template ``name`` -> part boxes lo ``[K, 3]``, hi ``[K, 3]`` in the unit box and their slots."""
-    rows = TEMPLATES[name]
+def template_parts(name: str, world: int = WORLD_VERSION) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """Template ``name`` (with its :data:`CUES` from world 2) -> part boxes lo ``[K, 3]``, hi ``[K, 3]`` in the unit
+    box and their slots."""
+    rows = TEMPLATES[name] + (CUES.get(name, []) if world >= 2 else [])
     b = np.array([r[:6] for r in rows], dtype=np.float64)
     lo, hi = b[:, [0, 2, 4]], b[:, [1, 3, 5]]
     if name not in _UNNORMALISED:
@@ -100,13 +135,13 @@ def template_parts(name: str) -> tuple[np.ndarray, np.ndarray, list[str]]:
     return lo, hi, [r[6] for r in rows]
 
 
-def rider_parts(name: str) -> tuple[np.ndarray, np.ndarray, list[str]]:
+def rider_parts(name: str, world: int = WORLD_VERSION) -> tuple[np.ndarray, np.ndarray, list[str]]:
     """A cycle template squeezed into the lower 62 % of the box with a rider above (unit box)."""
-    lo, hi, slots = template_parts(name)
+    lo, hi, slots = template_parts(name, world)
     lo, hi = lo.copy(), hi.copy()
     lo[:, 2] *= 0.62
     hi[:, 2] *= 0.62
-    r_lo, r_hi, r_slots = template_parts("rider")
+    r_lo, r_hi, r_slots = template_parts("rider", world)
     return np.concatenate([lo, r_lo]), np.concatenate([hi, r_hi]), slots + r_slots
 
 
@@ -153,6 +188,10 @@ def materials(rng: np.random.Generator, category_class: str) -> dict[str, Materi
         "dark": Material(_jitter(rng, np.array([0.12, 0.12, 0.13]), 0.03), PLAIN, 0.2, 0.2, 0.15),
         "metal": Material(_jitter(rng, np.array([0.55, 0.56, 0.58])), PLAIN, 0.15, 0.15, 0.5),
         "light": Material((0.95, 0.93, 0.85), PLAIN, 0.2, 0.05, 0.6),
+        "headlight": Material((0.93, 0.92, 0.86), PLAIN, 0.1, 0.05, 0.85),     # world 2's cues: fixed, no draws
+        "taillight": Material((0.72, 0.05, 0.04), PLAIN, 0.1, 0.05, 0.85),
+        "windscreen": Material((0.1, 0.13, 0.16), PLAIN, 0.3, 0.3, 0.08),
+        "hair": Material((0.09, 0.07, 0.05), PLAIN, 0.05, 0.2, 0.2),
         "cloth": Material(_jitter(rng, _CLOTH[rng.integers(len(_CLOTH))]), PLAIN, 0.06, 0.2, 0.3),
         "cloth2": Material(_jitter(rng, _CLOTH[rng.integers(len(_CLOTH))]), PLAIN, 0.06, 0.2, 0.3),
         "skin": Material(_jitter(rng, _SKIN[rng.integers(len(_SKIN))], 0.03), PLAIN, 0.05, 0.1, 0.3),

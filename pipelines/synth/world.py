@@ -68,23 +68,23 @@ class Scenery:
         return self.hi.astype(np.float32)
 
 
-def _thing_parts(thing: Thing) -> tuple[np.ndarray, np.ndarray, list[str]]:
+def _thing_parts(thing: Thing, world: int) -> tuple[np.ndarray, np.ndarray, list[str]]:
     if thing.rider:
-        lo, hi, slots = shapes.rider_parts(thing.template)
+        lo, hi, slots = shapes.rider_parts(thing.template, world)
     else:
-        lo, hi, slots = shapes.template_parts(thing.template)
+        lo, hi, slots = shapes.template_parts(thing.template, world)
     w, l, h = thing.size
     scale = np.array([l, w, h])
     shift = np.array([0.0, 0.0, h / 2])
     return lo * scale - shift, hi * scale - shift, slots
 
 
-def build_scenery(things: list[Thing], rng: np.random.Generator) -> Scenery:
-    """Flatten things into part arrays, drawing each instance's materials."""
+def build_scenery(things: list[Thing], rng: np.random.Generator, world: int = shapes.WORLD_VERSION) -> Scenery:
+    """Flatten things into part arrays, drawing each instance's materials (``world``: the shapes' version)."""
     cols = {k: [] for k in ("lo", "hi", "colour", "kind", "scale", "amp", "reflect", "seed")}
     n_parts = []
     for thing in things:
-        lo, hi, slots = _thing_parts(thing)
+        lo, hi, slots = _thing_parts(thing, world)
         mats = shapes.materials(rng, _detection_class(thing))
         n_parts.append(len(slots))
         cols["lo"].append(lo)
@@ -96,7 +96,7 @@ def build_scenery(things: list[Thing], rng: np.random.Generator) -> Scenery:
             cols["scale"].append(m.scale)
             cols["amp"].append(m.amp)
             cols["reflect"].append(m.reflect)
-            cols["seed"].append(rng.uniform(0, 1000, 2))
+            cols["seed"].append(np.zeros(2) if slot in shapes.CUE_SLOTS else rng.uniform(0, 1000, 2))
     n = np.array(n_parts, dtype=np.int64)
     return Scenery(
         size=np.array([t.size for t in things], dtype=np.float64).reshape(-1, 3),
@@ -210,7 +210,7 @@ def _build_world_cached(cfg: SynthConfig, scene: int) -> World:
     sun_rng = scene_rng(cfg, scene, "sun")
     az, el = sun_rng.uniform(-np.pi, np.pi), np.deg2rad(sun_rng.uniform(22, 60))
     sun = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
-    scenery = build_scenery(lay.things, scene_rng(cfg, scene, "materials"))
+    scenery = build_scenery(lay.things, scene_rng(cfg, scene, "materials"), cfg.world)
     desc = _describe(route.section, route.plan, (cfg.frames - 1) * KEYFRAME_DT)
     return World(cfg=cfg, index=scene, section=route.section, roads=lay.roads, crossings=lay.crossings,
                  ego_path=lay.ego_path, ego_start=lay.ego_start, profile=route.profile, plan=route.plan,

@@ -21,6 +21,7 @@ from pipelines.core.config import (
 )
 from pipelines.core.contract import StageError
 from pipelines.core.geometry import BevGrid
+from pipelines.model.checkpoints import encoder_model
 
 CONFIGS = REPO / "configs"
 
@@ -61,6 +62,8 @@ def test_configs_are_frozen():
     ("[synth]\nversion = 3\n", ["[synth] version", "expected a string"]),
     ("synth = 3\n", ["[synth]", "expected a table"]),
     ("[synth\n", ["not valid TOML"]),
+    ("[model]\nstereo_head_channels = 8\n", ["'stereo_head_channels' is from an earlier version",
+                                              "stereo_cost_widths", "sfcli train --stage encoder"]),
 ])
 def test_bad_configs_name_the_key(tmp_path, text, words):
     with pytest.raises(StageError) as e:
@@ -68,6 +71,16 @@ def test_bad_configs_name_the_key(tmp_path, text, words):
     assert "c.toml" in str(e.value)
     for w in words:
         assert w in str(e.value)
+
+
+def test_an_encoder_of_the_earlier_stereo_cost_head_is_refused_in_one_line():
+    """Its stored config names the retired key: the loaders refuse it before building a model."""
+    stored = config_to_dict(load_config(REPO / "configs" / "tiny.toml"))
+    model = dict(stored["model"])
+    model["stereo_head_channels"] = model.pop("stereo_cost_widths")[0]
+    with pytest.raises(StageError, match="retrain phase 1") as e:
+        encoder_model({"config": {**stored, "model": model}, "model": {}})
+    assert "\n" not in str(e.value)
 
 
 def test_missing_config_file(tmp_path):

@@ -36,12 +36,15 @@ from pipelines.model.splat import (
     splat_naive,
 )
 from pipelines.model.stereo import (
+    CostHead,
     PrevFrame,
+    TemporalStereo,
     gaussian_topk,
     hypotheses_to_bins,
     self_curr2prev,
     stereo_correlation,
     uniform_hypotheses,
+    upsample_nearest,
     warp_to_prev,
 )
 
@@ -170,6 +173,57 @@ def test_hypotheses_to_bins_interpolates():
         assert (got[(bins < kn[0]) | (bins > kn[-1])] == 0).all()
     assert (uniform_hypotheses(112, 112) == torch.arange(112)).all()
     assert uniform_hypotheses(112, 7).tolist() == [0, 18, 37, 56, 74, 92, 111]
+
+
+# ----------------------------------------------------------------------------- the reference's stereo order
+def test_cost_head_equals_the_references_pointwise_3d_net():
+    """:class:`CostHead` runs its 1x1x1 convs as 2D ones over ``k h x w``: the same as Conv3d + BatchNorm3d layers
+    (the reference's ConvModules) carrying its weights, forward and backward, in training mode."""
+    torch.manual_seed(0)
+    head = CostHead(8, (16, 8)).train()
+    convs = [m for m in head.modules() if isinstance(m, torch.nn.Conv2d)]
+    oracle = torch.nn.Sequential(
+        torch.nn.Conv3d(8, 16, 1, bias=False), torch.nn.BatchNorm3d(16), torch.nn.ReLU(),
+        torch.nn.Conv3d(16, 8, 1, bias=False), torch.nn.BatchNorm3d(8), torch.nn.ReLU(), torch.nn.Conv3d(8, 1, 1))
+    with torch.no_grad():
+        for mine, ref in zip(convs, [m for m in oracle if isinstance(m, torch.nn.Conv3d)]):
+            ref.weight.copy_(mine.weight[..., None])
+            if mine.bias is not None:
+                ref.bias.copy_(mine.bias)
+    corr = torch.randn(3, 8, 7, 5, 6, requires_grad=True)
+    out, ref = head(corr), oracle(corr).squeeze(1)
+    assert out.shape == (3, 7, 5, 6) and torch.allclose(out, ref, atol=1e-5)
+    g_out, = torch.autograd.grad(out.square().sum(), corr)
+    g_ref, = torch.autograd.grad(ref.square().sum(), corr)
+    assert torch.allclose(g_out, g_ref, atol=1e-5)
+
+
+def test_hypotheses_are_picked_at_stride_16_and_repeated_over_each_block():
+    torch.manual_seed(0)
+    stereo = TemporalStereo((4, 8, 16), depth_bin_centres(2.0, 58.0, 0.5), channels=8, groups=4, k=5)
+    mono = torch.randn(2, 3, 112, 4, 6)
+    idx = stereo.hypotheses(mono)
+    expect = gaussian_topk(mono.log_softmax(2), 5, 2.0, dim=2).sort(dim=2).values
+    assert idx.shape == (2, 3, 5, 4, 6) and torch.equal(idx, expect)
+    depth = upsample_nearest(stereo.depths[idx], (16, 24))
+    nearest = torch.nn.functional.interpolate(stereo.depths[idx].flatten(0, 1), size=(16, 24), mode="nearest")
+    assert torch.equal(depth, nearest.view(2, 3, 5, 16, 24))
+    with pytest.raises(ValueError, match="whole multiple"):
+        upsample_nearest(idx.float(), (15, 24))
+
+
+def test_pooling_the_scores_first_equals_interpolating_every_stride_4_pixel_then_pooling():
+    """With the hypotheses shared by each 4 x 4 block (the reference), pool-then-interpolate is the cheap order of
+    the earlier interpolate-at-stride-4-then-pool: the same logits."""
+    torch.manual_seed(1)
+    stereo = TemporalStereo((4, 8, 16), depth_bin_centres(2.0, 58.0, 0.5), channels=8, groups=4, k=5)
+    mono = torch.randn(1, 2, 112, 3, 5)
+    idx = stereo.hypotheses(mono)  # 1 x 2 x 5 x 3 x 5
+    scores = torch.randn(1, 2, 5, 12, 20)
+    fused = stereo.fuse(mono, idx, scores)
+    per_pixel = hypotheses_to_bins(upsample_nearest(idx, (12, 20)), scores, 112)  # 1 x 2 x D x 12 x 20
+    oracle = mono + torch.nn.functional.avg_pool2d(per_pixel.flatten(0, 1), 4).view_as(mono)
+    assert torch.allclose(fused, oracle, atol=1e-5)
 
 
 # ----------------------------------------------------------------------------- warping
