@@ -10,7 +10,7 @@ forward, ``train`` a train-mode forward + backward.
     python benchmarks/bench_depthnet.py [--device cuda] [--repeats 5] [--paper] [--threads 2] [--no-train]
 
 Default: a small CPU config (ResNet-18, every later width halved: 256-wide neck and depth net, 40 context
-channels, 32 matching channels, 8-wide cost head; 128 x 352 input, 112 bins, k = 7, 8 groups);
+channels, 32 matching channels, the 16 -> 8 cost net; 128 x 352 input, 112 bins, k = 7, 8 groups);
 ``--paper``: the paper config (ResNet-50, 256 x 704, 512-wide depth net, 80 context channels).
 """
 from __future__ import annotations
