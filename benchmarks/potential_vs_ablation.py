@@ -26,16 +26,7 @@ from pipelines.core import stores
 from pipelines.core.geometry import apply_transform, invert_transform
 from pipelines.core.vocabulary import CAMERAS, DETECTION_CLASSES
 from pipelines.evaluation.heldout import HeldOutSplit, devkit_box_order
-from pipelines.evaluation.metrics import (
-    DetectionConfig,
-    EvalBoxes,
-    add_center_dist,
-    center_distance,
-    devkit_order,
-    filter_eval_boxes,
-    greedy_match,
-    score_order,
-)
+from pipelines.evaluation.metrics import DetectionConfig, EvalBoxes, center_distance, class_matches, filtered
 from pipelines.evaluation.submission import load_submission
 
 BANDS = ((0.0, 20.0), (20.0, 30.0), (30.0, 40.0), (40.0, np.inf))
@@ -47,19 +38,12 @@ def band_label(lo: float, hi: float) -> str:
 
 def matches(gt: EvalBoxes, pred: EvalBoxes, cfg: DetectionConfig) -> tuple[np.ndarray, np.ndarray]:
     """Matched (GT row, prediction row) pairs ``[M]`` each at the TP threshold, class by class, as the metric does."""
-    gt_rows, pred_rows = [], []
+    gt_rows, pred_rows = [np.zeros(0, int)], [np.zeros(0, int)]
     for label in range(len(DETECTION_CLASSES)):
-        g = np.flatnonzero(gt.label == label)
-        p = np.flatnonzero(pred.label == label)
-        if not len(g) or not len(p):
-            continue
-        p = p[score_order(pred.score[p], devkit_order(pred.sample)[p])]
-        m = greedy_match(pred.translation[p, :2], pred.sample[p], gt.translation[g, :2], gt.sample[g],
-                         len(gt.sample_tokens), (cfg.dist_th_tp,))[0]
-        gt_rows.append(g[m[m >= 0]])
-        pred_rows.append(p[m >= 0])
-    return (np.concatenate(gt_rows) if gt_rows else np.zeros(0, int),
-            np.concatenate(pred_rows) if pred_rows else np.zeros(0, int))
+        rows, gt_match = class_matches(gt, pred, label, (cfg.dist_th_tp,))
+        gt_rows.append(gt_match[0][gt_match[0] >= 0])
+        pred_rows.append(rows[gt_match[0] >= 0])
+    return np.concatenate(gt_rows), np.concatenate(pred_rows)
 
 
 def camera_sector(gt: EvalBoxes, ingest, rows: np.ndarray) -> np.ndarray:
@@ -75,8 +59,7 @@ def camera_sector(gt: EvalBoxes, ingest, rows: np.ndarray) -> np.ndarray:
 def run_matches(split: HeldOutSplit, eval_dir: Path, cfg: DetectionConfig) -> tuple[EvalBoxes, np.ndarray]:
     """The filtered GT of the split and the translation error of each GT box's match in one run (NaN: none)."""
     pred = devkit_box_order(load_submission(eval_dir / "results_nusc.json", tuple(split.tokens))[0], split.name)
-    gt = filter_eval_boxes(add_center_dist(split.gt, split.ego), split.racks, cfg.class_range)
-    pred = filter_eval_boxes(add_center_dist(pred, split.ego), split.racks, cfg.class_range)
+    gt, pred = filtered(split.gt, split.racks, pred, split.ego, cfg)
     g, p = matches(gt, pred, cfg)
     err = np.full(len(gt), np.nan)
     err[g] = center_distance(gt.translation[g, :2], pred.translation[p, :2])

@@ -14,20 +14,17 @@ import numpy as np
 
 from pipelines.core.vocabulary import CLASS_INDEX
 from pipelines.evaluation.metrics import (
+    SKIPPED_TP,
     DetectionConfig,
     EvalBoxes,
     RackBoxes,
-    add_center_dist,
-    devkit_order,
-    filter_eval_boxes,
-    greedy_match,
-    score_order,
+    class_matches,
+    filtered,
     yaw_diff,
+    yaw_period,
 )
 
 FLIP_MARGIN = np.pi / 6  # an error above pi - 30 degrees counts as a front/back flip
-UNORIENTED = ("traffic_cone",)  # no heading in the metric
-HALF_TURN = ("barrier",)  # heading modulo pi in the metric
 
 
 @dataclass(frozen=True)
@@ -36,7 +33,7 @@ class ClassHeading:
 
     matched: int           # matched prediction-GT pairs
     mean_error: float      # mean |yaw error| (rad); NaN without pairs
-    near_pi: float         # share of pairs with an error above pi - FLIP_MARGIN; NaN without pairs
+    near_pi: float         # share of pairs with an error above pi - FLIP_MARGIN; NaN without pairs or for period pi
     period: float          # 2 pi, or pi for barriers (as the metric)
 
 
@@ -48,21 +45,18 @@ def flip_share(errors: np.ndarray, *, margin: float = FLIP_MARGIN) -> float:
 def class_heading(gt: EvalBoxes, pred: EvalBoxes, name: str, *, dist_th: float) -> ClassHeading:
     """Matched yaw errors of class ``name`` (filtered containers over the same samples)."""
     label = CLASS_INDEX[name]
-    gt_rows, rows = np.flatnonzero(gt.label == label), np.flatnonzero(pred.label == label)
-    rows = rows[score_order(pred.score[rows], devkit_order(pred.sample)[rows])]
-    match = greedy_match(pred.translation[rows, :2], pred.sample[rows], gt.translation[gt_rows, :2],
-                         gt.sample[gt_rows], len(gt.sample_tokens), (dist_th,))[0]
-    period = np.pi if name in HALF_TURN else 2 * np.pi
-    err = yaw_diff(gt.rotation[gt_rows[match[match >= 0]]], pred.rotation[rows[match >= 0]], period)
+    rows, gt_match = class_matches(gt, pred, label, (dist_th,))
+    hit = gt_match[0] >= 0
+    period = yaw_period(label)
+    err = yaw_diff(gt.rotation[gt_match[0][hit]], pred.rotation[rows[hit]], period)
     mean = float(np.mean(err)) if len(err) else float("nan")
     return ClassHeading(int(len(err)), mean, flip_share(err) if period > np.pi else float("nan"), period)
 
 
 def heading_errors(gt: EvalBoxes, gt_racks: RackBoxes, pred: EvalBoxes, ego_translations: np.ndarray,
                    cfg: DetectionConfig) -> dict[str, dict]:
-    """Per oriented class, :class:`ClassHeading` as a dict, after the metric's filtering (unfiltered inputs over the
-    same samples, ``ego_translations [S, 3]``), at the metric's TP threshold."""
-    gt = filter_eval_boxes(add_center_dist(gt, ego_translations), gt_racks, cfg.class_range)
-    pred = filter_eval_boxes(add_center_dist(pred, ego_translations), gt_racks, cfg.class_range)
+    """Per class the metric orients, :class:`ClassHeading` as a dict, after the metric's filtering (unfiltered
+    inputs over the same samples, ``ego_translations [S, 3]``), at the metric's TP threshold."""
+    gt, pred = filtered(gt, gt_racks, pred, ego_translations, cfg)
     return {name: asdict(class_heading(gt, pred, name, dist_th=cfg.dist_th_tp))
-            for name in cfg.class_range if name not in UNORIENTED}
+            for name in cfg.class_range if "orient_err" not in SKIPPED_TP.get(name, ())}

@@ -456,13 +456,25 @@ def accumulate_class(gt: EvalBoxes, pred: EvalBoxes, label: int, dist_ths: tuple
     gt_rows = np.flatnonzero(gt.label == label)
     if len(gt_rows) == 0:
         return [MetricData.no_predictions() for _ in dist_ths]
+    rows, gt_match = class_matches(gt, pred, label, dist_ths)
+    return [metric_data(gt, pred, rows, m, len(gt_rows), yaw_period(label)) for m in gt_match]
+
+
+def yaw_period(label: int) -> float:
+    """The heading period the metric compares yaws with: pi for barriers, else 2 pi."""
+    return np.pi if DETECTION_CLASSES[label] == "barrier" else 2 * np.pi
+
+
+def class_matches(gt: EvalBoxes, pred: EvalBoxes, label: int, dist_ths: tuple[float, ...]
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Class ``label``'s predictions in matching order (descending score, the devkit's ties) ``[P]`` and the GT row
+    each matches at every threshold ``[T, P]`` (-1 = false positive)."""
+    gt_rows = np.flatnonzero(gt.label == label)
     rows = np.flatnonzero(pred.label == label)
     rows = rows[score_order(pred.score[rows], devkit_order(pred.sample)[rows])]
     match = greedy_match(pred.translation[rows, :2], pred.sample[rows], gt.translation[gt_rows, :2],
                          gt.sample[gt_rows], len(gt.sample_tokens), dist_ths)
-    period = np.pi if DETECTION_CLASSES[label] == "barrier" else 2 * np.pi
-    gt_match = np.where(match >= 0, gt_rows[match], -1)
-    return [metric_data(gt, pred, rows, m, len(gt_rows), period) for m in gt_match]
+    return rows, np.where(match >= 0, gt_rows[match], -1)
 
 
 def accumulate(gt: EvalBoxes, pred: EvalBoxes, label: int, dist_th: float) -> MetricData:
@@ -550,6 +562,13 @@ def summarise(data: dict[tuple[str, float], MetricData], cfg: DetectionConfig,
     return DetectionMetrics(cfg, aps, tps, eval_time)
 
 
+def filtered(gt: EvalBoxes, gt_racks: RackBoxes, pred: EvalBoxes, ego_translations: np.ndarray,
+             cfg: DetectionConfig) -> tuple[EvalBoxes, EvalBoxes]:
+    """GT and predictions after the devkit's filtering (class range from the sample's ego, empty GT, bike racks)."""
+    return tuple(filter_eval_boxes(add_center_dist(b, ego_translations), gt_racks, cfg.class_range)
+                 for b in (gt, pred))
+
+
 def score_detections(gt: EvalBoxes, gt_racks: RackBoxes, pred: EvalBoxes, ego_translations: np.ndarray,
              cfg: DetectionConfig) -> tuple[DetectionMetrics, dict[tuple[str, float], MetricData]]:
     """The nuScenes detection metric of ``pred`` against ``gt`` (both over the same samples, unfiltered).
@@ -560,8 +579,7 @@ def score_detections(gt: EvalBoxes, gt_racks: RackBoxes, pred: EvalBoxes, ego_tr
     t0 = time.perf_counter()
     if gt.sample_tokens != pred.sample_tokens:
         raise StageError("score_detections: ground truth and predictions cover different samples")
-    gt = filter_eval_boxes(add_center_dist(gt, ego_translations), gt_racks, cfg.class_range)
-    pred = filter_eval_boxes(add_center_dist(pred, ego_translations), gt_racks, cfg.class_range)
+    gt, pred = filtered(gt, gt_racks, pred, ego_translations, cfg)
     data: dict[tuple[str, float], MetricData] = {}
     for name in cfg.class_range:
         for th, md in zip(cfg.dist_ths, accumulate_class(gt, pred, CLASS_INDEX[name], cfg.dist_ths)):
