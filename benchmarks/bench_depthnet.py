@@ -9,9 +9,9 @@ forward, ``train`` a train-mode forward + backward.
 
     python benchmarks/bench_depthnet.py [--device cuda] [--repeats 5] [--paper] [--threads 2] [--no-train]
 
-Default: a small CPU config (ResNet-18, every later width halved: 256-wide neck and depth net, 40 context
+Default: a small CPU config (ResNet-18, every later width halved: a 4 x 64 neck, a 128-wide depth net, 40 context
 channels, 32 matching channels, the 16 -> 8 cost net; 128 x 352 input, 112 bins, k = 7, 8 groups);
-``--paper``: the paper config (ResNet-50, 256 x 704, 512-wide depth net, 80 context channels).
+``--paper``: the paper config (ResNet-50, 256 x 704, 256-wide depth net, 80 context channels).
 """
 from __future__ import annotations
 
@@ -35,7 +35,7 @@ from pipelines.model.depthnet import DepthEncoder  # noqa: E402
 from pipelines.model.stereo import PrevFrame  # noqa: E402
 
 # ResNet-18 at torchvision width (so its checkpoints load); every width after the backbone halved
-SMALL = ModelConfig(backbone_depth=18, neck_level_channels=64, neck_channels=256, depth_channels=256,
+SMALL = ModelConfig(backbone_depth=18, neck_level_channels=64, depth_channels=128,
                     context_channels=40, stereo_channels=32, stereo_cost_widths=(16, 8))
 MEAN_MOTION = make_transform([3.19, -0.05, 0.0], [1.0, 0.0, 0.0, 0.0])  # ego at t relative to t - 0.5 s
 

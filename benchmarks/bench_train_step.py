@@ -183,6 +183,7 @@ def main() -> None:
     p.add_argument("--baseline-rev", default=BASELINE_REV, help="the commit whose phase-1 step is the baseline")
     p.add_argument("--json", type=Path, default=None, help="also write the JSON here")
     p.add_argument("--paired-steps", type=int, default=12, help="alternated steps of the baseline and this checkout")
+    p.add_argument("--no-variants", action="store_true", help="only the baseline-vs-checkout pair (no precision table)")
     a = p.parse_args()
     cfg = load_config(a.config)
     torch.manual_seed(0)
@@ -192,11 +193,12 @@ def main() -> None:
         enc, fus = EncoderModel(cfg).train(), FusionDetector(cfg, FRAMES).train()
         out = {"config": a.config or "embedded synthetic", "batch": a.batch, "threads": torch.get_num_threads(),
                "cpu_capability": cpu_capability(), "auto_picks": resolve_precision("auto", torch.device("cpu")),
-               **baseline_vs_new(ingest_url, a.baseline_rev, Path(tmp), a.batch, a.paired_steps),
-               "phase1": measure({v: variant_model(enc, v) for v in VARIANTS}, pairs, phase1_loss,
-                                 cfg.train_encoder, a.steps),
-               "phase2": measure({v: variant_model(fus, v) for v in VARIANTS}, volumes, phase2_loss, cfg.train,
-                                 a.steps)}
+               **baseline_vs_new(ingest_url, a.baseline_rev, Path(tmp), a.batch, a.paired_steps)}
+        if not a.no_variants:
+            out["phase1"] = measure({v: variant_model(enc, v) for v in VARIANTS}, pairs, phase1_loss,
+                                    cfg.train_encoder, a.steps)
+            out["phase2"] = measure({v: variant_model(fus, v) for v in VARIANTS}, volumes, phase2_loss, cfg.train,
+                                    a.steps)
     emit(out, a.json)
 
 

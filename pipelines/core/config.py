@@ -72,6 +72,8 @@ class DataConfig:
 
     image_size: tuple[int, int] = (128, 320)        # network input (H, W) after resize + crop
     resize_jitter: tuple[float, float] = (-0.06, 0.06)  # training: resize factor = W_in / W_orig * (1 + jitter)
+    test_resize: float = 0.0                        # test: resize factor = W_in / W_orig + test_resize (the
+                                                    # reference's resize_test: 0.04, so 0.48 at 256 x 704)
     crop_bottom: float = 0.0                        # fraction of the resized height always cut from the bottom
     flip: bool = True                               # random horizontal image flip (training)
     rotate_deg: float = 5.4                         # random image rotation range +-deg (training)
@@ -80,6 +82,8 @@ class DataConfig:
     bev_scale: tuple[float, float] = (0.95, 1.05)   # random BEV scale range (training)
     max_boxes: int = 500                            # GT boxes kept per sample
     seen_boxes_only: bool = True                    # training GT: only boxes with LiDAR + radar points (reference)
+    cbgs: bool = False                              # training: each epoch a class-balanced resampling of the split
+                                                    # (CBGS, pipelines/data/cbgs.py); epochs count its length
     workers: int = 0                                # DataLoader worker processes
 
 
@@ -127,10 +131,13 @@ class ModelConfig:
     backbone_depth: int = 50            # ResNet 18, 34, 50 or 101
     backbone_base: int = 64             # stem / stage-1 width (torchvision: 64); state-dict names never change
     backbone_weights: str = ""          # local torchvision-layout checkpoint; "" -> random init
-    neck_level_channels: int = 128      # per backbone level after resampling to stride 16 (then concatenated)
-    neck_channels: int = 512            # neck output, the depth net's input
-    depth_channels: int = 512           # depth net width
+    backbone_frozen_stages: int = -1    # with backbone_weights: -1 train everything; 0 the stem (conv1, bn1) frozen,
+                                        # as the reference; k > 0 the stem and stages 1..k (without weights: none)
+    neck_level_channels: int = 128      # per backbone level after resampling to stride 16; the neck's output (the
+                                        # depth net's input) is the 4 levels concatenated (the reference: 4 x 128)
+    depth_channels: int = 256           # depth net width (the reference: 1x1 512 -> 256)
     depth_blocks: int = 3               # residual blocks in the depth branch
+    depth_dcn: bool = True              # a modulated deformable 3x3 conv + BN after the blocks (the reference's)
     context_channels: int = 80          # C, the BEV feature channels
     depth_min: float = 2.0              # metres
     depth_max: float = 58.0
@@ -144,9 +151,20 @@ class ModelConfig:
     stereo_cost_widths: tuple[int, ...] = (16, 8)  # the pointwise cost net's hidden widths (the reference's)
     z_min: float = -5.0                 # BEV-frame height range kept by lift-splat (metres)
     z_max: float = 3.0
-    bev_widths: tuple[int, ...] = (160, 320, 640)  # BEV encoder stage widths (strides 1, 2, 2)
-    bev_out_channels: int = 256         # BEV encoder neck output, the head's input
+    bev_widths: tuple[int, ...] = (160, 320, 640)  # BEV encoder stage widths
+    bev_strides: tuple[int, ...] = (2, 2, 2)       # BEV encoder stage strides (the reference's)
+    bev_out_channels: int = 256         # BEV encoder neck output (4 levels of a quarter each), the head's input
     head_channels: int = 64             # CenterPoint shared and per-task head width
+
+    def __post_init__(self) -> None:
+        if len(self.bev_widths) != 3 or len(self.bev_strides) != 3:
+            raise StageError(f"[model] bev_widths and bev_strides: 3 stages each, got {len(self.bev_widths)} and "
+                             f"{len(self.bev_strides)}")
+        if self.bev_out_channels % 4:
+            raise StageError(f"[model] bev_out_channels = {self.bev_out_channels}: must divide by 4 (the neck's "
+                             "4 levels)")
+        if not -1 <= self.backbone_frozen_stages <= 4:
+            raise StageError(f"[model] backbone_frozen_stages = {self.backbone_frozen_stages}: must be in [-1, 4]")
 
     @property
     def depth_bins(self) -> int:
@@ -193,6 +211,15 @@ class Config:
     train_encoder: TrainConfig = field(default_factory=lambda: TrainConfig(velocity_weight=0.2))
     train: TrainConfig = field(default_factory=TrainConfig)
     decode: DecodeConfig = field(default_factory=DecodeConfig)
+
+    def __post_init__(self) -> None:
+        if self.data.image_size[0] % 32 or self.data.image_size[1] % 32:
+            raise StageError(f"[data] image_size = {list(self.data.image_size)}: each side must be a multiple of 32 "
+                             "(the backbone's stride 32, whose level the necks bring back to strides 4 and 16)")
+        step = math.prod(self.model.bev_strides)
+        if self.grid.ny % step or self.grid.nx % step:
+            raise StageError(f"[grid] {self.grid.ny} x {self.grid.nx} cells: the BEV encoder's strides "
+                             f"{tuple(self.model.bev_strides)} need a multiple of {step} each way")
 
 
 # ----------------------------------------------------------------------------- loading
@@ -260,6 +287,9 @@ def _field_default(f: dataclasses.Field) -> object:
 
 
 RETIRED_KEYS = {  # keys of earlier versions, each with what replaced it (a stored config naming one needs a rerun)
+    "neck_channels": "the image neck, depth net, stereo neck and BEV networks now have the reference's layout "
+                     "(the neck's output is its levels concatenated); retrain phase 1 (`sfcli train --stage encoder`) "
+                     "and what follows it",
     "stereo_head_channels": "its 3D-conv stereo cost head is now the reference's pointwise cost net "
                             "(stereo_cost_widths); retrain phase 1 (`sfcli train --stage encoder`) and what follows it",
 }
@@ -290,7 +320,12 @@ def _build(cls: type, table: dict, where: str) -> object:
 
 def config_from_dict(data: dict, source: str = "config") -> Config:
     """Build a :class:`Config` from a nested dict, rejecting unknown keys and wrong types."""
-    return _build(Config, data, source)  # type: ignore[return-value]
+    try:
+        return _build(Config, data, source)  # type: ignore[return-value]
+    except StageError as e:  # a section's own check (__post_init__) does not know the file: name it
+        if str(e).startswith(source):
+            raise
+        raise StageError(f"{source}: {e}") from None
 
 
 def stored_config(data: dict) -> Config:

@@ -190,6 +190,8 @@ def sync_batchnorm(module: nn.Module) -> nn.Module:
             sync = SyncBatchNorm(child.num_features, child.eps, child.momentum).to(child.weight.device,
                                                                                   child.weight.dtype)
             sync.load_state_dict(child.state_dict())
+            sync.weight.requires_grad_(child.weight.requires_grad)   # a frozen BN (the stem) stays frozen
+            sync.bias.requires_grad_(child.bias.requires_grad)
             sync.train(child.training)
             setattr(module, name, sync)
         else:

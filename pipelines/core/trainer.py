@@ -2,8 +2,9 @@
 
 Determinism: batch order is a permutation drawn from ``(seed, epoch)`` and every sample's augmentation from
 ``(seed, epoch, index)``, so a resumed run replays the same batches; model/optimizer state and the torch RNG
-are checkpointed. While training, state goes to ``OUT.resume``; ``OUT`` itself is written once, at the end,
-with ``complete = True``.
+are checkpointed. An epoch's items are the split's, each once, or (``fit(epoch_items=...)``, ``[data] cbgs``) a
+list drawn from ``(seed, epoch)`` too (a rank's share of it changes length from epoch to epoch), replayed alike.
+While training, state goes to ``OUT.resume``; ``OUT`` itself is written once, at the end, with ``complete = True``.
 
 Under ``torchrun`` (a :class:`~pipelines.core.distributed.Ranks` of W ranks) the model runs in
 DistributedDataParallel with batch statistics and loss normalisers over every rank; each rank draws its batches
@@ -39,6 +40,7 @@ from pipelines.core.precision import (
 
 LossFn = Callable[[torch.nn.Module, dict], tuple[torch.Tensor, dict[str, float]]]
 Scorer = Callable[[torch.nn.Module], dict[str, float]]   # model -> held-out metrics (mean_ap, nd_score, trans_err...)
+EpochItems = Callable[[int], np.ndarray]  # epoch -> dataset indices [L] of its list, repeats allowed (CBGS), all ranks'
 HELD_OUT_KEYS = ("mean_ap", "nd_score", "trans_err")
 
 
@@ -110,14 +112,20 @@ def batch_order(num_items: int, batch_size: int, seed: int, epoch: int) -> list[
     return [perm[i * batch_size:(i + 1) * batch_size] for i in range(n)] if num_items >= batch_size else [perm]
 
 
-def schedule(plan: TrainPlan, num_items: int, start_step: int) -> Iterator[tuple[int, int, np.ndarray]]:
-    """Yield ``(step, epoch, indices)`` from ``start_step`` to ``plan.steps``."""
-    per_epoch = len(batch_order(num_items, plan.batch_size, plan.seed, 0))
-    step = start_step
-    while step < plan.steps:
-        epoch, k = divmod(step, per_epoch)
-        yield step, epoch, batch_order(num_items, plan.batch_size, plan.seed, epoch)[k]
-        step += 1
+def schedule(plan: TrainPlan, num_items: int, start_step: int, *,
+             epoch_size: Callable[[int], int] | None = None) -> Iterator[tuple[int, int, np.ndarray]]:
+    """Yield ``(step, epoch, indices)`` from ``start_step`` to ``plan.steps``: ``indices`` are positions in the
+    epoch's item list, ``num_items`` long, or ``epoch_size(epoch)`` long where epochs differ (CBGS shares)."""
+    size = epoch_size or (lambda _: num_items)
+    epoch, first = 0, 0                                 # first: the step epoch `epoch` starts at
+    while first < plan.steps:
+        n = size(epoch)
+        count = max(1, n // plan.batch_size)            # len(batch_order(n, ...))
+        if first + count > start_step:
+            batches = batch_order(n, plan.batch_size, plan.seed, epoch)
+            for k in range(max(0, start_step - first), min(count, plan.steps - first)):
+                yield first + k, epoch, batches[k]
+        epoch, first = epoch + 1, first + count
 
 
 def resume_path(out: Path) -> Path:
@@ -145,16 +153,50 @@ def _save(path: Path, model, opt, ema: Ema, step: int, meta: dict, complete: boo
                            "step": step, "torch_rng": torch.get_rng_state(), "complete": complete, **meta})
 
 
+def rank_share(drawn: np.ndarray, items: np.ndarray, batch_size: int, epoch: int) -> np.ndarray:
+    """The entries ``[L_r]`` of an epoch's list ``drawn`` ``[L]`` (dataset indices) among this rank's ``items``, in
+    order: the ranks split the list as they split the items (whole scenes each)."""
+    share = drawn[np.isin(drawn, items)]
+    if len(share) < batch_size:
+        raise StageError(f"epoch {epoch}'s class-balanced list holds {len(share)} samples of this rank's scenes, "
+                         f"fewer than batch_size {batch_size}; use fewer ranks or a smaller batch_size")
+    return share
+
+
+def copy_numbers(drawn: np.ndarray) -> np.ndarray:
+    """``[L]``: how many earlier entries of ``drawn`` ``[L]`` hold the same value (0 for a value's first entry)."""
+    order = np.argsort(drawn, kind="stable")
+    ranked = drawn[order]
+    starts = np.flatnonzero(np.r_[True, ranked[1:] != ranked[:-1]])       # first position of each value
+    copies = np.empty(len(drawn), np.int64)
+    copies[order] = np.arange(len(drawn)) - np.repeat(starts, np.diff(np.r_[starts, len(drawn)]))
+    return copies
+
+
 class _Batches(torch.utils.data.Sampler):
     """Batch sampler replaying :func:`schedule` over ``items`` (dataset indices): each batch is a list of
-    ``(index, epoch)`` pairs."""
+    ``(index, epoch)`` pairs. With ``epoch_items`` each epoch draws from this rank's share of that epoch's list."""
 
-    def __init__(self, plan: TrainPlan, items: np.ndarray, start: int) -> None:
-        self.plan, self.items, self.start = plan, items, start
+    def __init__(self, plan: TrainPlan, items: np.ndarray, start: int, *,
+                 epoch_items: EpochItems | None = None) -> None:
+        self.plan, self.items, self.start, self.epoch_items = plan, items, start, epoch_items
+        self._pool: tuple[int, np.ndarray, np.ndarray] = (-1, items, np.zeros(len(items), np.int64))  # last epoch's
+
+    def pool(self, epoch: int) -> tuple[np.ndarray, np.ndarray]:
+        """Dataset indices ``[L_e]`` epoch ``epoch`` permutes (``items``, or their share of its list) and each
+        entry's copy number ``[L_e]`` (0 for an index's first entry in the list, 1 for its second, ...)."""
+        if self.epoch_items is not None and self._pool[0] != epoch:
+            share = rank_share(self.epoch_items(epoch), self.items, self.plan.batch_size, epoch)
+            self._pool = (epoch, share, copy_numbers(share))
+        return self._pool[1], self._pool[2]
 
     def __iter__(self):
-        for _, epoch, idx in schedule(self.plan, len(self.items), self.start):
-            yield [(int(self.items[i]), epoch) for i in idx]
+        """Batches of ``(index, epoch)`` keys; a repeated index's later copies get ``(index, epoch, copy)``, so that
+        the dataset draws them their own augmentation."""
+        for _, epoch, idx in schedule(self.plan, len(self.items), self.start,
+                                      epoch_size=lambda e: len(self.pool(e)[0])):
+            pool, copies = self.pool(epoch)
+            yield [(int(pool[i]), epoch) + ((int(copies[i]),) if copies[i] else ()) for i in idx]
 
     def __len__(self) -> int:
         return self.plan.steps - self.start
@@ -244,14 +286,16 @@ class _Session:
 def fit(model: torch.nn.Module, dataset: torch.utils.data.Dataset, collate: Callable, loss_fn: LossFn,
         plan: TrainPlan, out: Path, *, resume: bool, run: StageRun, meta: dict, workers: int = 0,
         device: torch.device = torch.device("cpu"), ranks: Ranks = Ranks(),
-        scenes: np.ndarray | None = None, scorer: Scorer | None = None) -> dict:
+        scenes: np.ndarray | None = None, scorer: Scorer | None = None,
+        epoch_items: EpochItems | None = None) -> dict:
     """Train ``model`` for ``plan.steps`` steps. ``dataset[(index, epoch)]`` gives one sample; ``collate`` a batch.
 
     Batches are loaded by ``workers`` processes ahead of the step (overlapping compute); ``loss_fn(model, batch)``
     returns the loss and a dict of named parts to log. Writes ``out`` (checkpoint) and ``<stem>.log.jsonl``
     (rank 0). ``scenes`` ``[len(dataset)]``: each sample's scene (needed when ``ranks`` has
     several ranks). ``scorer(model)`` (rank 0, every ``plan.eval_every`` steps and after the last) returns
-    held-out metrics, logged as ``{"step", "eval": {...}}`` records.
+    held-out metrics, logged as ``{"step", "eval": {...}}`` records. ``epoch_items(epoch)``: that epoch's item list
+    (the class-balanced one of ``[data] cbgs``), else every item once; each rank permutes its share of it.
     """
     torch.manual_seed(plan.seed)
     items = rank_items(len(dataset), scenes, ranks, plan.batch_size)
@@ -268,7 +312,7 @@ def fit(model: torch.nn.Module, dataset: torch.utils.data.Dataset, collate: Call
     s = _Session(model, trained, opt, ema, plan, out, meta, ranks, device, dtype, scorer)
     if ranks.main:
         _truncate_log(s.log_path, start)
-    loader = torch.utils.data.DataLoader(dataset, batch_sampler=_Batches(plan, items, start),
+    loader = torch.utils.data.DataLoader(dataset, batch_sampler=_Batches(plan, items, start, epoch_items=epoch_items),
                                          collate_fn=collate, num_workers=workers,
                                          persistent_workers=False, prefetch_factor=2 if workers else None)
     model.train()

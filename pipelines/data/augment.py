@@ -110,7 +110,7 @@ def sample_image_aug(orig_hw: tuple[int, int], cfg: DataConfig, train: bool, rng
     """Random (train) or centred deterministic (test) augmentation for an image of ``orig_hw``."""
     h_out, w_out = cfg.image_size
     base = w_out / orig_hw[1]
-    scale = base * (1 + rng.uniform(*cfg.resize_jitter)) if train else base
+    scale = base * (1 + rng.uniform(*cfg.resize_jitter)) if train else base + cfg.test_resize
     new_h, new_w = orig_hw[0] * scale, orig_hw[1] * scale
     y0 = new_h * (1 - cfg.crop_bottom) - h_out
     x0 = rng.uniform(0, max(new_w - w_out, 0)) if train else (new_w - w_out) / 2

@@ -71,11 +71,12 @@ class PairDataset(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self.rows)
 
-    def __getitem__(self, key: tuple[int, int]) -> dict:
-        index, epoch = key
+    def __getitem__(self, key: tuple[int, ...]) -> dict:
+        """``(index, epoch)``, or ``(index, epoch, copy)`` for a class-balanced list's repeat (its own augmentation)."""
+        index, epoch, *copy = key
         row = int(self.rows[index])
         prev_row = int(self.prev[row]) if self.prev[row] >= 0 else row
-        rng = np.random.default_rng([self.seed, epoch, row])
+        rng = np.random.default_rng([self.seed, epoch, row, *copy])
         cur, prev = self.reader.sample(row), self.reader.sample(prev_row)
         n = len(cur["image_path"])
         ida = image_transforms(cur["image_hw"], self.cfg, self.train, rng)  # N x 3 x 3

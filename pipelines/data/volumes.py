@@ -99,14 +99,15 @@ class VolumeDataset(torch.utils.data.Dataset):
             self._ages = np.asarray(self._cv["ages"][:], np.float32)
             self._pid = os.getpid()
 
-    def __getitem__(self, key: tuple[int, int]) -> dict:
+    def __getitem__(self, key: tuple[int, ...]) -> dict:
+        """``(index, epoch)``, or ``(index, epoch, copy)`` for a class-balanced list's repeat (its own augmentation)."""
         self._open()
-        index, epoch = key
+        index, epoch, *copy = key
         row = int(self.rows[index])
         volume = self._history.volume(row).float()  # (T+1) x C x H x W
         boxes = self.reader.boxes(row, seen_only=self.train and self.data_cfg.seen_boxes_only)
         if self.train:
-            m = self._bev_aug(np.random.default_rng([self.seed, epoch, row]))
+            m = self._bev_aug(np.random.default_rng([self.seed, epoch, row, *copy]))
             volume, boxes = augment_bev(volume, m, self.grid), augment_boxes(boxes, m)
         return {"volume": volume, "ages": torch.from_numpy(self._ages[row]),
                 "boxes": {k: v[: self.data_cfg.max_boxes] for k, v in boxes.items()}, "row": row}

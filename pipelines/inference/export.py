@@ -102,7 +102,7 @@ def frame_example(graph: FrameGraph, *, image_size: tuple[int, int], points: int
               "pair_cell": torch.randint(0, graph.grid.ny * graph.grid.nx, (pairs,), generator=g).sort().values,
               "pair_pixel": torch.randint(0, n * feat, (pairs,), generator=g)}
     if graph.stereo is not None:
-        c, h4, w4 = graph.encoder.stereo.neck.lateral[0].out_channels, h // 4, w // 4
+        c, h4, w4 = graph.encoder.stereo.neck.out[-1].out_channels, h // 4, w // 4
         values.update({"stereo_rays": torch.randn(1, n, h4 * w4, 3, generator=g).abs() + 0.5,
                        "prev_match": torch.randn(1, n, c, h4, w4, generator=g), "prev_proj": eye3.contiguous() * 0.01,
                        "curr2prev": torch.eye(4).expand(1, n, n, 4, 4).contiguous(), "self_match": torch.zeros(1)})

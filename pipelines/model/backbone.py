@@ -2,9 +2,9 @@
 
 - :class:`ResNet` (depth 18 / 34 / 50 / 101) -> features at strides 4, 8, 16, 32; ``base`` scales every
   width for CPU configs (64 = torchvision, so its checkpoints load with :func:`load_backbone_weights`).
-- :class:`Neck`: every level resampled to stride 16, concatenated, fused by a 1x1 conv (depth net input).
-- :class:`StereoNeck`: a small FPN over the *detached* stride 4 / 8 / 16 levels -> 64-channel
-  L2-normalised matching features at stride 4 (temporal stereo).
+- :class:`Neck`: every level resampled to stride 16 and concatenated (the depth net's input).
+- :class:`StereoNeck`: a SECOND-FPN over the *detached* 4 levels to stride 4, then 3x3 / 1x1 convs -> 64-channel
+  matching features, L2-normalised (temporal stereo).
 
 All modules take images / features with cameras folded into the batch: ``M = B * N``.
 Images are expected normalised by the caller (ImageNet mean / std for torchvision weights).
@@ -19,7 +19,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from pipelines.core.contract import StageError
-from pipelines.model.layers import BasicBlock, conv_bn_relu, projection, resample, resize_to
+from pipelines.model.layers import BasicBlock, conv_bn_relu, projection, resample
 
 
 class Bottleneck(nn.Module):
@@ -60,7 +60,7 @@ class ResNet(nn.Module):
     ``channels`` holds their widths (ResNet-50, base 64: 256, 512, 1024, 2048). H, W must be multiples of 32.
     """
 
-    def __init__(self, depth: int = 50, base: int = 64):
+    def __init__(self, depth: int = 50, base: int = 64, *, frozen_stages: int = -1):
         super().__init__()
         if depth not in RESNET_LAYOUTS:
             raise StageError(f"model.backbone_depth: {depth} is not one of {sorted(RESNET_LAYOUTS)}")
@@ -78,18 +78,36 @@ class ResNet(nn.Module):
             cin = planes * block.expansion
             widths.append(cin)
         self.channels = tuple(widths)
+        self.frozen_stages = frozen_stages
         self._init_weights()
+        for p in self.frozen_parameters():
+            p.requires_grad_(False)
+
+    def frozen_modules(self) -> list[nn.Module]:
+        """The stem (``frozen_stages >= 0``) and stages 1..frozen_stages, as mmdet's ResNet freezes them."""
+        stem = [self.conv1, self.bn1] if self.frozen_stages >= 0 else []
+        return stem + [getattr(self, f"layer{i}") for i in range(1, self.frozen_stages + 1)]
+
+    def frozen_parameters(self) -> list[nn.Parameter]:
+        return [p for m in self.frozen_modules() for p in m.parameters()]
+
+    def train(self, mode: bool = True) -> ResNet:
+        """Train mode, but the frozen modules' BatchNorms keep their running statistics (eval mode)."""
+        super().train(mode)
+        for m in self.frozen_modules():
+            m.eval()
+        return self
 
     def _init_weights(self) -> None:
         for m in self.modules():
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
 
-    def forward(self, x: Tensor, levels: int = 4) -> list[Tensor]:
-        """The first ``levels`` maps (strides 4, 8, 16, 32)."""
+    def forward(self, x: Tensor) -> list[Tensor]:
+        """``[M, 3, H, W]`` -> the 4 maps ``[M, channels[i], H / 2^(i+2), W / 2^(i+2)]`` (strides 4, 8, 16, 32)."""
         x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
         out = []
-        for layer in (self.layer1, self.layer2, self.layer3, self.layer4)[:levels]:
+        for layer in (self.layer1, self.layer2, self.layer3, self.layer4):
             x = layer(x)
             out.append(x)
         return out
@@ -110,48 +128,59 @@ def load_backbone_weights(model: ResNet, path: str | Path) -> None:
     if not isinstance(state, dict):
         raise StageError(f"{path}: expected a state dict of tensors, got {type(state).__name__}")
     state = {k: v for k, v in state.items() if not k.startswith("fc.")}
-    try:
-        result = model.load_state_dict(state, strict=False)
-    except RuntimeError as e:  # a key with the wrong shape
-        raise StageError(f"{path}: {str(e).strip().splitlines()[-1].strip()}") from None
-    if result.missing_keys or result.unexpected_keys:
-        what = "missing key" if result.missing_keys else "unexpected key"
-        key = (result.missing_keys or result.unexpected_keys)[0]
-        raise StageError(f"{path}: {what} '{key}' for a ResNet with stage widths {model.channels}")
+    bad = first_bad_key(model.state_dict(), state)
+    if bad:
+        raise StageError(f"{path}: {bad} (a torchvision-layout ResNet with stage widths {model.channels})")
+    model.load_state_dict(state, strict=False)  # only num_batches_tracked may be absent (older checkpoints)
+
+
+def first_bad_key(expected: dict[str, Tensor], state: dict) -> str | None:
+    """What is wrong with the first key, in the model's order, that is missing or misshaped; then the first
+    unexpected key; None when ``state`` fits (``num_batches_tracked`` counters may be absent)."""
+    for key, want in expected.items():
+        got = state.get(key)
+        if got is None and not key.endswith("num_batches_tracked"):
+            return f"missing key '{key}' (expected shape {tuple(want.shape)})"
+        if got is not None and (not isinstance(got, Tensor) or got.shape != want.shape):
+            shape = tuple(got.shape) if isinstance(got, Tensor) else type(got).__name__
+            return f"key '{key}' has shape {shape}, expected {tuple(want.shape)}"
+    extra = [k for k in state if k not in expected]
+    return f"unexpected key '{extra[0]}'" if extra else None
 
 
 # ----------------------------------------------------------------------------- necks
 class Neck(nn.Module):
-    """Backbone levels (strides 4, 8, 16, 32) -> one stride-16 map ``[M, out_channels, H/16, W/16]``.
+    """Backbone levels (strides 4, 8, 16, 32) -> one stride-16 map ``[M, 4 level_channels, H/16, W/16]``.
 
-    Each level is resampled to stride 16 with ``level_channels`` (SECOND-FPN style), the four are
-    concatenated and fused by a 1x1 conv.
+    The reference's SECOND-FPN image neck: each level is resampled to stride 16 with ``level_channels`` (strided
+    or transposed conv + BN + ReLU) and the four are concatenated.
     """
 
-    def __init__(self, in_channels: tuple[int, ...], level_channels: int = 128, out_channels: int = 512,
+    def __init__(self, in_channels: tuple[int, ...], level_channels: int = 128,
                  strides: tuple[int, ...] = (4, 8, 16, 32)):
         super().__init__()
         self.levels = nn.ModuleList([resample(c, level_channels, 16 / s) for c, s in zip(in_channels, strides)])
-        self.fuse = conv_bn_relu(level_channels * len(in_channels), out_channels, 1)
+        self.out_channels = level_channels * len(in_channels)
 
     def forward(self, feats: list[Tensor]) -> Tensor:
-        return self.fuse(torch.cat([level(f) for level, f in zip(self.levels, feats)], 1))
+        return torch.cat([level(f) for level, f in zip(self.levels, feats)], 1)  # M x 4 level x H/16 x W/16
 
 
 class StereoNeck(nn.Module):
-    """Small FPN on detached stride 4 / 8 / 16 features -> ``[M, channels, H/4, W/4]``, unit L2 norm per pixel.
+    """The reference's stereo neck: a SECOND-FPN over the *detached* 4 levels, each brought to stride 4 with
+    ``channels`` (transposed convs by 1, 2, 4, 8), concatenated, then 3x3 conv-BN-ReLU to ``2 channels`` and a
+    1x1 conv to ``channels``: ``[M, channels, H/4, W/4]`` matching features, unit L2 norm per pixel (as the
+    reference's ``image_encoder`` normalises them).
 
     Detached: the matching loss path does not train the backbone (the paper's short-term stereo branch).
     """
 
-    def __init__(self, in_channels: tuple[int, int, int], channels: int = 64):
+    def __init__(self, in_channels: tuple[int, ...], channels: int = 64, strides: tuple[int, ...] = (4, 8, 16, 32)):
         super().__init__()
-        self.lateral = nn.ModuleList([nn.Conv2d(c, channels, 1) for c in in_channels])
-        self.out = nn.Conv2d(channels, channels, 3, 1, 1)
+        self.levels = nn.ModuleList([resample(c, channels, 4 / s) for c, s in zip(in_channels, strides)])
+        n = len(in_channels) * channels
+        self.out = nn.Sequential(conv_bn_relu(n, n // 2, 3), nn.Conv2d(n // 2, channels, 1, bias=False))
 
     def forward(self, feats: list[Tensor]) -> Tensor:
-        x = self.lateral[-1](feats[len(self.lateral) - 1].detach())
-        for i in range(len(self.lateral) - 2, -1, -1):
-            f = feats[i].detach()
-            x = resize_to(x, f) + self.lateral[i](f)
-        return F.normalize(self.out(x), dim=1)
+        ups = [level(f.detach()) for level, f in zip(self.levels, feats)]  # each M x channels x H/4 x W/4
+        return F.normalize(self.out(torch.cat(ups, 1)), dim=1, eps=1e-5)

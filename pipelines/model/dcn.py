@@ -8,14 +8,17 @@ by a learned mask in [0, 1], then contracted with the weight in one matmul. The 
 - ``mask [B, K, Ho, Wo]``;
 - a sample outside the map reads zeros (each of its four bilinear corners that lies outside counts zero).
 
-The reference's depth net uses one in each residual block (``ModulatedDeformConv2dPack``: offsets and mask from a
-zero-initialised 3x3 conv, so training starts from the plain convolution with mask 0.5).
+The reference's depth net has one, after its residual blocks (``ModulatedDeformConv2dPack``: offsets and mask from
+a zero-initialised 3x3 conv, so training starts from the plain convolution with mask 0.5). The sampling runs in
+float32 under autocast (:func:`pipelines.core.precision.full_precision`): bf16 positions would be ~0.25 px coarse.
 """
 from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from pipelines.core.precision import full_precision
 
 
 def output_size(size: int, kernel: int, *, stride: int, padding: int, dilation: int) -> int:
@@ -39,6 +42,7 @@ def sample_bilinear(x: Tensor, py: Tensor, px: Tensor) -> Tensor:
     return out.view(b, c, k, ho, wo)
 
 
+@full_precision
 def deform_conv2d(x: Tensor, offset: Tensor, mask: Tensor, weight: Tensor, bias: Tensor | None = None, *,
                   stride: int = 1, padding: int = 0, dilation: int = 1) -> Tensor:
     """Modulated deformable convolution: ``x [B, Cin, H, W]``, ``offset [B, 2K, Ho, Wo]``, ``mask [B, K, Ho, Wo]``,

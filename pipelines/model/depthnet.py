@@ -1,9 +1,9 @@
 """Camera-aware depth net and the phase-1 per-frame depth encoder (docs/DESIGN.md section 3).
 
 - :func:`camera_params`: the 22 numbers a camera gate sees (fx, fy, cx, cy; sensor2ego 3x4; image aug 2x3).
-- :class:`DepthNet`: stride-16 neck features -> D depth logits and C context channels; both branches are
-  gated SE-style by an MLP of the (batch-normalised) camera parameters, the depth branch then runs
-  residual blocks.
+- :class:`DepthNet`: stride-16 neck features -> D depth logits and C context channels (the reference's layout):
+  context a 1x1 conv; depth a 1x1 conv gated SE-style by a linear map of the (batch-normalised) camera
+  parameters, residual blocks, a deformable 3x3 conv + BN, a 1x1 conv to the bins.
 - :class:`DepthEncoder`: backbone + neck + depth net (+ temporal stereo) for ``B x N`` camera images.
 
 Depth bin ``i`` has centre ``depth_min + (i + 0.5) * depth_step`` (:func:`pipelines.model.splat.depth_bin_centres`).
@@ -18,7 +18,8 @@ from torch import Tensor, nn
 from pipelines.core.config import ModelConfig
 from pipelines.core.precision import at_least_float32
 from pipelines.model.backbone import Neck, ResNet, load_backbone_weights
-from pipelines.model.layers import BasicBlock, conv_bn_relu
+from pipelines.model.dcn import ModulatedDeformConv2d
+from pipelines.model.layers import bev_stage
 from pipelines.model.splat import depth_bin_centres
 from pipelines.model.stereo import PrevFrame, TemporalStereo, self_curr2prev
 
@@ -36,36 +37,36 @@ def camera_params(intrinsics: Tensor, sensor2ego: Tensor, img_aug: Tensor) -> Te
 
 
 class CameraGate(nn.Module):
-    """SE-style gate: ``x [M, C, h, w] * sigmoid(MLP(params [M, P]))`` per channel."""
+    """The reference's SE-like module: a 1x1 conv ``[M, in, h, w] -> [M, C, h, w]``, times
+    ``sigmoid(Linear(BN(params [M, P])))`` per channel."""
 
-    def __init__(self, n_params: int, channels: int):
+    def __init__(self, n_params: int, cin: int, channels: int):
         super().__init__()
-        self.mlp = nn.Sequential(nn.Linear(n_params, channels), nn.ReLU(inplace=True), nn.Linear(channels, channels))
+        self.input_conv = nn.Conv2d(cin, channels, 1)
+        self.fc = nn.Sequential(nn.BatchNorm1d(n_params), nn.Linear(n_params, channels))
 
     def forward(self, x: Tensor, params: Tensor) -> Tensor:
-        return x * torch.sigmoid(self.mlp(params))[:, :, None, None]
+        return self.input_conv(x) * torch.sigmoid(self.fc(params))[:, :, None, None]
 
 
 class DepthNet(nn.Module):
-    """Features ``[M, in, h, w]`` + camera params ``[M, 22]`` -> depth logits ``[M, D, h, w]`` and context
-    ``[M, C, h, w]`` (stride 16, cameras folded into M)."""
+    """Neck features ``[M, in, h, w]`` + camera params ``[M, 22]`` -> depth logits ``[M, D, h, w]`` and context
+    ``[M, C, h, w]`` (stride 16, cameras folded into M), in the reference's layout: context a plain 1x1 conv;
+    depth the camera gate, ``blocks`` residual blocks, a deformable 3x3 conv + BN (``dcn``), a 1x1 conv."""
 
-    def __init__(self, in_channels: int, channels: int, depth_bins: int, context_channels: int, blocks: int = 3):
+    def __init__(self, in_channels: int, channels: int, depth_bins: int, context_channels: int, blocks: int = 3, *,
+                 dcn: bool = True):
         super().__init__()
-        self.reduce = conv_bn_relu(in_channels, channels, 3)
-        self.param_norm = nn.BatchNorm1d(N_CAMERA_PARAMS)
-        self.depth_gate = CameraGate(N_CAMERA_PARAMS, channels)
-        self.context_gate = CameraGate(N_CAMERA_PARAMS, channels)
-        self.depth_blocks = nn.Sequential(*[BasicBlock(channels, channels) for _ in range(blocks)])
+        self.gate = CameraGate(N_CAMERA_PARAMS, in_channels, channels)
+        self.depth_blocks = bev_stage(channels, channels, 1, blocks)
+        self.dcn = nn.Sequential(ModulatedDeformConv2d(channels, channels), nn.BatchNorm2d(channels)) if dcn else None
         self.depth_out = nn.Conv2d(channels, depth_bins, 1)
-        self.context_out = nn.Conv2d(channels, context_channels, 1)
+        self.context_out = nn.Conv2d(in_channels, context_channels, 1)
 
     def forward(self, x: Tensor, params: Tensor) -> tuple[Tensor, Tensor]:
-        x = self.reduce(x)
-        params = self.param_norm(params)
-        depth = self.depth_out(self.depth_blocks(self.depth_gate(x, params)))
-        context = self.context_out(self.context_gate(x, params))
-        return depth, context
+        depth = self.depth_blocks(self.gate(x, params))  # M x channels x h x w
+        depth = depth if self.dcn is None else self.dcn(depth)
+        return self.depth_out(depth), self.context_out(x)
 
 
 class EncoderOutput(NamedTuple):
@@ -82,15 +83,16 @@ class DepthEncoder(nn.Module):
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
-        self.backbone = ResNet(cfg.backbone_depth, cfg.backbone_base)
+        frozen = cfg.backbone_frozen_stages if cfg.backbone_weights else -1  # a random stem is not worth keeping
+        self.backbone = ResNet(cfg.backbone_depth, cfg.backbone_base, frozen_stages=frozen)
         if cfg.backbone_weights:
             load_backbone_weights(self.backbone, cfg.backbone_weights)
-        self.neck = Neck(self.backbone.channels, cfg.neck_level_channels, cfg.neck_channels)
-        self.depthnet = DepthNet(cfg.neck_channels, cfg.depth_channels, cfg.depth_bins, cfg.context_channels,
-                                 cfg.depth_blocks)
+        self.neck = Neck(self.backbone.channels, cfg.neck_level_channels)
+        self.depthnet = DepthNet(self.neck.out_channels, cfg.depth_channels, cfg.depth_bins, cfg.context_channels,
+                                 cfg.depth_blocks, dcn=cfg.depth_dcn)
         depths = depth_bin_centres(cfg.depth_min, cfg.depth_max, cfg.depth_step)
         self.register_buffer("depths", depths, persistent=False)
-        self.stereo = TemporalStereo(self.backbone.channels[:3], depths, channels=cfg.stereo_channels,
+        self.stereo = TemporalStereo(self.backbone.channels, depths, channels=cfg.stereo_channels,
                                      groups=cfg.stereo_groups,
                                      k=cfg.stereo_k, sigma=cfg.stereo_sigma, uniform=cfg.stereo_uniform,
                                      head_widths=cfg.stereo_cost_widths) if cfg.stereo else None
@@ -98,7 +100,7 @@ class DepthEncoder(nn.Module):
     def matching_features(self, images: Tensor) -> Tensor:
         """Matching features of a frame ``[B, N, 3, H, W]`` -> ``[B, N, C_match, H/4, W/4]`` (the previous keyframe's)."""
         b, n = images.shape[:2]
-        feats = self.backbone(images.flatten(0, 1), levels=3)
+        feats = self.backbone(images.flatten(0, 1))
         match = self.stereo.features(feats)
         return match.view(b, n, *match.shape[1:])
 

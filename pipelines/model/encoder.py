@@ -41,7 +41,8 @@ class EncoderModel(nn.Module):
         self.cfg, self.grid = cfg, cfg.grid
         self.encoder = DepthEncoder(m)
         self.bev_layers = FrameBevLayers(m.context_channels)
-        self.bev_encoder = BevEncoder(m.context_channels, widths=tuple(m.bev_widths), out_ch=m.bev_out_channels)
+        self.bev_encoder = BevEncoder(m.context_channels, widths=tuple(m.bev_widths), strides=tuple(m.bev_strides),
+                                      out_ch=m.bev_out_channels)
         self.head = CenterPointHead(m.bev_out_channels, share_ch=m.head_channels, head_ch=m.head_channels)
         self.z_range = (m.z_min, m.z_max)
 

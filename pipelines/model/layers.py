@@ -2,17 +2,17 @@
 
 - :func:`conv_bn_relu`: a 2D conv (same padding), BatchNorm, ReLU;
 - :class:`BasicBlock`: the ResNet basic block, torchvision's parameter names (``conv1 bn1 conv2 bn2 downsample``);
-  the image backbone, the per-frame BEV layers and the BEV encoder all use it;
+  the image backbone, the depth net, the per-frame BEV layers and the BEV encoder all use it;
 - :func:`projection`: the 1x1 conv + BN shortcut of a block whose shape changes;
+- :func:`bev_stage`: a stage of the reference's BEV-side ResNet (``ResNetForBEVDet``): basic blocks whose first
+  shortcut is a plain 3x3 conv; the depth net's blocks, the per-frame BEV layers and the BEV encoder use it;
 - :func:`resample`: a strided (down) or transposed (up) conv + BN + ReLU by an integer factor (the necks);
-- :func:`resize_to`: bilinear resizing of a map onto another's size (the FPN-style necks).
 
 Checkpoints written before the blocks had one owner named the BEV blocks' shortcut ``shortcut``; loading them
 renames those keys (:func:`rename_legacy_keys`), so old encoder and phase-2 checkpoints still load.
 """
 from __future__ import annotations
 
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 LEGACY_NAMES = ((".shortcut.", ".downsample."),)   # (old, new) parts of parameter names
@@ -31,6 +31,14 @@ def projection(cin: int, cout: int, stride: int) -> nn.Sequential | None:
     return nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), nn.BatchNorm2d(cout))
 
 
+def bev_stage(cin: int, cout: int, stride: int, blocks: int) -> nn.Sequential:
+    """``blocks`` basic blocks, the first carrying the stride, the channel change and a 3x3 conv shortcut (with
+    bias, no BN: the reference's ``ResNetForBEVDet``, even where the shape does not change):
+    ``B x cin x H x W -> B x cout x H/s x W/s``."""
+    first = BasicBlock(cin, cout, stride, conv_shortcut=True)
+    return nn.Sequential(first, *[BasicBlock(cout, cout) for _ in range(blocks - 1)])
+
+
 def rename_legacy_keys(state: dict) -> dict:
     """A state dict with the parameter names of :data:`LEGACY_NAMES` renamed to today's (other keys as they are)."""
     out = {}
@@ -46,14 +54,14 @@ class BasicBlock(nn.Module):
 
     expansion = 1
 
-    def __init__(self, cin: int, planes: int, stride: int = 1):
+    def __init__(self, cin: int, planes: int, stride: int = 1, *, conv_shortcut: bool = False):
         super().__init__()
         self.conv1 = nn.Conv2d(cin, planes, 3, stride, 1, bias=False)
         self.bn1 = nn.BatchNorm2d(planes)
         self.conv2 = nn.Conv2d(planes, planes, 3, 1, 1, bias=False)
         self.bn2 = nn.BatchNorm2d(planes)
         self.relu = nn.ReLU(inplace=True)
-        self.downsample = projection(cin, planes, stride)
+        self.downsample = nn.Conv2d(cin, planes, 3, stride, 1) if conv_shortcut else projection(cin, planes, stride)
 
     def forward(self, x: Tensor) -> Tensor:
         out = self.relu(self.bn1(self.conv1(x)))
@@ -75,7 +83,3 @@ def resample(cin: int, cout: int, factor: float) -> nn.Sequential:
         conv = nn.ConvTranspose2d(cin, cout, int(round(1 / factor)), int(round(1 / factor)), bias=False)
     return nn.Sequential(conv, nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
 
-
-def resize_to(x: Tensor, like: Tensor) -> Tensor:
-    """``B x C x h x w`` bilinearly resized onto ``like``'s ``H x W`` (half-pixel centres): ``B x C x H x W``."""
-    return F.interpolate(x, size=like.shape[-2:], mode="bilinear", align_corners=False)

@@ -130,8 +130,8 @@ def stereo_correlation(curr: Tensor, prev: Tensor, depth: Tensor, intrinsics: Te
 
     curr ``[B, N, C, h, w]`` and prev ``[B, M, C, h, w]`` matching features (any stride, same for both),
     depth ``[B, N, k, h, w]`` hypothesis depths (metres), camera tensors ``[B, N|M, 3, 3]``, curr2prev
-    ``[B, N, M, 4, 4]``. Correlation of a group = mean over its channels of the product; averaged over the
-    previous cameras in whose image (and in front of which) the point lies, 0 where there is none.
+    ``[B, N, M, 4, 4]``. Correlation of a group = sum over its channels of the product (the reference's); averaged
+    over the previous cameras in whose image (and in front of which) the point lies, 0 where there is none.
     Only the (point, previous camera) samples that land inside that camera's image are sampled.
     """
     b, n, c, h, w = curr.shape
@@ -153,7 +153,7 @@ def stereo_correlation(curr: Tensor, prev: Tensor, depth: Tensor, intrinsics: Te
         sampled = F.grid_sample(prev[:, j], g[:, None], align_corners=False)[:, :, 0]  # B x C x S
         pix = (packed // (k * p)) * p + packed % p  # flat (n, p) of each slot
         mine = cur.gather(2, pix[:, None].expand(-1, c, -1))  # B x C x S
-        corr = (sampled * mine).view(b, groups, c // groups, -1).mean(2)  # B x G x S
+        corr = (sampled * mine).view(b, groups, c // groups, -1).sum(2)  # B x G x S
         flat = rows * (n * k * p) + points
         total.index_add_(0, flat, corr[rows, :, slots])
         count.index_add_(0, flat, torch.ones_like(flat, dtype=curr.dtype))
@@ -180,7 +180,7 @@ def dense_stereo_correlation(curr: Tensor, prev: Tensor, depth: Tensor, rays: Te
         seen = ((grid.abs().amax(-1) <= 1) & (z > MIN_Z)).to(curr.dtype)[:, None]  # B x 1 x N x k x P
         sampled = F.grid_sample(prev[:, j], grid.reshape(b, 1, n * k * p, 2), align_corners=False)  # B C 1 NkP
         sampled = sampled.reshape(b, groups, c // groups, n, k, p)
-        total = total + (sampled * mine).mean(2) * seen
+        total = total + (sampled * mine).sum(2) * seen
         count = count + seen
     corr = total / count.clamp(min=1)  # B x G x N x k x P
     return corr.view(b, groups, n, k, h, w).transpose(1, 2)
@@ -234,7 +234,7 @@ def upsample_nearest(x: Tensor, size: tuple[int, int]) -> Tensor:
 class TemporalStereo(nn.Module):
     """Matching features, hypotheses, correlation, cost net and fusion into the mono depth logits."""
 
-    def __init__(self, in_channels: tuple[int, int, int], depths: Tensor, *, channels: int = 64, groups: int = 8,
+    def __init__(self, in_channels: tuple[int, ...], depths: Tensor, *, channels: int = 64, groups: int = 8,
                  k: int = 7, sigma: float = 2.0, uniform: bool = False, head_widths: tuple[int, ...] = (16, 8)):
         super().__init__()
         if channels % groups or not 2 <= k <= depths.numel():
@@ -245,8 +245,8 @@ class TemporalStereo(nn.Module):
         self.groups, self.k, self.sigma, self.uniform = groups, k, sigma, uniform
 
     def features(self, feats: list[Tensor]) -> Tensor:
-        """Backbone levels (stride 4, 8, 16, ...) ``[M, ...]`` -> matching features ``[M, C, H/4, W/4]``."""
-        return self.neck(feats[:3])
+        """Backbone levels (strides 4, 8, 16, 32) ``[M, ...]`` -> matching features ``[M, C, H/4, W/4]``."""
+        return self.neck(feats)
 
     @torch.no_grad()
     def hypotheses(self, mono_logits: Tensor) -> Tensor:

@@ -3,6 +3,7 @@ one training loop :func:`pipelines.core.trainer.fit`."""
 from __future__ import annotations
 
 import dataclasses
+import functools
 from pathlib import Path
 
 import numpy as np
@@ -13,10 +14,11 @@ from pipelines.core import stores
 from pipelines.core.config import Config, TrainConfig, config_to_dict, fingerprint, schedule_steps, stored_config
 from pipelines.core.contract import StageRun
 from pipelines.core.precision import autocast, cpu_capability, precision_line, resolve_precision
-from pipelines.core.trainer import Scorer, TrainPlan, fit
+from pipelines.core.trainer import EpochItems, Scorer, TrainPlan, fit
+from pipelines.data import cbgs
 from pipelines.data.pairs import PairDataset, collate_pairs
 from pipelines.data.reader import IngestReader
-from pipelines.data.splits import split_rows
+from pipelines.data.splits import resolve_split, split_rows
 from pipelines.data.volumes import VolumeDataset, collate_volumes
 from pipelines.evaluation.heldout import HeldOutSplit, predict, predict_frames
 from pipelines.evaluation.plots import write_training_curves
@@ -55,6 +57,32 @@ def schedule_text(t: TrainConfig, steps: int) -> str:
     return f"{t.epochs:g} epochs = {steps} steps" if t.epochs > 0 else f"{steps} steps"
 
 
+def epoch_lists(ingest: zarr.Group, rows: np.ndarray, cfg: Config, t: TrainConfig,
+                split: str | None) -> tuple[EpochItems | None, int]:
+    """With ``[data] cbgs``: each epoch's class-balanced item list (:mod:`pipelines.data.cbgs`, drawn from ``t.seed``)
+    and its length, which an epoch counts; else None and the split's size. A split without boxes is refused."""
+    if not cfg.data.cbgs:
+        return None, len(rows)
+    name, seen = resolve_split(list(ingest.attrs.get("splits", [])), split, "train"), cfg.data.seen_boxes_only
+    has = cbgs.require_boxes(cbgs.store_class_sets(ingest, rows, seen_only=seen), name, seen_only=seen)
+    return functools.partial(cbgs.balanced_items, has, t.seed), cbgs.balanced_length(has)
+
+
+def no_weights_line(cfg: Config, version: str) -> str | None:
+    """The one line phase 1 says on real images (a version other than the synthetic world's ``[synth] version``)
+    without ImageNet weights, else None."""
+    if cfg.model.backbone_weights or version == cfg.synth.version:
+        return None
+    return ("phase 1: no ImageNet weights (model.backbone_weights is empty), so the backbone trains from random init "
+            "(its stem too); the paper's accuracy assumes ImageNet weights, and from scratch the same schedule scores "
+            "far lower: set model.backbone_weights to a local torchvision ResNet checkpoint")
+
+
+def balance_text(items: EpochItems | None, per_epoch: int) -> str:
+    """``""`` or ``" (class-balanced: 1471 an epoch)"`` for the training banner."""
+    return f" (class-balanced: {per_epoch} an epoch)" if items is not None else ""
+
+
 def frames_scorer(ingest_url: str, cfg: Config, device, *, dataroot: str | None = None) -> Scorer:
     """Held-out metrics of the phase-1 detector on the ingest store's ``*val`` split (``--eval-every``)."""
     split = HeldOutSplit(stores.open_store(ingest_url))
@@ -89,22 +117,26 @@ def train_encoder(ingest_url: str, out: Path, cfg: Config, *, split: str | None,
     reader = IngestReader(ingest_url, dataroot)
     rows = split_rows(stores.open_store(ingest_url), split, "train")
     t = cfg.train_encoder
+    items, per_epoch = epoch_lists(stores.open_store(ingest_url), rows, cfg, t, split)
     torch_seed(t.seed)
     model = EncoderModel(cfg).to(dev)
     ingest_prov = stores.provenance(stores.open_store(ingest_url))
     meta = {"stage": ENCODER_STAGE, "config": config_to_dict(cfg), "upstream": {"ingest": ingest_prov},
             "fingerprint": fingerprint({"stage": ENCODER_STAGE, "config": config_to_dict(cfg), "ingest": ingest_prov,
                                         "rows": int(len(rows))})}
-    steps = schedule_steps(t, len(rows), ranks.size)
-    run.say(f"phase 1 on {len(rows)} samples, {schedule_text(t, steps)} of {ranks_times(ranks)}{t.batch_size} on "
-            f"{dev}")
+    steps = schedule_steps(t, per_epoch, ranks.size)
+    run.say(f"phase 1 on {len(rows)} samples{balance_text(items, per_epoch)}, {schedule_text(t, steps)} of "
+            f"{ranks_times(ranks)}{t.batch_size} on {dev}")
+    note = no_weights_line(cfg, str(stores.open_store(ingest_url).attrs.get("version", "")))
+    if note:
+        run.say(note)
     ds = PairDataset(reader, rows, cfg.data, STRIDE, train=True, seed=t.seed)
     plan = train_plan(t, steps, eval_every, device=dev)
     meta["precision"] = precision_record(t, plan, dev, run)
     scorer = frames_scorer(ingest_url, cfg, dev, dataroot=dataroot) if plan.eval_every and ranks.main else None
     result = fit(model, ds, collate_pairs, phase1_loss, plan, out,
                  resume=mode == "resume", run=run, meta=meta, workers=cfg.data.workers, device=dev, ranks=ranks,
-                 scenes=reader.column("scene")[rows], scorer=scorer)
+                 scenes=reader.column("scene")[rows], scorer=scorer, epoch_items=items)
     return _finish(run, out, cfg, ranks.main, result)
 
 
@@ -121,17 +153,21 @@ def train_fusion(costvolume_url: str, ingest_url: str, out: Path, *, init: Path 
     ranks, dev = join_ranks(device, run)
     ing = stores.open_store(ingest_url)
     rows = split_rows(ing, split, "train")
+    items, per_epoch = epoch_lists(ing, rows, cfg, cfg.train, split)
     torch_seed(cfg.train.seed)
     model = FusionDetector(cfg, frames).to(dev)
     if init is not None:
-        copied = init_from(model, trained_weights(load_encoder_checkpoint(init)))
+        source = load_encoder_checkpoint(init)
+        stored_config(source["config"])  # an encoder of an earlier model layout is refused in one line
+        copied = init_from(model, trained_weights(source))
         run.say(f"initialised {len(copied)} tensors from {init}")
     up = {"costvolume": stores.provenance(cv), "ingest": stores.provenance(ing),
           "encoder": {"fingerprint": stores.upstream_fingerprint(cv, "encoder")}}
     meta = {"stage": FUSION_STAGES[0], "frames": frames, "config": config_to_dict(cfg), "upstream": up,
             "fingerprint": fingerprint({"stage": FUSION_STAGES[0], "config": config_to_dict(cfg), "upstream": up})}
-    steps = schedule_steps(cfg.train, len(rows), ranks.size)
-    run.say(f"phase 2 on {len(rows)} samples x {frames + 1} frames, {schedule_text(cfg.train, steps)} of "
+    steps = schedule_steps(cfg.train, per_epoch, ranks.size)
+    run.say(f"phase 2 on {len(rows)} samples x {frames + 1} frames{balance_text(items, per_epoch)}, "
+            f"{schedule_text(cfg.train, steps)} of "
             f"{ranks_times(ranks)}{cfg.train.batch_size} on {dev}")
     ds = VolumeDataset(costvolume_url, ingest_url, rows, cfg, train=True, seed=cfg.train.seed)
     plan = train_plan(cfg.train, steps, eval_every, device=dev)
@@ -139,7 +175,7 @@ def train_fusion(costvolume_url: str, ingest_url: str, out: Path, *, init: Path 
     scorer = volumes_scorer(costvolume_url, ingest_url, cfg, dev) if plan.eval_every and ranks.main else None
     result = fit(model, ds, collate_volumes, phase2_loss, plan, out,
                  resume=mode == "resume", run=run, meta=meta, workers=cfg.data.workers, device=dev, ranks=ranks,
-                 scenes=np.asarray(ing["samples/scene"][:])[rows], scorer=scorer)
+                 scenes=np.asarray(ing["samples/scene"][:])[rows], scorer=scorer, epoch_items=items)
     return _finish(run, out, cfg, ranks.main, result)
 
 

@@ -32,7 +32,8 @@ def _write(tmp_path: Path, text: str) -> Path:
     return p
 
 
-SHIPPED = ["tiny.toml", "synthetic.toml", "synthetic-long.toml", "nuscenes-r50.toml", "nuscenes-mini.toml"]
+SHIPPED = ["tiny.toml", "synthetic.toml", "synthetic-long.toml", "nuscenes-r50.toml", "nuscenes-r50-cbgs.toml",
+           "nuscenes-mini.toml"]
 
 
 @pytest.mark.parametrize("name", SHIPPED)
@@ -64,6 +65,13 @@ def test_configs_are_frozen():
     ("[synth\n", ["not valid TOML"]),
     ("[model]\nstereo_head_channels = 8\n", ["'stereo_head_channels' is from an earlier version",
                                               "stereo_cost_widths", "sfcli train --stage encoder"]),
+    ("[model]\nneck_channels = 64\n", ["'neck_channels' is from an earlier version", "reference's layout",
+                                       "retrain phase 1"]),
+    ("[model]\nbev_strides = [2, 2]\n", ["bev_widths and bev_strides: 3 stages each"]),
+    ("[model]\nbev_out_channels = 30\n", ["bev_out_channels = 30", "divide by 4"]),
+    ("[model]\nbackbone_frozen_stages = 5\n", ["backbone_frozen_stages = 5", "[-1, 4]"]),
+    ("[grid]\nx_min = -49.6\nx_max = 49.6\ncell = 0.8\n", ["[grid] 128 x 124 cells", "a multiple of 8"]),
+    ("[data]\nimage_size = [128, 330]\n", ["image_size = [128, 330]", "multiple of 32"]),
 ])
 def test_bad_configs_name_the_key(tmp_path, text, words):
     with pytest.raises(StageError) as e:
@@ -119,8 +127,29 @@ def test_nuscenes_r50_resolves_to_the_papers_settings():
     assert cfg.grid == BevGrid(-51.2, 51.2, -51.2, 51.2, 0.8) and cfg.grid.shape == (128, 128)
     assert (p1.epochs, p1.velocity_weight, p2.epochs, p2.velocity_weight) == (6.0, 0.2, 18.0, 1.0)
     for t in (p1, p2):
-        assert (t.lr, t.weight_decay, t.batch_size * 8) == (2e-4, 1e-2, 64)
+        assert (t.lr, t.weight_decay, t.batch_size * 8) == (2e-4, 1e-7, 64)  # 1e-7: the reference without CBGS
         assert (t.ema, t.ema_warmup) == (0.999, 2000)  # the reference's ExpMomentumEMA, momentum 0.001
+    # the reference's modules (issue 19 rows 1, 4, 5, 8): frozen stem, 4 x 128 neck, 256-wide depth net with DCN,
+    # BEV strides 2, 2, 2 with a 4 x 64 neck, z from -10 to 10 m, test images resized by 0.44 + 0.04
+    assert (m.backbone_frozen_stages, m.neck_level_channels, m.depth_channels, m.depth_blocks, m.depth_dcn) == (
+        0, 128, 256, 3, True)
+    assert (m.bev_widths, m.bev_strides, m.bev_out_channels, m.head_channels) == ((160, 320, 640), (2, 2, 2), 256, 64)
+    assert (m.z_min, m.z_max, d.test_resize) == (-10.0, 10.0, 0.04)
+    assert (m.stereo_channels, m.stereo_cost_widths) == (64, (16, 8))
+
+
+def test_nuscenes_r50_cbgs_is_nuscenes_r50_with_the_references_cbgs_schedule():
+    plain, cbgs = load_config(CONFIGS / "nuscenes-r50.toml"), load_config(CONFIGS / "nuscenes-r50-cbgs.toml")
+    assert (plain.data.cbgs, cbgs.data.cbgs) == (False, False)     # the reference's "CBGS" resamples nothing
+    p1, p2 = cbgs.train_encoder, cbgs.train
+    # the reference's iterations at batch 64: phase 1 6 x 439 = 2634, phase 2 20 x 1999 - 2634 = 37346, its
+    # "CBGS epochs" being int(28130 // 64 * 4.554) = 1999 iterations
+    assert (p1.epochs, p2.epochs, p1.weight_decay, p2.weight_decay) == (6.0, 84.9677, 1e-2, 1e-2)
+    assert int(28130 // 64 * 4.554) == 1999 and 0 < (20 * 1999 - 6 * 439) * 64 / 28130 - p2.epochs < 1e-4
+    assert (schedule_steps(p1, 28130, ranks=8), schedule_steps(p2, 28130, ranks=8)) == (2638, 37346)
+    changed = {"train_encoder": {"weight_decay"}, "train": {"epochs", "weight_decay"}}
+    a, b = config_to_dict(plain), config_to_dict(cbgs)
+    assert {s: {k for k in a[s] if a[s][k] != b[s][k]} for s in a if a[s] != b[s]} == changed
 
 
 def test_synthetic_and_tiny_resolve_to_their_cpu_scale():

@@ -201,14 +201,15 @@ def logged_losses(checkpoint: Path) -> list[float]:
 
 
 def assert_state_close(got: dict, want: dict) -> None:
-    """Every tensor within 1e-5 (absolute); integer ones (step counters) equal.
+    """Every tensor within 5e-5 (absolute, 1/40 of the tiny config's lr 2e-3); integer ones (step counters) equal.
 
-    Compared after one step: Adam turns the last-bit differences of near-zero gradients into visible ones, so
-    later steps are compared by their losses instead."""
+    Compared after one step: Adam's first step moves every weight by ~lr x g / (|g| + 1e-8), so a wrong gradient
+    moves it by ~lr, while the last-bit differences of near-zero gradients (the stereo neck's weights on ReLU-dead
+    stride-32 channels: 1.1e-5 measured) stay far below; later steps are compared by their losses instead."""
     assert got.keys() == want.keys()
     far = {k: float((got[k].double() - want[k].double()).abs().max()) for k in want if want[k].numel()}
-    bad = {k: d for k, d in far.items() if d > 1e-5}
-    assert not bad, f"{len(bad)} of {len(far)} tensors differ by more than 1e-5: {dict(list(bad.items())[:5])}"
+    bad = {k: d for k, d in far.items() if d > 5e-5}
+    assert not bad, f"{len(bad)} of {len(far)} tensors differ by more than 5e-5: {dict(list(bad.items())[:5])}"
 
 
 def encoder_reference(w, steps: int) -> tuple[torch.nn.Module, list[float]]:

@@ -1,4 +1,6 @@
 """The shared training loop: deterministic batches, exact resume, logs and loss curve."""
+import dataclasses
+import functools
 import json
 import math
 
@@ -8,7 +10,21 @@ import torch
 
 from pipelines.core.checkpoint import load_checkpoint
 from pipelines.core.contract import StageRun
-from pipelines.core.trainer import Ema, TrainPlan, batch_order, fit, learning_rate, resume_path, schedule
+from pipelines.core.distributed import Ranks
+from pipelines.core.trainer import (
+    Ema,
+    TrainPlan,
+    _Batches,
+    batch_order,
+    copy_numbers,
+    fit,
+    learning_rate,
+    rank_items,
+    rank_share,
+    resume_path,
+    schedule,
+)
+from pipelines.data.cbgs import balanced_items, draw_counts
 from pipelines.evaluation.plots import write_training_curves
 
 
@@ -19,10 +35,17 @@ class Toy(torch.utils.data.Dataset):
         return 10
 
     def __getitem__(self, key):
-        i, epoch = key
-        rng = np.random.default_rng([i, epoch])
+        i, epoch, *copy = key  # a balanced list's repeat carries its copy number
+        rng = np.random.default_rng([i, epoch, *copy])
         x = np.float32(i) / 10
         return {"x": torch.tensor([x]), "y": torch.tensor([3 * x + 0.01 * rng.normal()], dtype=torch.float32)}
+
+
+# Toy's items as a CBGS table: item i holds class i % 3, items 0 and 1 class 3 too -> 3 draws of each class
+TOY_CLASSES = np.zeros((10, 4), bool)
+TOY_CLASSES[np.arange(10), np.arange(10) % 3] = True
+TOY_CLASSES[:2, 3] = True
+TOY_SCENES = np.array([0, 0, 0, 1, 1, 1, 2, 2, 3, 3])  # two ranks: items 0 1 2 6 7 and 3 4 5 8 9
 
 
 def collate(items):
@@ -56,18 +79,68 @@ def test_schedule_is_a_seeded_epoch_permutation():
     assert [s for s, _, _ in steps] == [2, 3, 4] and steps[0][1] == 1
 
 
+def test_epochs_of_changing_length_are_scheduled_back_to_back_and_resume_anywhere():
+    sizes = [5, 9, 4, 7]                      # batches of 2: 2, 4, 2, 3 an epoch
+    plan = dataclasses.replace(_plan(12), batch_size=2)
+    whole = list(schedule(plan, 0, 0, epoch_size=lambda e: sizes[e % 4]))
+    assert [s for s, _, _ in whole] == list(range(12))
+    assert [e for _, e, _ in whole] == [0, 0, 1, 1, 1, 1, 2, 2, 3, 3, 3, 4]
+    assert [x.tolist() for x in whole[2][2:]] == [batch_order(9, 2, plan.seed, 1)[0].tolist()]
+    for start in range(12):
+        tail = list(schedule(plan, 0, start, epoch_size=lambda e: sizes[e % 4]))
+        assert [(s, e, x.tolist()) for s, e, x in tail] == [(s, e, x.tolist()) for s, e, x in whole[start:]]
+    plain = [(s, e, x.tolist()) for s, e, x in schedule(plan, 10, 3)]
+    assert plain == [(s, e, x.tolist()) for s, e, x in schedule(plan, 10, 3, epoch_size=lambda e: 10)]
+
+
+def test_a_balanced_epoch_is_split_between_ranks_as_the_items_are():
+    assert draw_counts(TOY_CLASSES).tolist() == [3, 3, 3, 3]
+    shares = [rank_items(10, TOY_SCENES, Ranks(r, 2), 2) for r in (0, 1)]
+    for epoch in range(6):
+        drawn = balanced_items(TOY_CLASSES, 3, epoch)
+        parts = [rank_share(drawn, items, 2, epoch) for items in shares]
+        assert sorted(np.concatenate(parts).tolist()) == sorted(drawn.tolist())   # every entry, repeats too, once
+        assert all(set(p.tolist()) <= set(items.tolist()) for p, items in zip(parts, shares))
+    assert [len(rank_share(balanced_items(TOY_CLASSES, 3, e), shares[0], 2, e)) for e in range(4)] == [9, 7, 9, 7]
+    with pytest.raises(Exception, match="epoch 0's class-balanced list holds 3 samples of this rank's scenes, fewer "
+                                        "than batch_size 4"):
+        rank_share(balanced_items(TOY_CLASSES, 3, 0), shares[1], 4, 0)
+
+
+def test_the_sampler_draws_each_epoch_from_its_share_of_the_balanced_list():
+    plan = dataclasses.replace(_plan(10), batch_size=2)
+    items = functools.partial(balanced_items, TOY_CLASSES, plan.seed)
+    mine = rank_items(10, TOY_SCENES, Ranks(0, 2), 2)
+    got = list(_Batches(plan, mine, 0, epoch_items=items))
+    share = rank_share(items(0), mine, 2, 0)                              # 9 entries: 4 batches, then epoch 1
+    copies = copy_numbers(share)                                          # a repeat's key carries its copy number
+    assert got[:4] == [[(int(share[i]), 0) + ((int(copies[i]),) if copies[i] else ()) for i in b]
+                       for b in batch_order(len(share), 2, plan.seed, 0)]
+    assert got[4][0][1] == 1 and len(got) == 10
+    assert list(_Batches(plan, mine, 6, epoch_items=items)) == got[6:]
+    plain = list(_Batches(plan, mine, 0))                                 # without a list: the items, each once
+    assert [[i for i, _ in b] for b in plain[:2]] == [mine[b].tolist() for b in batch_order(5, 2, plan.seed, 0)]
+
+
+def test_copy_numbers_count_earlier_entries_of_the_same_index():
+    assert copy_numbers(np.array([5, 3, 5, 5, 3, 9])).tolist() == [0, 0, 1, 2, 1, 0]
+    assert copy_numbers(np.zeros(0, np.int64)).tolist() == []
+
+
 class Kill(Exception):
     """Stands in for SIGKILL part-way through a run."""
 
 
-@pytest.mark.parametrize("lr_schedule", ["constant", "cosine"])
-def test_resume_continues_exactly(tmp_path, lr_schedule):
+@pytest.mark.parametrize("lr_schedule, balanced", [("constant", False), ("cosine", False), ("constant", True)])
+def test_resume_continues_exactly(tmp_path, lr_schedule, balanced):
     plan = _plan(7, lr_schedule, warmup_steps=2)
+    # balanced: each epoch the 12-long class-balanced list of TOY_CLASSES (3 batches), so 7 steps span 3 epochs
+    items = functools.partial(balanced_items, TOY_CLASSES, plan.seed) if balanced else None
     torch.manual_seed(0)
     ref = torch.nn.Linear(1, 1)
     init = {k: v.clone() for k, v in ref.state_dict().items()}
     fit(ref, Toy(), collate, loss_fn, plan, tmp_path / "ref.pt", resume=False, run=StageRun("t", quiet=True),
-        meta={})
+        meta={}, epoch_items=items)
 
     calls = {"n": 0}
 
@@ -80,14 +153,16 @@ def test_resume_continues_exactly(tmp_path, lr_schedule):
     part, out = torch.nn.Linear(1, 1), tmp_path / "run.pt"
     part.load_state_dict(init)
     with pytest.raises(Kill):
-        fit(part, Toy(), collate, dying_loss, plan, out, resume=False, run=StageRun("t", quiet=True), meta={})
+        fit(part, Toy(), collate, dying_loss, plan, out, resume=False, run=StageRun("t", quiet=True), meta={},
+            epoch_items=items)
     assert not out.exists() and int(load_checkpoint(resume_path(out))["step"]) == 3
     with pytest.raises(Exception, match="nothing to resume"):
         fit(torch.nn.Linear(1, 1), Toy(), collate, loss_fn, _plan(7), tmp_path / "other.pt", resume=True,
             run=StageRun("t", quiet=True), meta={})
 
     resumed = torch.nn.Linear(1, 1)  # fresh weights: everything must come from the resume state
-    fit(resumed, Toy(), collate, loss_fn, plan, out, resume=True, run=StageRun("t", quiet=True), meta={})
+    fit(resumed, Toy(), collate, loss_fn, plan, out, resume=True, run=StageRun("t", quiet=True), meta={},
+        epoch_items=items)
     for k, v in ref.state_dict().items():
         torch.testing.assert_close(resumed.state_dict()[k], v, rtol=0, atol=0)
     final = load_checkpoint(out)

@@ -33,6 +33,15 @@ def test_test_time_aug_is_deterministic_and_fills_the_input():
     assert a.y0 == pytest.approx(180 - 128)
 
 
+def test_the_references_test_resize_adds_to_the_scale_at_test_time_only():
+    """The reference's resize_test 0.04 at 256 x 704: test images at 0.48 of 1600 x 900, cropped at (32, 176)."""
+    cfg = DataConfig(image_size=(256, 704), resize_jitter=(0.0, 0.0), flip=False, rotate_deg=0.0, test_resize=0.04)
+    test = sample_image_aug((900, 1600), cfg, False, np.random.default_rng(0))
+    assert (test.scale, test.x0, test.y0) == pytest.approx((0.48, 32.0, 176.0))
+    train = sample_image_aug((900, 1600), cfg, True, np.random.default_rng(0))
+    assert (train.scale, train.x0, train.y0) == pytest.approx((0.44, 0.0, 140.0))   # training: unchanged
+
+
 def test_depth_targets_take_the_nearest_point_per_cell():
     ida = np.eye(3)
     uvd = np.array([[3.0, 2.0, 10.0], [5.0, 6.0, 7.0], [17.0, 1.0, 30.0], [-1.0, 0.0, 5.0], [16.4, 0.2, 20.0]])

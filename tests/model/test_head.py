@@ -65,7 +65,9 @@ def test_head_and_encoder_shapes():
     assert FrameBevLayers(c)(torch.zeros(2, c, 32, 48)).shape == (2, c, 32, 48)
     enc = BevEncoder(2 * c, widths=(8, 16, 32), out_ch=24)
     assert enc(torch.zeros(2, 2 * c, 128, 128)).shape == (2, 24, 128, 128)
-    assert enc(torch.zeros(1, 2 * c, 30, 42)).shape == (1, 24, 30, 42)
+    assert enc(torch.zeros(1, 2 * c, 32, 48)).shape == (1, 24, 32, 48)
+    with pytest.raises(ValueError, match="not a multiple of its strides' 8"):
+        enc(torch.zeros(1, 2 * c, 30, 42))
 
 
 # ----------------------------------------------------------------------------- targets

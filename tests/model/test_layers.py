@@ -52,8 +52,10 @@ def test_the_block_keeps_torchvision_names_and_shapes():
             "downsample.1.weight"} <= names
     assert block(torch.randn(1, 8, 10, 10)).shape == (1, 16, 5, 5)
     assert BasicBlock(8, 8).downsample is None
-    layers = FrameBevLayers(8)
-    assert not any("downsample" in k for k in layers.state_dict())  # C -> C: identity shortcuts
+    assert isinstance(BasicBlock(8, 8, conv_shortcut=True).downsample, torch.nn.Conv2d)
+    layers = FrameBevLayers(8)  # the reference's pre-process: its first block's shortcut is a 3x3 conv with bias
+    assert [k for k in layers.state_dict() if "downsample" in k] == ["blocks.0.downsample.weight",
+                                                                     "blocks.0.downsample.bias"]
 
 
 def test_trained_weights_prefer_ema_and_rename_old_keys():

@@ -81,7 +81,7 @@ def test_paper_config_forward_shapes():
 def test_encoder_stereo_small_backward():
     """Tiny config, real previous frame with motion: stereo changes the logits, gradients reach its head."""
     torch.manual_seed(0)
-    cfg = ModelConfig(backbone_depth=18, backbone_base=8, neck_level_channels=8, neck_channels=16,
+    cfg = ModelConfig(backbone_depth=18, backbone_base=8, neck_level_channels=4,
                       depth_channels=16, depth_blocks=1, context_channels=4, stereo_channels=16)
     k, s2e, aug = rig((64, 128), n=2)
     enc = DepthEncoder(cfg)
@@ -102,7 +102,7 @@ def test_encoder_stereo_small_backward():
     assert mono.stereo is None and (out.depth_logits - mono_logits).abs().max() > 1e-3
     assert torch.allclose(out.mono_logits, mono_logits, atol=1e-5)
     assert enc.stereo.head.net[-1].weight.grad.abs().sum() > 0
-    assert enc.stereo.neck.lateral[0].weight.grad.abs().sum() > 0
+    assert enc.stereo.neck.levels[0][0].weight.grad.abs().sum() > 0
 
 
 # ----------------------------------------------------------------------------- depth bins
