@@ -11,27 +11,16 @@ add up to a step (no splat, stereo correlation, losses or optimiser). To compare
 from __future__ import annotations
 
 import argparse
-import time
 from collections.abc import Callable
 from pathlib import Path
 
 import torch
 
-from jsonout import emit  # (benchmarks/, the script's folder)
+from bench_dcn import median_ms  # (benchmarks/, the script's folder)
+from jsonout import emit
 from pipelines.core.config import load_config
 from pipelines.core.precision import cpu_capability
 from pipelines.model.encoder import EncoderModel
-
-
-def median_ms(fn: Callable[[], None], repeats: int) -> float:
-    """Median wall time of ``fn()`` in ms, after one untimed call."""
-    fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return round(sorted(times)[len(times) // 2] * 1000, 1)
 
 
 def image_parts(model: EncoderModel, images: torch.Tensor) -> dict[str, Callable[[], None]]:
@@ -70,7 +59,8 @@ def main() -> None:
     images = torch.randn(12, 3, *cfg.data.image_size)   # 2 samples x 6 cameras
     parts = {**image_parts(model, images), **bev_parts(model, cfg)}
     emit({"config": a.config or "embedded synthetic", "cpu_capability": cpu_capability(),
-          "threads": torch.get_num_threads(), "ms": {k: median_ms(fn, a.repeats) for k, fn in parts.items()}}, a.json)
+          "threads": torch.get_num_threads(),
+          "ms": {k: round(median_ms(fn, a.repeats), 1) for k, fn in parts.items()}}, a.json)
 
 
 if __name__ == "__main__":
