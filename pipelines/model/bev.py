@@ -18,7 +18,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-from pipelines.model.layers import bev_stage, resample
+from pipelines.model.layers import bev_stage, conv_bn_relu, resample
 
 
 class FrameBevLayers(nn.Module):
@@ -27,16 +27,11 @@ class FrameBevLayers(nn.Module):
     def __init__(self, channels: int = 80, blocks: int = 2):
         super().__init__()
         self.blocks = bev_stage(channels, channels, 1, blocks)
-        self.embed = nn.Sequential(embed_layer(channels), embed_layer(channels))
+        self.embed = nn.Sequential(*[conv_bn_relu(channels, channels, 1, bias=True) for _ in range(2)])
 
     def forward(self, bev: torch.Tensor) -> torch.Tensor:
         """``B x C x H x W`` (one frame's splatted BEV map) -> ``B x C x H x W``."""
         return self.embed(self.blocks(bev))
-
-
-def embed_layer(channels: int) -> nn.Sequential:
-    """The reference's embed layer: 1x1 conv (with bias) + BN + ReLU, ``B x C x H x W`` -> same."""
-    return nn.Sequential(nn.Conv2d(channels, channels, 1), nn.BatchNorm2d(channels), nn.ReLU(inplace=True))
 
 
 class BevEncoder(nn.Module):

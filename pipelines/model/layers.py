@@ -18,9 +18,11 @@ from torch import Tensor, nn
 LEGACY_NAMES = ((".shortcut.", ".downsample."),)   # (old, new) parts of parameter names
 
 
-def conv_bn_relu(cin: int, cout: int, kernel: int = 3, stride: int = 1) -> nn.Sequential:
-    """Conv (same padding for odd kernels) + BatchNorm + ReLU: ``B x cin x H x W -> B x cout x H/s x W/s``."""
-    conv = nn.Conv2d(cin, cout, kernel, stride, kernel // 2, bias=False)
+def conv_bn_relu(cin: int, cout: int, kernel: int = 3, stride: int = 1, *, bias: bool = False) -> nn.Sequential:
+    """Conv (same padding for odd kernels) + BatchNorm + ReLU: ``B x cin x H x W -> B x cout x H/s x W/s``.
+
+    ``bias``: the conv keeps a bias before the BN (redundant, but the reference's BEV embed has one)."""
+    conv = nn.Conv2d(cin, cout, kernel, stride, kernel // 2, bias=bias)
     return nn.Sequential(conv, nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
 
 
