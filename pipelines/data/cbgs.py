@@ -21,11 +21,10 @@ repeats with their copy number, :func:`pipelines.core.trainer.copy_numbers`).
 from __future__ import annotations
 
 import numpy as np
-import zarr
 
-from pipelines.core import stores
 from pipelines.core.contract import StageError
 from pipelines.core.vocabulary import DETECTION_CLASSES
+from pipelines.data.reader import IngestReader
 
 
 def class_sets(labels: np.ndarray, offsets: np.ndarray, keep: np.ndarray, *, num_classes: int) -> np.ndarray:
@@ -37,11 +36,9 @@ def class_sets(labels: np.ndarray, offsets: np.ndarray, keep: np.ndarray, *, num
     return has
 
 
-def store_class_sets(ingest: zarr.Group, rows: np.ndarray, *, seen_only: bool) -> np.ndarray:
+def store_class_sets(reader: IngestReader, rows: np.ndarray, *, seen_only: bool) -> np.ndarray:
     """``[len(rows), K]`` bool: the detection classes of each row's training GT (``seen_only``: boxes with points)."""
-    labels = np.asarray(ingest["boxes/label/values"][:])                # [M] int8
-    keep = np.asarray(ingest["boxes/num_pts/values"][:]) > 0 if seen_only else np.ones(len(labels), bool)
-    offsets = stores.ragged_offsets(ingest, "boxes/label")              # [N + 1]
+    labels, offsets, keep = reader.box_labels(seen_only=seen_only)      # [M], [N + 1], [M]
     return class_sets(labels, offsets, keep, num_classes=len(DETECTION_CLASSES))[rows]
 
 

@@ -17,6 +17,12 @@ SAMPLE_KEYS = ("scene", "frame", "scene_start", "prev", "timestamp", "split", "l
 BOX_KEYS = ("center", "size", "yaw", "velocity", "label")
 
 
+def training_boxes(num_pts: np.ndarray, *, seen_only: bool) -> np.ndarray:
+    """``[M]`` bool: the GT boxes training keeps; with ``seen_only`` those with LiDAR + radar points (the
+    reference's ``valid_flag``), else all."""
+    return num_pts > 0 if seen_only else np.ones(len(num_pts), bool)
+
+
 class IngestReader:
     """Row access to an ingest store, opened lazily per process (safe across DataLoader forks).
 
@@ -60,8 +66,15 @@ class IngestReader:
         boxes = {k: np.asarray(self._values[f"boxes/{k}"][a:b]) for k in BOX_KEYS}
         if not seen_only:
             return boxes
-        seen = np.asarray(self._values["boxes/num_pts"][a:b]) > 0
-        return {k: v[seen] for k, v in boxes.items()}
+        keep = training_boxes(np.asarray(self._values["boxes/num_pts"][a:b]), seen_only=True)
+        return {k: v[keep] for k, v in boxes.items()}
+
+    def box_labels(self, *, seen_only: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every row's GT box labels ``[M]``, their offsets by row ``[N + 1]`` and which of them the training GT
+        keeps ``[M]`` bool (:func:`training_boxes`), in one read each."""
+        self._open()
+        keep = training_boxes(np.asarray(self._values["boxes/num_pts"][:]), seen_only=seen_only)
+        return np.asarray(self._values["boxes/label"][:]), self._cache["boxes/center"], keep
 
     def lidar_depths(self, row: int, num_cams: int) -> list[np.ndarray]:
         """LiDAR depth targets ``[P_c, 3]`` (u, v, depth) of each camera ``c`` of one row, in one read."""

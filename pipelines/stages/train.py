@@ -57,14 +57,14 @@ def schedule_text(t: TrainConfig, steps: int) -> str:
     return f"{t.epochs:g} epochs = {steps} steps" if t.epochs > 0 else f"{steps} steps"
 
 
-def epoch_lists(ingest: zarr.Group, rows: np.ndarray, cfg: Config, t: TrainConfig,
+def epoch_lists(ingest: zarr.Group, reader: IngestReader, rows: np.ndarray, cfg: Config, t: TrainConfig,
                 split: str | None) -> tuple[EpochItems | None, int]:
     """With ``[data] cbgs``: each epoch's class-balanced item list (:mod:`pipelines.data.cbgs`, drawn from ``t.seed``)
     and its length, which an epoch counts; else None and the split's size. A split without boxes is refused."""
     if not cfg.data.cbgs:
         return None, len(rows)
     name, seen = resolve_split(list(ingest.attrs.get("splits", [])), split, "train"), cfg.data.seen_boxes_only
-    has = cbgs.require_boxes(cbgs.store_class_sets(ingest, rows, seen_only=seen), name, seen_only=seen)
+    has = cbgs.require_boxes(cbgs.store_class_sets(reader, rows, seen_only=seen), name, seen_only=seen)
     return functools.partial(cbgs.balanced_items, has, t.seed), cbgs.balanced_length(has)
 
 
@@ -114,20 +114,20 @@ def train_encoder(ingest_url: str, out: Path, cfg: Config, *, split: str | None,
     out = Path(out)
     mode = claim_output(out, overwrite, resume, checkpoint_state(out))
     ranks, dev = join_ranks(device, run)
-    reader = IngestReader(ingest_url, dataroot)
-    rows = split_rows(stores.open_store(ingest_url), split, "train")
+    reader, store = IngestReader(ingest_url, dataroot), stores.open_store(ingest_url)
+    rows = split_rows(store, split, "train")
     t = cfg.train_encoder
-    items, per_epoch = epoch_lists(stores.open_store(ingest_url), rows, cfg, t, split)
+    items, per_epoch = epoch_lists(store, reader, rows, cfg, t, split)
     torch_seed(t.seed)
     model = EncoderModel(cfg).to(dev)
-    ingest_prov = stores.provenance(stores.open_store(ingest_url))
+    ingest_prov = stores.provenance(store)
     meta = {"stage": ENCODER_STAGE, "config": config_to_dict(cfg), "upstream": {"ingest": ingest_prov},
             "fingerprint": fingerprint({"stage": ENCODER_STAGE, "config": config_to_dict(cfg), "ingest": ingest_prov,
                                         "rows": int(len(rows))})}
     steps = schedule_steps(t, per_epoch, ranks.size)
     run.say(f"phase 1 on {len(rows)} samples{balance_text(items, per_epoch)}, {schedule_text(t, steps)} of "
             f"{ranks_times(ranks)}{t.batch_size} on {dev}")
-    note = no_weights_line(cfg, str(stores.open_store(ingest_url).attrs.get("version", "")))
+    note = no_weights_line(cfg, str(store.attrs.get("version", "")))
     if note:
         run.say(note)
     ds = PairDataset(reader, rows, cfg.data, STRIDE, train=True, seed=t.seed)
@@ -153,7 +153,7 @@ def train_fusion(costvolume_url: str, ingest_url: str, out: Path, *, init: Path 
     ranks, dev = join_ranks(device, run)
     ing = stores.open_store(ingest_url)
     rows = split_rows(ing, split, "train")
-    items, per_epoch = epoch_lists(ing, rows, cfg, cfg.train, split)
+    items, per_epoch = epoch_lists(ing, IngestReader(ingest_url), rows, cfg, cfg.train, split)
     torch_seed(cfg.train.seed)
     model = FusionDetector(cfg, frames).to(dev)
     if init is not None:

@@ -98,7 +98,7 @@ def test_the_store_class_sets_are_each_rows_training_gt_classes(tiny_world):
     reader, store = IngestReader(tiny_world.ingest), stores.open_store(tiny_world.ingest)
     rows = split_rows(store, None, "train")
     for seen in (True, False):
-        has = store_class_sets(store, rows, seen_only=seen)
+        has = store_class_sets(reader, rows, seen_only=seen)
         want = [sorted(set(reader.boxes(int(r), seen_only=seen)["label"].tolist())) for r in rows]
         assert [np.flatnonzero(h).tolist() for h in has] == want
 
@@ -121,7 +121,8 @@ def _cbgs(cfg, section: str, epochs: float):
 
 def test_phase_1_counts_its_epochs_in_the_balanced_length(tiny_world, tmp_path):
     store = stores.open_store(tiny_world.ingest)
-    n = balanced_length(store_class_sets(store, split_rows(store, None, "train"), seen_only=True))
+    n = balanced_length(store_class_sets(IngestReader(tiny_world.ingest), split_rows(store, None, "train"),
+                                         seen_only=True))
     cfg = _cbgs(tiny_world.cfg, "train_encoder", 1.5 / n)                 # batch 1: 2 steps (4 samples: 1)
     run = Recorder()
     train_encoder(tiny_world.ingest, tmp_path / "e.pt", cfg, split=None, overwrite=False, resume=False,
@@ -132,7 +133,8 @@ def test_phase_1_counts_its_epochs_in_the_balanced_length(tiny_world, tmp_path):
 
 def test_phase_2_trains_on_the_balanced_list(tiny_pipeline, tmp_path):
     store = stores.open_store(tiny_pipeline.ingest)
-    n = balanced_length(store_class_sets(store, split_rows(store, None, "train"), seen_only=True))
+    n = balanced_length(store_class_sets(IngestReader(tiny_pipeline.ingest), split_rows(store, None, "train"),
+                                         seen_only=True))
     cfg = _cbgs(tiny_pipeline.cfg, "train", 1.5 / n)                      # batch 1: 2 steps
     train_fusion(tiny_pipeline.cv, tiny_pipeline.ingest, tmp_path / "f.pt", init=None, cfg=cfg, split=None,
                  overwrite=False, resume=False, device="cpu", run=StageRun("t", quiet=True))
