@@ -8,6 +8,9 @@ given the steps that fit:
 
 - phase 1, after ingest: the time left, less an estimate of what follows it (features, costvolume, the held-out and
   final evals, phase 2 at the recipe's ratio of steps), all in units of the measured phase-1 step;
+- phase 1, once its steps are done: where its schedule is constant (a longer run's first steps are the same steps),
+  the time left is re-estimated from phase 1's real seconds per step (its own log: data and held-out evals
+  included) and phase 1 is resumed to more steps where they fit, so the probe's slack is not left unused;
 - phase 2, after costvolume: timed itself, its steps what fits before the final eval, never more than its recipe's
   (phase 2 memorises small training sets past them), so time the estimate left over goes to phase 2.
 
@@ -49,6 +52,7 @@ PHASE2_STEP_SHARE = 0.75       # a phase-2 step relative to a phase-1 step (0.71
 SETUP_STEPS = 12               # a training stage's probe, model and data set-up, final checkpoint and curves, in its
                                # own steps (23 and 12 measured)
 MARGIN = 0.04                  # of the budget, kept free
+EXTEND_MIN_SHARE = 0.05        # phase 1 is resumed to more steps only for at least this share of its steps
 
 
 def parse_budget(text: str) -> float | None:
@@ -70,6 +74,12 @@ def probe_step_seconds(log: Path, batch: int) -> float:
     first, last = steps[0], steps[-1]
     elapsed = [r["step"] * batch / r["samples_per_s"] for r in (first, last)]
     return (elapsed[1] - elapsed[0]) / (last["step"] - first["step"])
+
+
+def phase_step_seconds(log: Path, batch: int) -> float:
+    """Seconds per step after the first of a finished training phase, from its log (data loading and held-out
+    evaluations included: the first and last step records, as :func:`probe_step_seconds` reads them)."""
+    return probe_step_seconds(log, batch)
 
 
 @dataclass(frozen=True)
@@ -96,6 +106,22 @@ def phase1_steps(left_s: float, s1: float, f: float, *, recipe: tuple[int, int],
     s1, f = STEP_SLACK * s1, FRAME_SLACK * f
     scale = (left_s - after_phase1_s(s1, f, work, 0)) / (r1 * s1 + r2 * PHASE2_STEP_SHARE * s1)
     return int(max(min(MIN_STEPS, r1), min(MAX_SCALE * r1, math.floor(scale * r1))))
+
+
+def extra_phase1_steps(left_s: float, s1: float, f: float, *, done: int, recipe: tuple[int, int],
+                       work: Workload) -> int:
+    """Steps to add to a finished phase 1 of ``done`` steps whose real step took ``s1`` seconds, leaving room for
+    the rest (:func:`after_phase1_s` with the extension's own set-up and phase 2 at its recipe's steps) from the
+    features probe's ``f``; 0 where fewer than :data:`MIN_STEPS` or :data:`EXTEND_MIN_SHARE` of ``done`` fit."""
+    r1, r2 = recipe
+    rest = left_s - after_phase1_s(s1, FRAME_SLACK * f, work, r2)
+    extra = min(int(MAX_SCALE * r1) - done, math.floor(rest / s1)) if rest > 0 else 0
+    return extra if extra >= max(MIN_STEPS, EXTEND_MIN_SHARE * done) else 0
+
+
+def extendable(t: TrainConfig) -> bool:
+    """Whether a longer run of ``t`` takes the same first steps (a constant learning rate, counted in steps)."""
+    return t.lr_schedule == "constant" and t.epochs <= 0
 
 
 def phase2_steps(left_s: float, s2: float, *, planned: int, eval_s: float) -> int:
@@ -212,6 +238,22 @@ class Budget:
         steps = phase1_steps(self.left() - MARGIN * self.seconds, s1, f, recipe=(t.steps, cfg.train.steps),
                              work=workload(ingest_url, cfg))
         return self.choose(cfg, "train_encoder", steps, s1, run, frame_s=f)
+
+    def extended_phase1(self, cfg: Config, done: Config, ingest_url: str, log: Path, run: StageRun) -> Config | None:
+        """The recipe ``cfg`` with more phase-1 steps than the finished run of ``done`` (its log ``log``), where
+        its real steps left time for them and its schedule allows it; None otherwise (or once extended)."""
+        entry, t = self.chosen.get("train_encoder", {}), done.train_encoder
+        if not entry or "extended_from" in entry or not extendable(t):
+            return None
+        s1 = phase_step_seconds(log, t.batch_size)
+        extra = extra_phase1_steps(self.left() - MARGIN * self.seconds, s1, entry["frame_s"], done=t.steps,
+                                   recipe=(cfg.train_encoder.steps, cfg.train.steps), work=workload(ingest_url, cfg))
+        if not extra:
+            return None
+        run.say(f"budget: phase 1's {t.steps} steps took {s1:.2f} s each (its probe {entry['probe_s_per_step']:.2f}"
+                f" s): {extra} more fit, resuming it")
+        return self.choose(cfg, "train_encoder", t.steps + extra, entry["probe_s_per_step"], run,
+                           frame_s=entry["frame_s"], real_s_per_step=s1, extended_from=t.steps)
 
     def phase2(self, cfg: Config, ingest_url: str, train: Callable[[Config, Path], object], run: StageRun) -> Config:
         """``cfg`` with phase 2's steps: reused, or fitted before the final eval from a probe of phase 2."""

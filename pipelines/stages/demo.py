@@ -17,6 +17,7 @@ from typing import Callable
 from pipelines.core import stores
 from pipelines.core.config import Config, load_config, shipped_config
 from pipelines.core.contract import StageError, StageRun
+from pipelines.core.trainer import resume_path
 from pipelines.model.checkpoints import load_encoder_checkpoint
 from pipelines.stages.budget import DEMO_BUDGET_S, Budget, parse_budget
 from pipelines.stages.common import checkpoint_state, pick_device
@@ -137,13 +138,24 @@ def encoder_config(w: Workdir, cfg: Config, budget: Budget | None, r: StageRun, 
                     lambda c, run: budget.phase1(c, w.ingest, train, frame, run))
 
 
+def train_phase1(w: Workdir, cfg: Config, budget: Budget | None, r: StageRun, res: bool) -> dict:
+    """Phase 1 into ``w.encoder``; under ``budget``, resumed to more steps where its real steps (a run in one go)
+    left time for them (:meth:`Budget.extended_phase1`)."""
+    planned = encoder_config(w, cfg, budget, r, res)
+    summary = train_encoder(w.ingest, w.encoder, planned, split=None, overwrite=False, resume=res, device="auto", run=r)
+    log = w.encoder.with_name(w.encoder.stem + ".log.jsonl")
+    longer = None if budget is None or res else budget.extended_phase1(cfg, planned, w.ingest, log, r)
+    if longer is None:
+        return summary
+    w.encoder.replace(resume_path(w.encoder))   # the finished state is where the longer run resumes
+    return train_encoder(w.ingest, w.encoder, longer, split=None, overwrite=False, resume=True, device="auto", run=r)
+
+
 def upstream_steps(w: Workdir, cfg: Config, dataset: Dataset | None = None, budget: Budget | None = None) -> list[Step]:
     """synth and ingest (or ingest of ``dataset``), phase 1 and features: what every detector of a work directory
     shares. Under ``budget`` phase 1's steps are sized to it."""
     return source_steps(w, cfg, dataset) + [
-        ("train-encoder", lambda: checkpoint_state(w.encoder),
-         lambda r, res: train_encoder(w.ingest, w.encoder, encoder_config(w, cfg, budget, r, res), split=None,
-                                      overwrite=False, resume=res, device="auto", run=r)),
+        ("train-encoder", lambda: checkpoint_state(w.encoder), lambda r, res: train_phase1(w, cfg, budget, r, res)),
         ("features", lambda: stores.state(w.features),
          lambda r, res: features(w.ingest, w.encoder, w.features, report=False, overwrite=False, resume=res,
                                  device="auto", run=r)),

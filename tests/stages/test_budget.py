@@ -65,6 +65,46 @@ def test_phase_two_fits_before_the_final_eval_and_never_grows():
     assert b.phase2_steps(5.0, 0.7, planned=4, eval_s=20.0) == 4
 
 
+def test_a_finished_phase_one_gets_the_steps_its_real_step_leaves_room_for():
+    # real 1.0 s a step, probe 0.25 s a frame -> 0.3 s. Features + costvolume 178.2 s, evals 84 s, the set-ups
+    # 12 x 1.0 x (1 + 0.75) = 21 s, phase 2's 200 recipe steps 200 x 0.75 = 150 s: (600 - 433.2) / 1.0 = 166.8
+    assert b.extra_phase1_steps(600.0, 1.0, 0.25, done=500, recipe=(800, 200), work=WORK) == 166
+    assert b.extra_phase1_steps(445.0, 1.0, 0.25, done=500, recipe=(800, 200), work=WORK) == 0   # 11 < 5 % of 500
+    assert b.extra_phase1_steps(458.5, 1.0, 0.25, done=500, recipe=(800, 200), work=WORK) == 25  # just 5 %
+    assert b.extra_phase1_steps(100.0, 1.0, 0.25, done=500, recipe=(800, 200), work=WORK) == 0
+    assert b.extra_phase1_steps(1e6, 1.0, 0.25, done=500, recipe=(800, 200), work=WORK) == 2700  # at most 4x
+
+
+def test_only_a_constant_schedule_in_steps_is_extended(tiny_world):
+    t = dataclasses.replace(tiny_world.cfg.train_encoder, lr_schedule="constant", epochs=0.0)
+    assert b.extendable(t) and b.extendable(dataclasses.replace(t, warmup_steps=10))
+    assert not b.extendable(dataclasses.replace(t, lr_schedule="cosine"))
+    assert not b.extendable(dataclasses.replace(t, epochs=2.0))
+
+
+def test_an_extension_is_recorded_once_with_its_real_step(tiny_world, tmp_path, monkeypatch):
+    clock, record, run = Clock(), tmp_path / "budget.json", StageRun("t", True)
+    budget = b.Budget(900.0, record, clock=clock)
+    cfg = tiny_world.cfg
+    phase1 = dataclasses.replace(cfg.train_encoder, steps=800, eval_every=400, lr_schedule="constant", epochs=0.0)
+    recipe = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, steps=200), train_encoder=phase1)
+    planned = budget.choose(recipe, "train_encoder", 500, 1.2, run, frame_s=0.25)
+    monkeypatch.setattr(b, "workload", lambda url, cfg: WORK)
+    monkeypatch.setattr(b, "phase_step_seconds", lambda log, batch: 1.0)
+    clock.now += 900.0 - 36.0 - 600.0   # 600 s left after the 4 % margin, as in the test above
+    longer = budget.extended_phase1(recipe, planned, "ingest", tmp_path / "encoder.log.jsonl", run)
+    assert (longer.train_encoder.steps, longer.train_encoder.eval_every) == (666, 333)   # 2 evals, as the recipe
+    kept = json.loads(record.read_text())["train_encoder"]
+    assert (kept["steps"], kept["extended_from"]) == (666, 500)
+    assert (kept["real_s_per_step"], kept["probe_s_per_step"]) == (1.0, 1.2)
+    assert "--set train_encoder.steps=666 --set train_encoder.eval_every=333" in kept["set"]
+    assert budget.extended_phase1(recipe, longer, "ingest", tmp_path / "encoder.log.jsonl", run) is None
+    cosine = dataclasses.replace(recipe, train_encoder=dataclasses.replace(recipe.train_encoder, lr_schedule="cosine"))
+    fresh = b.Budget(900.0, tmp_path / "other.json", clock=clock)
+    planned = fresh.choose(cosine, "train_encoder", 500, 1.2, run, frame_s=0.25)
+    assert fresh.extended_phase1(cosine, planned, "ingest", tmp_path / "encoder.log.jsonl", run) is None
+
+
 def test_the_held_out_evaluations_keep_their_number(tiny_world):
     t = dataclasses.replace(tiny_world.cfg.train_encoder, steps=800, eval_every=400)
     assert b.scaled_eval_every(t, 189) == 95 and b.scaled_eval_every(t, 800) == 400

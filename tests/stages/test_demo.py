@@ -48,9 +48,11 @@ def test_the_world_is_written_as_the_real_mini_version(mini):
 @pytest.fixture(scope="module")
 def mini_demo(mini):
     """``sfcli demo --dataroot`` on the mini copy under ``--budget 10m``, its probes real but their timings set (2 s a
-    step, 0.01 s a features frame) and the time left set (82.6 s before phase 1, 55 s before phase 2), so that phase
-    1 gets 3 of its recipe's 4 steps and phase 2 1 of its 2 (pipelines/stages/budget.py's arithmetic: 24 s of
-    margin, 12 steps of set-up a phase); the CLI's result and the probes' names and real timings."""
+    step, 0.01 s a features frame), phase 1's real step set to 2 s too, and the time left set (82.6 s before phase 1
+    and after it, 55 s before phase 2), so that phase 1 gets 3 of its recipe's 4 steps, is then resumed to 6 more
+    (its constant schedule: 58.6 s left after the 24 s margin, less ~45.6 s for the rest, is 6 steps of 2 s), and
+    phase 2 gets 1 of its 2 (pipelines/stages/budget.py's arithmetic: 12 steps of set-up a phase); the CLI's result
+    and the probes' names and real timings."""
     left, probed = {"s": 82.6}, []
 
     def probe(train, cfg, section, scratch):
@@ -66,6 +68,7 @@ def mini_demo(mini):
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(budget, "probe", probe)
         mp.setattr(budget, "MIN_STEPS", 1)
+        mp.setattr(budget, "phase_step_seconds", lambda log, batch: 2.0)
         mp.setattr(budget.Budget, "left", lambda self: left["s"])
         mp.setattr(demo_stage, "frame_seconds", frame)
         result = CliRunner().invoke(app, ["demo", str(mini / "work"), "--dataroot", str(mini / "nuscenes"),
@@ -92,10 +95,13 @@ def test_a_budgeted_demo_runs_the_steps_it_chose(mini, mini_demo):
     assert all(seconds > 0 for _, seconds in probed)  # each probe ran the real stage and timed it
     work = mini / "work"
     kept = json.loads((work / "budget.json").read_text())
-    assert (kept["train_encoder"]["steps"], kept["train"]["steps"]) == (3, 1)
+    assert (kept["train_encoder"]["steps"], kept["train_encoder"]["extended_from"], kept["train"]["steps"]) == (9, 3, 1)
     assert (kept["train_encoder"]["recipe_steps"], kept["train"]["recipe_steps"]) == (4, 2)
     assert kept["train_encoder"]["frame_s"] == 0.01 and kept["wall"]["this_run_s"] > 0
-    assert torch.load(work / "encoder.pt", weights_only=False)["step"] == 3
+    assert torch.load(work / "encoder.pt", weights_only=False)["step"] == 9
+    assert not (work / "encoder.pt.resume").exists()
+    logged = [json.loads(line)["step"] for line in (work / "encoder.log.jsonl").read_text().splitlines()]
+    assert logged == sorted(logged) and logged[-1] == 9   # one log: the first 3 steps, then the resumed 6
     assert torch.load(work / "fusion.pt", weights_only=False)["step"] == 1
     assert not (work / ".budget-probe").exists()
 
