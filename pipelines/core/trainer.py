@@ -128,6 +128,11 @@ def schedule(plan: TrainPlan, num_items: int, start_step: int, *,
         epoch, first = epoch + 1, first + count
 
 
+def training_log(out: Path) -> Path:
+    """The JSONL training log written beside checkpoint ``out``."""
+    return out.with_name(out.stem + ".log.jsonl")
+
+
 def resume_path(out: Path) -> Path:
     """Where the in-progress state of ``out`` lives."""
     return out.with_name(out.name + ".resume")
@@ -280,7 +285,7 @@ class _Session:
 
     @property
     def log_path(self) -> Path:
-        return self.out.with_name(self.out.stem + ".log.jsonl")
+        return training_log(self.out)
 
 
 def fit(model: torch.nn.Module, dataset: torch.utils.data.Dataset, collate: Callable, loss_fn: LossFn,

@@ -34,6 +34,7 @@ from typing import Callable, Iterator
 from pipelines.core import stores
 from pipelines.core.config import Config, TrainConfig
 from pipelines.core.contract import StageError, StageRun
+from pipelines.core.trainer import training_log
 from pipelines.data.splits import split_rows
 
 DEMO_BUDGET_S = 15 * 60.0      # ``sfcli demo``'s default budget (the demo schedule only; fixed recipes keep theirs)
@@ -74,12 +75,6 @@ def probe_step_seconds(log: Path, batch: int) -> float:
     first, last = steps[0], steps[-1]
     elapsed = [r["step"] * batch / r["samples_per_s"] for r in (first, last)]
     return (elapsed[1] - elapsed[0]) / (last["step"] - first["step"])
-
-
-def phase_step_seconds(log: Path, batch: int) -> float:
-    """Seconds per step after the first of a finished training phase, from its log (data loading and held-out
-    evaluations included: the first and last step records, as :func:`probe_step_seconds` reads them)."""
-    return probe_step_seconds(log, batch)
 
 
 @dataclass(frozen=True)
@@ -166,7 +161,7 @@ def probe(train: Callable[[Config, Path], object], cfg: Config, section: str, sc
     """Seconds per step of ``train(probe_config, scratch / "probe.pt")``."""
     out = scratch / "probe.pt"
     train(probe_config(cfg, section), out)
-    return probe_step_seconds(out.with_name(out.stem + ".log.jsonl"), getattr(cfg, section).batch_size)
+    return probe_step_seconds(training_log(out), getattr(cfg, section).batch_size)
 
 
 def held_out_evals(t: TrainConfig) -> int:
@@ -239,13 +234,12 @@ class Budget:
                              work=workload(ingest_url, cfg))
         return self.choose(cfg, "train_encoder", steps, s1, run, frame_s=f)
 
-    def extended_phase1(self, cfg: Config, done: Config, ingest_url: str, log: Path, run: StageRun) -> Config | None:
-        """The recipe ``cfg`` with more phase-1 steps than the finished run of ``done`` (its log ``log``), where
-        its real steps left time for them and its schedule allows it; None otherwise (or once extended)."""
+    def extended_phase1(self, cfg: Config, done: Config, ingest_url: str, s1: float, run: StageRun) -> Config | None:
+        """The recipe ``cfg`` with more phase-1 steps than the finished run of ``done``, whose real steps took
+        ``s1`` seconds each, where they left time and its schedule allows it; None otherwise (or once extended)."""
         entry, t = self.chosen.get("train_encoder", {}), done.train_encoder
         if not entry or "extended_from" in entry or not extendable(t):
             return None
-        s1 = phase_step_seconds(log, t.batch_size)
         extra = extra_phase1_steps(self.left() - MARGIN * self.seconds, s1, entry["frame_s"], done=t.steps,
                                    recipe=(cfg.train_encoder.steps, cfg.train.steps), work=workload(ingest_url, cfg))
         if not extra:

@@ -17,9 +17,9 @@ from typing import Callable
 from pipelines.core import stores
 from pipelines.core.config import Config, load_config, shipped_config
 from pipelines.core.contract import StageError, StageRun
-from pipelines.core.trainer import resume_path
+from pipelines.core.trainer import resume_path, training_log
 from pipelines.model.checkpoints import load_encoder_checkpoint
-from pipelines.stages.budget import DEMO_BUDGET_S, Budget, parse_budget
+from pipelines.stages.budget import DEMO_BUDGET_S, Budget, parse_budget, probe_step_seconds
 from pipelines.stages.common import checkpoint_state, pick_device
 from pipelines.stages.costvolume import costvolume
 from pipelines.stages.evaluate import evaluate
@@ -143,8 +143,10 @@ def train_phase1(w: Workdir, cfg: Config, budget: Budget | None, r: StageRun, re
     left time for them (:meth:`Budget.extended_phase1`)."""
     planned = encoder_config(w, cfg, budget, r, res)
     summary = train_encoder(w.ingest, w.encoder, planned, split=None, overwrite=False, resume=res, device="auto", run=r)
-    log = w.encoder.with_name(w.encoder.stem + ".log.jsonl")
-    longer = None if budget is None or res else budget.extended_phase1(cfg, planned, w.ingest, log, r)
+    if budget is None or res:
+        return summary
+    real_s = probe_step_seconds(training_log(w.encoder), planned.train_encoder.batch_size)  # data, evals included
+    longer = budget.extended_phase1(cfg, planned, w.ingest, real_s, r)
     if longer is None:
         return summary
     w.encoder.replace(resume_path(w.encoder))   # the finished state is where the longer run resumes

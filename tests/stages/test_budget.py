@@ -90,19 +90,18 @@ def test_an_extension_is_recorded_once_with_its_real_step(tiny_world, tmp_path, 
     recipe = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, steps=200), train_encoder=phase1)
     planned = budget.choose(recipe, "train_encoder", 500, 1.2, run, frame_s=0.25)
     monkeypatch.setattr(b, "workload", lambda url, cfg: WORK)
-    monkeypatch.setattr(b, "phase_step_seconds", lambda log, batch: 1.0)
     clock.now += 900.0 - 36.0 - 600.0   # 600 s left after the 4 % margin, as in the test above
-    longer = budget.extended_phase1(recipe, planned, "ingest", tmp_path / "encoder.log.jsonl", run)
+    longer = budget.extended_phase1(recipe, planned, "ingest", 1.0, run)
     assert (longer.train_encoder.steps, longer.train_encoder.eval_every) == (666, 333)   # 2 evals, as the recipe
     kept = json.loads(record.read_text())["train_encoder"]
     assert (kept["steps"], kept["extended_from"]) == (666, 500)
     assert (kept["real_s_per_step"], kept["probe_s_per_step"]) == (1.0, 1.2)
     assert "--set train_encoder.steps=666 --set train_encoder.eval_every=333" in kept["set"]
-    assert budget.extended_phase1(recipe, longer, "ingest", tmp_path / "encoder.log.jsonl", run) is None
+    assert budget.extended_phase1(recipe, longer, "ingest", 1.0, run) is None
     cosine = dataclasses.replace(recipe, train_encoder=dataclasses.replace(recipe.train_encoder, lr_schedule="cosine"))
     fresh = b.Budget(900.0, tmp_path / "other.json", clock=clock)
     planned = fresh.choose(cosine, "train_encoder", 500, 1.2, run, frame_s=0.25)
-    assert fresh.extended_phase1(cosine, planned, "ingest", tmp_path / "encoder.log.jsonl", run) is None
+    assert fresh.extended_phase1(cosine, planned, "ingest", 1.0, run) is None
 
 
 def test_the_held_out_evaluations_keep_their_number(tiny_world):

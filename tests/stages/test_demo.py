@@ -68,7 +68,7 @@ def mini_demo(mini):
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(budget, "probe", probe)
         mp.setattr(budget, "MIN_STEPS", 1)
-        mp.setattr(budget, "phase_step_seconds", lambda log, batch: 2.0)
+        mp.setattr(demo_stage, "probe_step_seconds", lambda log, batch: 2.0)   # phase 1's real step
         mp.setattr(budget.Budget, "left", lambda self: left["s"])
         mp.setattr(demo_stage, "frame_seconds", frame)
         result = CliRunner().invoke(app, ["demo", str(mini / "work"), "--dataroot", str(mini / "nuscenes"),
