@@ -154,6 +154,8 @@ class ModelConfig:
     bev_widths: tuple[int, ...] = (160, 320, 640)  # BEV encoder stage widths
     bev_strides: tuple[int, ...] = (2, 2, 2)       # BEV encoder stage strides (the reference's)
     bev_out_channels: int = 256         # BEV encoder neck output (4 levels of a quarter each), the head's input
+    bev_bearing: bool = False           # 2 more BEV encoder inputs: cos, sin of each cell's bearing from the ego (the
+                                        # reference has none; README "Heading")
     head_channels: int = 64             # CenterPoint shared and per-task head width
 
     def __post_init__(self) -> None:

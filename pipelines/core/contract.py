@@ -132,6 +132,7 @@ class StageRun:
     bytes_written: int = 0
     extra: dict[str, str] = field(default_factory=dict)
     status: str = ""                                   # shown beside the progress bar (e.g. the current loss)
+    hold_summary: bool = False                         # print_summary only returns it (a caller may go on)
     _t0: float = field(default_factory=time.perf_counter)
 
     @contextlib.contextmanager
@@ -182,7 +183,7 @@ class StageRun:
     def print_summary(self) -> dict:
         """Print the closing summary table; returns the same numbers as :meth:`summary`."""
         s = self.summary()
-        if self.quiet:
+        if self.quiet or self.hold_summary:
             return s
         table = Table(title=f"{self.stage}: done", show_header=False, box=None)
         table.add_row(self.item_name, str(s["items"]))

@@ -5,6 +5,12 @@ near pi/2 on average without saying why. :func:`heading_errors` takes the metric
 score, centre distance 2 m, the filtered boxes) and reports, per class, the matched pairs' mean yaw error and the
 share within ``FLIP_MARGIN`` of pi: the front/back confusions. ``sfcli eval`` writes it as
 ``heading_errors.json`` beside the devkit's files.
+
+The pairs are also split by how the ego sees the GT box (:func:`view_angle`, the heading relative to the ray
+from the ego to the box): "end" views (front or back towards the ego, within 45 degrees) and "side" views. A
+detector that cannot tell a vehicle's appearance from its mirror image (image flips in training are mirror images
+the labels do not follow) confuses a view angle ``a`` with ``-a``: a side view then flips by about pi, an end
+view hardly moves. One that cannot tell front from back flips both alike.
 """
 from __future__ import annotations
 
@@ -12,12 +18,14 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from pipelines.core.geometry import quat_to_yaw
 from pipelines.core.vocabulary import CLASS_INDEX
 from pipelines.evaluation.metrics import (
     SKIPPED_TP,
     DetectionConfig,
     EvalBoxes,
     RackBoxes,
+    angle_diff,
     class_matches,
     filtered,
     yaw_diff,
@@ -25,6 +33,7 @@ from pipelines.evaluation.metrics import (
 )
 
 FLIP_MARGIN = np.pi / 6  # an error above pi - 30 degrees counts as a front/back flip
+SIDE_VIEW = np.sin(np.pi / 4)  # |sin(view angle)| above it: the ego sees the box's side
 
 
 @dataclass(frozen=True)
@@ -35,6 +44,9 @@ class ClassHeading:
     mean_error: float      # mean |yaw error| (rad); NaN without pairs
     near_pi: float         # share of pairs with an error above pi - FLIP_MARGIN; NaN without pairs or for period pi
     period: float          # 2 pi, or pi for barriers (as the metric)
+    side_matched: int      # of the pairs, those whose GT the ego sees from the side (:data:`SIDE_VIEW`)
+    side_near_pi: float    # ``near_pi`` of the side views
+    end_near_pi: float     # ``near_pi`` of the end views (front or back towards the ego)
 
 
 def flip_share(errors: np.ndarray, *, margin: float = FLIP_MARGIN) -> float:
@@ -42,15 +54,25 @@ def flip_share(errors: np.ndarray, *, margin: float = FLIP_MARGIN) -> float:
     return float(np.mean(errors > np.pi - margin)) if len(errors) else float("nan")
 
 
-def class_heading(gt: EvalBoxes, pred: EvalBoxes, name: str, *, dist_th: float) -> ClassHeading:
-    """Matched yaw errors of class ``name`` (filtered containers over the same samples)."""
+def view_angle(boxes: EvalBoxes, ego_translations: np.ndarray) -> np.ndarray:
+    """Heading of each box relative to the ray from its sample's ego to its centre ``[N]`` (rad, in [-pi, pi)):
+    0 when the ego sees its back, pi its front, +-pi/2 a side. ``ego_translations [S, 3]`` (global)."""
+    ray = boxes.translation[:, :2] - np.asarray(ego_translations, dtype=np.float64)[boxes.sample, :2]  # N x 2
+    return angle_diff(quat_to_yaw(boxes.rotation), np.arctan2(ray[:, 1], ray[:, 0]), 2 * np.pi)
+
+
+def class_heading(gt: EvalBoxes, pred: EvalBoxes, name: str, *, dist_th: float,
+                  ego_translations: np.ndarray) -> ClassHeading:
+    """Matched yaw errors of class ``name`` (filtered containers over the same samples, their egos ``[S, 3]``)."""
     label = CLASS_INDEX[name]
     rows, gt_match = class_matches(gt, pred, label, (dist_th,))
     hit = gt_match[0] >= 0
     period = yaw_period(label)
     err = yaw_diff(gt.rotation[gt_match[0][hit]], pred.rotation[rows[hit]], period)
+    side = np.abs(np.sin(view_angle(gt, ego_translations)[gt_match[0][hit]])) > SIDE_VIEW
+    flips = [flip_share(e) if period > np.pi else float("nan") for e in (err, err[side], err[~side])]
     mean = float(np.mean(err)) if len(err) else float("nan")
-    return ClassHeading(int(len(err)), mean, flip_share(err) if period > np.pi else float("nan"), period)
+    return ClassHeading(int(len(err)), mean, flips[0], period, int(side.sum()), flips[1], flips[2])
 
 
 def heading_errors(gt: EvalBoxes, gt_racks: RackBoxes, pred: EvalBoxes, ego_translations: np.ndarray,
@@ -58,5 +80,56 @@ def heading_errors(gt: EvalBoxes, gt_racks: RackBoxes, pred: EvalBoxes, ego_tran
     """Per class the metric orients, :class:`ClassHeading` as a dict, after the metric's filtering (unfiltered
     inputs over the same samples, ``ego_translations [S, 3]``), at the metric's TP threshold."""
     gt, pred = filtered(gt, gt_racks, pred, ego_translations, cfg)
-    return {name: asdict(class_heading(gt, pred, name, dist_th=cfg.dist_th_tp))
+    return {name: asdict(class_heading(gt, pred, name, dist_th=cfg.dist_th_tp, ego_translations=ego_translations))
             for name in cfg.class_range if "orient_err" not in SKIPPED_TP.get(name, ())}
+
+
+def flip_line(errors: dict[str, dict]) -> str:
+    """One line on the front/back flips of :func:`heading_errors`' output, pooled over the classes with a 2 pi
+    period: "heading: 41 % of 120 matched pairs flipped (side views 52 % of 60, end views 30 % of 60)"."""
+    rows = [e for e in errors.values() if e["period"] > np.pi and e["matched"]]
+    side = [(e["side_matched"], e["side_near_pi"]) for e in rows]
+    end = [(e["matched"] - e["side_matched"], e["end_near_pi"]) for e in rows]
+    parts = [_pooled(pairs) for pairs in ([(e["matched"], e["near_pi"]) for e in rows], side, end)]
+    return (f"heading: {parts[0]} matched pairs flipped by about pi (side views {parts[1]}, end views "
+            f"{parts[2]})")
+
+
+def _pooled(pairs: list[tuple[int, float]]) -> str:
+    """``"41 % of 120"`` from (pairs, share) per class; ``"none of 0"`` without pairs."""
+    n = sum(k for k, _ in pairs)
+    if not n:
+        return "none of 0"
+    return f"{100 * sum(k * share for k, share in pairs if k) / n:.0f} % of {n}"
+
+
+# m: within it of the true heading a pair is "right", within it of the opposite one "flipped"
+RIGHT_MARGIN = np.pi / 6
+
+
+def end_views(gt: EvalBoxes, pred: EvalBoxes, name: str, *, dist_th: float, ego_translations: np.ndarray,
+              ego_yaws: np.ndarray) -> dict[str, dict]:
+    """Class ``name``'s matched end views (filtered containers, their egos' positions ``[S, 3]`` and headings
+    ``[S]``), by where the box is (``ahead`` of the ego or ``behind`` it, in the ego's frame) and which of its ends
+    the ego sees (``back``: heading away along the ray, ``front``): per cell the pairs and the shares right and
+    flipped. A detector that gives the class one heading in the ego frame is right in two cells and flipped in the
+    other two; one that reads the ends is right in all four."""
+    rows, gt_match = class_matches(gt, pred, CLASS_INDEX[name], (dist_th,))
+    hit = gt_match[0] >= 0
+    g = gt_match[0][hit]
+    ray = gt.translation[g, :2] - np.asarray(ego_translations, dtype=np.float64)[gt.sample[g], :2]  # M x 2
+    ahead = np.cos(np.arctan2(ray[:, 1], ray[:, 0]) - np.asarray(ego_yaws, dtype=np.float64)[gt.sample[g]]) > 0
+    view = view_angle(gt, ego_translations)[g]
+    err = yaw_diff(gt.rotation[g], pred.rotation[rows[hit]], 2 * np.pi)
+    cells = {}
+    for where, at in (("ahead", ahead), ("behind", ~ahead)):
+        for end, sees in (("back", np.abs(view) < np.pi / 4), ("front", np.abs(view) > 3 * np.pi / 4)):
+            e = err[at & sees]
+            cells[f"{where}, {end}"] = {"pairs": int(len(e)), "right": _share(e < RIGHT_MARGIN),
+                                        "flipped": _share(e > np.pi - RIGHT_MARGIN)}
+    return cells
+
+
+def _share(flags: np.ndarray) -> float:
+    """Mean of boolean ``flags``; NaN for none."""
+    return float(np.mean(flags)) if len(flags) else float("nan")

@@ -18,7 +18,7 @@ from rich.table import Table
 from pipelines.core.contract import StageError, StageRun, console, dir_bytes
 from pipelines.core.stores import require_complete
 from pipelines.evaluation import plots
-from pipelines.evaluation.heading import heading_errors
+from pipelines.evaluation.heading import flip_line, heading_errors
 from pipelines.evaluation.heldout import HeldOutSplit, check_box_counts, devkit_box_order, predictions_to_boxes
 from pipelines.evaluation.metrics import (
     TP_METRICS,
@@ -126,7 +126,9 @@ def run_eval(ingest_url: str, out_dir: Path, split: str | None, run: StageRun,
     with run.phase("metric"):
         metrics, data = score_detections(gt, racks, pred, ego, cfg)
         write_metrics(out_dir, metrics, data, meta)
-        (out_dir / HEADING_NAME).write_text(json.dumps(heading_errors(gt, racks, pred, ego, cfg), indent=2))
+        headings = heading_errors(gt, racks, pred, ego, cfg)
+        (out_dir / HEADING_NAME).write_text(json.dumps(headings, indent=2))
+    run.say(flip_line(headings))
     with run.phase("plots"):
         write_plots(out_dir, metrics, data)
     with run.phase("renders"):

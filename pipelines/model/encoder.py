@@ -42,7 +42,7 @@ class EncoderModel(nn.Module):
         self.encoder = DepthEncoder(m)
         self.bev_layers = FrameBevLayers(m.context_channels)
         self.bev_encoder = BevEncoder(m.context_channels, widths=tuple(m.bev_widths), strides=tuple(m.bev_strides),
-                                      out_ch=m.bev_out_channels)
+                                      out_ch=m.bev_out_channels, bearing=cfg.grid if m.bev_bearing else None)
         self.head = CenterPointHead(m.bev_out_channels, share_ch=m.head_channels, head_ch=m.head_channels)
         self.z_range = (m.z_min, m.z_max)
 

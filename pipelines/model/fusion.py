@@ -49,7 +49,7 @@ class FusionDetector(nn.Module):
         self.cfg, self.grid, self.frames = cfg, cfg.grid, frames
         self.fusion = HistoryFusion(m.context_channels, frames)
         self.bev_encoder = BevEncoder(m.context_channels, widths=tuple(m.bev_widths), strides=tuple(m.bev_strides),
-                                      out_ch=m.bev_out_channels)
+                                      out_ch=m.bev_out_channels, bearing=cfg.grid if m.bev_bearing else None)
         self.head = CenterPointHead(m.bev_out_channels, share_ch=m.head_channels, head_ch=m.head_channels)
 
     def forward(self, batch: dict) -> list[dict[str, Tensor]]:

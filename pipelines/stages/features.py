@@ -10,8 +10,13 @@ Store layout (stage ``features``; row i = ingest row i):
 | ``done`` | ``[N]`` | bool | per-row completion (resume) |
 
 Attributes: ``image_size``, ``feature_hw``, ``depth_bins`` {min, max, step}, ``context_channels``, ``num_frames``,
-``upstream`` {ingest, encoder}. Stereo matches each frame against the previous keyframe, whose matching
-features are kept from the previous step (a scene's first frame matches against itself).
+``precision``, ``upstream`` {ingest, encoder}. Stereo matches each frame against the previous keyframe, whose
+matching features are kept from the previous step (a scene's first frame matches against itself).
+
+The encoder runs at its training precision as resolved on this device (:func:`encode_precision`): bfloat16
+autocast where phase 1 trained under it natively, else float32. Under bfloat16 the stored values stay within
+:data:`BF16_TOLERANCE` of the float32 run's (tests/stages/test_features.py); the depth softmax is taken in
+float32 either way.
 """
 from __future__ import annotations
 
@@ -28,6 +33,7 @@ from pipelines.core import stores
 from pipelines.core.config import Config, config_to_dict, stored_config
 from pipelines.core.contract import StageRun, console, human_bytes, is_url
 from pipelines.core.distributed import shard_scenes
+from pipelines.core.precision import autocast, batchnorm_in_float32, resolve_precision
 from pipelines.data.pairs import PairDataset
 from pipelines.data.reader import IngestReader
 from pipelines.data.splits import split_rows
@@ -35,6 +41,20 @@ from pipelines.model.checkpoints import encoder_model, load_encoder_checkpoint, 
 from pipelines.model.encoder import STRIDE, EncoderModel
 from pipelines.model.stereo import PrevFrame
 from pipelines.stages.common import claim_shared_output, data_shard, save_config_beside
+
+# m: the stored values under bfloat16 against float32, the same encoder and frames: depth probabilities' largest
+# absolute difference, and context's RMS difference over its RMS
+BF16_TOLERANCE = {"depth_abs": 0.05, "context_rel_rms": 0.05}
+
+
+def encode_precision(cfg: Config, device: torch.device) -> str:
+    """The precision this stage encodes in: phase 1's (``[train_encoder] precision``) resolved for ``device``."""
+    return resolve_precision(cfg.train_encoder.precision, device)
+
+
+def precise_model(model: EncoderModel, precision: str) -> EncoderModel:
+    """``model`` prepared for ``precision`` as training prepares it (batch norms fed float32 under autocast)."""
+    return batchnorm_in_float32(model) if precision == "bfloat16" else model
 
 
 def feature_shape(cfg: Config) -> tuple[int, int]:
@@ -61,15 +81,16 @@ def scene_runs(scene: np.ndarray) -> list[np.ndarray]:
     return np.split(np.arange(len(scene)), starts[1:])
 
 
-def create_features_store(out: str, reader: IngestReader, ckpt: dict, cfg: Config, ingest_prov: dict) -> zarr.Group:
-    """Empty features store with provenance and ``done`` flags."""
+def create_features_store(out: str, reader: IngestReader, ckpt: dict, cfg: Config, ingest_prov: dict, *,
+                          precision: str) -> zarr.Group:
+    """Empty features store with provenance (``precision``: what the encoder runs in) and ``done`` flags."""
     n, (h, w), m = reader.num_samples, feature_shape(cfg), cfg.model
     g = stores.create_store(out, "features", config_to_dict(cfg),
                             {"ingest": ingest_prov, "encoder": {"stage": "encoder",
                                                                 "fingerprint": ckpt["fingerprint"]}},
                             image_size=list(cfg.data.image_size), feature_hw=[h, w], num_frames=n,
                             depth_bins={"min": m.depth_min, "max": m.depth_max, "step": m.depth_step},
-                            context_channels=m.context_channels)
+                            context_channels=m.context_channels, precision=precision)
     stores.empty(g, "frames/context", (n, 6, m.context_channels, h, w), np.float16)
     stores.empty(g, "frames/depth", (n, 6, m.depth_bins, h, w), np.float16)
     stores.empty(g, "frames/ida", (n, 6, 3, 3), np.float32)
@@ -77,11 +98,13 @@ def create_features_store(out: str, reader: IngestReader, ckpt: dict, cfg: Confi
     return g
 
 
-def reopen_features_store(out: str, ckpt: dict, ingest_prov: dict) -> zarr.Group:
-    """The interrupted (or shared, for shards) store, refused unless started from this ingest store and encoder."""
+def reopen_features_store(out: str, ckpt: dict, ingest_prov: dict, *, precision: str) -> zarr.Group:
+    """The interrupted (or shared, for shards) store, refused unless started from this ingest store and encoder, in
+    this ``precision`` (stores from before it was recorded ran in float32)."""
     group = stores.open_store(out, "r+")
     a = group.attrs
-    same = {"stage": (a.get("stage"), "features"), "encoder": (stores.upstream_fingerprint(group, "encoder"),
+    same = {"stage": (a.get("stage"), "features"), "precision": (a.get("precision", "float32"), precision),
+            "encoder": (stores.upstream_fingerprint(group, "encoder"),
                                                                ckpt["fingerprint"]),
             "ingest": (stores.upstream_fingerprint(group, "ingest"), ingest_prov["fingerprint"])}
     stores.require_same_start(out, same, "sfcli features --overwrite")
@@ -106,20 +129,23 @@ def run_features(ingest: str, ckpt: dict, out: str, mode: str, run: StageRun,
     """
 
     cfg, model = encoder_model(ckpt)
-    model.to(device)
+    precision = encode_precision(cfg, device)
+    model = precise_model(model.to(device), precision)
     reader = IngestReader(ingest, dataroot)
     ingest_prov = stores.provenance(stores.open_store(ingest))
     n = reader.num_samples
     run.say(f"{n} frames x {features_bytes(cfg, 1) / 1e6:.1f} MB = "
-            f"{human_bytes(features_bytes(cfg, n))} (float16, before compression)")
-    group = stores.open_output(out, mode, lambda loc: create_features_store(loc, reader, ckpt, cfg, ingest_prov),
-                               lambda: reopen_features_store(out, ckpt, ingest_prov), shard[0])
+            f"{human_bytes(features_bytes(cfg, n))} (float16, before compression); the encoder in {precision}")
+    run.extra["precision"] = precision
+    group = stores.open_output(out, mode, lambda loc: create_features_store(loc, reader, ckpt, cfg, ingest_prov,
+                                                                            precision=precision),
+                               lambda: reopen_features_store(out, ckpt, ingest_prov, precision=precision), shard[0])
     done = stores.rows_done(group)
     ds = PairDataset(reader, np.arange(n), cfg.data, STRIDE, train=False, pairs=False)
     todo = [rows for rows in shard_scenes(scene_runs(reader.column("scene")), shard) if not done[rows].all()]
     count = sum(int((~done[rows]).sum()) for rows in todo)
     it = run.track((r for rows in todo for r in _scene_rows(rows, done)), count, "frames")
-    with run.phase("encode"):
+    with run.phase("encode"), autocast(precision, device):
         _encode_rows(it, ds, model, group, device)
     run.items, run.item_name = count, "frames"
     identity = {"ingest": ingest_prov["fingerprint"], "encoder": ckpt["fingerprint"]}
@@ -150,7 +176,7 @@ def _encode_rows(rows, ds: PairDataset, model: EncoderModel, group, device: torc
         out = encode_frame(model, batch, prev)
         cache = {row: (out.match, batch)} if out.match is not None else {}
         group["frames/context"][row] = out.context[0].half().cpu().numpy()
-        group["frames/depth"][row] = out.depth_logits[0].softmax(1).half().cpu().numpy()
+        group["frames/depth"][row] = out.depth_logits[0].float().softmax(1).half().cpu().numpy()
         group["frames/ida"][row] = batch["ida"][0].cpu().numpy()
         stores.mark_done(group, [row])
 
@@ -161,8 +187,10 @@ def frame_seconds(ingest: str, ckpt: dict, out: str, *, frames: int = 3,
     """Seconds this stage spends on one frame (encode, stereo against the previous, write), timed over the first
     scene's frames 2 .. ``frames + 1`` into a scratch store ``out``: a probe for ``sfcli demo --budget``."""
     cfg, model = encoder_model(ckpt)
+    precision = encode_precision(cfg, device)
     reader = IngestReader(ingest)
-    group = create_features_store(out, reader, ckpt, cfg, stores.provenance(stores.open_store(ingest)))
+    group = create_features_store(out, reader, ckpt, cfg, stores.provenance(stores.open_store(ingest)),
+                                  precision=precision)
     ds = PairDataset(reader, np.arange(reader.num_samples), cfg.data, STRIDE, train=False, pairs=False)
     rows = scene_runs(reader.column("scene"))[0][:frames + 1]
     stamps: list[float] = []
@@ -173,7 +201,8 @@ def frame_seconds(ingest: str, ckpt: dict, out: str, *, frames: int = 3,
             yield int(r), (int(rows[i - 1]) if i > 0 else -1)
         stamps.append(time.perf_counter())
 
-    _encode_rows(timed(), ds, model.to(device), group, device)
+    with autocast(precision, device):
+        _encode_rows(timed(), ds, precise_model(model.to(device), precision), group, device)
     return (stamps[-1] - stamps[1]) / max(1, len(rows) - 1)
 
 

@@ -52,6 +52,15 @@ def test_stage_run_summary_counts_phases_and_items():
     assert human_bytes(1536) == "1.5 KB" and human_bytes(12) == "12 B"
 
 
+def test_a_held_summary_is_returned_without_printing(capsys):
+    run = StageRun("x", hold_summary=True)
+    run.items = 3
+    assert run.print_summary()["items"] == 3 and "x: done" not in capsys.readouterr().err
+    run.hold_summary = False
+    run.print_summary()
+    assert "x: done" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("url", ["local", "file", "memory"])
 def test_store_provenance_completion_and_ragged(tmp_path, url):
     loc = {"local": str(tmp_path / "s.zarr"), "file": f"file://{tmp_path}/f.zarr",

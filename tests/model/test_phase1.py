@@ -198,3 +198,35 @@ def test_accumulating_ops_run_in_float32_under_autocast():
         assert out.dtype == d.dtype == torch.float32
     np.testing.assert_allclose(out.numpy(), splat(probs.bfloat16().float(), ctx.bfloat16().float(), plan).numpy(),
                                rtol=1e-6, atol=1e-7)
+
+
+def _encoder_at(encoder: Path, precision: str, out: Path) -> Path:
+    """A copy of the encoder checkpoint whose phase 1 says it trained in ``precision``."""
+    from pipelines.core.checkpoint import save_checkpoint
+
+    ckpt = load_checkpoint(encoder)
+    ckpt["config"]["train_encoder"]["precision"] = precision
+    save_checkpoint(out, ckpt)
+    return out
+
+
+def test_features_run_at_the_training_precision_within_the_stated_tolerance(world, encoder, tmp_path):
+    from pipelines.stages.features import BF16_TOLERANCE, reopen_features_store
+
+    stored = {}
+    for precision in ("float32", "bfloat16"):
+        out = str(tmp_path / f"features-{precision}.zarr")
+        features_stage(world["ingest"], _encoder_at(encoder, precision, tmp_path / f"{precision}.pt"), out,
+                       report=False, overwrite=False, resume=False, device="cpu", run=StageRun("f", quiet=True))
+        g = stores.open_store(out)
+        assert g.attrs["precision"] == precision
+        stored[precision] = {k: np.asarray(g[f"frames/{k}"][:], np.float32) for k in ("context", "depth")}
+    a, b = stored["float32"], stored["bfloat16"]
+    assert not np.array_equal(a["context"], b["context"])  # bfloat16 did run
+    assert np.abs(a["depth"] - b["depth"]).max() <= BF16_TOLERANCE["depth_abs"]
+    rel = np.sqrt(np.mean((a["context"] - b["context"]) ** 2) / np.mean(a["context"] ** 2))
+    assert rel <= BF16_TOLERANCE["context_rel_rms"]
+    ingest_prov = stores.provenance(stores.open_store(world["ingest"]))
+    with pytest.raises(StageError, match="another precision"):  # a resume (or a shard) may not mix the two
+        reopen_features_store(str(tmp_path / "features-bfloat16.zarr"), load_checkpoint(encoder), ingest_prov,
+                              precision="float32")
