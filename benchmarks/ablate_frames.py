@@ -10,8 +10,8 @@ rerun with the same command. The row of T = 16 with the config's seed is the lon
 
 Noise: a paired scene bootstrap over the held-out scenes (the same draws for every run) gives 90 % intervals of
 each metric and of each run's difference from T = 0. Depth: mono vs mono + stereo abs-rel of the same encoder.
-Writes JSON: ``{"rows": [{"frames", "stereo", "seed", "mean_ap", "nd_score", "trans_err", "vel_err", "steps",
-"wall_s", "interval"}], "vs_frames_0": ..., "depth": ..., "upstream_wall_s", "wall_s", ...}``; prints tables.
+Writes JSON: ``{"rows": [{"frames", "stereo", "seed", "mean_ap", "nd_score", "trans_err", "vel_err", "orient_err",
+"steps", "wall_s", "interval"}], "vs_frames_0": ..., "depth": ..., "upstream_wall_s", "wall_s", ...}``; prints tables.
 Wall times are this invocation's: a stage reused from an earlier one costs nothing here.
 """
 from __future__ import annotations
@@ -31,6 +31,7 @@ from pipelines.core import stores
 from pipelines.core.checkpoint import load_stage_checkpoint
 from pipelines.core.config import Config, config_to_dict, load_config
 from pipelines.core.contract import StageRun
+from pipelines.core.precision import cpu_capability
 from pipelines.evaluation import bootstrap
 from pipelines.evaluation.heldout import HeldOutSplit, devkit_box_order
 from pipelines.evaluation.submission import load_submission
@@ -55,8 +56,8 @@ def detector(w: Workdir, cfg: Config, frames: int, seed: int, quiet: bool) -> di
     s = json.loads((out / "metrics_summary.json").read_text())
     return {"frames": frames, "stereo": c.model.stereo, "seed": seed, "mean_ap": s["mean_ap"],
             "nd_score": s["nd_score"], "trans_err": s["tp_errors"]["trans_err"],
-            "vel_err": s["tp_errors"]["vel_err"], "steps": c.train.steps, "wall_s": round(time.perf_counter() - t0, 1),
-            "eval": str(out)}
+            "vel_err": s["tp_errors"]["vel_err"], "orient_err": s["tp_errors"]["orient_err"], "steps": c.train.steps,
+            "wall_s": round(time.perf_counter() - t0, 1), "eval": str(out)}
 
 
 def held_out(ingest_url: str) -> tuple[bootstrap.Split, tuple[str, ...], str]:
@@ -113,7 +114,8 @@ def ablate(workdir: Path, cfg: Config, *, frames: list[int], seeds: list[int], d
 
 
 def machine() -> dict:
-    return {"cpu": platform.processor() or platform.machine(), "threads": torch.get_num_threads(),
+    return {"cpu": platform.processor() or platform.machine(), "cpu_capability": cpu_capability(),
+            "threads": torch.get_num_threads(),
             "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None, "torch": torch.__version__}
 
 

@@ -17,12 +17,15 @@ def test_ablation_runs_from_nothing_and_the_demo_reuses_its_upstream(tmp_path):
     res = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO)
     assert res.returncode == 0, res.stderr[-3000:]
     doc = json.loads(out.read_text())
-    keys = {"frames", "stereo", "seed", "mean_ap", "nd_score", "trans_err", "vel_err", "steps", "wall_s"}
+    keys = {"frames", "stereo", "seed", "mean_ap", "nd_score", "trans_err", "vel_err", "orient_err", "steps", "wall_s"}
     assert [r["frames"] for r in doc["rows"]] == [0, 1] and all(keys <= set(r) for r in doc["rows"])
+    from pipelines.core.precision import cpu_capability
+    assert doc["machine"]["cpu_capability"] == cpu_capability()  # which CPU class gave the figures
     assert all(r["steps"] == 20 and r["stereo"] is True and r["wall_s"] > 0 for r in doc["rows"])
     for r in doc["rows"]:  # the bootstrap's full-split value is sfcli eval's own number
         summary = json.loads((w / "ablation" / f"eval-T{r['frames']}-seed0" / "metrics_summary.json").read_text())
         assert r["interval"]["mean_ap"]["value"] == summary["mean_ap"] == r["mean_ap"]
+        assert r["orient_err"] == summary["tp_errors"]["orient_err"]
     assert list(doc["vs_frames_0"]) == ["T1-seed0"] and doc["held_out"]["scenes"] == 1
     assert {"mono", "mono+stereo"} == set(doc["depth"]) and "20-40 m" in doc["depth"]["mono"]
     assert "| T | seed |" in res.stdout and 0 < doc["upstream_wall_s"] < doc["wall_s"]
