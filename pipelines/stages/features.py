@@ -15,7 +15,7 @@ matching features are kept from the previous step (a scene's first frame matches
 
 The encoder runs at its training precision as resolved on this device (:func:`encode_precision`): bfloat16
 autocast where phase 1 trained under it natively, else float32. Under bfloat16 the stored values stay within
-:data:`BF16_TOLERANCE` of the float32 run's (tests/stages/test_features.py); the depth softmax is taken in
+:data:`BF16_TOLERANCE` of the float32 run's (tests/model/test_phase1.py); the depth softmax is taken in
 float32 either way.
 """
 from __future__ import annotations
@@ -104,8 +104,7 @@ def reopen_features_store(out: str, ckpt: dict, ingest_prov: dict, *, precision:
     group = stores.open_store(out, "r+")
     a = group.attrs
     same = {"stage": (a.get("stage"), "features"), "precision": (a.get("precision", "float32"), precision),
-            "encoder": (stores.upstream_fingerprint(group, "encoder"),
-                                                               ckpt["fingerprint"]),
+            "encoder": (stores.upstream_fingerprint(group, "encoder"), ckpt["fingerprint"]),
             "ingest": (stores.upstream_fingerprint(group, "ingest"), ingest_prov["fingerprint"])}
     stores.require_same_start(out, same, "sfcli features --overwrite")
     return group
