@@ -51,25 +51,41 @@ class ClassHeading:
 
 def flip_share(errors: np.ndarray, *, margin: float = FLIP_MARGIN) -> float:
     """Share of ``errors [M]`` (rad, in [0, pi]) above ``pi - margin``; NaN for none."""
-    return float(np.mean(errors > np.pi - margin)) if len(errors) else float("nan")
+    return _share(errors > np.pi - margin)
+
+
+def _share(flags: np.ndarray) -> float:
+    """Mean of boolean ``flags``; NaN for none."""
+    return float(np.mean(flags)) if len(flags) else float("nan")
+
+
+def ray_bearing(boxes: EvalBoxes, ego_translations: np.ndarray) -> np.ndarray:
+    """Global bearing of the ray from each box's sample's ego to its centre ``[N]`` (rad; egos ``[S, 3]``)."""
+    ray = boxes.translation[:, :2] - np.asarray(ego_translations, dtype=np.float64)[boxes.sample, :2]  # N x 2
+    return np.arctan2(ray[:, 1], ray[:, 0])
 
 
 def view_angle(boxes: EvalBoxes, ego_translations: np.ndarray) -> np.ndarray:
     """Heading of each box relative to the ray from its sample's ego to its centre ``[N]`` (rad, in [-pi, pi)):
     0 when the ego sees its back, pi its front, +-pi/2 a side. ``ego_translations [S, 3]`` (global)."""
-    ray = boxes.translation[:, :2] - np.asarray(ego_translations, dtype=np.float64)[boxes.sample, :2]  # N x 2
-    return angle_diff(quat_to_yaw(boxes.rotation), np.arctan2(ray[:, 1], ray[:, 0]), 2 * np.pi)
+    return angle_diff(quat_to_yaw(boxes.rotation), ray_bearing(boxes, ego_translations), 2 * np.pi)
+
+
+def matched_errors(gt: EvalBoxes, pred: EvalBoxes, label: int, *, dist_th: float,
+                   period: float) -> tuple[np.ndarray, np.ndarray]:
+    """Class ``label``'s matched pairs at ``dist_th``: their GT rows ``[M]`` and yaw errors ``[M]`` (``period``)."""
+    rows, gt_match = class_matches(gt, pred, label, (dist_th,))
+    hit = gt_match[0] >= 0
+    return gt_match[0][hit], yaw_diff(gt.rotation[gt_match[0][hit]], pred.rotation[rows[hit]], period)
 
 
 def class_heading(gt: EvalBoxes, pred: EvalBoxes, name: str, *, dist_th: float,
                   ego_translations: np.ndarray) -> ClassHeading:
     """Matched yaw errors of class ``name`` (filtered containers over the same samples, their egos ``[S, 3]``)."""
     label = CLASS_INDEX[name]
-    rows, gt_match = class_matches(gt, pred, label, (dist_th,))
-    hit = gt_match[0] >= 0
     period = yaw_period(label)
-    err = yaw_diff(gt.rotation[gt_match[0][hit]], pred.rotation[rows[hit]], period)
-    side = np.abs(np.sin(view_angle(gt, ego_translations)[gt_match[0][hit]])) > SIDE_VIEW
+    g, err = matched_errors(gt, pred, label, dist_th=dist_th, period=period)
+    side = np.abs(np.sin(view_angle(gt, ego_translations)[g])) > SIDE_VIEW
     flips = [flip_share(e) if period > np.pi else float("nan") for e in (err, err[side], err[~side])]
     mean = float(np.mean(err)) if len(err) else float("nan")
     return ClassHeading(int(len(err)), mean, flips[0], period, int(side.sum()), flips[1], flips[2])
@@ -103,33 +119,21 @@ def _pooled(pairs: list[tuple[int, float]]) -> str:
     return f"{100 * sum(k * share for k, share in pairs if k) / n:.0f} % of {n}"
 
 
-# m: within it of the true heading a pair is "right", within it of the opposite one "flipped"
-RIGHT_MARGIN = np.pi / 6
-
-
 def end_views(gt: EvalBoxes, pred: EvalBoxes, name: str, *, dist_th: float, ego_translations: np.ndarray,
               ego_yaws: np.ndarray) -> dict[str, dict]:
     """Class ``name``'s matched end views (filtered containers, their egos' positions ``[S, 3]`` and headings
     ``[S]``), by where the box is (``ahead`` of the ego or ``behind`` it, in the ego's frame) and which of its ends
     the ego sees (``back``: heading away along the ray, ``front``): per cell the pairs and the shares right and
     flipped. A detector that gives the class one heading in the ego frame is right in two cells and flipped in the
-    other two; one that reads the ends is right in all four."""
-    rows, gt_match = class_matches(gt, pred, CLASS_INDEX[name], (dist_th,))
-    hit = gt_match[0] >= 0
-    g = gt_match[0][hit]
-    ray = gt.translation[g, :2] - np.asarray(ego_translations, dtype=np.float64)[gt.sample[g], :2]  # M x 2
-    ahead = np.cos(np.arctan2(ray[:, 1], ray[:, 0]) - np.asarray(ego_yaws, dtype=np.float64)[gt.sample[g]]) > 0
+    other two; one that reads the ends is right in all four. Right and flipped: within :data:`FLIP_MARGIN`."""
+    g, err = matched_errors(gt, pred, CLASS_INDEX[name], dist_th=dist_th, period=2 * np.pi)
+    ego_yaw = np.asarray(ego_yaws, dtype=np.float64)[gt.sample[g]]  # M
+    ahead = np.cos(ray_bearing(gt, ego_translations)[g] - ego_yaw) > 0
     view = view_angle(gt, ego_translations)[g]
-    err = yaw_diff(gt.rotation[g], pred.rotation[rows[hit]], 2 * np.pi)
     cells = {}
     for where, at in (("ahead", ahead), ("behind", ~ahead)):
         for end, sees in (("back", np.abs(view) < np.pi / 4), ("front", np.abs(view) > 3 * np.pi / 4)):
             e = err[at & sees]
-            cells[f"{where}, {end}"] = {"pairs": int(len(e)), "right": _share(e < RIGHT_MARGIN),
-                                        "flipped": _share(e > np.pi - RIGHT_MARGIN)}
+            cells[f"{where}, {end}"] = {"pairs": int(len(e)), "right": _share(e < FLIP_MARGIN),
+                                        "flipped": flip_share(e)}
     return cells
-
-
-def _share(flags: np.ndarray) -> float:
-    """Mean of boolean ``flags``; NaN for none."""
-    return float(np.mean(flags)) if len(flags) else float("nan")

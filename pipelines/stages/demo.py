@@ -142,11 +142,11 @@ def train_phase1(w: Workdir, cfg: Config, budget: Budget | None, r: StageRun, re
     """Phase 1 into ``w.encoder``; under ``budget``, resumed to more steps where its real steps (a run in one go)
     left time for them (:meth:`Budget.extended_phase1`)."""
     planned = encoder_config(w, cfg, budget, r, res)
-    r.hold_summary = budget is not None and not res  # one summary, after the extension where there is one
+    extend = r.hold_summary = budget is not None and not res  # one summary, after the extension where there is one
     summary = train_encoder(w.ingest, w.encoder, planned, split=None, overwrite=False, resume=res, device="auto", run=r)
-    if not r.hold_summary:
-        return summary
     r.hold_summary = False
+    if not extend:
+        return summary
     real_s = probe_step_seconds(training_log(w.encoder), planned.train_encoder.batch_size)  # data, evals included
     longer = budget.extended_phase1(cfg, planned, w.ingest, real_s, r)
     if longer is None:
