@@ -157,6 +157,9 @@ class ModelConfig:
     bev_bearing: bool = False           # 2 more BEV encoder inputs: cos, sin of each cell's bearing from the ego (the
                                         # reference has none; README "Heading")
     head_channels: int = 64             # CenterPoint shared and per-task head width
+    heading_frame: str = "ego"          # "ego": the head's rot maps are (sin, cos) of the yaw in the BEV frame (the
+                                        # reference's); "ray": of the yaw relative to each cell's bearing from the
+                                        # ego, turned back into the BEV frame inside the head (README "Heading")
 
     def __post_init__(self) -> None:
         if len(self.bev_widths) != 3 or len(self.bev_strides) != 3:
@@ -165,6 +168,8 @@ class ModelConfig:
         if self.bev_out_channels % 4:
             raise StageError(f"[model] bev_out_channels = {self.bev_out_channels}: must divide by 4 (the neck's "
                              "4 levels)")
+        if self.heading_frame not in ("ego", "ray"):
+            raise StageError(f"[model] heading_frame = {self.heading_frame!r}: must be \"ego\" or \"ray\"")
         if not -1 <= self.backbone_frozen_stages <= 4:
             raise StageError(f"[model] backbone_frozen_stages = {self.backbone_frozen_stages}: must be in [-1, 4]")
 

@@ -43,7 +43,8 @@ class EncoderModel(nn.Module):
         self.bev_layers = FrameBevLayers(m.context_channels)
         self.bev_encoder = BevEncoder(m.context_channels, widths=tuple(m.bev_widths), strides=tuple(m.bev_strides),
                                       out_ch=m.bev_out_channels, bearing=cfg.grid if m.bev_bearing else None)
-        self.head = CenterPointHead(m.bev_out_channels, share_ch=m.head_channels, head_ch=m.head_channels)
+        self.head = CenterPointHead(m.bev_out_channels, share_ch=m.head_channels, head_ch=m.head_channels,
+                                    bearing=cfg.grid if m.heading_frame == "ray" else None)
         self.z_range = (m.z_min, m.z_max)
 
     @property

@@ -50,7 +50,8 @@ class FusionDetector(nn.Module):
         self.fusion = HistoryFusion(m.context_channels, frames)
         self.bev_encoder = BevEncoder(m.context_channels, widths=tuple(m.bev_widths), strides=tuple(m.bev_strides),
                                       out_ch=m.bev_out_channels, bearing=cfg.grid if m.bev_bearing else None)
-        self.head = CenterPointHead(m.bev_out_channels, share_ch=m.head_channels, head_ch=m.head_channels)
+        self.head = CenterPointHead(m.bev_out_channels, share_ch=m.head_channels, head_ch=m.head_channels,
+                                    bearing=cfg.grid if m.heading_frame == "ray" else None)
 
     def forward(self, batch: dict) -> list[dict[str, Tensor]]:
         """Per-task head maps for ``batch['volume']`` ``B x (T+1) x C x H x W``."""
