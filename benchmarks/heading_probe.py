@@ -24,36 +24,38 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from jsonout import emit  # noqa: E402  (benchmarks/, the script's folder)
 
+from pipelines.analysis.localization import project  # noqa: E402
 from pipelines.core import stores  # noqa: E402
 from pipelines.core.checkpoint import load_checkpoint  # noqa: E402
+from pipelines.core.geometry import apply_transform, invert_transform  # noqa: E402
 from pipelines.core.precision import cpu_capability  # noqa: E402
 from pipelines.core.vocabulary import CLASS_INDEX  # noqa: E402
 from pipelines.data.pairs import PairDataset, collate_pairs  # noqa: E402
 from pipelines.data.reader import IngestReader  # noqa: E402
 from pipelines.data.splits import split_rows  # noqa: E402
+from pipelines.evaluation.heading import SIDE_VIEW, relative_yaw  # noqa: E402
 from pipelines.model.checkpoints import encoder_model  # noqa: E402
 from pipelines.model.encoder import STRIDE  # noqa: E402
 
-END_COS = np.cos(np.pi / 4)  # end-on: the heading within 45 degrees of the ray, either way
 LAYERS = ("context", "frame_bev", "bev_encoder", "frame_bev_face", "bev_encoder_face")
 
 
 def end_on(boxes: dict, origin: np.ndarray, *, max_range: float) -> tuple[np.ndarray, np.ndarray]:
-    """Cars seen end-on from ``origin [2]``: their indices ``[n]`` and labels ``[n]`` (1: its back shows)."""
-    rel = boxes["center"][:, :2] - origin  # M x 2
-    cosine = np.cos(boxes["yaw"] - np.arctan2(rel[:, 1], rel[:, 0]))  # M: heading against the ray
-    car = (boxes["label"] == CLASS_INDEX["car"]) & (np.hypot(*rel.T) < max_range) & (np.abs(cosine) > END_COS)
-    idx = np.flatnonzero(car)
-    return idx, (cosine[idx] > 0).astype(np.int64)
+    """Cars seen end-on from ``origin [2]`` (not a side view, ``heading.SIDE_VIEW``): their indices ``[n]`` and
+    labels ``[n]`` (1: its back shows)."""
+    view = relative_yaw(boxes["yaw"], boxes["center"][:, :2], origin)  # M
+    near = np.hypot(*(boxes["center"][:, :2] - origin).T) < max_range
+    idx = np.flatnonzero((boxes["label"] == CLASS_INDEX["car"]) & near & (np.abs(np.sin(view)) <= SIDE_VIEW))
+    return idx, (np.abs(view[idx]) < np.pi / 2).astype(np.int64)
 
 
 def image_cells(center: np.ndarray, cam2bev: np.ndarray, intrinsic: np.ndarray, ida: np.ndarray,
                 feat_hw: tuple[int, int]) -> np.ndarray:
     """Stride-16 cell (row, col) ``[n, 2]`` each BEV point ``[n, 3]`` projects to in one camera (-1: not seen)."""
-    cam = (np.linalg.inv(cam2bev) @ np.c_[center, np.ones(len(center))].T)[:3]  # 3 x n
-    pix = ida @ np.vstack([(intrinsic @ cam)[:2] / np.maximum(cam[2], 1e-6), np.ones(len(center))])  # 3 x n
-    rc = np.floor(pix[[1, 0]].T / STRIDE).astype(np.int64)  # n x 2
-    ok = (cam[2] > 1.0) & (rc[:, 0] >= 0) & (rc[:, 0] < feat_hw[0]) & (rc[:, 1] >= 0) & (rc[:, 1] < feat_hw[1])
+    uv, depth = project(ida @ intrinsic, apply_transform(invert_transform(cam2bev), center))  # n x 2, n
+    ok = depth > 1.0
+    rc = np.floor(np.where(ok[:, None], uv, -1.0)[:, ::-1] / STRIDE).astype(np.int64)  # n x 2
+    ok &= (rc >= 0).all(1) & (rc[:, 0] < feat_hw[0]) & (rc[:, 1] < feat_hw[1])
     return np.where(ok[:, None], rc, -1)
 
 
@@ -65,42 +67,43 @@ def layer_maps(model, batch: dict) -> dict[str, torch.Tensor]:
     return {"context": out.context.float(), "frame_bev": frame.float(), "bev_encoder": model.bev_encoder(frame).float()}
 
 
-def sample_features(model, item: dict, boxes: dict, *, max_range: float) -> dict[str, tuple[list, list]]:
-    """Per layer: feature vectors and labels of the end-on cars among one keyframe's ``boxes`` (BEV frame)."""
-    maps = layer_maps(model, collate_pairs([item]))
-    got: dict[str, tuple[list, list]] = {name: ([], []) for name in LAYERS}
-    grid = model.grid
+def context_features(maps: dict, item: dict, boxes: dict, *, max_range: float) -> tuple[np.ndarray, np.ndarray]:
+    """The image context ``[n, C]`` at the cell of each end-on car's centre, per camera that sees it; labels ``[n]``."""
+    xs, ys = [], []
     for n in range(item["cam2bev"].shape[0]):
         cam2bev = item["cam2bev"][n].double().numpy()
         idx, lab = end_on(boxes, cam2bev[:2, 3], max_range=max_range)
         rc = image_cells(boxes["center"][idx], cam2bev, item["intrinsics"][n].double().numpy(),
                          item["ida"][n].double().numpy(), tuple(maps["context"].shape[-2:]))
-        for (r, c), y in zip(rc, lab):
-            if r >= 0:
-                got["context"][0].append(maps["context"][0, n, :, r, c].numpy())
-                got["context"][1].append(y)
+        seen = rc[:, 0] >= 0
+        xs.append(maps["context"][0, n][:, rc[seen, 0], rc[seen, 1]].T.numpy())  # k x C
+        ys.append(lab[seen])
+    return np.concatenate(xs), np.concatenate(ys)
+
+
+def sample_features(model, item: dict, boxes: dict, *, max_range: float) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Per layer: feature vectors ``[n, C]`` and labels ``[n]`` of the end-on cars among one keyframe's ``boxes``
+    (BEV frame)."""
+    maps = layer_maps(model, collate_pairs([item]))
+    got = {"context": context_features(maps, item, boxes, max_range=max_range)}
     idx, lab = end_on(boxes, np.zeros(2), max_range=max_range)
     xy = boxes["center"][idx, :2]  # n x 2
     face = xy - 0.5 * boxes["size"][idx, 1:2] * xy / np.linalg.norm(xy, axis=1, keepdims=True).clip(1e-6)
+    grid = model.grid
     for suffix, at in (("", xy), ("_face", face)):  # the centre's cell, and the cell of the end the ego sees
-        col = np.clip(np.floor((at[:, 0] - grid.x_min) / grid.cell).astype(int), 0, grid.nx - 1)
-        row = np.clip(np.floor((at[:, 1] - grid.y_min) / grid.cell).astype(int), 0, grid.ny - 1)
+        uv = np.floor(grid.to_cell(at)).astype(np.int64)  # n x 2 (column, row)
+        col, row = np.clip(uv[:, 0], 0, grid.nx - 1), np.clip(uv[:, 1], 0, grid.ny - 1)
         for name in ("frame_bev", "bev_encoder"):
-            for r, c, y in zip(row, col, lab):
-                got[name + suffix][0].append(maps[name][0, :, r, c].numpy())
-                got[name + suffix][1].append(y)
+            got[name + suffix] = (maps[name][0][:, row, col].T.numpy(), lab)  # n x C
     return got
 
 
 def collect(model, ds: PairDataset, *, max_range: float) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """Every keyframe of ``ds``: per layer ``X [n, C]`` and ``y [n]``."""
-    acc: dict[str, tuple[list, list]] = {name: ([], []) for name in LAYERS}
-    for i in range(len(ds)):
-        boxes = ds.reader.boxes(int(ds.rows[i]), seen_only=True)  # a car with no LiDAR point shows no cue
-        for name, (x, y) in sample_features(model, ds[(i, 0)], boxes, max_range=max_range).items():
-            acc[name][0].extend(x)
-            acc[name][1].extend(y)
-    return {k: (np.asarray(x, np.float64).reshape(len(y), -1), np.asarray(y)) for k, (x, y) in acc.items()}
+    per_row = [sample_features(model, ds[(i, 0)], ds.reader.boxes(int(ds.rows[i]), seen_only=True),
+                               max_range=max_range) for i in range(len(ds))]  # a car with no LiDAR point: no cue
+    return {k: (np.concatenate([r[k][0] for r in per_row]).astype(np.float64),
+                np.concatenate([r[k][1] for r in per_row])) for k in LAYERS}
 
 
 def fit_probe(x: np.ndarray, y: np.ndarray, *, l2: float = 1e-3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -59,16 +59,27 @@ def _share(flags: np.ndarray) -> float:
     return float(np.mean(flags)) if len(flags) else float("nan")
 
 
-def ray_bearing(boxes: EvalBoxes, ego_translations: np.ndarray) -> np.ndarray:
-    """Global bearing of the ray from each box's sample's ego to its centre ``[N]`` (rad; egos ``[S, 3]``)."""
-    ray = boxes.translation[:, :2] - np.asarray(ego_translations, dtype=np.float64)[boxes.sample, :2]  # N x 2
+def bearing(xy: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """Bearing of the ray from each ``origin [N, 2]`` (or one ``[2]``) to each point ``xy [N, 2]`` ``[N]`` (rad)."""
+    ray = np.asarray(xy, dtype=np.float64) - np.asarray(origin, dtype=np.float64)  # N x 2
     return np.arctan2(ray[:, 1], ray[:, 0])
 
 
+def relative_yaw(yaw: np.ndarray, xy: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """Headings ``yaw [N]`` of objects at ``xy [N, 2]`` relative to the ray from ``origin`` to them ``[N]`` (rad,
+    in [-pi, pi)): 0 when the origin sees the object's back, pi its front, +-pi/2 a side."""
+    return angle_diff(np.asarray(yaw, dtype=np.float64), bearing(xy, origin), 2 * np.pi)
+
+
+def ray_bearing(boxes: EvalBoxes, ego_translations: np.ndarray) -> np.ndarray:
+    """Global bearing of the ray from each box's sample's ego to its centre ``[N]`` (rad; egos ``[S, 3]``)."""
+    return bearing(boxes.translation[:, :2], np.asarray(ego_translations, dtype=np.float64)[boxes.sample, :2])
+
+
 def view_angle(boxes: EvalBoxes, ego_translations: np.ndarray) -> np.ndarray:
-    """Heading of each box relative to the ray from its sample's ego to its centre ``[N]`` (rad, in [-pi, pi)):
-    0 when the ego sees its back, pi its front, +-pi/2 a side. ``ego_translations [S, 3]`` (global)."""
-    return angle_diff(quat_to_yaw(boxes.rotation), ray_bearing(boxes, ego_translations), 2 * np.pi)
+    """:func:`relative_yaw` of each box from its sample's ego ``[N]``; ``ego_translations [S, 3]`` (global)."""
+    egos = np.asarray(ego_translations, dtype=np.float64)[boxes.sample, :2]
+    return relative_yaw(quat_to_yaw(boxes.rotation), boxes.translation[:, :2], egos)
 
 
 def matched_errors(gt: EvalBoxes, pred: EvalBoxes, label: int, *, dist_th: float,
