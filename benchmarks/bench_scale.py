@@ -77,7 +77,7 @@ def setup(w: Path, config: Path, scenes: int, frames: int, steps: int, batch: in
     base = load_config(config)
     cfg = dataclasses.replace(
         base, synth=dataclasses.replace(base.synth, scenes=scenes, val_scenes=1, frames=frames),
-        train_encoder=dataclasses.replace(base.train_encoder, steps=1, batch_size=1),
+        train_encoder=dataclasses.replace(base.train_encoder, steps=1, batch_size=1, depth_warmup=0),
         train=dataclasses.replace(base.train, steps=steps, batch_size=batch, log_every=1, checkpoint_every=10**6))
     path = w / "bench.toml"
     path.write_text(config_to_toml(cfg))

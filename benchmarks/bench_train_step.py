@@ -9,6 +9,8 @@
    demo config at the precision and memory format ``precision = "auto"`` picks on this CPU, alternating step by
    step (``--paired-steps`` each) on the same batch of the same world: this machine's speed drifts by up to 40 %
    over minutes, so only steps taken side by side compare.
+   ``depth_warmup``: this checkout's step on the depth loss alone (``[train_encoder] depth_warmup``) against its
+   whole step, alternating the same way.
 2. Variants of this checkout's step, float32 (+ channels_last) vs bfloat16 autocast (+ channels_last), for both
    phases, interleaved in this process.
 
@@ -109,15 +111,18 @@ def measure(models: dict, batch: dict, loss_fn, t_cfg, steps: int, rounds: int =
             "ratio_to_float32": {k: round(v / med["float32"], 3) for k, v in med.items()}}
 
 
-def shipped_stepper(ingest_url: str, batch: int) -> Callable[[], float]:
+def shipped_stepper(ingest_url: str, batch: int, *, depth_only: bool = False) -> Callable[[], float]:
     """One phase-1 step of whichever ``pipelines`` is imported, set up as its ``fit`` sets the model up for its
     shipped demo config (precision ``auto`` resolved here, batch norm in float32 under autocast, channels_last):
-    a callable that runs a step and returns its seconds."""
+    a callable that runs a step and returns its seconds. ``depth_only``: a step of ``[train_encoder]
+    depth_warmup`` (the depth loss alone)."""
     from pipelines.core.config import load_config
     from pipelines.core.precision import batchnorm_in_float32, convolutions_channels_last
     from pipelines.core.trainer import make_optimizer, train_step
-    from pipelines.model.encoder import EncoderModel, phase1_loss
+    from pipelines.model import encoder
+    from pipelines.model.encoder import EncoderModel
     from pipelines.stages.train import train_plan
+    loss_fn = encoder.depth_warmup_loss if depth_only else encoder.phase1_loss
     cfg = load_config(None)
     plan = train_plan(cfg.train_encoder)
     torch.manual_seed(0)
@@ -128,11 +133,11 @@ def shipped_stepper(ingest_url: str, batch: int) -> Callable[[], float]:
         convolutions_channels_last(model)
     pairs, _ = batches(ingest_url, cfg, batch)
     opt = make_optimizer(model, plan)
-    train_step(model, opt, pairs, phase1_loss, plan)  # warm-up
+    train_step(model, opt, pairs, loss_fn, plan)  # warm-up
 
     def step() -> float:
         t0 = time.perf_counter()
-        train_step(model, opt, pairs, phase1_loss, plan)
+        train_step(model, opt, pairs, loss_fn, plan)
         return time.perf_counter() - t0
     return step
 
@@ -164,15 +169,26 @@ def stepper_of(tree: Path, ingest_url: str, batch: int) -> Callable[[], float]:
 
 def baseline_vs_new(ingest_url: str, rev: str, tmp: Path, batch: int, steps: int) -> dict:
     """Median phase-1 step of commit ``rev`` and of this checkout, the two alternating step by step."""
-    steppers = {"phase1_baseline_s": stepper_of(baseline_tree(rev, tmp / "baseline"), ingest_url, batch),
-                "phase1_step_s": shipped_stepper(ingest_url, batch)}
+    med = alternate({"phase1_baseline_s": stepper_of(baseline_tree(rev, tmp / "baseline"), ingest_url, batch),
+                     "phase1_step_s": shipped_stepper(ingest_url, batch)}, steps)
+    return {"baseline_rev": rev, "alternated_steps": steps, **med,
+            "ratio": round(med["phase1_step_s"] / med["phase1_baseline_s"], 3)}
+
+
+def depth_warmup_vs_full(ingest_url: str, batch: int, steps: int) -> dict:
+    """Median seconds of a ``depth_warmup`` step (the depth loss alone) and of a whole phase-1 step, alternating."""
+    med = alternate({"depth_only_s": shipped_stepper(ingest_url, batch, depth_only=True),
+                     "phase1_step_s": shipped_stepper(ingest_url, batch)}, steps)
+    return {"alternated_steps": steps, **med, "ratio": round(med["depth_only_s"] / med["phase1_step_s"], 3)}
+
+
+def alternate(steppers: dict[str, Callable[[], float]], steps: int) -> dict[str, float]:
+    """Median seconds of each stepper over ``steps`` rounds, one step of each per round."""
     times = {key: [] for key in steppers}
     for _ in range(steps):
         for key, step in steppers.items():
             times[key].append(step())
-    med = {key: round(statistics.median(t), 4) for key, t in times.items()}
-    return {"baseline_rev": rev, "alternated_steps": steps, **med,
-            "ratio": round(med["phase1_step_s"] / med["phase1_baseline_s"], 3)}
+    return {key: round(statistics.median(t), 4) for key, t in times.items()}
 
 
 def main() -> None:
@@ -193,7 +209,8 @@ def main() -> None:
         enc, fus = EncoderModel(cfg).train(), FusionDetector(cfg, FRAMES).train()
         out = {"config": a.config or "embedded synthetic", "batch": a.batch, "threads": torch.get_num_threads(),
                "cpu_capability": cpu_capability(), "auto_picks": resolve_precision("auto", torch.device("cpu")),
-               **baseline_vs_new(ingest_url, a.baseline_rev, Path(tmp), a.batch, a.paired_steps)}
+               **baseline_vs_new(ingest_url, a.baseline_rev, Path(tmp), a.batch, a.paired_steps),
+               "depth_warmup": depth_warmup_vs_full(ingest_url, a.batch, a.paired_steps)}
         if not a.no_variants:
             out["phase1"] = measure({v: variant_model(enc, v) for v in VARIANTS}, pairs, phase1_loss,
                                     cfg.train_encoder, a.steps)

@@ -117,6 +117,8 @@ class TrainConfig:
     warmup_steps: int = 0               # linear warm-up from 0 over this many steps (either schedule)
     ema_warmup: int = 0                 # > 0: the EMA's exponential warm-up in steps (the reference's
                                         # ExpMomentumEMA: 2000); 0: a constant decay from the first step
+    depth_warmup: int = 0               # phase 1: > 0 trains the first this many of its steps on the depth loss alone
+                                        # (splat, BEV networks and head skipped: a cheaper step); [train]: 0
 
 
 @dataclass(frozen=True)
@@ -223,10 +225,21 @@ class Config:
         if self.data.image_size[0] % 32 or self.data.image_size[1] % 32:
             raise StageError(f"[data] image_size = {list(self.data.image_size)}: each side must be a multiple of 32 "
                              "(the backbone's stride 32, whose level the necks bring back to strides 4 and 16)")
+        self._check_depth_warmup()
         step = math.prod(self.model.bev_strides)
         if self.grid.ny % step or self.grid.nx % step:
             raise StageError(f"[grid] {self.grid.ny} x {self.grid.nx} cells: the BEV encoder's strides "
                              f"{tuple(self.model.bev_strides)} need a multiple of {step} each way")
+
+    def _check_depth_warmup(self) -> None:
+        """Only phase 1 has a depth net; its warm-up must leave detection steps (where the steps are fixed)."""
+        if self.train.depth_warmup:
+            raise StageError(f"[train] depth_warmup = {self.train.depth_warmup}: phase 2 has no depth net; set it in "
+                             "[train_encoder]")
+        t = self.train_encoder
+        if t.depth_warmup < 0 or (t.epochs == 0 and t.depth_warmup >= t.steps):
+            raise StageError(f"[train_encoder] depth_warmup = {t.depth_warmup}: give 0 (off) or fewer steps than "
+                             f"the {t.steps} of phase 1 (--set train_encoder.depth_warmup=N)")
 
 
 # ----------------------------------------------------------------------------- loading

@@ -282,6 +282,11 @@ class _Session:
     device: torch.device
     dtype: torch.dtype
     scorer: Scorer | None = None
+    first_loss: tuple[int, LossFn] | None = None  # (n, fn): the first n steps use fn (phase 1's depth warm-up)
+
+    def loss_at(self, step: int, loss_fn: LossFn) -> LossFn:
+        """The loss of optimiser step ``step`` (0-based)."""
+        return self.first_loss[1] if self.first_loss and step < self.first_loss[0] else loss_fn
 
     @property
     def log_path(self) -> Path:
@@ -292,7 +297,7 @@ def fit(model: torch.nn.Module, dataset: torch.utils.data.Dataset, collate: Call
         plan: TrainPlan, out: Path, *, resume: bool, run: StageRun, meta: dict, workers: int = 0,
         device: torch.device = torch.device("cpu"), ranks: Ranks = Ranks(),
         scenes: np.ndarray | None = None, scorer: Scorer | None = None,
-        epoch_items: EpochItems | None = None) -> dict:
+        epoch_items: EpochItems | None = None, first_loss: tuple[int, LossFn] | None = None) -> dict:
     """Train ``model`` for ``plan.steps`` steps. ``dataset[(index, epoch)]`` gives one sample; ``collate`` a batch.
 
     Batches are loaded by ``workers`` processes ahead of the step (overlapping compute); ``loss_fn(model, batch)``
@@ -301,6 +306,8 @@ def fit(model: torch.nn.Module, dataset: torch.utils.data.Dataset, collate: Call
     several ranks). ``scorer(model)`` (rank 0, every ``plan.eval_every`` steps and after the last) returns
     held-out metrics, logged as ``{"step", "eval": {...}}`` records. ``epoch_items(epoch)``: that epoch's item list
     (the class-balanced one of ``[data] cbgs``), else every item once; each rank permutes its share of it.
+    ``first_loss`` ``(n, fn)``: the first ``n`` steps use ``fn`` instead (it may leave parameters without gradients:
+    AdamW skips them, DDP is told to expect it).
     """
     torch.manual_seed(plan.seed)
     items = rank_items(len(dataset), scenes, ranks, plan.batch_size)
@@ -313,8 +320,9 @@ def fit(model: torch.nn.Module, dataset: torch.utils.data.Dataset, collate: Call
     opt = make_optimizer(model, plan)
     ema = Ema(model, plan.ema, plan.ema_warmup)
     start = _restore(model, opt, ema, out, resume)
-    trained = _Ddp(model, device_ids=[device] if device.type == "cuda" else None) if ranks.size > 1 else model
-    s = _Session(model, trained, opt, ema, plan, out, meta, ranks, device, dtype, scorer)
+    trained = _Ddp(model, device_ids=[device] if device.type == "cuda" else None,
+                   find_unused_parameters=bool(first_loss and first_loss[0] > start)) if ranks.size > 1 else model
+    s = _Session(model, trained, opt, ema, plan, out, meta, ranks, device, dtype, scorer, first_loss)
     if ranks.main:
         _truncate_log(s.log_path, start)
     loader = torch.utils.data.DataLoader(dataset, batch_sampler=_Batches(plan, items, start, epoch_items=epoch_items),
@@ -339,7 +347,8 @@ def _steps(s: _Session, loader, loss_fn: LossFn, start: int, run: StageRun) -> d
         with run.phase("step"):
             set_learning_rate(s.opt, learning_rate(s.plan, step))
             try:
-                _, logged, gnorm = train_step(s.trained, s.opt, cast_batch(batch, s.device, s.dtype), loss_fn, s.plan)
+                _, logged, gnorm = train_step(s.trained, s.opt, cast_batch(batch, s.device, s.dtype),
+                                             s.loss_at(step, loss_fn), s.plan)
             except StageError as e:
                 raise StageError(f"{s.out}: {e} (step {step})") from None
             s.ema.update(s.model, step)

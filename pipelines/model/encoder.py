@@ -69,9 +69,12 @@ class EncoderModel(nn.Module):
                            z_range=self.z_range)
         return self.bev_layers(bev)
 
-    def forward(self, batch: dict) -> tuple[list[dict[str, Tensor]], Tensor]:
-        """Head predictions per task and the depth logits ``B x N x D x h x w``."""
+    def forward(self, batch: dict, *, depth_only: bool = False) -> tuple[list[dict[str, Tensor]], Tensor]:
+        """Head predictions per task and the depth logits ``B x N x D x h x w``; ``depth_only``: no predictions
+        (the splat, BEV networks and head are skipped)."""
         out = self.encode(batch)
+        if depth_only:
+            return [], out.depth_logits
         return self.head(self.bev_encoder(self.frame_bev(out, batch))), out.depth_logits
 
 
@@ -93,6 +96,14 @@ def depth_loss(depth_logits: Tensor, depth_target: Tensor, depths_cfg: tuple[flo
         probs = at_least_float32(probs)
         bce = F.binary_cross_entropy(probs.clamp(1e-6, 1 - 1e-6), onehot.to(probs.dtype), reduction="none").sum(-1)
     return bce.sum() / denominator
+
+
+def depth_warmup_loss(model: EncoderModel, batch: dict) -> tuple[Tensor, dict[str, float]]:
+    """The depth BCE alone (weighted as in :func:`phase1_loss`): the steps of ``[train_encoder] depth_warmup``."""
+    cfg = model.cfg
+    _, depth_logits = model(batch, depth_only=True)
+    d = depth_loss(depth_logits, batch["depth"], (cfg.model.depth_min, cfg.model.depth_max, cfg.model.depth_step))
+    return cfg.train_encoder.depth_weight * d, {"loss_depth": float(d.detach())}
 
 
 def phase1_loss(model: EncoderModel, batch: dict) -> tuple[Tensor, dict[str, float]]:

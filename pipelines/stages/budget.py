@@ -50,6 +50,8 @@ FRAME_SLACK = 1.2              # a real features frame over its probe's (1.18)
 EVAL_SHARE = 1.4               # a held-out or final eval, seconds per scored sample, in features frames (0.8-1.4)
 COSTVOLUME_SHARE = 0.35        # costvolume over every frame, relative to features (0.14; 0.33 on the AMX CPU)
 PHASE2_STEP_SHARE = 0.75       # a phase-2 step relative to a phase-1 step (0.71; 0.62 on the AMX CPU)
+DEPTH_STEP_SHARE = 0.65        # a depth warm-up step relative to a whole phase-1 step (0.42-0.46 s vs 0.70-0.72 s on
+                               # the AVX2 EPYC: README, "The depth warm-up")
 SETUP_STEPS = 12               # a training stage's probe, model and data set-up, final checkpoint and curves, in its
                                # own steps (23 and 12 measured)
 MARGIN = 0.04                  # of the budget, kept free
@@ -94,12 +96,19 @@ def after_phase1_s(s1: float, f: float, work: Workload, phase2_steps: int) -> fl
     return encode + evals + SETUP_STEPS * s1 + (SETUP_STEPS + phase2_steps) * PHASE2_STEP_SHARE * s1
 
 
-def phase1_steps(left_s: float, s1: float, f: float, *, recipe: tuple[int, int], work: Workload) -> int:
+def mean_step_share(depth_share: float) -> float:
+    """A phase-1 step on average relative to a whole one, where ``depth_share`` of the steps are depth-only."""
+    return 1.0 - depth_share * (1.0 - DEPTH_STEP_SHARE)
+
+
+def phase1_steps(left_s: float, s1: float, f: float, *, recipe: tuple[int, int], work: Workload,
+                 depth_share: float = 0.0) -> int:
     """Phase-1 steps that leave room for the rest at the recipe's ratio of steps (``recipe``: phase 1, phase 2),
-    from the probes' ``s1`` and ``f``."""
+    from the probes' ``s1`` (a whole step) and ``f``; ``depth_share`` of the steps are the cheaper depth warm-up."""
     r1, r2 = recipe
     s1, f = STEP_SLACK * s1, FRAME_SLACK * f
-    scale = (left_s - after_phase1_s(s1, f, work, 0)) / (r1 * s1 + r2 * PHASE2_STEP_SHARE * s1)
+    scale = (left_s - after_phase1_s(s1, f, work, 0)) / (r1 * s1 * mean_step_share(depth_share)
+                                                        + r2 * PHASE2_STEP_SHARE * s1)
     return int(max(min(MIN_STEPS, r1), min(MAX_SCALE * r1, math.floor(scale * r1))))
 
 
@@ -133,16 +142,25 @@ def scaled_eval_every(t: TrainConfig, steps: int) -> int:
     return max(1, math.ceil(steps / max(1, t.steps // t.eval_every)))
 
 
-def with_steps(cfg: Config, section: str, steps: int, eval_every: int) -> Config:
-    """``cfg`` with ``[section]``'s steps and eval_every replaced (epochs cleared: steps are what counts)."""
-    t = dataclasses.replace(getattr(cfg, section), steps=steps, epochs=0.0, eval_every=eval_every)
+def scaled_depth_warmup(t: TrainConfig, steps: int) -> int:
+    """The recipe's share of depth-only steps (``depth_warmup``) over ``steps``, leaving at least one step of
+    detection (0 stays 0)."""
+    return min(steps - 1, round(t.depth_warmup * steps / max(1, t.steps))) if t.depth_warmup else 0
+
+
+def with_steps(cfg: Config, section: str, steps: int, eval_every: int, depth_warmup: int = 0) -> Config:
+    """``cfg`` with ``[section]``'s steps, eval_every and depth_warmup replaced (epochs cleared: steps are what
+    counts)."""
+    t = dataclasses.replace(getattr(cfg, section), steps=steps, epochs=0.0, eval_every=eval_every,
+                            depth_warmup=depth_warmup)
     return dataclasses.replace(cfg, **{section: t})
 
 
 def probe_config(cfg: Config, section: str) -> Config:
-    """``cfg`` for a probe of ``[section]``: :data:`PROBE_STEPS` steps, a log record each, no eval, no checkpoint."""
+    """``cfg`` for a probe of ``[section]``: :data:`PROBE_STEPS` whole steps (no depth warm-up: the sizing counts
+    its cheaper steps as whole ones), a log record each, no eval, no checkpoint."""
     t = dataclasses.replace(getattr(cfg, section), steps=PROBE_STEPS, epochs=0.0, eval_every=0, log_every=1,
-                            checkpoint_every=10 ** 9)
+                            checkpoint_every=10 ** 9, depth_warmup=0)
     return dataclasses.replace(cfg, **{section: t})
 
 
@@ -198,21 +216,25 @@ class Budget:
             return None
         e = self.chosen[section]
         run.say(f"budget: {section} keeps the {e['steps']} steps chosen before ({self.record})")
-        return with_steps(cfg, section, e["steps"], e["eval_every"])
+        return with_steps(cfg, section, e["steps"], e["eval_every"], e.get("depth_warmup", 0))
 
-    def choose(self, cfg: Config, section: str, steps: int, s_per_step: float, run: StageRun, **measured) -> Config:
-        """Record (with ``measured`` seconds) and print ``steps`` for ``section``; ``cfg`` with them."""
+    def choose(self, cfg: Config, section: str, steps: int, s_per_step: float, run: StageRun, *,
+               depth_warmup: int | None = None, **measured) -> Config:
+        """Record (with ``measured`` seconds) and print ``steps`` for ``section``; ``cfg`` with them. Its depth
+        warm-up is ``depth_warmup``, or the recipe's share of ``steps``."""
         t = getattr(cfg, section)
         every = scaled_eval_every(t, steps)
+        warm = scaled_depth_warmup(t, steps) if depth_warmup is None else depth_warmup
         flags = f"--set {section}.steps={steps} --set {section}.eval_every={every}"  # with --budget none
         flags += f" --set {section}.epochs=0" if t.epochs > 0 else ""
-        self.keep(section, {"steps": steps, "eval_every": every, "recipe_steps": t.steps,
+        flags += f" --set {section}.depth_warmup={warm}" if warm != t.depth_warmup else ""
+        self.keep(section, {"steps": steps, "eval_every": every, "depth_warmup": warm, "recipe_steps": t.steps,
                             "probe_s_per_step": round(s_per_step, 4),
                             **{k: round(v, 4) for k, v in measured.items()}, "left_s": round(self.left(), 1),
                             "set": flags})
         run.say(f"budget {self.seconds / 60:g} min, {max(0.0, self.left()):.0f} s left: {section} at "
                 f"{s_per_step:.2f} s/step -> {steps} steps (recipe {t.steps}); as a fixed run: --budget none {flags}")
-        return with_steps(cfg, section, steps, every)
+        return with_steps(cfg, section, steps, every, warm)
 
     def finish(self) -> dict:
         """Record this run's wall time against the budget; the whole record."""
@@ -231,7 +253,7 @@ class Budget:
             f = frame(d / "probe.pt", d / "features.zarr")
         t = cfg.train_encoder
         steps = phase1_steps(self.left() - MARGIN * self.seconds, s1, f, recipe=(t.steps, cfg.train.steps),
-                             work=workload(ingest_url, cfg))
+                             work=workload(ingest_url, cfg), depth_share=t.depth_warmup / t.steps)
         return self.choose(cfg, "train_encoder", steps, s1, run, frame_s=f)
 
     def extended_phase1(self, cfg: Config, done: Config, ingest_url: str, s1: float, run: StageRun) -> Config | None:
@@ -240,14 +262,16 @@ class Budget:
         entry, t = self.chosen.get("train_encoder", {}), done.train_encoder
         if not entry or "extended_from" in entry or not extendable(t):
             return None
-        extra = extra_phase1_steps(self.left() - MARGIN * self.seconds, s1, entry["frame_s"], done=t.steps,
+        whole_s = s1 / mean_step_share(t.depth_warmup / t.steps)  # what an added (whole) step costs
+        extra = extra_phase1_steps(self.left() - MARGIN * self.seconds, whole_s, entry["frame_s"], done=t.steps,
                                    recipe=(cfg.train_encoder.steps, cfg.train.steps), work=workload(ingest_url, cfg))
         if not extra:
             return None
         run.say(f"budget: phase 1's {t.steps} steps took {s1:.2f} s each (its probe {entry['probe_s_per_step']:.2f}"
                 f" s): {extra} more fit, resuming it")
         return self.choose(cfg, "train_encoder", t.steps + extra, entry["probe_s_per_step"], run,
-                           frame_s=entry["frame_s"], real_s_per_step=s1, extended_from=t.steps)
+                           depth_warmup=t.depth_warmup, frame_s=entry["frame_s"], real_s_per_step=s1,
+                           extended_from=t.steps)  # its first steps are the finished run's, warm-up included
 
     def phase2(self, cfg: Config, ingest_url: str, train: Callable[[Config, Path], object], run: StageRun) -> Config:
         """``cfg`` with phase 2's steps: reused, or fitted before the final eval from a probe of phase 2."""

@@ -12,7 +12,7 @@ import zarr
 
 from pipelines.core import stores
 from pipelines.core.config import Config, TrainConfig, config_to_dict, fingerprint, schedule_steps, stored_config
-from pipelines.core.contract import StageRun
+from pipelines.core.contract import StageError, StageRun
 from pipelines.core.precision import autocast, cpu_capability, precision_line, resolve_precision
 from pipelines.core.trainer import EpochItems, Scorer, TrainPlan, fit
 from pipelines.data import cbgs
@@ -23,7 +23,7 @@ from pipelines.data.volumes import VolumeDataset, collate_volumes
 from pipelines.evaluation.heldout import HeldOutSplit, predict, predict_frames
 from pipelines.evaluation.plots import write_training_curves
 from pipelines.model.checkpoints import ENCODER_STAGE, FUSION_STAGES, load_encoder_checkpoint, trained_weights
-from pipelines.model.encoder import STRIDE, EncoderModel, phase1_loss
+from pipelines.model.encoder import STRIDE, EncoderModel, depth_warmup_loss, phase1_loss
 from pipelines.model.fusion import FusionDetector, init_from, phase2_loss
 from pipelines.stages.common import (
     checkpoint_state,
@@ -54,7 +54,8 @@ def precision_record(t: TrainConfig, plan: TrainPlan, device: torch.device, run:
 
 def schedule_text(t: TrainConfig, steps: int) -> str:
     """``"120 steps"`` or ``"6 epochs = 2110 steps"`` for the training banner."""
-    return f"{t.epochs:g} epochs = {steps} steps" if t.epochs > 0 else f"{steps} steps"
+    text = f"{t.epochs:g} epochs = {steps} steps" if t.epochs > 0 else f"{steps} steps"
+    return text + (f" (the first {t.depth_warmup} on the depth loss alone)" if t.depth_warmup else "")
 
 
 def epoch_lists(ingest: zarr.Group, reader: IngestReader, rows: np.ndarray, cfg: Config, t: TrainConfig,
@@ -125,6 +126,9 @@ def train_encoder(ingest_url: str, out: Path, cfg: Config, *, split: str | None,
             "fingerprint": fingerprint({"stage": ENCODER_STAGE, "config": config_to_dict(cfg), "ingest": ingest_prov,
                                         "rows": int(len(rows))})}
     steps = schedule_steps(t, per_epoch, ranks.size)
+    if t.depth_warmup >= steps:
+        raise StageError(f"[train_encoder] depth_warmup = {t.depth_warmup}: phase 1 runs {steps} steps in all, so "
+                         "none would train detection; lower it")
     run.say(f"phase 1 on {len(rows)} samples{balance_text(items, per_epoch)}, {schedule_text(t, steps)} of "
             f"{ranks_times(ranks)}{t.batch_size} on {dev}")
     note = no_weights_line(cfg, str(store.attrs.get("version", "")))
@@ -136,7 +140,8 @@ def train_encoder(ingest_url: str, out: Path, cfg: Config, *, split: str | None,
     scorer = frames_scorer(ingest_url, cfg, dev, dataroot=dataroot) if plan.eval_every and ranks.main else None
     result = fit(model, ds, collate_pairs, phase1_loss, plan, out,
                  resume=mode == "resume", run=run, meta=meta, workers=cfg.data.workers, device=dev, ranks=ranks,
-                 scenes=reader.column("scene")[rows], scorer=scorer, epoch_items=items)
+                 scenes=reader.column("scene")[rows], scorer=scorer, epoch_items=items,
+                 first_loss=(t.depth_warmup, depth_warmup_loss) if t.depth_warmup else None)
     return _finish(run, out, cfg, ranks.main, result)
 
 

@@ -72,6 +72,9 @@ def test_configs_are_frozen():
     ("[model]\nbackbone_frozen_stages = 5\n", ["backbone_frozen_stages = 5", "[-1, 4]"]),
     ("[grid]\nx_min = -49.6\nx_max = 49.6\ncell = 0.8\n", ["[grid] 128 x 124 cells", "a multiple of 8"]),
     ("[data]\nimage_size = [128, 330]\n", ["image_size = [128, 330]", "multiple of 32"]),
+    ("[train]\ndepth_warmup = 10\n", ["[train] depth_warmup = 10", "phase 2 has no depth net"]),
+    ("[train_encoder]\nsteps = 50\ndepth_warmup = 50\n", ["depth_warmup = 50", "fewer steps than the 50"]),
+    ("[train_encoder]\ndepth_warmup = -1\n", ["depth_warmup = -1", "0 (off)"]),
 ])
 def test_bad_configs_name_the_key(tmp_path, text, words):
     with pytest.raises(StageError) as e:
@@ -159,6 +162,7 @@ def test_synthetic_and_tiny_resolve_to_their_cpu_scale():
     assert (syn.train_encoder.steps, syn.train.steps, syn.train.lr, syn.train.epochs) == (800, 200, 2e-3, 0.0)
     assert (syn.grid.shape, syn.train.precision, syn.train_encoder.channels_last) == ((64, 64), "auto", True)
     assert (syn.train_encoder.lr_schedule, syn.train.lr_schedule, syn.train.warmup_steps) == ("constant", "constant", 0)
+    assert (syn.train_encoder.depth_warmup, syn.train.depth_warmup) == (200, 0)
     assert (tiny.synth.scenes, tiny.synth.frames, tiny.data.image_size, tiny.train_encoder.steps) == (2, 4, (64, 160), 6)
     assert (tiny.model.context_channels, tiny.model.bev_widths, tiny.train.steps) == (16, (16, 32, 64), 20)
 
@@ -169,7 +173,8 @@ def test_the_long_recipe_changes_only_the_budget_and_its_lr_schedule():
     same_world = dataclasses.replace(long.synth, scenes=syn.synth.scenes, val_scenes=syn.synth.val_scenes)
     assert (same_world, long.model, long.grid, long.data) == (syn.synth, syn.model, syn.grid, syn.data)
     assert (long.train_encoder.lr_schedule, long.train_encoder.warmup_steps, long.train.warmup_steps) == ("cosine", 100, 40)
-    budget = ("steps", "eval_every", "lr_schedule", "warmup_steps", "checkpoint_every")
+    assert long.train_encoder.depth_warmup == 0  # measured on the demo's recipe only (README)
+    budget = ("steps", "eval_every", "lr_schedule", "warmup_steps", "checkpoint_every", "depth_warmup")
     for a, b in ((long.train_encoder, syn.train_encoder), (long.train, syn.train)):
         assert dataclasses.replace(a, **{k: getattr(b, k) for k in budget}) == b
 

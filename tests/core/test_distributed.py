@@ -212,19 +212,24 @@ def assert_state_close(got: dict, want: dict) -> None:
     assert not bad, f"{len(bad)} of {len(far)} tensors differ by more than 5e-5: {dict(list(bad.items())[:5])}"
 
 
-def encoder_reference(w, steps: int) -> tuple[torch.nn.Module, list[float]]:
+def encoder_reference(w, steps: int, *, depth_warmup: int = 0) -> tuple[torch.nn.Module, list[float]]:
     from pipelines.data.pairs import PairDataset, collate_pairs
     from pipelines.data.reader import IngestReader
-    from pipelines.model.encoder import STRIDE, EncoderModel, phase1_loss
+    from pipelines.model.encoder import STRIDE, EncoderModel, depth_warmup_loss, phase1_loss
 
-    cfg = w["cfg"]
+    cfg, calls = w["cfg"], []
+
+    def loss_fn(model, batch):  # the trainer's switch, by call count (one call a step)
+        calls.append(1)
+        return (depth_warmup_loss if len(calls) <= depth_warmup else phase1_loss)(model, batch)
+
     reader = IngestReader(w["ingest"])
     rows = split_rows(stores.open_store(w["ingest"]), None, "train")
     torch.manual_seed(cfg.train_encoder.seed)
     model = EncoderModel(cfg)
     ds = PairDataset(reader, rows, cfg.data, STRIDE, train=True, seed=cfg.train_encoder.seed)
     plan = dataclasses.replace(train_plan(cfg.train_encoder), steps=steps)
-    return model, reference_steps(model, ds, collate_pairs, phase1_loss, plan, reader.column("scene")[rows], steps)
+    return model, reference_steps(model, ds, collate_pairs, loss_fn, plan, reader.column("scene")[rows], steps)
 
 
 def test_torchrun_encoder_two_ranks_equals_one_process_on_twice_the_batch(w):
@@ -245,6 +250,17 @@ def test_torchrun_encoder_later_steps_have_the_losses_of_one_process(w):
             "--device", "cpu", ranks=2)
     _, losses = encoder_reference(w, steps=2)
     assert len(logged_losses(out)) == 2  # rank 0 alone writes the log
+    np.testing.assert_allclose(logged_losses(out), losses, rtol=1e-7)
+
+
+def test_torchrun_encoder_with_a_depth_warm_up_has_the_losses_of_one_process(w):
+    """The warm-up step leaves the BEV networks and head without gradients: DDP must expect it."""
+    cfg = dataclasses.replace(w["cfg"], train_encoder=dataclasses.replace(w["cfg"].train_encoder, depth_warmup=1))
+    config, out = w["root"] / "warm.toml", w["root"] / "encoder-ddp-warm.pt"
+    config.write_text(config_to_toml(cfg))
+    run_cli("train", "--stage", "encoder", "--ingest", w["ingest"], "--out", str(out), "--config", str(config),
+            "--device", "cpu", ranks=2)
+    _, losses = encoder_reference(w, steps=2, depth_warmup=1)
     np.testing.assert_allclose(logged_losses(out), losses, rtol=1e-7)
 
 

@@ -223,3 +223,57 @@ def test_held_out_scores_are_of_the_averaged_weights(tmp_path):
     ckpt = load_checkpoint(tmp_path / "e.pt")
     assert seen[-1] == float(ckpt["ema"]["weight"]) != float(ckpt["model"]["weight"])
     assert float(model.weight) == float(ckpt["model"]["weight"])  # the trained weights are back after scoring
+
+
+class TwoParts(torch.nn.Module):
+    """y = lin(x) + offset: a warm-up loss of ``lin`` alone leaves ``offset`` without a gradient."""
+
+    def __init__(self):
+        super().__init__()
+        self.lin, self.offset = torch.nn.Linear(1, 1), torch.nn.Parameter(torch.tensor([0.5]))
+
+    def forward(self, x, *, first_part: bool = False):  # B x 1 -> B x 1
+        return self.lin(x) if first_part else self.lin(x) + self.offset
+
+
+def first_part_loss(model, batch):
+    loss = ((model(batch["x"], first_part=True) - batch["y"]) ** 2).mean()
+    return loss, {"loss_first": float(loss.detach())}
+
+
+def test_the_first_steps_train_on_their_own_loss_and_resume_across_the_switch(tmp_path):
+    plan = dataclasses.replace(_plan(7), weight_decay=0.1)
+    torch.manual_seed(0)
+    ref = TwoParts()
+    init = {k: v.clone() for k, v in ref.state_dict().items()}
+    fit(ref, Toy(), collate, loss_fn, plan, tmp_path / "ref.pt", resume=False, run=StageRun("t", quiet=True),
+        meta={}, first_loss=(4, first_part_loss))
+    log = [json.loads(x) for x in (tmp_path / "ref.log.jsonl").read_text().splitlines()]
+    assert ["loss_first" in r for r in log] == [True] * 4 + [False] * 3
+    assert ["loss_mse" in r for r in log] == [False] * 4 + [True] * 3
+    assert float(ref.offset) != 0.5  # trained from step 4 on
+
+    four = TwoParts()  # the first 4 steps alone: AdamW skips the part without a gradient (no weight decay either)
+    four.load_state_dict(init)
+    fit(four, Toy(), collate, loss_fn, dataclasses.replace(plan, steps=4), tmp_path / "four.pt", resume=False,
+        run=StageRun("t", quiet=True), meta={}, first_loss=(4, first_part_loss))
+    assert float(four.offset) == 0.5 and not torch.equal(four.lin.weight, init["lin.weight"])
+
+    calls = {"n": 0}
+
+    def dying(model, batch):  # dies in step 5 (the second of the main loss), after the checkpoint at step 3
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise Kill()
+        return loss_fn(model, batch)
+
+    part, out = TwoParts(), tmp_path / "run.pt"
+    part.load_state_dict(init)
+    with pytest.raises(Kill):
+        fit(part, Toy(), collate, dying, plan, out, resume=False, run=StageRun("t", quiet=True), meta={},
+            first_loss=(4, first_part_loss))
+    resumed = TwoParts()
+    fit(resumed, Toy(), collate, loss_fn, plan, out, resume=True, run=StageRun("t", quiet=True), meta={},
+        first_loss=(4, first_part_loss))
+    for k, v in ref.state_dict().items():
+        torch.testing.assert_close(resumed.state_dict()[k], v, rtol=0, atol=0)

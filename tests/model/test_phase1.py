@@ -20,7 +20,7 @@ from pipelines.core.geometry import BevGrid
 from pipelines.core.precision import autocast, batchnorm_in_float32
 from pipelines.data.pairs import PairDataset, collate_pairs
 from pipelines.data.reader import IngestReader
-from pipelines.model.encoder import STRIDE, EncoderModel, depth_loss, phase1_loss
+from pipelines.model.encoder import STRIDE, EncoderModel, depth_loss, depth_warmup_loss, phase1_loss
 from pipelines.model.splat import plan_splat, splat
 from pipelines.stages.features import features as features_stage
 from pipelines.stages.train import train_encoder
@@ -58,6 +58,20 @@ def test_short_training_lowers_the_depth_loss(world, tmp_path):
     log = [json.loads(x) for x in (tmp_path / "longer.log.jsonl").read_text().splitlines()]
     depth = np.array([r["loss_depth"] for r in log])
     assert len(depth) == 16 and depth[-4:].mean() < 0.9 * depth[:4].mean()
+
+
+def test_a_depth_warm_up_trains_depth_alone_first(world, tmp_path):
+    cfg = dataclasses.replace(world["cfg"], train_encoder=dataclasses.replace(
+        world["cfg"].train_encoder, steps=4, depth_warmup=3, log_every=1, checkpoint_every=1000))
+    train_encoder(world["ingest"], tmp_path / "warm.pt", cfg, split=None, overwrite=False, resume=False,
+                  device="cpu", run=StageRun("t", quiet=True))
+    log = [json.loads(x) for x in (tmp_path / "warm.log.jsonl").read_text().splitlines() if "eval" not in x]
+    assert [("loss_depth" in r, "loss_heatmap" in r) for r in log] == [(True, False)] * 3 + [(True, True)]
+    assert load_checkpoint(tmp_path / "warm.pt")["config"]["train_encoder"]["depth_warmup"] == 3
+    with pytest.raises(StageError, match="depth_warmup = 3: phase 1 runs 1 steps in all"):
+        epochs = dataclasses.replace(cfg.train_encoder, epochs=1e-6)  # 1 step
+        train_encoder(world["ingest"], tmp_path / "short.pt", dataclasses.replace(cfg, train_encoder=epochs),
+                      split=None, overwrite=False, resume=False, device="cpu", run=StageRun("t", quiet=True))
 
 
 @pytest.fixture(scope="module")
@@ -230,3 +244,20 @@ def test_features_run_at_the_training_precision_within_the_stated_tolerance(worl
     with pytest.raises(StageError, match="another precision"):  # a resume (or a shard) may not mix the two
         reopen_features_store(str(tmp_path / "features-bfloat16.zarr"), load_checkpoint(encoder), ingest_prov,
                               precision="float32")
+
+
+def test_the_depth_warm_up_loss_is_the_depth_term_and_trains_the_encoder_alone(world):
+    cfg = world["tiny"]
+    ds = PairDataset(IngestReader(world["ingest"]), np.arange(2), cfg.data, STRIDE, train=True, seed=0)
+    batch = collate_pairs([ds[(0, 0)], ds[(1, 0)]])
+    torch.manual_seed(0)
+    model = EncoderModel(cfg).eval()  # eval: batch norm from its running statistics, so both passes see the same
+    loss, parts = depth_warmup_loss(model, batch)
+    _, full_parts = phase1_loss(model, batch)
+    assert parts == {"loss_depth": pytest.approx(full_parts["loss_depth"], rel=1e-6)}
+    assert float(loss.detach()) == pytest.approx(cfg.train_encoder.depth_weight * parts["loss_depth"], rel=1e-6)
+    model.zero_grad(set_to_none=True)
+    loss.backward()
+    trained = {n.split(".")[0] for n, p in model.named_parameters() if p.grad is not None}
+    assert trained == {"encoder"}  # the per-frame BEV layers, BEV encoder and head are not run
+    assert any(p.grad is not None for n, p in model.named_parameters() if n.startswith("encoder.stereo"))

@@ -55,6 +55,8 @@ def test_phase_one_gets_what_is_left_after_the_rest_at_the_recipes_ratio():
     assert b.phase1_steps(100.0, 2.0, 0.25, recipe=(800, 200), work=WORK) == b.MIN_STEPS
     assert b.phase1_steps(1e6, 2.0, 0.25, recipe=(800, 200), work=WORK) == 3200  # at most 4x the recipe
     assert b.phase1_steps(0.0, 2.0, 0.25, recipe=(6, 20), work=WORK) == 6        # never fewer than a short recipe
+    # a quarter of the steps depth-only at 0.65 of a whole one: 800 x 2.3 x (1 - 0.25 x 0.35) + 345 = 2024 s
+    assert b.phase1_steps(700.0, 2.0, 0.25, recipe=(800, 200), work=WORK, depth_share=0.25) == 153  # 153.95
 
 
 def test_phase_two_fits_before_the_final_eval_and_never_grows():
@@ -102,6 +104,29 @@ def test_an_extension_is_recorded_once_with_its_real_step(tiny_world, tmp_path, 
     fresh = b.Budget(900.0, tmp_path / "other.json", clock=clock)
     planned = fresh.choose(cosine, "train_encoder", 500, 1.2, run, frame_s=0.25)
     assert fresh.extended_phase1(cosine, planned, "ingest", 1.0, run) is None
+
+
+def test_a_depth_warm_up_keeps_its_share_its_probe_takes_whole_steps_and_an_extension_keeps_it(tiny_world, tmp_path,
+                                                                                           monkeypatch):
+    clock, record, run = Clock(), tmp_path / "budget.json", StageRun("t", True)
+    budget = b.Budget(900.0, record, clock=clock)
+    cfg = tiny_world.cfg
+    phase1 = dataclasses.replace(cfg.train_encoder, steps=800, eval_every=400, lr_schedule="constant", epochs=0.0,
+                                 depth_warmup=200)
+    recipe = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, steps=200), train_encoder=phase1)
+    assert b.probe_config(recipe, "train_encoder").train_encoder.depth_warmup == 0
+    assert b.scaled_depth_warmup(phase1, 8) == 2
+    assert b.scaled_depth_warmup(dataclasses.replace(phase1, depth_warmup=799), 10) == 9  # one detection step left
+    planned = budget.choose(recipe, "train_encoder", 500, 1.2, run, frame_s=0.25)
+    assert (planned.train_encoder.steps, planned.train_encoder.depth_warmup) == (500, 125)
+    assert "--set train_encoder.depth_warmup=125" in json.loads(record.read_text())["train_encoder"]["set"]
+    assert b.Budget(900.0, record).reused(recipe, "train_encoder", run).train_encoder.depth_warmup == 125
+    monkeypatch.setattr(b, "workload", lambda url, cfg: WORK)
+    clock.now += 900.0 - 36.0 - 600.0
+    longer = budget.extended_phase1(recipe, planned, "ingest", 1.0, run)
+    # the run's mean 1.0 s a step had a quarter of depth-only steps, so an added whole step costs 1 / 0.9125 s:
+    # (600 - after_phase1_s(1.0959, 0.3, WORK, 200) = 449.6) / 1.0959 = 137 more, not the 166 of whole steps
+    assert (longer.train_encoder.steps, longer.train_encoder.depth_warmup) == (637, 125)  # the same first steps
 
 
 def test_the_held_out_evaluations_keep_their_number(tiny_world):
