@@ -162,7 +162,7 @@ def test_synthetic_and_tiny_resolve_to_their_cpu_scale():
     assert (syn.train_encoder.steps, syn.train.steps, syn.train.lr, syn.train.epochs) == (800, 200, 2e-3, 0.0)
     assert (syn.grid.shape, syn.train.precision, syn.train_encoder.channels_last) == ((64, 64), "auto", True)
     assert (syn.train_encoder.lr_schedule, syn.train.lr_schedule, syn.train.warmup_steps) == ("constant", "constant", 0)
-    assert (syn.train_encoder.depth_warmup, syn.train.depth_warmup) == (200, 0)
+    assert (syn.train_encoder.depth_warmup, syn.train.depth_warmup) == (0, 0)
     assert (tiny.synth.scenes, tiny.synth.frames, tiny.data.image_size, tiny.train_encoder.steps) == (2, 4, (64, 160), 6)
     assert (tiny.model.context_channels, tiny.model.bev_widths, tiny.train.steps) == (16, (16, 32, 64), 20)
 
@@ -173,7 +173,7 @@ def test_the_long_recipe_changes_only_the_budget_and_its_lr_schedule():
     same_world = dataclasses.replace(long.synth, scenes=syn.synth.scenes, val_scenes=syn.synth.val_scenes)
     assert (same_world, long.model, long.grid, long.data) == (syn.synth, syn.model, syn.grid, syn.data)
     assert (long.train_encoder.lr_schedule, long.train_encoder.warmup_steps, long.train.warmup_steps) == ("cosine", 100, 40)
-    assert long.train_encoder.depth_warmup == 0  # measured on the demo's recipe only (README)
+    assert long.train_encoder.depth_warmup == 0  # tried on the demo recipe only (README)
     budget = ("steps", "eval_every", "lr_schedule", "warmup_steps", "checkpoint_every", "depth_warmup")
     for a, b in ((long.train_encoder, syn.train_encoder), (long.train, syn.train)):
         assert dataclasses.replace(a, **{k: getattr(b, k) for k in budget}) == b
