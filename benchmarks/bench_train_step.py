@@ -119,14 +119,13 @@ def shipped_stepper(ingest_url: str, batch: int, *, depth_only: bool = False) ->
     from pipelines.core.config import load_config
     from pipelines.core.precision import batchnorm_in_float32, convolutions_channels_last
     from pipelines.core.trainer import make_optimizer, train_step
-    from pipelines.model import encoder
-    from pipelines.model.encoder import EncoderModel
+    from pipelines.model import encoder  # depth_warmup_loss: only this checkout's (the baseline's steps are whole)
     from pipelines.stages.train import train_plan
     loss_fn = encoder.depth_warmup_loss if depth_only else encoder.phase1_loss
     cfg = load_config(None)
     plan = train_plan(cfg.train_encoder)
     torch.manual_seed(0)
-    model = EncoderModel(cfg).train()
+    model = encoder.EncoderModel(cfg).train()
     if plan.precision == "bfloat16":
         batchnorm_in_float32(model)
     if plan.channels_last:
