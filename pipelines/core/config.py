@@ -119,6 +119,8 @@ class TrainConfig:
                                         # ExpMomentumEMA: 2000); 0: a constant decay from the first step
     depth_warmup: int = 0               # phase 1: > 0 trains the first this many of its steps on the depth loss alone
                                         # (splat, BEV networks and head skipped: a cheaper step); [train]: 0
+    image_heading_weight: float = 0.0   # phase 1: > 0 adds the image-space heading loss (the context says each
+                                        # object's yaw relative to the ray, pipelines/model/image_heading.py); [train]: 0
 
 
 @dataclass(frozen=True)
@@ -226,10 +228,20 @@ class Config:
             raise StageError(f"[data] image_size = {list(self.data.image_size)}: each side must be a multiple of 32 "
                              "(the backbone's stride 32, whose level the necks bring back to strides 4 and 16)")
         self._check_depth_warmup()
+        self._check_image_heading()
         step = math.prod(self.model.bev_strides)
         if self.grid.ny % step or self.grid.nx % step:
             raise StageError(f"[grid] {self.grid.ny} x {self.grid.nx} cells: the BEV encoder's strides "
                              f"{tuple(self.model.bev_strides)} need a multiple of {step} each way")
+
+    def _check_image_heading(self) -> None:
+        """The image-space heading loss reads the phase-1 context: phase 2 has none."""
+        if self.train.image_heading_weight:
+            raise StageError(f"[train] image_heading_weight = {self.train.image_heading_weight}: phase 2 has no image "
+                             "context; set it in [train_encoder]")
+        if self.train_encoder.image_heading_weight < 0:
+            raise StageError(f"[train_encoder] image_heading_weight = {self.train_encoder.image_heading_weight}: give "
+                             "0 (off) or a positive weight")
 
     def _check_depth_warmup(self) -> None:
         """Only phase 1 has a depth net; its warm-up must leave detection steps (where the steps are fixed)."""

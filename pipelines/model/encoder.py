@@ -18,6 +18,7 @@ from pipelines.core.precision import at_least_float32, full_precision
 from pipelines.model.bev import BevEncoder, FrameBevLayers
 from pipelines.model.depthnet import DepthEncoder, EncoderOutput
 from pipelines.model.head import CenterPointHead, build_targets, centerpoint_loss
+from pipelines.model.image_heading import ImageHeading, image_heading_loss, image_heading_targets
 from pipelines.model.splat import depth_bin_index, plan_splat, splat
 from pipelines.model.stereo import PrevFrame
 
@@ -46,6 +47,8 @@ class EncoderModel(nn.Module):
         self.head = CenterPointHead(m.bev_out_channels, share_ch=m.head_channels, head_ch=m.head_channels,
                                     bearing=cfg.grid if m.heading_frame == "ray" else None)
         self.z_range = (m.z_min, m.z_max)
+        if cfg.train_encoder.image_heading_weight:  # phase 1's auxiliary readout of the context (image_heading.py)
+            self.image_heading = ImageHeading(m.context_channels)
 
     @property
     def depths(self) -> Tensor:
@@ -72,10 +75,15 @@ class EncoderModel(nn.Module):
     def forward(self, batch: dict, *, depth_only: bool = False) -> tuple[list[dict[str, Tensor]], Tensor]:
         """Head predictions per task and the depth logits ``B x N x D x h x w``; ``depth_only``: no predictions
         (the splat, BEV networks and head are skipped)."""
+        preds, out = self.predict(batch, depth_only=depth_only)
+        return preds, out.depth_logits
+
+    def predict(self, batch: dict, *, depth_only: bool = False) -> tuple[list[dict[str, Tensor]], EncoderOutput]:
+        """:meth:`forward`, with the whole :class:`EncoderOutput` (depth logits and context) in place of the logits."""
         out = self.encode(batch)
         if depth_only:
-            return [], out.depth_logits
-        return self.head(self.bev_encoder(self.frame_bev(out, batch))), out.depth_logits
+            return [], out
+        return self.head(self.bev_encoder(self.frame_bev(out, batch))), out
 
 
 @full_precision
@@ -107,12 +115,24 @@ def depth_warmup_loss(model: EncoderModel, batch: dict) -> tuple[Tensor, dict[st
 
 
 def phase1_loss(model: EncoderModel, batch: dict) -> tuple[Tensor, dict[str, float]]:
-    """Depth BCE (weighted) + CenterPoint detection loss (velocity weight from ``[train_encoder]``)."""
-    cfg = model.cfg
-    preds, depth_logits = model(batch)
-    targets = build_targets(batch["boxes"], model.grid, max_objs=cfg.data.max_boxes, device=depth_logits.device)
-    det = centerpoint_loss(preds, targets, vel_weight=cfg.train_encoder.velocity_weight)
-    d = depth_loss(depth_logits, batch["depth"], (cfg.model.depth_min, cfg.model.depth_max, cfg.model.depth_step))
-    total = det["total"] + cfg.train_encoder.depth_weight * d
-    return total, {"loss_depth": float(d.detach()), "loss_heatmap": float(det["heatmap"].detach()),
-                   "loss_bbox": float(det["bbox"].detach())}
+    """Depth BCE (weighted) + CenterPoint detection loss (velocity weight from ``[train_encoder]``), + the
+    image-space heading loss where ``image_heading_weight`` > 0."""
+    cfg, t = model.cfg, model.cfg.train_encoder
+    preds, out = model.predict(batch)
+    targets = build_targets(batch["boxes"], model.grid, max_objs=cfg.data.max_boxes, device=out.depth_logits.device)
+    det = centerpoint_loss(preds, targets, vel_weight=t.velocity_weight)
+    d = depth_loss(out.depth_logits, batch["depth"], (cfg.model.depth_min, cfg.model.depth_max, cfg.model.depth_step))
+    total = det["total"] + t.depth_weight * d
+    logs = {"loss_depth": float(d.detach()), "loss_heatmap": float(det["heatmap"].detach()),
+            "loss_bbox": float(det["bbox"].detach())}
+    if t.image_heading_weight:
+        h = context_heading_loss(model, out.context, batch)
+        total, logs["loss_image_heading"] = total + t.image_heading_weight * h, float(h.detach())
+    return total, logs
+
+
+def context_heading_loss(model: EncoderModel, context: Tensor, batch: dict) -> Tensor:
+    """The image-space heading loss of the context ``B x N x C x h x w`` (pipelines/model/image_heading.py)."""
+    target, mask = image_heading_targets(batch["boxes"], batch["cam2bev"], batch["intrinsics"], batch["ida"],
+                                         feat_hw=tuple(context.shape[-2:]), stride=STRIDE)
+    return image_heading_loss(model.image_heading(context), target, mask)

@@ -10,7 +10,7 @@ from conftest import REPO
 from pipelines.core.vocabulary import CLASS_INDEX
 
 sys.path.insert(0, str(REPO / "benchmarks"))
-from heading_probe import LAYERS, accuracy, end_on, fit_probe, image_cells  # noqa: E402
+from heading_probe import LAYERS, OWN_ANSWER, accuracy, end_on, fit_probe, image_cells  # noqa: E402
 
 CAR, PED = CLASS_INDEX["car"], CLASS_INDEX["pedestrian"]
 
@@ -50,6 +50,13 @@ def test_the_probe_separates_a_separable_cue_and_not_noise():
     held = accuracy(probe, x[200:], noise[200:])
     assert 0.35 < held["balanced_accuracy"] < 0.65 and held["n"] == 200
     assert held["majority"] == round(max(noise[200:].mean(), 1 - noise[200:].mean()), 4)
+
+
+def test_the_readout_is_scored_by_the_sign_of_its_cos():
+    cos = np.array([[0.9], [0.2], [-0.3], [-0.8], [0.5]])
+    back = np.array([1, 0, 0, 0, 1])  # the back shows: relative yaw near 0, cos > 0
+    got = accuracy(OWN_ANSWER, cos, back)
+    assert got["accuracy"] == 0.8 and got["balanced_accuracy"] == round((1.0 + 2 / 3) / 2, 4)
 
 
 def test_cli_probes_a_phase_one_checkpoint(tiny_pipeline, tmp_path):

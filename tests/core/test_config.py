@@ -75,6 +75,8 @@ def test_configs_are_frozen():
     ("[train]\ndepth_warmup = 10\n", ["[train] depth_warmup = 10", "phase 2 has no depth net"]),
     ("[train_encoder]\nsteps = 50\ndepth_warmup = 50\n", ["depth_warmup = 50", "fewer steps than the 50"]),
     ("[train_encoder]\ndepth_warmup = -1\n", ["depth_warmup = -1", "0 (off)"]),
+    ("[train]\nimage_heading_weight = 0.5\n", ["[train] image_heading_weight = 0.5", "phase 2 has no image context"]),
+    ("[train_encoder]\nimage_heading_weight = -1.0\n", ["image_heading_weight = -1.0", "a positive weight"]),
 ])
 def test_bad_configs_name_the_key(tmp_path, text, words):
     with pytest.raises(StageError) as e:
@@ -174,6 +176,7 @@ def test_the_long_recipe_changes_only_the_budget_and_its_lr_schedule():
     assert (same_world, long.model, long.grid, long.data) == (syn.synth, syn.model, syn.grid, syn.data)
     assert (long.train_encoder.lr_schedule, long.train_encoder.warmup_steps, long.train.warmup_steps) == ("cosine", 100, 40)
     assert long.train_encoder.depth_warmup == 0  # tried on the demo recipe only (README)
+    assert (long.train_encoder.image_heading_weight, long.model.heading_frame) == (0.0, "ego")  # tried: README
     budget = ("steps", "eval_every", "lr_schedule", "warmup_steps", "checkpoint_every", "depth_warmup")
     for a, b in ((long.train_encoder, syn.train_encoder), (long.train, syn.train)):
         assert dataclasses.replace(a, **{k: getattr(b, k) for k in budget}) == b

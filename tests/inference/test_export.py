@@ -5,6 +5,7 @@ missing extra and a killed export are refused or leave nothing complete-looking.
 Needs the ``export`` extra (onnx, onnxruntime, onnxscript); CI installs it."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 import signal
@@ -23,10 +24,11 @@ from pipelines.core import stores
 from pipelines.core.checkpoint import load_checkpoint, save_checkpoint
 from pipelines.data.reader import IngestReader
 from pipelines.data.scenes import scene_bounds
-from pipelines.inference.export import HOST_CONTRACT
-from pipelines.inference.graphs import CAMERA_INPUTS, PLAN_INPUTS, STEREO_INPUTS
-from pipelines.inference.onnx_runtime import build_onnx_detector
+from pipelines.inference.export import DEFAULT_OPSET, HOST_CONTRACT, fusion_example, write_onnx
+from pipelines.inference.graphs import CAMERA_INPUTS, PLAN_INPUTS, STEREO_INPUTS, FusionGraph
+from pipelines.inference.onnx_runtime import build_onnx_detector, session
 from pipelines.inference.streaming import build_detector, walk
+from pipelines.model.fusion import FusionDetector
 from sfcli.cli import app
 
 pytest.importorskip("onnxruntime", reason="the export extra is not installed (pip install -e '.[export]')")
@@ -158,3 +160,28 @@ def test_a_killed_export_leaves_no_complete_looking_folder(tiny_pipeline, tmp_pa
     proc.wait()
     assert partial.exists() and not out.exists()
     one_line_error(detect_onnx(tiny_pipeline, partial, tmp_path), "no manifest.json", "sfcli export")
+
+
+def test_a_ray_frame_head_exports_and_onnx_runtime_gives_its_maps(tiny_pipeline, tmp_path):
+    """``[model] heading_frame = "ray"``: the head's turn by each cell's bearing is in the exported fusion graph."""
+    cfg = dataclasses.replace(tiny_pipeline.cfg, model=dataclasses.replace(tiny_pipeline.cfg.model,
+                                                                           heading_frame="ray"))
+    torch.manual_seed(0)
+    graph = FusionGraph(FusionDetector(cfg, frames=2))
+    example = fusion_example(graph)
+    write_onnx(graph, example, tmp_path / "fusion.onnx", inputs=("volume", "ages"), outputs=graph.output_names,
+               dynamic={}, opset=DEFAULT_OPSET)
+    got = session(tmp_path / "fusion.onnx", 1).run(None, {"volume": example[0].numpy(), "ages": example[1].numpy()})
+    with torch.no_grad():
+        want = graph(*example)
+    rot = [i for i, name in enumerate(graph.output_names) if name.endswith(".rot")]
+    assert rot and all(np.allclose(got[i], want[i].numpy(), atol=1e-4) for i in range(len(want)))
+    assert not np.allclose(want[rot[0]].numpy(), FusionGraph(_ego_twin(graph.fusion, tiny_pipeline.cfg))(*example)[
+        rot[0]].detach().numpy(), atol=1e-3)  # the turn is there: the same weights in the ego frame differ
+
+
+def _ego_twin(fusion: FusionDetector, cfg) -> FusionDetector:
+    """The same weights with the ego-frame head."""
+    twin = FusionDetector(cfg, frames=fusion.frames)
+    twin.load_state_dict(fusion.state_dict())
+    return twin.eval()
