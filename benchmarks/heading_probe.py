@@ -69,7 +69,7 @@ def layer_maps(model, batch: dict) -> dict[str, torch.Tensor]:
     out = model.encode(batch)
     frame = model.frame_bev(out, batch)
     maps = {"context": out.context.float(), "frame_bev": frame.float(), "bev_encoder": model.bev_encoder(frame).float()}
-    if hasattr(model, "image_heading"):  # [train_encoder] image_heading_weight > 0: its readout's cos ``B x N x 1 x h x w``
+    if hasattr(model, "image_heading"):  # image_heading_weight > 0: its readout's cos ``B x N x 1 x h x w``
         maps[READOUT] = model.image_heading(out.context).float()[:, :, 1:2]
     return maps
 

@@ -120,7 +120,8 @@ class TrainConfig:
     depth_warmup: int = 0               # phase 1: > 0 trains the first this many of its steps on the depth loss alone
                                         # (splat, BEV networks and head skipped: a cheaper step); [train]: 0
     image_heading_weight: float = 0.0   # phase 1: > 0 adds the image-space heading loss (the context says each
-                                        # object's yaw relative to the ray, pipelines/model/image_heading.py); [train]: 0
+                                        # object's yaw relative to the ray: pipelines/model/image_heading.py);
+                                        # [train]: 0
 
 
 @dataclass(frozen=True)
