@@ -7,6 +7,8 @@ stereo), ``bev_layers.*`` (per-frame BEV layers, used by ``costvolume``), ``bev_
 """
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -72,18 +74,23 @@ class EncoderModel(nn.Module):
                            z_range=self.z_range)
         return self.bev_layers(bev)
 
-    def forward(self, batch: dict, *, depth_only: bool = False) -> tuple[list[dict[str, Tensor]], Tensor]:
-        """Head predictions per task and the depth logits ``B x N x D x h x w``; ``depth_only``: no predictions
-        (the splat, BEV networks and head are skipped)."""
-        preds, out = self.predict(batch, depth_only=depth_only)
-        return preds, out.depth_logits
-
-    def predict(self, batch: dict, *, depth_only: bool = False) -> tuple[list[dict[str, Tensor]], EncoderOutput]:
-        """:meth:`forward`, with the whole :class:`EncoderOutput` (depth logits and context) in place of the logits."""
+    def forward(self, batch: dict, *, depth_only: bool = False) -> Phase1Output:
+        """Head predictions per task, the depth logits and the image-space heading readout (where the model has
+        one); ``depth_only``: depth logits alone (the splat, BEV networks, head and readout are skipped). Losses
+        call the model, not its parts, so that DistributedDataParallel sees every pass."""
         out = self.encode(batch)
         if depth_only:
-            return [], out
-        return self.head(self.bev_encoder(self.frame_bev(out, batch))), out
+            return Phase1Output([], out.depth_logits, None)
+        heading = self.image_heading(out.context) if hasattr(self, "image_heading") else None
+        return Phase1Output(self.head(self.bev_encoder(self.frame_bev(out, batch))), out.depth_logits, heading)
+
+
+class Phase1Output(NamedTuple):
+    """What :meth:`EncoderModel.forward` gives the losses."""
+
+    preds: list[dict[str, Tensor]]  # per task group: the head's maps B x n x H x W ([] with depth_only)
+    depth_logits: Tensor            # B x N x D x h x w
+    image_heading: Tensor | None    # B x N x 2 x h x w: (sin, cos) read from the context; None without the readout
 
 
 @full_precision
@@ -109,7 +116,7 @@ def depth_loss(depth_logits: Tensor, depth_target: Tensor, depths_cfg: tuple[flo
 def depth_warmup_loss(model: EncoderModel, batch: dict) -> tuple[Tensor, dict[str, float]]:
     """The depth BCE alone (weighted as in :func:`phase1_loss`): the steps of ``[train_encoder] depth_warmup``."""
     cfg = model.cfg
-    _, depth_logits = model(batch, depth_only=True)
+    depth_logits = model(batch, depth_only=True).depth_logits
     d = depth_loss(depth_logits, batch["depth"], (cfg.model.depth_min, cfg.model.depth_max, cfg.model.depth_step))
     return cfg.train_encoder.depth_weight * d, {"loss_depth": float(d.detach())}
 
@@ -118,21 +125,21 @@ def phase1_loss(model: EncoderModel, batch: dict) -> tuple[Tensor, dict[str, flo
     """Depth BCE (weighted) + CenterPoint detection loss (velocity weight from ``[train_encoder]``), + the
     image-space heading loss where ``image_heading_weight`` > 0."""
     cfg, t = model.cfg, model.cfg.train_encoder
-    preds, out = model.predict(batch)
+    out = model(batch)
     targets = build_targets(batch["boxes"], model.grid, max_objs=cfg.data.max_boxes, device=out.depth_logits.device)
-    det = centerpoint_loss(preds, targets, vel_weight=t.velocity_weight)
+    det = centerpoint_loss(out.preds, targets, vel_weight=t.velocity_weight)
     d = depth_loss(out.depth_logits, batch["depth"], (cfg.model.depth_min, cfg.model.depth_max, cfg.model.depth_step))
     total = det["total"] + t.depth_weight * d
     logs = {"loss_depth": float(d.detach()), "loss_heatmap": float(det["heatmap"].detach()),
             "loss_bbox": float(det["bbox"].detach())}
     if t.image_heading_weight:
-        h = context_heading_loss(model, out.context, batch)
+        h = readout_heading_loss(out.image_heading, batch)
         total, logs["loss_image_heading"] = total + t.image_heading_weight * h, float(h.detach())
     return total, logs
 
 
-def context_heading_loss(model: EncoderModel, context: Tensor, batch: dict) -> Tensor:
-    """The image-space heading loss of the context ``B x N x C x h x w`` (pipelines/model/image_heading.py)."""
+def readout_heading_loss(readout: Tensor, batch: dict) -> Tensor:
+    """The image-space heading loss of the readout ``B x N x 2 x h x w`` (pipelines/model/image_heading.py)."""
     target, mask = image_heading_targets(batch["boxes"], batch["cam2bev"], batch["intrinsics"], batch["ida"],
-                                         feat_hw=tuple(context.shape[-2:]), stride=STRIDE)
-    return image_heading_loss(model.image_heading(context), target, mask)
+                                         feat_hw=tuple(readout.shape[-2:]), stride=STRIDE)
+    return image_heading_loss(readout, target, mask)

@@ -212,12 +212,12 @@ def assert_state_close(got: dict, want: dict) -> None:
     assert not bad, f"{len(bad)} of {len(far)} tensors differ by more than 5e-5: {dict(list(bad.items())[:5])}"
 
 
-def encoder_reference(w, steps: int, *, depth_warmup: int = 0) -> tuple[torch.nn.Module, list[float]]:
+def encoder_reference(w, steps: int, *, depth_warmup: int = 0, cfg=None) -> tuple[torch.nn.Module, list[float]]:
     from pipelines.data.pairs import PairDataset, collate_pairs
     from pipelines.data.reader import IngestReader
     from pipelines.model.encoder import STRIDE, EncoderModel, depth_warmup_loss, phase1_loss
 
-    cfg, calls = w["cfg"], []
+    cfg, calls = cfg or w["cfg"], []
 
     def loss_fn(model, batch):  # the trainer's switch, by call count (one call a step)
         calls.append(1)
@@ -253,15 +253,20 @@ def test_torchrun_encoder_later_steps_have_the_losses_of_one_process(w):
     np.testing.assert_allclose(logged_losses(out), losses, rtol=1e-7)
 
 
-def test_torchrun_encoder_with_a_depth_warm_up_has_the_losses_of_one_process(w):
-    """The warm-up step leaves the BEV networks and head without gradients: DDP must expect it."""
-    cfg = dataclasses.replace(w["cfg"], train_encoder=dataclasses.replace(w["cfg"].train_encoder, depth_warmup=1))
+def test_torchrun_encoder_with_a_depth_warm_up_and_the_image_heading_loss_is_one_process(w):
+    """The warm-up step leaves the BEV networks, head and image-heading readout without gradients: DDP must expect
+    it. The readout's first update (step 2) is compared whole: the loss reaches it through the model's forward."""
+    t = dataclasses.replace(w["cfg"].train_encoder, depth_warmup=1, image_heading_weight=0.5)
+    cfg = dataclasses.replace(w["cfg"], train_encoder=t)
     config, out = w["root"] / "warm.toml", w["root"] / "encoder-ddp-warm.pt"
     config.write_text(config_to_toml(cfg))
     run_cli("train", "--stage", "encoder", "--ingest", w["ingest"], "--out", str(out), "--config", str(config),
             "--device", "cpu", ranks=2)
-    _, losses = encoder_reference(w, steps=2, depth_warmup=1)
+    model, losses = encoder_reference(w, steps=2, depth_warmup=1, cfg=cfg)
     np.testing.assert_allclose(logged_losses(out), losses, rtol=1e-7)
+    readout = lambda state: {k: v for k, v in state.items() if k.startswith("image_heading.")}  # noqa: E731
+    assert readout(model.state_dict())
+    assert_state_close(readout(load_checkpoint(out)["model"]), readout(model.state_dict()))
 
 
 def test_torchrun_head_two_ranks_equals_one_process_on_twice_the_batch(w):
