@@ -144,6 +144,27 @@ def box_corners(center: np.ndarray, size_wlh: np.ndarray, yaw: np.ndarray) -> np
     return np.einsum("...ij,...kj->...ki", rot_z(yaw), local) + np.asarray(center, dtype=np.float64)[..., None, :]
 
 
+# The 12 edges of a box as pairs of corner indices of box_corners (corners differing in one sign), each from its
+# corner of lower (x, y, z) sign code to the other.
+_SIGN_CODE = ((CORNER_SIGNS > 0) * [4, 2, 1]).sum(1)          # 8: corner index -> sign code
+BOX_EDGES = np.array([[int(np.flatnonzero(_SIGN_CODE == a)[0]), int(np.flatnonzero(_SIGN_CODE == b)[0])]
+                      for a, b in [[0, 1], [2, 3], [4, 5], [6, 7], [0, 2], [1, 3], [4, 6], [5, 7], [0, 4], [1, 5],
+                                   [2, 6], [3, 7]]])
+
+
+def clip_to_near(corners_cam: np.ndarray, near: float) -> tuple[np.ndarray, np.ndarray]:
+    """Box corners in a camera frame ``[..., 8, 3]`` -> those corners and each edge's crossing of the plane
+    ``z = near`` ``[..., 20, 3]``, and which of the 20 bound the part of the box at least ``near`` ahead ``[..., 20]``
+    (their projections' hull bounds every pixel the box covers)."""
+    a, b = corners_cam[..., BOX_EDGES[:, 0], :], corners_cam[..., BOX_EDGES[:, 1], :]  # ... x 12 x 3
+    za, zb = a[..., 2] - near, b[..., 2] - near
+    cross = za * zb < 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        f = np.where(cross, za / (za - zb), 0.0)
+    clip = a + f[..., None] * (b - a)
+    return np.concatenate([corners_cam, clip], -2), np.concatenate([corners_cam[..., 2] >= near, cross], -1)
+
+
 def points_in_boxes(points: np.ndarray, center: np.ndarray, size_wlh: np.ndarray, yaw: np.ndarray) -> np.ndarray:
     """Points ``[P, 3]`` inside boxes (``[B, 3]``, ``[B, 3]``, ``[B]``) -> mask ``[B, P]`` (surface inclusive)."""
     p = np.asarray(points, dtype=np.float64)[None] - np.asarray(center, dtype=np.float64)[:, None]  # B x P x 3

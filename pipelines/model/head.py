@@ -131,7 +131,7 @@ def _field(box: Mapping, key: str, width: int | None, device: torch.device | str
     return value.to(device=device, dtype=torch.float64).reshape((-1,) if width is None else (-1, width))
 
 
-def _concat_boxes(boxes: Sequence[Mapping], device: torch.device | str | None) -> dict[str, torch.Tensor]:
+def concat_boxes(boxes: Sequence[Mapping], device: torch.device | str | None) -> dict[str, torch.Tensor]:
     """Per-sample box mappings -> one flat set of float64 tensors ``[N, ...]`` plus ``sample [N]`` (long)."""
     widths = {"center": 3, "size": 3, "yaw": None, "velocity": 2, "label": None}
     empty = {k: torch.zeros((0,) if w is None else (0, w), dtype=torch.float64, device=device)
@@ -176,7 +176,7 @@ def build_targets(boxes: Sequence[Mapping], grid: BevGrid, tasks: Sequence[Seque
     The gaussian radius is :func:`gaussian_radius` of the (l, w) footprint in cells, floored, at least
     ``min_radius``.
     """
-    flat = _concat_boxes(boxes, device)
+    flat = concat_boxes(boxes, device)
     enc = encode_boxes(flat, grid)
     radius = gaussian_radius(flat["size"][:, 1] / grid.cell, flat["size"][:, 0] / grid.cell, gaussian_overlap)
     radius = torch.floor(radius).long().clamp_min(min_radius)

@@ -12,27 +12,28 @@ heading_frame = "ray"``, whose head regresses the same relative yaw.
 
 An image flip (``ida`` with a negative determinant) mirrors what the camera shows, and a BEV flip (``cam2bev``
 with one) mirrors the frame the boxes are given in; either changes the sign of the relative yaw's sine, so the
-target is what the image shows, a function of the pixels alone. The outline uses the true inverse of
-``cam2bev`` (the BEV augmentation scales it). Barriers and traffic cones
+target is what the image shows, a function of the pixels alone. The outline is the box clipped at the near plane
+(:func:`pipelines.core.geometry.clip_to_near`, the renderer's), through the true inverse of ``cam2bev`` (the BEV
+augmentation scales it). Barriers and traffic cones
 have no front and are left out.
 """
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
 from pipelines.core.distributed import mean_denominator
-from pipelines.core.geometry import CORNER_SIGNS
+from pipelines.core.geometry import box_corners, clip_to_near
 from pipelines.core.precision import at_least_float32, full_precision
 from pipelines.core.vocabulary import CLASS_INDEX
-from pipelines.model.head import _concat_boxes
+from pipelines.model.head import concat_boxes
+from pipelines.model.splat import feature_pixels
 
 NO_FRONT = (CLASS_INDEX["barrier"], CLASS_INDEX["traffic_cone"])
 MIN_DEPTH = 0.1  # metres: a box is clipped at this plane ahead of the camera (what lies nearer is not seen)
-# The 12 edges of a box as corner pairs (the corner order of pipelines.core.geometry.box_corners).
-EDGES = torch.tensor([[0, 1], [1, 2], [2, 3], [3, 0], [4, 5], [5, 6], [6, 7], [7, 4], [0, 4], [1, 5], [2, 6], [3, 7]])
 
 
 class ImageHeading(nn.Module):
@@ -46,58 +47,43 @@ class ImageHeading(nn.Module):
         return self.conv(context.flatten(0, 1)).unflatten(0, tuple(context.shape[:2]))
 
 
-def box_corners_t(center: Tensor, size_wlh: Tensor, yaw: Tensor) -> Tensor:
-    """Torch twin of :func:`pipelines.core.geometry.box_corners`: ``[M, 3], [M, 3], [M]`` -> ``[M, 8, 3]``."""
-    half = torch.stack([size_wlh[:, 1], size_wlh[:, 0], size_wlh[:, 2]], -1)[:, None] / 2  # M x 1 x 3 (l, w, h)
-    local = torch.as_tensor(CORNER_SIGNS, dtype=center.dtype, device=center.device) * half  # M x 8 x 3
-    c, s = torch.cos(yaw)[:, None], torch.sin(yaw)[:, None]
-    x, y = c * local[..., 0] - s * local[..., 1], s * local[..., 0] + c * local[..., 1]
-    return torch.stack([x, y, local[..., 2]], -1) + center[:, None]
+def box_outlines(center: np.ndarray, size_wlh: np.ndarray, yaw: np.ndarray, cam2bev: np.ndarray,
+                 proj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Boxes ``[M, 3], [M, 3], [M]`` (BEV) seen by their sample's cameras (``cam2bev M x N x 4 x 4``, ``proj = ida @
+    K`` ``M x N x 3 x 3``) -> outline (u0, v0, u1, v1) ``M x N x 4`` in network pixels of the part at least
+    ``MIN_DEPTH`` ahead (empty, +inf / -inf, where none is), and the camera's distance to the centre ``M x N``."""
+    bev2cam = np.linalg.inv(cam2bev)  # the BEV augmentation scales: not a rigid transform
+    corners = box_corners(center, size_wlh, yaw)  # M x 8 x 3
+    cam = np.einsum("mnij,mkj->mnki", bev2cam[..., :3, :3], corners) + bev2cam[:, :, None, :3, 3]  # M x N x 8 x 3
+    points, ok = clip_to_near(cam, MIN_DEPTH)  # M x N x 20 x 3, M x N x 20
+    uvw = np.einsum("mnij,mnkj->mnki", proj, points)
+    uv = uvw[..., :2] / np.maximum(uvw[..., 2:], MIN_DEPTH)
+    lo, hi = np.where(ok[..., None], uv, np.inf).min(2), np.where(ok[..., None], uv, -np.inf).max(2)
+    return np.concatenate([lo, hi], -1), np.linalg.norm(cam.mean(2), axis=-1)
 
 
-def project_boxes(corners: Tensor, bev2cam: Tensor, proj: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """Corners ``M x 8 x 3`` (BEV) seen by each box's sample's cameras (``bev2cam M x N x 4 x 4``, ``proj = ida @ K``
-    ``M x N x 3 x 3``) -> outline (u0, v0, u1, v1) ``M x N x 4`` in network pixels of the part at least
-    ``MIN_DEPTH`` ahead (the box clipped at that plane), the camera's distance to the centre ``M x N``, and
-    whether any part is ahead ``M x N``."""
-    cam = torch.einsum("mnij,mkj->mnki", bev2cam[..., :3, :3], corners) + bev2cam[:, :, None, :3, 3]  # M x N x 8 x 3
-    points, ok = _clip_near(cam)  # M x N x 20 x 3, M x N x 20
-    uvw = torch.einsum("mnij,mnkj->mnki", proj, points)
-    uv = uvw[..., :2] / uvw[..., 2:].clamp_min(MIN_DEPTH)
-    lo = torch.where(ok[..., None], uv, torch.inf).amin(2)
-    hi = torch.where(ok[..., None], uv, -torch.inf).amax(2)
-    return torch.cat([lo, hi], -1), cam.mean(2).norm(dim=-1), ok.any(2)
+def covered_cells(outline: Tensor, feat_hw: tuple[int, int], stride: int) -> Tensor:
+    """Which stride cells' centres (:func:`pipelines.model.splat.feature_pixels`) each outline ``M x N x 4`` holds:
+    ``M x N x h x w``."""
+    h, w = feat_hw
+    uv = feature_pixels((h * stride, w * stride), feat_hw, outline.device).to(outline.dtype).reshape(h, w, 2)
+    u, v = uv[0, :, 0], uv[:, 0, 1]
+    in_u = (u >= outline[..., 0, None]) & (u <= outline[..., 2, None])  # M x N x w
+    in_v = (v >= outline[..., 1, None]) & (v <= outline[..., 3, None])  # M x N x h
+    return in_v[..., :, None] & in_u[..., None, :]
 
 
-def _clip_near(cam: Tensor) -> tuple[Tensor, Tensor]:
-    """The corners ``M x N x 8 x 3`` (camera frame) and where each of the 12 edges crosses ``z = MIN_DEPTH``:
-    points ``M x N x 20 x 3`` and which are on the box's clipped part (at least ``MIN_DEPTH`` ahead) ``M x N x 20``."""
-    a, b = cam[..., EDGES[:, 0], :], cam[..., EDGES[:, 1], :]  # M x N x 12 x 3
-    za, zb = a[..., 2], b[..., 2]
-    t = ((MIN_DEPTH - za) / torch.where(zb == za, 1.0, zb - za)).clamp(0, 1)
-    cross = a + t[..., None] * (b - a)
-    crosses = (za - MIN_DEPTH) * (zb - MIN_DEPTH) < 0
-    return torch.cat([cam, cross], -2), torch.cat([cam[..., 2] >= MIN_DEPTH, crosses], -1)
-
-
-def cell_centres(feat_hw: tuple[int, int], stride: int, like: Tensor) -> tuple[Tensor, Tensor]:
-    """Network-pixel centres (pixel centres at integers) of the stride cells: u ``[w]``, v ``[h]``."""
-    centre = lambda n: torch.arange(n, dtype=like.dtype, device=like.device) * stride + (stride - 1) / 2  # noqa: E731
-    return centre(feat_hw[1]), centre(feat_hw[0])
-
-
-def ray_relative_yaw(yaw: Tensor, center: Tensor, origins: Tensor) -> Tensor:
+def ray_relative_yaw(yaw: np.ndarray, center: np.ndarray, origins: np.ndarray) -> np.ndarray:
     """Yaw ``[M]`` of boxes at ``center [M, 3]`` relative to the ray from each camera ``origins M x N x 2``
     (``M x N``, radians)."""
     d = center[:, None, :2] - origins
-    return yaw[:, None] - torch.atan2(d[..., 1], d[..., 0])
+    return yaw[:, None] - np.arctan2(d[..., 1], d[..., 0])
 
 
-def mirrored(ida: Tensor, cam2bev: Tensor) -> Tensor:
-    """-1 where a camera's image is a mirror image of what its BEV frame says (an image flip, ``ida`` ``B x N x 3 x 3``,
-    or a BEV flip, ``cam2bev`` ``B x N x 4 x 4``, but not both), else 1: ``B x N``."""
-    det = torch.linalg.det(ida.double()[..., :2, :2]) * torch.linalg.det(cam2bev.double()[..., :3, :3])
-    return torch.where(det < 0, -1.0, 1.0).double()
+def mirrored(ida: np.ndarray, cam2bev: np.ndarray) -> np.ndarray:
+    """-1 where a camera's image is a mirror image of what its BEV frame says (an image flip, ``ida [..., 3, 3]``,
+    or a BEV flip, ``cam2bev [..., 4, 4]``, but not both), else 1: ``[...]``."""
+    return np.where(np.linalg.det(ida[..., :2, :2]) * np.linalg.det(cam2bev[..., :3, :3]) < 0, -1.0, 1.0)
 
 
 def image_heading_targets(boxes: Sequence[Mapping], cam2bev: Tensor, intrinsics: Tensor, ida: Tensor, *,
@@ -105,23 +91,20 @@ def image_heading_targets(boxes: Sequence[Mapping], cam2bev: Tensor, intrinsics:
     """Per stride cell, (sin, cos) of the relative yaw of the nearest box whose outline holds its centre.
 
     boxes: ``B`` per-sample BEV-frame mappings; cam2bev ``B x N x 4 x 4``, intrinsics and ida ``B x N x 3 x 3``.
+    The boxes' geometry is computed on the host (``M x N`` outlines), the cells on ``cam2bev``'s device.
     Returns target ``B x N x 2 x h x w`` (float32) and mask ``B x N x h x w`` (a box there).
     """
-    b, n = cam2bev.shape[:2]
-    flat = _concat_boxes(boxes, cam2bev.device)
-    keep = ~torch.isin(flat["label"], torch.tensor(NO_FRONT, device=cam2bev.device))
-    flat = {k: v[keep] for k, v in flat.items()}
-    c2b = cam2bev.double()[flat["sample"]]  # M x N x 4 x 4
-    proj = (ida.double() @ intrinsics.double())[flat["sample"]]
-    outline, depth, ahead = project_boxes(box_corners_t(flat["center"], flat["size"], flat["yaw"]),
-                                          torch.linalg.inv(c2b), proj)
-    u, v = cell_centres(feat_hw, stride, depth)
-    inside = ((u >= outline[..., 0, None]) & (u <= outline[..., 2, None]))[:, :, None, :] \
-        & ((v >= outline[..., 1, None]) & (v <= outline[..., 3, None]))[:, :, :, None]  # M x N x h x w
-    inside &= ahead[..., None, None]
-    rel = ray_relative_yaw(flat["yaw"], flat["center"], c2b[..., :2, 3])  # M x N
-    sin = torch.sin(rel) * mirrored(ida, cam2bev)[flat["sample"]]
-    return _nearest(inside, depth, torch.stack([sin, torch.cos(rel)], -1), flat["sample"], batch=b)
+    host = lambda t: t.detach().double().cpu().numpy()  # noqa: E731
+    flat = {k: v.numpy() for k, v in concat_boxes(boxes, "cpu").items()}
+    flat = {k: v[~np.isin(flat["label"], NO_FRONT)] for k, v in flat.items()}
+    c2b, ia = host(cam2bev), host(ida)
+    outline, dist = box_outlines(flat["center"], flat["size"], flat["yaw"], c2b[flat["sample"]],
+                                 (ia @ host(intrinsics))[flat["sample"]])
+    rel = ray_relative_yaw(flat["yaw"], flat["center"], c2b[flat["sample"], :, :2, 3])  # M x N
+    code = np.stack([np.sin(rel) * mirrored(ia, c2b)[flat["sample"]], np.cos(rel)], -1)  # M x N x 2
+    dev = lambda a: torch.as_tensor(a, device=cam2bev.device)  # noqa: E731
+    return _nearest(covered_cells(dev(outline), feat_hw, stride), dev(dist), dev(code), dev(flat["sample"]),
+                    batch=cam2bev.shape[0])
 
 
 def _nearest(inside: Tensor, depth: Tensor, code: Tensor, sample: Tensor, *, batch: int) -> tuple[Tensor, Tensor]:

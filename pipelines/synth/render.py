@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from pipelines.core.geometry import CORNER_SIGNS, box_corners, rot_z
+from pipelines.core.geometry import box_corners, clip_to_near, rot_z
 from pipelines.core.vocabulary import CAMERAS
 from pipelines.data.rig import Camera
 from pipelines.synth import ground, shapes
@@ -59,28 +59,13 @@ def lidar_directions(azimuths: int, beams: int) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- windows
-# The 12 edges of a box as pairs of corner indices of core.geometry.box_corners (corners differing in one sign),
-# each from its corner of lower (x, y, z) sign code to the other.
-_CODE = ((CORNER_SIGNS > 0) * [4, 2, 1]).sum(1)          # 8: corner index -> sign code
-_EDGES = np.array([[int(np.flatnonzero(_CODE == a)[0]), int(np.flatnonzero(_CODE == b)[0])]
-                   for a, b in [[0, 1], [2, 3], [4, 5], [6, 7], [0, 2], [1, 3], [4, 6], [5, 7], [0, 4], [1, 5],
-                                [2, 6], [3, 7]]])
-
-
 def camera_windows(corners: np.ndarray, global2cam: np.ndarray, cam: Camera) -> np.ndarray:
     """Pixel windows ``[N, 4]`` (row0, row1, col0, col1; empty when row0 >= row1) of boxes ``[N, 8, 3]``.
 
     Box edges crossing the near plane are clipped, so the projected hull bounds every visible pixel.
     """
     p = corners @ global2cam[:3, :3].T + global2cam[:3, 3]                     # N x 8 x 3
-    a, b = p[:, _EDGES[:, 0]], p[:, _EDGES[:, 1]]                               # N x 12 x 3
-    za, zb = a[..., 2] - NEAR, b[..., 2] - NEAR
-    cross = za * zb < 0
-    with np.errstate(divide="ignore", invalid="ignore"):
-        f = np.where(cross, za / (za - zb), 0.0)
-    clip = a + f[..., None] * (b - a)
-    pts = np.concatenate([p, clip], 1)                                           # N x 20 x 3
-    ok = np.concatenate([p[..., 2] >= NEAR, cross], 1)
+    pts, ok = clip_to_near(p, NEAR)                                              # N x 20 x 3, N x 20
     z = np.where(ok, pts[..., 2], 1.0)
     uv = (pts[..., :2] / z[..., None]) * cam.intrinsic[[0, 1], [0, 1]] + cam.intrinsic[[0, 1], [2, 2]]
     big = 1e9

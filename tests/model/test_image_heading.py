@@ -5,26 +5,19 @@ import numpy as np
 import pytest
 import torch
 
-from pipelines.core.geometry import box_corners
+from pipelines.core.geometry import BOX_EDGES, box_corners, clip_to_near
 from pipelines.core.vocabulary import CLASS_INDEX
 from pipelines.data.pairs import PairDataset, collate_pairs
 from pipelines.data.reader import IngestReader
 from pipelines.model.encoder import STRIDE, EncoderModel, phase1_loss
-from pipelines.model.image_heading import (
-    EDGES,
-    MIN_DEPTH,
-    NO_FRONT,
-    box_corners_t,
-    image_heading_loss,
-    image_heading_targets,
-)
+from pipelines.model.image_heading import MIN_DEPTH, NO_FRONT, image_heading_loss, image_heading_targets
 
 
 # ----------------------------------------------------------------------------- the naive oracle
 def _clipped_points(cam: np.ndarray) -> list[np.ndarray]:
     """Corners ``8 x 3`` (camera frame) at least MIN_DEPTH ahead, and each edge's crossing of that plane."""
     pts = [c for c in cam if c[2] >= MIN_DEPTH]
-    for i, j in EDGES.tolist():
+    for i, j in BOX_EDGES.tolist():
         a, b = cam[i], cam[j]
         if (a[2] - MIN_DEPTH) * (b[2] - MIN_DEPTH) < 0:
             pts.append(a + (MIN_DEPTH - a[2]) / (b[2] - a[2]) * (b - a))
@@ -101,11 +94,14 @@ def _crowded(batch, seed: int = 0) -> list[dict]:
 
 
 # ----------------------------------------------------------------------------- tests
-def test_box_corners_match_the_geometry_module():
+def test_the_near_plane_clip_keeps_the_oracles_points():
+    """core.geometry.clip_to_near (the renderer's, which the targets use): the corners ahead and the crossings."""
     rng = np.random.default_rng(1)
-    c, s, y = rng.normal(size=(5, 3)), rng.uniform(0.5, 4, (5, 3)), rng.uniform(-3, 3, 5)
-    got = box_corners_t(*(torch.as_tensor(a) for a in (c, s, y))).numpy()
-    np.testing.assert_allclose(got, box_corners(c, s, y), atol=1e-12)
+    corners = box_corners(rng.normal(size=(5, 3)), rng.uniform(0.5, 4, (5, 3)), rng.uniform(-3, 3, 5))  # z ~ 0
+    points, ok = clip_to_near(corners, MIN_DEPTH)
+    for k in range(5):
+        got, want = points[k][ok[k]], np.array(_clipped_points(corners[k]))
+        np.testing.assert_allclose(got[np.lexsort(got.T)], want[np.lexsort(want.T)], atol=1e-12)
 
 
 @pytest.mark.parametrize("crowded", [False, True])
