@@ -1,17 +1,18 @@
 """The frames ablation, from nothing: one world, one encoder, one phase-2 detector per history length T.
 
-    python benchmarks/ablate_frames.py --workdir W --out W/ablation.json [--schedule long] [--frames 0 1 4 16]
+    python benchmarks/ablate_frames.py --workdir W --out W/ablation.json [--recipe long] [--frames 0 1 4 16]
         [--seeds 0] [--draws 200] [--config FILE]
 
-Runs the demo's upstream stages on the schedule's config (synth, ingest, phase 1, features: `sfcli demo W
---schedule long` runs the same ones into the same files), then for every T and seed: costvolume, phase 2
-(the schedule's steps), eval on the held-out split. Completed stages are reused, so an interrupted run is
+Runs the demo's upstream stages on the recipe's config (synth, ingest, phase 1, features: `sfcli demo W
+--recipe long` runs the same ones into the same files), then for every T and seed: costvolume, phase 2
+(the recipe's steps), eval on the held-out split. Completed stages are reused, so an interrupted run is
 rerun with the same command. The row of T = 16 with the config's seed is the long recipe's detector.
 
 Noise: a paired scene bootstrap over the held-out scenes (the same draws for every run) gives 90 % intervals of
 each metric and of each run's difference from T = 0. Depth: mono vs mono + stereo abs-rel of the same encoder.
 Writes JSON: ``{"rows": [{"frames", "stereo", "seed", "mean_ap", "nd_score", "trans_err", "vel_err", "orient_err",
-"steps", "wall_s", "interval"}], "vs_frames_0": ..., "depth": ..., "upstream_wall_s", "wall_s", ...}``; prints tables.
+"steps", "wall_s", "interval"}], "vs_frames_0": ..., "depth": ..., "upstream_wall_s", "wall_s", ..., "provenance"}``;
+prints tables.
 Wall times are this invocation's: a stage reused from an earlier one costs nothing here.
 """
 from __future__ import annotations
@@ -19,25 +20,25 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import platform
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
+from common import add_out, cpu_name, write_json  # (benchmarks/, the script's folder)
 
 from pipelines.core import stores
 from pipelines.core.checkpoint import load_stage_checkpoint
 from pipelines.core.config import Config, config_to_dict, load_config
 from pipelines.core.contract import StageRun
-from pipelines.core.precision import cpu_capability
+from pipelines.core.precision import cpu_capability, resolve_precision
 from pipelines.evaluation import bootstrap
+from pipelines.evaluation.depth import depth_report
 from pipelines.evaluation.heldout import HeldOutSplit, devkit_box_order
 from pipelines.evaluation.submission import load_submission
 from pipelines.stages.common import pick_device
-from pipelines.stages.demo import Workdir, detector_steps, evaluate_fusion, run_steps, schedule_config, upstream_steps
-from pipelines.stages.features import depth_report
+from pipelines.stages.demo import Workdir, detector_steps, evaluate_fusion, recipe_config, run_steps, upstream_steps
 
 ROW_KEYS = ("mean_ap", "nd_score", "trans_err", "vel_err")
 
@@ -49,14 +50,15 @@ def run_name(frames: int, seed: int) -> str:
 def detector(w: Workdir, cfg: Config, frames: int, seed: int, quiet: bool) -> dict:
     """costvolume (shared by the seeds of a T), phase 2 and eval of one run; its metrics and wall time."""
     t0 = time.perf_counter()
-    c = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, seed=seed))
+    c = dataclasses.replace(cfg, train_fusion=dataclasses.replace(cfg.train_fusion, seed=seed))
     fusion, out = w.detector / f"fusion-{run_name(frames, seed)}.pt", w.detector / f"eval-{run_name(frames, seed)}"
     run_steps(detector_steps(w, c, frames, fusion), quiet)
     evaluate_fusion(w, frames, fusion, out, quiet)
     s = json.loads((out / "metrics_summary.json").read_text())
     return {"frames": frames, "stereo": c.model.stereo, "seed": seed, "mean_ap": s["mean_ap"],
             "nd_score": s["nd_score"], "trans_err": s["tp_errors"]["trans_err"],
-            "vel_err": s["tp_errors"]["vel_err"], "orient_err": s["tp_errors"]["orient_err"], "steps": c.train.steps,
+            "vel_err": s["tp_errors"]["vel_err"], "orient_err": s["tp_errors"]["orient_err"],
+            "steps": c.train_fusion.steps,
             "wall_s": round(time.perf_counter() - t0, 1), "eval": str(out)}
 
 
@@ -114,9 +116,16 @@ def ablate(workdir: Path, cfg: Config, *, frames: list[int], seeds: list[int], d
 
 
 def machine() -> dict:
-    return {"cpu": platform.processor() or platform.machine(), "cpu_capability": cpu_capability(),
+    return {"cpu": cpu_name(), "cpu_capability": cpu_capability(),
             "threads": torch.get_num_threads(),
             "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None, "torch": torch.__version__}
+
+
+def precision_of(cfg: Config) -> str:
+    """The precision both phases train at on this machine (``auto`` resolved), or each phase's when they differ."""
+    device = pick_device("auto")
+    got = {k: resolve_precision(getattr(cfg, k).precision, device) for k in ("train_encoder", "train_fusion")}
+    return got["train_encoder"] if len(set(got.values())) == 1 else ", ".join(f"{k} {v}" for k, v in got.items())
 
 
 def _ci(iv: dict, fmt: str) -> str:
@@ -144,9 +153,9 @@ def tables(doc: dict) -> str:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--workdir", type=Path, required=True, help="work directory (created; completed stages reused)")
-    p.add_argument("--out", type=Path, required=True, help="the JSON document")
-    p.add_argument("--schedule", default="long", help="the shipped recipe whose config runs (demo or long)")
-    p.add_argument("--config", type=Path, default=None, help="a config file instead of the schedule's")
+    add_out(p, required=True, help="the JSON document")
+    p.add_argument("--recipe", default="long", help="the shipped recipe whose config runs (demo or long)")
+    p.add_argument("--config", type=Path, default=None, help="a config file instead of the recipe's")
     p.add_argument("--frames", type=int, nargs="+", default=[0, 1, 4, 16])
     p.add_argument("--seeds", type=int, nargs="+", default=[0], help="phase-2 seeds per T")
     p.add_argument("--draws", type=int, default=200, help="scene bootstrap draws")
@@ -154,11 +163,10 @@ def main() -> None:
     a = p.parse_args()
     if 0 not in a.frames:
         p.error("--frames must include 0 (the differences are taken against it)")
-    cfg = load_config(a.config) if a.config else schedule_config(a.schedule)
+    cfg = load_config(a.config) if a.config else recipe_config(a.recipe)
     doc = ablate(a.workdir, cfg, frames=a.frames, seeds=a.seeds, draws=a.draws, quiet=a.quiet)
-    doc["recipe"] = str(a.config) if a.config else f"--schedule {a.schedule}"
-    a.out.parent.mkdir(parents=True, exist_ok=True)
-    a.out.write_text(json.dumps(doc, indent=2))
+    doc["recipe"] = str(a.config) if a.config else f"--recipe {a.recipe}"
+    doc = write_json(doc, a.out, precision=precision_of(cfg))
     print(tables(doc))
     print(f"wrote {a.out} ({doc['wall_s'] / 60:.1f} min)")
 

@@ -1,5 +1,5 @@
 """``sfcli costvolume`` at the paper's sizes: both layouts' size and throughput, the disk, the warp, the codecs,
-a phase-2 step reading the compact store, and memory (prints JSON; ``--json OUT`` also writes it).
+a phase-2 step reading the compact store, and memory (prints JSON; ``--out JSON`` also writes it).
 
 Inputs are written first under ``--workdir``: an ingest-layout store of ``--scenes`` scenes x ``--scene-frames``
 keyframes (the nuScenes rig, ego driving 2.2 m per keyframe while turning; each camera fires at its own time in
@@ -7,18 +7,18 @@ the LiDAR sweep, so ``cam2bev`` changes every frame as in real nuScenes), a feat
 (C = 80) and softmax depth (112 bins) at 16 x 44 for a 256 x 704 input, and an encoder checkpoint holding randomly
 initialised per-frame BEV layers. Then, in one run:
 
-- ``stage``: one full ``run_costvolume`` per layout (dense, frames) at ``--frames``: samples/s, MB/s stored and
+- ``stage``: one full ``run_costvolume`` per layout (dense, shared) at ``--frames``: samples/s, MB/s stored and
   uncompressed, MB per sample, phases, splat-plan cache hits;
 - ``disk``: the raw sequential write speed of the same folder (incompressible 8 MB blocks, buffered and fsync'd);
 - ``warp``: the per-sample cost of :func:`pipelines.data.history.assemble_volume` for T = 16 vs T = 1 at
   80 x 128 x 128 (medians, interleaved), and its floor: a float16 copy of the same output;
 - ``codecs``: compression ratio and single-thread MB/s of candidate codecs on one full-history dense sample
   (``--codec-sample STORE``: a sample of a real costvolume store instead);
-- ``step``: a phase-2 training step (bf16 autocast, batch ``--step-batch``) on volumes assembled from the frames
+- ``step``: a phase-2 training step (bf16 autocast, batch ``--step-batch``) on volumes assembled from the shared
   store vs on the same tensors already in memory, interleaved (``compact_step_over_memory``);
 - ``rss``: peak RSS (VmHWM) of the stage in a fresh subprocess for 2 vs 8 scenes (should be flat).
 
-    python benchmarks/bench_costvolume.py [--frames 16] [--scenes 1] [--scene-frames 20] [--json OUT]
+    python benchmarks/bench_costvolume.py [--frames 16] [--scenes 1] [--scene-frames 20] [--out JSON]
 """
 from __future__ import annotations
 
@@ -39,23 +39,22 @@ import numpy as np
 import torch
 import zarr
 import zarr.codecs
+from common import add_out, emit  # (benchmarks/, the script's folder)
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from jsonout import emit  # noqa: E402  (benchmarks/, the script's folder)
-
-from pipelines.core.checkpoint import save_checkpoint  # noqa: E402
-from pipelines.core.config import Config, config_to_dict  # noqa: E402
-from pipelines.core.contract import StageRun, peak_rss_bytes  # noqa: E402
-from pipelines.core.geometry import BevGrid, make_transform, yaw_to_quat  # noqa: E402
-from pipelines.core.stores import create_store, empty, finalize, open_store, provenance, put  # noqa: E402
-from pipelines.core.trainer import make_optimizer, train_step  # noqa: E402
-from pipelines.core.vocabulary import CAMERAS  # noqa: E402
-from pipelines.data.rig import load_rig, rig_inputs  # noqa: E402
-from pipelines.data.volumes import HistoryReader  # noqa: E402
-from pipelines.model.bev import FrameBevLayers  # noqa: E402
-from pipelines.model.fusion import FusionDetector, phase2_loss  # noqa: E402
-from pipelines.stages import costvolume as cv  # noqa: E402
-from pipelines.stages.train import train_plan  # noqa: E402
+from pipelines.core.checkpoint import save_checkpoint
+from pipelines.core.config import Config, config_to_dict
+from pipelines.core.contract import StageRun, peak_rss_bytes
+from pipelines.core.geometry import BevGrid, make_transform, yaw_to_quat
+from pipelines.core.stores import create_store, empty, finalize, open_store, provenance, put
+from pipelines.core.trainer import make_optimizer, train_step
+from pipelines.core.vocabulary import CAMERAS
+from pipelines.data.history import assemble_volume
+from pipelines.data.history_store import CODEC, WRITERS, HistoryReader
+from pipelines.data.rig import load_rig, rig_inputs
+from pipelines.model.bev import FrameBevLayers
+from pipelines.model.fusion import FusionDetector, phase2_loss
+from pipelines.stages import costvolume as cv
+from pipelines.stages.train import train_plan
 
 IMAGE, FEAT = (256, 704), (16, 44)
 ENCODER_FP = "bench-encoder"
@@ -179,8 +178,8 @@ def warp_cost(repeats: int, device: str) -> dict:
     gen = torch.Generator().manual_seed(0)
     ring = deque(torch.randn(17, c, grid.ny, grid.nx, generator=gen).half().to(device).unbind(0), maxlen=17)
     motion = np.stack([make_transform([-2.2 * j, 0.1 * j, 0], yaw_to_quat(-0.04 * j)) for j in range(1, 17)])
-    steps = {"T16_ms": lambda: cv.assemble_volume(ring, 16, 16, motion, grid).cpu(),
-             "T1_ms": lambda: cv.assemble_volume(ring, 1, 1, motion[:1], grid).cpu(),
+    steps = {"T16_ms": lambda: assemble_volume(ring, 16, 16, motion, grid).cpu(),
+             "T1_ms": lambda: assemble_volume(ring, 1, 1, motion[:1], grid).cpu(),
              "T16_copy_ms": lambda: torch.stack(list(ring)).cpu()}
     times: dict[str, list[float]] = {k: [] for k in steps}
     for _ in range(repeats + 1):
@@ -225,7 +224,7 @@ def codec_figures(sample: np.ndarray, folder: Path, repeats: int = 4) -> dict:
 
 
 def codec_sample(store: str | None, dense: Path) -> tuple[np.ndarray, str]:
-    """One full-history sample: from a real costvolume store (dense, or assembled from frames) or the bench's."""
+    """One full-history sample: from a real history store (dense, or assembled from shared maps) or the bench's."""
     group = open_store(store or dense)
     history = np.asarray(group["history"][:])
     full = np.flatnonzero(history == history.max())
@@ -242,16 +241,16 @@ def random_boxes(count: int, seed: int) -> dict:
             "velocity": rng.normal(0, 2, (count, 2)).astype(np.float32), "label": rng.integers(0, 10, count)}
 
 
-def step_figures(frames_store: Path, batch: int, repeats: int) -> dict:
-    """Seconds of a phase-2 step (bf16 autocast) on volumes read + assembled from the frames store (no map cache:
+def step_figures(shared_store: Path, batch: int, repeats: int) -> dict:
+    """Seconds of a phase-2 step (bf16 autocast) on volumes read + assembled from the shared store (no map cache:
     every map decoded again) vs on the same samples' tensors already in memory (medians, interleaved), and their
     ratio."""
-    group, cfg = open_store(frames_store), Config()
-    cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, precision="bfloat16"))
+    group, cfg = open_store(shared_store), Config()
+    cfg = dataclasses.replace(cfg, train_fusion=dataclasses.replace(cfg.train_fusion, precision="bfloat16"))
     reader, ages = HistoryReader(group, cfg.grid, cache_bytes=0), torch.from_numpy(np.asarray(group["ages"][:]))
     frames, rows = int(group.attrs["frames"]), np.flatnonzero(np.asarray(group["history"][:]) == group.attrs["frames"])
     boxes = [{k: torch.from_numpy(v) for k, v in random_boxes(20, i).items()} for i in range(batch)]
-    model, plan = FusionDetector(cfg, frames).train(), train_plan(cfg.train)
+    model, plan = FusionDetector(cfg, frames).train(), train_plan(cfg.train_fusion)
     opt = make_optimizer(model, plan)
 
     def read(rs) -> dict:
@@ -305,13 +304,13 @@ def rss_flatness(work: Path, scene_counts: tuple[int, ...], scene_frames: int, f
 
 def headline(result: dict) -> dict:
     """The issue's figures, flat: sizes per sample (stored), dense throughput, disk, warp and step ratios."""
-    dense, frames = result["stage"]["dense"], result["stage"]["frames"]
+    dense, shared = result["stage"]["dense"], result["stage"]["shared"]
     return {"dense_mb_per_sample": dense["stored_MB_per_sample"],
-            "compact_mb_per_sample": frames["stored_MB_per_sample"],
-            "compact_over_dense": round(frames["stored_MB_per_sample"] / dense["stored_MB_per_sample"], 4),
-            "trainval_compact_gb": round(TRAINVAL_KEYFRAMES * frames["stored_MB_per_sample"] / 1e3, 1),
+            "compact_mb_per_sample": shared["stored_MB_per_sample"],
+            "compact_over_dense": round(shared["stored_MB_per_sample"] / dense["stored_MB_per_sample"], 4),
+            "trainval_compact_gb": round(TRAINVAL_KEYFRAMES * shared["stored_MB_per_sample"] / 1e3, 1),
             "trainval_dense_gb": round(TRAINVAL_KEYFRAMES * dense["stored_MB_per_sample"] / 1e3, 1),
-            "samples_per_s": dense["samples_per_s"], "compact_samples_per_s": frames["samples_per_s"],
+            "samples_per_s": dense["samples_per_s"], "compact_samples_per_s": shared["samples_per_s"],
             "stored_mb_s": dense["stored_MB_per_s"], "disk_write_mb_s": result["disk"]["buffered_MB_per_s"],
             "dense_write_over_disk": round(dense["stored_MB_per_s"] / result["disk"]["buffered_MB_per_s"], 3),
             "warp_t16_over_t1": result["warp"]["ratio"], "compact_step_over_memory": result["step"]["ratio"]}
@@ -330,31 +329,30 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--step-batch", type=int, default=2)
     ap.add_argument("--step-repeats", type=int, default=3)
-    ap.add_argument("--codec-sample", default=None, help="costvolume store to take the codecs' sample from")
+    ap.add_argument("--codec-sample", default=None, help="history store to take the codecs' sample from")
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--workdir", type=Path, default=None)
-    ap.add_argument("--json", type=Path, default=None, help="also write the JSON here")
     ap.add_argument("--rss-child", type=Path, default=None, help=argparse.SUPPRESS)
-    args = ap.parse_args()
+    args = add_out(ap).parse_args()
     if args.rss_child:
         rss_child(args.rss_child, args.frames, args.device)
         return
     work = Path(args.workdir or tempfile.mkdtemp(prefix="bench-costvolume-"))
     inputs = write_inputs(work / "inputs", args.scenes, args.scene_frames, Config())
     stage = {layout: stage_figures(run_stage(inputs, work / f"cv-{layout}.zarr", args.frames, args.device, layout),
-                                   args.frames) for layout in ("dense", "frames")}
+                                   args.frames) for layout in ("dense", "shared")}
     sample, source = codec_sample(args.codec_sample, work / "cv-dense.zarr")
-    result = {"device": args.device, "torch_threads": torch.get_num_threads(), "writers": cv.WRITERS,
-              "codec": str(cv.CODEC), "load_avg_1min": os.getloadavg()[0], "stage": stage,
+    result = {"device": args.device, "torch_threads": torch.get_num_threads(), "writers": WRITERS,
+              "codec": str(CODEC), "load_avg_1min": os.getloadavg()[0], "stage": stage,
               "disk": disk_speed(work, 1024), "warp": warp_cost(args.repeats, args.device),
               "codecs": {"sample": source, "shape": list(sample.shape), **codec_figures(sample, work)},
-              "step": step_figures(work / "cv-frames.zarr", args.step_batch, args.step_repeats)}
+              "step": step_figures(work / "cv-shared.zarr", args.step_batch, args.step_repeats)}
     shutil.rmtree(work / "cv-dense.zarr")
-    shutil.rmtree(work / "cv-frames.zarr")
+    shutil.rmtree(work / "cv-shared.zarr")
     result["rss"] = rss_flatness(work, tuple(int(x) for x in args.rss_scenes.split(",")), 4, args.rss_frames,
                                  args.device)
     result = {**headline(result), **result}
-    emit(result, args.json)
+    emit(result, args.out, precision="bfloat16 (the phase-2 step)")
     if args.workdir is None:
         shutil.rmtree(work)
 

@@ -1,7 +1,7 @@
 """The cost of DCNv2 in plain torch (pipelines/model/dcn.py) against the plain 3x3 convolution it replaces, side by
 side in one run: forward and forward + backward, at the reference depth net's block size and at the demo's.
 
-    python benchmarks/bench_dcn.py [--repeats 5] [--json OUT]
+    python benchmarks/bench_dcn.py [--repeats 5] [--out JSON]
 
 Sizes: ``reference``: the R50 depth net's residual blocks (256 channels on the stride-16 map of a 256 x 704 image,
 16 x 44, 6 cameras); ``demo``: the embedded synthetic config's depth net width on its stride-16 map. Prints JSON:
@@ -12,11 +12,10 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
-from pathlib import Path
 
 import torch
+from common import add_out, emit  # (benchmarks/, the script's folder)
 
-from jsonout import emit  # (benchmarks/, the script's folder)
 from pipelines.core.config import load_config
 from pipelines.core.precision import cpu_capability
 from pipelines.model.dcn import ModulatedDeformConv2d
@@ -52,8 +51,8 @@ def compare(shape: tuple[int, int, int, int], repeats: int) -> dict:
     out = {}
     for name, layer in (("conv", conv), ("dcn", dcn)):
         with torch.no_grad():
-            out[f"{name}_forward_ms"] = round(median_ms(lambda: layer(x), repeats), 2)
-        out[f"{name}_train_ms"] = round(median_ms(lambda: layer(x).square().mean().backward(), repeats), 2)
+            out[f"{name}_forward_ms"] = round(median_ms(lambda layer=layer: layer(x), repeats), 2)
+        out[f"{name}_train_ms"] = round(median_ms(lambda layer=layer: layer(x).square().mean().backward(), repeats), 2)
     out["forward_ratio"] = round(out["dcn_forward_ms"] / out["conv_forward_ms"], 2)
     out["train_ratio"] = round(out["dcn_train_ms"] / out["conv_train_ms"], 2)
     return {"input": list(shape), **out}
@@ -62,11 +61,10 @@ def compare(shape: tuple[int, int, int, int], repeats: int) -> dict:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--repeats", type=int, default=5)
-    p.add_argument("--json", type=Path, default=None, help="also write the JSON here")
-    a = p.parse_args()
+    a = add_out(p).parse_args()
     result = {"cpu_capability": cpu_capability(), "threads": torch.get_num_threads(),
               **{name: compare(shape, a.repeats) for name, shape in sizes().items()}}
-    emit(result, a.json)
+    emit(result, a.out, precision="float32")
 
 
 if __name__ == "__main__":

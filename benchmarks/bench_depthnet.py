@@ -7,7 +7,7 @@ weights are identical across variants. Times are wall and process-CPU medians ov
 variants interleaved round-robin (see :func:`bench_splat.interleaved_ms`); ``infer`` is a no-grad eval
 forward, ``train`` a train-mode forward + backward.
 
-    python benchmarks/bench_depthnet.py [--device cuda] [--repeats 5] [--paper] [--threads 2] [--no-train]
+    python benchmarks/bench_depthnet.py [--device cuda] [--repeats 5] [--paper] [--threads 2] [--no-train] [--out JSON]
 
 Default: a small CPU config (ResNet-18, every later width halved: a 4 x 64 neck, a 128-wide depth net, 40 context
 channels, 32 matching channels, the 16 -> 8 cost net; 128 x 352 input, 112 bins, k = 7, 8 groups);
@@ -18,21 +18,16 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
-import json
-import sys
-from pathlib import Path
 
 import torch
+from bench_splat import interleaved_ms, nuscenes_rig  # (benchmarks/, the script's folder)
+from common import add_out, emit
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from bench_splat import interleaved_ms, nuscenes_rig  # noqa: E402
-
-from pipelines.core.config import ModelConfig  # noqa: E402
-from pipelines.core.geometry import make_transform  # noqa: E402
-from pipelines.core.transforms import curr2prev_transforms  # noqa: E402
-from pipelines.model.depthnet import DepthEncoder  # noqa: E402
-from pipelines.model.stereo import PrevFrame  # noqa: E402
+from pipelines.core.config import ModelConfig
+from pipelines.core.geometry import make_transform
+from pipelines.core.transforms import curr2prev_transforms
+from pipelines.model.depthnet import DepthEncoder
+from pipelines.model.stereo import PrevFrame
 
 # ResNet-18 at torchvision width (so its checkpoints load); every width after the backbone halved
 SMALL = ModelConfig(backbone_depth=18, neck_level_channels=64, depth_channels=128,
@@ -89,7 +84,7 @@ def main() -> None:
     ap.add_argument("--paper", action="store_true", help="paper config instead of the small CPU one")
     ap.add_argument("--no-train", action="store_true", help="skip the forward + backward timing")
     ap.add_argument("--threads", type=int, help="torch CPU threads (default: torch's)")
-    args = ap.parse_args()
+    args = add_out(ap).parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     base, image_size = (ModelConfig(), (256, 704)) if args.paper else (SMALL, (128, 352))
@@ -107,7 +102,7 @@ def main() -> None:
         for clock, ms in list(times.items()):
             report[mode][f"{clock}_ratio_k_over_mono"] = round(ms[names[1]] / ms[names[0]], 2)
             report[mode][f"{clock}_ratio_all_over_k"] = round(ms[names[2]] / ms[names[1]], 2)
-    print(json.dumps(report, indent=2))
+    emit(report, args.out, precision="float32")
 
 
 if __name__ == "__main__":

@@ -11,42 +11,41 @@ With ``--onnx`` the T = 16 pair is also exported (``sfcli export``'s code, into 
 run by ONNX Runtime on the CPU with the same thread count (``sfcli detect --runtime onnx``), walk the same frames
 in the same rotation: ``onnx_over_torch`` is the ratio of its median per-frame latency to the torch runtime's.
 
-Heads: trained checkpoints (``--heads T0.pt T16.pt``), or with ``--random-heads`` random-initialised
+Heads: trained phase-2 checkpoints (``--fusion T0.pt T16.pt``), or with ``--random-heads`` random-initialised
 ``FusionDetector`` s of the encoder's config for ``--frames`` (the latency does not depend on the weights).
 
-    python benchmarks/bench_detect.py --ingest /tmp/abl/w/ingest.zarr --checkpoint /tmp/abl/w/encoder.pt \\
-        --heads /tmp/abl/w/ablation/fusion-T0-seed0.pt /tmp/abl/w/ablation/fusion-T16-seed0.pt [--device cuda] [--onnx]
+    python benchmarks/bench_detect.py --ingest /tmp/abl/w/ingest.zarr --encoder /tmp/abl/w/encoder.pt \\
+        --fusion /tmp/abl/w/ablation/fusion-T0-seed0.pt /tmp/abl/w/ablation/fusion-T16-seed0.pt [--device cuda] [--onnx]
+        [--out JSON]
 """
 from __future__ import annotations
 
 import argparse
-import platform
 import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
 import torch
+from common import add_out, cpu_name, emit  # (benchmarks/, the script's folder)
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from jsonout import emit  # noqa: E402  (benchmarks/, the script's folder)
-from pipelines.core import stores  # noqa: E402
-from pipelines.core.checkpoint import save_checkpoint  # noqa: E402
-from pipelines.core.config import (  # noqa: E402
+from pipelines.core import stores
+from pipelines.core.checkpoint import save_checkpoint
+from pipelines.core.config import (
     config_from_dict,
     config_to_dict,
     load_config,
-    stored_config,  # noqa: E402
+    stored_config,
 )
-from pipelines.data.reader import IngestReader  # noqa: E402
-from pipelines.inference.export import Sources, export_model  # noqa: E402
-from pipelines.inference.onnx_runtime import build_onnx_detector  # noqa: E402
-from pipelines.inference.streaming import PHASES, StreamingLoop, build_detector, timing_report  # noqa: E402
-from pipelines.model.checkpoints import load_encoder_checkpoint  # noqa: E402
-from pipelines.model.encoder import EncoderModel  # noqa: E402
-from pipelines.model.fusion import FusionDetector  # noqa: E402
-from pipelines.stages.common import pick_device  # noqa: E402
-from pipelines.stages.detect import walked_scenes  # noqa: E402
+from pipelines.data.reader import IngestReader
+from pipelines.inference.export import Sources, export_model
+from pipelines.inference.onnx_runtime import build_onnx_detector
+from pipelines.inference.streaming import PHASES, StreamingLoop, build_detector, timing_report
+from pipelines.model.checkpoints import load_encoder_checkpoint
+from pipelines.model.encoder import EncoderModel
+from pipelines.model.fusion import FusionDetector
+from pipelines.stages.common import pick_device
+from pipelines.stages.detect import walked_scenes
 
 PAPER = {"fps_t0": 17.6, "fps_t16": 15.9, "t16_over_t0": round(17.6 / 15.9, 3)}
 
@@ -70,13 +69,13 @@ def random_encoder(config: Path, out: Path, seed: int = 0) -> Path:
 def detectors(args: argparse.Namespace, device: torch.device, tmp: Path) -> dict[str, StreamingLoop]:
     """``T<frames>`` -> torch detector, from ``--heads`` or ``--random-heads``; with ``--onnx`` also
     ``T<frames> onnx``, the longest-history pair exported into ``tmp`` and run by ONNX Runtime."""
-    heads = [random_head(args.checkpoint, t) for t in args.frames] if args.random_heads else args.heads
-    made = {f"T{d.frames}": d for d in (build_detector(args.checkpoint, h, device) for h in heads)}
+    heads = [random_head(args.encoder, t) for t in args.frames] if args.random_heads else args.fusion
+    made = {f"T{d.frames}": d for d in (build_detector(args.encoder, h, device) for h in heads)}
     if args.onnx:
         longest = max(made.values(), key=lambda d: d.frames)
         (tmp / "onnx").mkdir()
-        cfg = stored_config(load_encoder_checkpoint(args.checkpoint)["config"])
-        export_model(longest, tmp / "onnx", cfg=cfg, sources=Sources(str(args.checkpoint), "-", "-", "-"))
+        cfg = stored_config(load_encoder_checkpoint(args.encoder)["config"])
+        export_model(longest, tmp / "onnx", cfg=cfg, sources=Sources(str(args.encoder), "-", "-", "-"))
         for module in (longest.encoder, longest.lifter.layers, longest.fusion):  # the export ran them on the CPU
             module.to(device)
         made[f"T{longest.frames} onnx"] = build_onnx_detector(tmp / "onnx", threads=torch.get_num_threads())
@@ -142,24 +141,15 @@ def ratios(b: dict, a: dict, name: str) -> dict:
             f"{name}_extra_ms_median": round(b["total_ms"]["median"] - a["total_ms"]["median"], 3)}
 
 
-def cpu_name() -> str:
-    """The CPU model (Linux ``/proc/cpuinfo``), else the platform's name for it."""
-    try:
-        lines = Path("/proc/cpuinfo").read_text().splitlines()
-        return next(ln.split(":", 1)[1].strip() for ln in lines if ln.startswith("model name"))
-    except (OSError, StopIteration):
-        return platform.processor() or platform.machine()
-
-
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--ingest", default="/tmp/abl/w/ingest.zarr")
-    p.add_argument("--checkpoint", type=Path, default=Path("/tmp/abl/w/encoder.pt"))
-    p.add_argument("--heads", type=Path, nargs=2, default=[Path("/tmp/abl/w/ablation/fusion-T0-seed0.pt"),
-                                                           Path("/tmp/abl/w/ablation/fusion-T16-seed0.pt")])
+    p.add_argument("--encoder", type=Path, default=Path("/tmp/abl/w/encoder.pt"), help="the phase-1 checkpoint")
+    p.add_argument("--fusion", type=Path, nargs=2, default=[Path("/tmp/abl/w/ablation/fusion-T0-seed0.pt"),
+                                                            Path("/tmp/abl/w/ablation/fusion-T16-seed0.pt")])
     p.add_argument("--random-heads", action="store_true", help="random-initialised heads for --frames instead")
     p.add_argument("--config", type=Path, default=None, help="a random encoder and random heads of this config "
-                   "(e.g. configs/nuscenes-r50.toml, the paper's sizes) instead of --checkpoint / --heads")
+                   "(e.g. configs/nuscenes-r50.toml, the paper's sizes) instead of --encoder / --fusion")
     p.add_argument("--frames", type=int, nargs=2, default=[0, 16])
     p.add_argument("--split", default=None)
     p.add_argument("--max-frames", type=int, default=40)
@@ -168,14 +158,13 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--onnx", action="store_true", help="also the longest-history pair exported to ONNX and run by "
                    "ONNX Runtime (needs the export extra)")
-    p.add_argument("--out", type=Path, default=None, help="also write the JSON here")
-    args = p.parse_args()
+    args = add_out(p).parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     device = pick_device(args.device)
     with tempfile.TemporaryDirectory(prefix="bench-detect-") as tmp:
         if args.config is not None:  # everything random, at the config's sizes
-            args.checkpoint, args.random_heads = random_encoder(args.config, Path(tmp) / "encoder.pt"), True
+            args.encoder, args.random_heads = random_encoder(args.config, Path(tmp) / "encoder.pt"), True
         dets = detectors(args, device, Path(tmp))
         scenes = rows_to_walk(args.ingest, args.split, args.max_frames)
         times = interleaved(dets, IngestReader(args.ingest), scenes, args.passes)
@@ -183,13 +172,13 @@ def main() -> None:
     result = {"benchmark": "bench_detect", "device": str(device),
               "device_name": torch.cuda.get_device_name(device) if device.type == "cuda" else cpu_name(),
               "threads": torch.get_num_threads(), "torch": torch.__version__,
-              "ingest": args.ingest, "encoder": "random" if args.config else str(args.checkpoint),
+              "ingest": args.ingest, "encoder": "random" if args.config else str(args.encoder),
               "config": str(args.config) if args.config else "of the encoder checkpoint",
-              "heads": "random" if args.random_heads else [str(h) for h in args.heads],
+              "heads": "random" if args.random_heads else [str(h) for h in args.fusion],
               "image_size": list(cfg.data.image_size), "grid": [cfg.grid.ny, cfg.grid.nx],
               "context_channels": cfg.model.context_channels, "frames_per_pass": int(sum(len(r) for r in scenes)),
               "passes": args.passes, **summary(times, dets, device, [len(r) for r in scenes]), "paper": PAPER}
-    emit(result, args.out)
+    emit(result, args.out, precision="float32")
 
 
 if __name__ == "__main__":

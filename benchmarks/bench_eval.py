@@ -4,7 +4,7 @@ Both sides do the whole evaluation after loading: centre distances, filters (cla
 bike racks) for GT and predictions, accumulate for 10 classes x 4 thresholds, calc_ap and calc_tp.
 Prints one JSON object: sizes, seconds for each side, the speed-up and the largest metric difference.
 
-    python benchmarks/bench_eval.py [--samples 1000] [--gt 40] [--preds 100] [--repeats 3]
+    python benchmarks/bench_eval.py [--samples 1000] [--gt 40] [--preds 100] [--repeats 3] [--out JSON]
 """
 from __future__ import annotations
 
@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from common import add_out, emit  # (benchmarks/, the script's folder)
 
 from pipelines.evaluation import metrics as M
 
@@ -45,7 +46,7 @@ def main() -> None:
     parser.add_argument("--preds", type=int, default=100, help="mean predictions per sample (approximate)")
     parser.add_argument("--repeats", type=int, default=3, help="runs of ours (best is reported)")
     parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args()
+    args = add_out(parser).parse_args()
     t = load_test_helpers()
     fp = max(0, args.preds - int(0.8 * args.gt))
     gt, racks, pred, ego = t.random_case(args.seed, args.samples, args.gt, fp, crowd=500)
@@ -61,13 +62,13 @@ def main() -> None:
 
     a, b = ours.serialize(), json.loads(json.dumps(theirs.serialize()))
     a.pop("eval_time"), b.pop("eval_time")
-    print(json.dumps({
+    emit({
         "samples": args.samples, "gt_boxes": len(gt), "pred_boxes": len(pred), "racks": len(racks),
         "ours_s": round(min(ours_s), 4), "ours_runs_s": [round(s, 4) for s in ours_s],
         "devkit_s": round(devkit_s, 3), "speedup": round(devkit_s / min(ours_s), 1),
         "max_abs_metric_diff": max_difference(json.loads(json.dumps(a)), b),
         "mAP": ours.mean_ap, "NDS": ours.nd_score,
-    }, indent=2))
+    }, args.out)
 
 
 if __name__ == "__main__":

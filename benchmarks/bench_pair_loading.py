@@ -1,17 +1,17 @@
 """Phase-1 sample loading: IngestReader (per-sample columns read once per process) vs reading every key from zarr
 for every sample (the reader before, kept here as the reference), interleaved in one run; items must be equal.
 
-    python benchmarks/bench_pair_loading.py --ingest work/demo/ingest.zarr [--samples 20] [--rounds 3]
+    python benchmarks/bench_pair_loading.py --ingest work/demo/ingest.zarr [--samples 20] [--rounds 3] [--out JSON]
 Prints JSON with the seconds per sample of each and their ratio.
 """
 from __future__ import annotations
 
 import argparse
-import json
 import time
 
 import numpy as np
 import torch
+from common import add_out, emit  # (benchmarks/, the script's folder)
 
 from pipelines.core import stores
 from pipelines.core.config import load_config
@@ -57,7 +57,7 @@ def main() -> None:
     p.add_argument("--ingest", required=True)
     p.add_argument("--samples", type=int, default=20)
     p.add_argument("--rounds", type=int, default=3)
-    a = p.parse_args()
+    a = add_out(p).parse_args()
     cfg = load_config(None)
     rows = np.arange(min(a.samples, IngestReader(a.ingest).num_samples))
     sets = {name: PairDataset(cls(a.ingest), rows, cfg.data, STRIDE, train=True, seed=0)
@@ -67,11 +67,10 @@ def main() -> None:
         for name, ds in sets.items():
             times[name].append(seconds_per_sample(ds, len(rows)))
     best = {name: min(t) for name, t in times.items()}
-    print(json.dumps({"samples": len(rows), "rounds": a.rounds, "torch_threads": torch.get_num_threads(),
-                      "s_per_sample": {k: round(v, 4) for k, v in best.items()},
-                      "ratio_columns_once_over_per_key": round(best["columns_once"] / best["per_key"], 3),
-                      "items_equal": same_items(sets["per_key"], sets["columns_once"], min(4, len(rows)))},
-                     indent=2))
+    emit({"samples": len(rows), "rounds": a.rounds, "torch_threads": torch.get_num_threads(),
+          "s_per_sample": {k: round(v, 4) for k, v in best.items()},
+          "ratio_columns_once_over_per_key": round(best["columns_once"] / best["per_key"], 3),
+          "items_equal": same_items(sets["per_key"], sets["columns_once"], min(4, len(rows)))}, a.out)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """Where a phase-1 step goes: forward + backward time of each part of the demo's model, alone, on this CPU.
 
-    python benchmarks/bench_phase1_parts.py [--config C] [--repeats 5] [--json OUT]
+    python benchmarks/bench_phase1_parts.py [--config C] [--repeats 5] [--out JSON]
 
 Parts, at the demo's shapes (batch 2 x 6 cameras, the config's image size and BEV grid): the backbone, the image
 neck + depth net, the stereo neck (current frame, with gradients), the per-frame BEV layers, the BEV encoder and the
@@ -12,12 +12,11 @@ from __future__ import annotations
 
 import argparse
 from collections.abc import Callable
-from pathlib import Path
 
 import torch
-
 from bench_dcn import median_ms  # (benchmarks/, the script's folder)
-from jsonout import emit
+from common import add_out, emit
+
 from pipelines.core.config import load_config
 from pipelines.core.precision import cpu_capability
 from pipelines.model.encoder import EncoderModel
@@ -51,8 +50,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--config", default=None)
     p.add_argument("--repeats", type=int, default=5)
-    p.add_argument("--json", type=Path, default=None)
-    a = p.parse_args()
+    a = add_out(p).parse_args()
     torch.manual_seed(0)
     cfg = load_config(a.config)
     model = EncoderModel(cfg).train()
@@ -60,7 +58,7 @@ def main() -> None:
     parts = {**image_parts(model, images), **bev_parts(model, cfg)}
     emit({"config": a.config or "embedded synthetic", "cpu_capability": cpu_capability(),
           "threads": torch.get_num_threads(),
-          "ms": {k: round(median_ms(fn, a.repeats), 1) for k, fn in parts.items()}}, a.json)
+          "ms": {k: round(median_ms(fn, a.repeats), 1) for k, fn in parts.items()}}, a.out, precision="float32")
 
 
 if __name__ == "__main__":

@@ -1,7 +1,7 @@
 """Scaling out on one machine: one process against two (torchrun ranks, or two ``--shard i/2`` jobs), side by side.
 
-Builds a small ranks under ``--workdir`` with the CLI (synth -> ingest -> a 1-step encoder -> features ->
-costvolume, from ``--config`` with ``--scenes`` x ``--frames``), then times, each in fresh processes:
+Builds a small world under ``--workdir`` with the CLI (synth -> ingest -> a 1-step encoder -> features ->
+costvolume, from ``--config`` with ``--scenes`` x ``--keyframes``), then times, each in fresh processes:
 
 - ``features`` and ``costvolume``: one process, ``torchrun --nproc-per-node 2``, and two ``--shard i/2`` jobs
   started together (wall seconds of the whole command, process start included; every store is checked equal to
@@ -12,7 +12,8 @@ costvolume, from ``--config`` with ``--scenes`` x ``--frames``), then times, eac
 
 A single process uses every core through torch's intra-op threads; each rank gets ``cores / 2`` threads.
 
-    python benchmarks/bench_scale.py [--config configs/synthetic.toml] [--scenes 4] [--frames 8] [--steps 20]
+    python benchmarks/bench_scale.py [--config configs/synthetic.toml] [--scenes 4] [--keyframes 8] [--steps 20]
+        [--out JSON]
 """
 from __future__ import annotations
 
@@ -28,11 +29,12 @@ import time
 from pathlib import Path
 
 import numpy as np
+import torch
+from common import REPO, add_out, emit  # (benchmarks/, the script's folder)
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-from pipelines.core import stores  # noqa: E402
-from pipelines.core.config import config_to_toml, load_config  # noqa: E402
+from pipelines.core import stores
+from pipelines.core.config import config_to_toml, load_config
+from pipelines.core.precision import resolve_precision
 
 CORES = os.cpu_count() or 2
 
@@ -42,7 +44,7 @@ def sfcli(*args: str, ranks: int = 1, threads: int = CORES) -> subprocess.Popen:
     launch = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc-per-node={ranks}"] \
         if ranks > 1 else [sys.executable]
     env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
-    return subprocess.Popen([*launch, "-m", "sfcli", *args, "-q"], env=env, stdout=subprocess.DEVNULL,
+    return subprocess.Popen([*launch, "-m", "sfcli", "-q", *args], env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True)
 
 
@@ -67,18 +69,20 @@ def max_difference(a: str, b: str) -> float:
     ga, gb = stores.open_store(a), stores.open_store(b)
     if ga.attrs["fingerprint"] != gb.attrs["fingerprint"]:
         return float("inf")
-    names = [n for n, _ in ga.arrays()] + ([f"frames/{n}" for n, _ in ga["frames"].arrays()] if "frames" in ga else [])
+    names = [n for n, _ in ga.arrays()]
+    names += [f"frames/{n}" for n, _ in ga["frames"].arrays()] if "frames" in ga else []  # the features' group
     return max(float(np.abs(np.asarray(ga[n][:], np.float64) - np.asarray(gb[n][:], np.float64)).max(initial=0))
                for n in names)
 
 
-def setup(w: Path, config: Path, scenes: int, frames: int, steps: int, batch: int) -> Path:
-    """Write the ranks and the one-process stores; returns the config used."""
+def setup(w: Path, config: Path, scenes: int, keyframes: int, steps: int, batch: int) -> Path:
+    """Write the world and the one-process stores; returns the config used."""
     base = load_config(config)
     cfg = dataclasses.replace(
-        base, synth=dataclasses.replace(base.synth, scenes=scenes, val_scenes=1, frames=frames),
+        base, synth=dataclasses.replace(base.synth, scenes=scenes, val_scenes=1, keyframes=keyframes),
         train_encoder=dataclasses.replace(base.train_encoder, steps=1, batch_size=1, depth_warmup=0),
-        train=dataclasses.replace(base.train, steps=steps, batch_size=batch, log_every=1, checkpoint_every=10**6))
+        train_fusion=dataclasses.replace(base.train_fusion, steps=steps, batch_size=batch, log_every=1,
+                                         checkpoint_every=10**6))
     path = w / "bench.toml"
     path.write_text(config_to_toml(cfg))
     wait(sfcli("synth", str(w / "data"), "--config", str(path)))
@@ -89,7 +93,7 @@ def setup(w: Path, config: Path, scenes: int, frames: int, steps: int, batch: in
 
 
 def stage_args(stage: str, w: Path, out: str) -> list[str]:
-    common = ["--ingest", str(w / "ingest.zarr"), "--checkpoint", str(w / "encoder.pt"), "--out", out,
+    common = ["--ingest", str(w / "ingest.zarr"), "--encoder", str(w / "encoder.pt"), "--out", out,
               "--device", "cpu"]
     return ["features", *common] if stage == "features" else \
         ["costvolume", "--frames", "4", "--features", str(w / "features-1.zarr"), *common]
@@ -121,17 +125,22 @@ def samples_per_s(log: Path, global_batch: int) -> float:
     return global_batch * (records[-1]["step"] - records[0]["step"]) / (t[1] - t[0])
 
 
+def precision_of(config: Path) -> str:
+    """The precision phase 2 trains at here (the config's, ``auto`` resolved for the CPU)."""
+    return resolve_precision(load_config(config).train_fusion.precision, torch.device("cpu"))
+
+
 def bench_train(w: Path, config: Path, batch: int) -> dict:
     """Phase 2: one process of batch 2b against 2 ranks of batch b."""
     base = load_config(config)
     half = w / "half.toml"
-    half.write_text(config_to_toml(dataclasses.replace(base, train=dataclasses.replace(base.train,
+    half.write_text(config_to_toml(dataclasses.replace(base, train_fusion=dataclasses.replace(base.train_fusion,
                                                                                       batch_size=batch // 2))))
     common = ["train", "--costvolume", str(w / "costvolume-1.zarr"), "--ingest", str(w / "ingest.zarr"),
               "--device", "cpu"]
-    wait(sfcli(*common, "--out", str(w / "head-1.pt"), "--config", str(config)))
-    wait(sfcli(*common, "--out", str(w / "head-2.pt"), "--config", str(half), ranks=2, threads=max(1, CORES // 2)))
-    one, two = (samples_per_s(w / f"head-{k}.log.jsonl", batch) for k in ("1", "2"))
+    wait(sfcli(*common, "--out", str(w / "fusion-1.pt"), "--config", str(config)))
+    wait(sfcli(*common, "--out", str(w / "fusion-2.pt"), "--config", str(half), ranks=2, threads=max(1, CORES // 2)))
+    one, two = (samples_per_s(w / f"fusion-{k}.log.jsonl", batch) for k in ("1", "2"))
     return {"one_process_batch": batch, "ranks_2_batch_each": batch // 2, "one_process_samples_per_s": round(one, 3),
             "ranks_2_samples_per_s": round(two, 3), "speedup": round(two / one, 3)}
 
@@ -140,19 +149,19 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", type=Path, default=REPO / "configs" / "synthetic.toml")
     ap.add_argument("--scenes", type=int, default=4)
-    ap.add_argument("--frames", type=int, default=8)
+    ap.add_argument("--keyframes", type=int, default=8, help="keyframes per scene")
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--batch", type=int, default=4, help="phase-2 batch of the single process (ranks get half)")
     ap.add_argument("--workdir", type=Path, default=None)
-    a = ap.parse_args()
+    a = add_out(ap).parse_args()
     w = a.workdir or Path(tempfile.mkdtemp(prefix="bench-scale-"))
     w.mkdir(parents=True, exist_ok=True)
     try:
-        config = setup(w, a.config, a.scenes, a.frames, a.steps, a.batch)
-        result = {"cores": CORES, "scenes": a.scenes, "frames_per_scene": a.frames,
+        config = setup(w, a.config, a.scenes, a.keyframes, a.steps, a.batch)
+        result = {"cores": CORES, "scenes": a.scenes, "frames_per_scene": a.keyframes,
                   "features": bench_stage("features", w), "costvolume": bench_stage("costvolume", w),
                   "train_phase2": bench_train(w, config, a.batch)}
-        print(json.dumps(result, indent=2))
+        emit(result, a.out, precision=precision_of(config))
     finally:
         if a.workdir is None:
             shutil.rmtree(w, ignore_errors=True)

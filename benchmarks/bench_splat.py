@@ -12,7 +12,7 @@ Peak memory: CUDA ``max_memory_allocated`` above the inputs; on CPU (Linux) the 
 high-water mark over one step in a fresh subprocess per variant, reset after building the inputs
 (``malloc_trim`` + ``/proc/self/clear_refs``).
 
-    python benchmarks/bench_splat.py [--device cuda] [--repeats 10] [--threads 2] [--json OUT]
+    python benchmarks/bench_splat.py [--device cuda] [--repeats 10] [--threads 2] [--out JSON]
 """
 from __future__ import annotations
 
@@ -25,18 +25,16 @@ import statistics
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import torch
+from common import add_out, emit  # (benchmarks/, the script's folder)
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from jsonout import emit  # noqa: E402  (benchmarks/, the script's folder)
-
-from pipelines.core.geometry import BevGrid  # noqa: E402
-from pipelines.core.vocabulary import CAMERA_LAYOUT  # noqa: E402
-from pipelines.data.rig import rig_inputs  # noqa: E402
-from pipelines.model.splat import (  # noqa: E402
+from pipelines.core.geometry import BevGrid
+from pipelines.core.vocabulary import CAMERA_LAYOUT
+from pipelines.data.rig import rig_inputs
+from pipelines.model.splat import (
     SplatPlan,
     SplatPlanCache,
     depth_bin_centres,
@@ -186,9 +184,8 @@ def main() -> None:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--threads", type=int, help="torch CPU threads (default: torch's)")
-    ap.add_argument("--json", type=Path, default=None, help="also write the JSON here")
     ap.add_argument("--child", help=argparse.SUPPRESS)
-    args = ap.parse_args()
+    args = add_out(ap).parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.child:
@@ -210,7 +207,7 @@ def main() -> None:
               "memory_ratio_vs_naive": report["memory_ratio_stage_cached"],
               "in_stage_per_frame_speedup_vs_naive": report["speedup_stage_per_frame"]["wall"],
               "memory_ratio_per_frame_vs_naive": report["memory_ratio_stage_per_frame"], **report}
-    emit(report, args.json)
+    emit(report, args.out, precision="float32")
 
 
 if __name__ == "__main__":

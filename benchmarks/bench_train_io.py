@@ -1,26 +1,26 @@
 """Phase-2 training step time reading volumes from the store vs from tensors already in memory (same run).
 
     python benchmarks/bench_train_io.py --costvolume work/demo/costvolume-16.zarr --ingest work/demo/ingest.zarr \
-        [--steps 20] [--workers 1]
+        [--steps 20] [--workers 1] [--out JSON]
 Prints JSON with both step times and their ratio (aim: store / memory <= 1.15, i.e. loading overlaps compute).
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
+from common import add_out, emit  # (benchmarks/, the script's folder)
 
 from pipelines.core import stores
 from pipelines.core.config import load_config
 from pipelines.core.contract import StageRun
 from pipelines.core.trainer import fit
-from pipelines.data.volumes import VolumeDataset, collate_volumes
+from pipelines.data.history_store import VolumeDataset, collate_volumes
 from pipelines.model.fusion import FusionDetector, phase2_loss
 from pipelines.stages.train import _with_model_of, train_plan
 
@@ -41,7 +41,7 @@ class InMemory(torch.utils.data.Dataset):
 def timed_fit(dataset, cfg, frames: int, steps: int, workers: int) -> float:
     torch.manual_seed(0)
     model = FusionDetector(cfg, frames)
-    plan = dataclasses.replace(train_plan(cfg.train), steps=steps, checkpoint_every=10 ** 9, log_every=10 ** 9)
+    plan = dataclasses.replace(train_plan(cfg.train_fusion), steps=steps, checkpoint_every=10 ** 9, log_every=10 ** 9)
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         fit(model, dataset, collate_volumes, phase2_loss, plan,
@@ -56,19 +56,19 @@ def main() -> None:
     p.add_argument("--ingest", required=True)
     p.add_argument("--steps", type=int, default=20)
     p.add_argument("--workers", type=int, default=1)
-    a = p.parse_args()
+    a = add_out(p).parse_args()
     cv = stores.open_store(a.costvolume)
     cfg = _with_model_of(load_config(None), cv)
     frames, n = int(cv.attrs["frames"]), int(cv.attrs["num_samples"])
-    rows = np.arange(min(n, a.steps * cfg.train.batch_size))
+    rows = np.arange(min(n, a.steps * cfg.train_fusion.batch_size))
     store_ds = VolumeDataset(a.costvolume, a.ingest, rows, cfg, train=False)
     memory_ds = InMemory(store_ds)
     timed_fit(memory_ds, cfg, frames, 2, 0)  # warm-up
     mem = timed_fit(memory_ds, cfg, frames, a.steps, 0)
     store = timed_fit(store_ds, cfg, frames, a.steps, a.workers)
-    print(json.dumps({"frames": frames, "batch_size": cfg.train.batch_size, "steps": a.steps, "workers": a.workers,
-                      "step_s_memory": round(mem, 4), "step_s_store": round(store, 4),
-                      "ratio_store_over_memory": round(store / mem, 3)}, indent=2))
+    emit({"frames": frames, "batch_size": cfg.train_fusion.batch_size, "steps": a.steps, "workers": a.workers,
+          "step_s_memory": round(mem, 4), "step_s_store": round(store, 4),
+          "ratio_store_over_memory": round(store / mem, 3)}, a.out, precision=train_plan(cfg.train_fusion).precision)
 
 
 if __name__ == "__main__":

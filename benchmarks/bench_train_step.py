@@ -1,7 +1,7 @@
 """One training step of each phase at the embedded (synthetic) config, measured side by side in one run.
 
     python benchmarks/bench_train_step.py [--steps 2] [--batch 2] [--config configs/synthetic.toml]
-                                          [--baseline-rev a16a2c9] [--json OUT]
+                                          [--baseline-rev a16a2c9] [--out JSON]
 
 1. ``phase1_baseline_s`` vs ``phase1_step_s``: the phase-1 step of the code at ``--baseline-rev`` (the pair path
    before the reference's stereo cost net and the fused optimiser, from this repository's history: ``git archive``
@@ -33,8 +33,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from common import REPO, add_out, emit  # (benchmarks/, the script's folder)
 
-from jsonout import emit  # (benchmarks/, the script's folder)
 from pipelines.core.config import load_config
 from pipelines.core.contract import StageRun
 from pipelines.core.precision import (
@@ -55,12 +55,11 @@ from pipelines.stages.train import train_plan
 VARIANTS = ("float32", "float32+channels_last", "bfloat16", "bfloat16+channels_last")
 FRAMES = 16
 BASELINE_REV = "a16a2c9"  # the last commit before the phase-1 step was made cheaper
-REPO = Path(__file__).resolve().parents[1]
 
 
 def world(root: Path, cfg) -> str:
     """A one-scene synthetic world, ingested; returns the ingest store's path."""
-    small = dataclasses.replace(cfg, synth=dataclasses.replace(cfg.synth, scenes=1, val_scenes=0, frames=4))
+    small = dataclasses.replace(cfg, synth=dataclasses.replace(cfg.synth, scenes=1, val_scenes=0, keyframes=4))
     synth(root / "data", small, preview=False, overwrite=False, resume=False, run=StageRun("synth", quiet=True))
     ingest(root / "data", version=None, split=None, out=str(root / "ingest.zarr"), cfg=small, overwrite=False,
            resume=False, run=StageRun("ingest", quiet=True))
@@ -196,10 +195,9 @@ def main() -> None:
     p.add_argument("--batch", type=int, default=2)
     p.add_argument("--config", default=None)
     p.add_argument("--baseline-rev", default=BASELINE_REV, help="the commit whose phase-1 step is the baseline")
-    p.add_argument("--json", type=Path, default=None, help="also write the JSON here")
     p.add_argument("--paired-steps", type=int, default=12, help="alternated steps of the baseline and this checkout")
     p.add_argument("--no-variants", action="store_true", help="only the baseline-vs-checkout pair (no precision table)")
-    a = p.parse_args()
+    a = add_out(p).parse_args()
     cfg = load_config(a.config)
     torch.manual_seed(0)
     with tempfile.TemporaryDirectory() as tmp:
@@ -213,9 +211,9 @@ def main() -> None:
         if not a.no_variants:
             out["phase1"] = measure({v: variant_model(enc, v) for v in VARIANTS}, pairs, phase1_loss,
                                     cfg.train_encoder, a.steps)
-            out["phase2"] = measure({v: variant_model(fus, v) for v in VARIANTS}, volumes, phase2_loss, cfg.train,
-                                    a.steps)
-    emit(out, a.json)
+            out["phase2"] = measure({v: variant_model(fus, v) for v in VARIANTS}, volumes, phase2_loss,
+                                    cfg.train_fusion, a.steps)
+    emit(out, a.out, precision=f"{out['auto_picks']} (the paired steps; each variant names its own)")
 
 
 if __name__ == "__main__":

@@ -88,7 +88,7 @@ def small_config(base: Config) -> Config:
     cfg = small_sizes(base)
     return dataclasses.replace(
         cfg, train_encoder=dataclasses.replace(cfg.train_encoder, steps=4, batch_size=1, checkpoint_every=2),
-        train=dataclasses.replace(cfg.train, steps=2, batch_size=1))
+        train_fusion=dataclasses.replace(cfg.train_fusion, steps=2, batch_size=1))
 
 
 @dataclasses.dataclass(frozen=True)

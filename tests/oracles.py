@@ -18,7 +18,8 @@ def closed_form_potential(u: np.ndarray, depth: np.ndarray, *, focal: float, cx:
 
     ``f t̄ t cos(a) |sin(a - (theta + b))| / (d cos(a - theta) + t_z t cos(a))^2`` with ``tan a = (u - c_x) / f``,
     ``t̄ = |(t_x, t_z)|`` and ``tan b = t_x / t_z``: B is A rotated by ``theta`` about y and translated by
-    ``(t_x, 0, t_z)`` per frame (the paper's ``Rt_{A->B}``). The oracle of :mod:`pipelines.analysis.localization`'s numeric potential.
+    ``(t_x, 0, t_z)`` per frame (the paper's ``Rt_{A->B}``). The oracle of :mod:`pipelines.analysis.localization`'s
+    numeric potential.
     """
     alpha = np.arctan2(np.asarray(u, dtype=np.float64) - cx, focal)
     tbar, beta = np.hypot(tx, tz), np.arctan2(tx, tz)

@@ -2,9 +2,12 @@
 import json
 
 import numpy as np
+import pytest
+from typer.testing import CliRunner
 
 from conftest import one_line_error, sfcli
 from pipelines.core import stores
+from sfcli.cli import REMOVED_FLAGS, Device, Layout, Recipe, Runtime, Stage, app, hoisted
 
 
 def test_unknown_flag_is_a_usage_error():
@@ -79,3 +82,66 @@ def test_inspect_checkpoint(tmp_path):
     info = json.loads(sfcli("inspect", str(tmp_path / "e.pt"), "--json").stdout)
     assert info["stage"] == "encoder" and info["parameters"] == 6 and info["meta"] == {"step": 7}
     assert info["upstream"]["ingest"]["fingerprint"] == "i" and info["complete"] is True
+
+
+# ----------------------------------------------------------------------------- one meaning per flag, help kept whole
+def _words(text: str) -> str:
+    """``text`` with every run of whitespace one space (the help wraps lines)."""
+    return " ".join(text.split())
+
+
+def _commands() -> dict:
+    from typer.main import get_command
+
+    from sfcli.cli import app
+
+    return get_command(app).commands
+
+
+@pytest.mark.parametrize("name", sorted(_commands()))
+def test_every_commands_help_keeps_its_text(name):
+    command = _commands()[name]
+    shown = _words(CliRunner().invoke(app, [name, "--help"], terminal_width=100).output)
+    for param in command.params:
+        if getattr(param, "help", None):
+            assert _words(param.help) in shown, (name, param.name)
+
+
+@pytest.mark.parametrize("name, flag, choices", [("train", "--stage", Stage), ("costvolume", "--layout", Layout),
+                                                 ("detect", "--runtime", Runtime), ("demo", "--recipe", Recipe),
+                                                 ("features", "--device", Device)])
+def test_fixed_choices_are_listed_in_the_help(name, flag, choices):
+    shown = _words(CliRunner().invoke(app, [name, "--help"], terminal_width=100).output)
+    assert f"{flag} <{'|'.join(c.value for c in choices)}>" in shown
+
+
+def test_a_help_with_brackets_is_printed_whole():
+    """What rich markup would eat: ``[synth]`` and ``[default: ...]`` inside a help text."""
+    shown = _words(CliRunner().invoke(app, ["detect", "--help"], terminal_width=100).output)
+    assert "(torch runtime default: work/encoder.pt; with --runtime onnx: checked against the export)" in shown
+
+
+@pytest.mark.parametrize("command, old, new", sorted((c, o, n) for (c, o), n in REMOVED_FLAGS.items()))
+def test_a_removed_spelling_is_refused_in_one_line_naming_the_new_one(command, old, new):
+    one_line_error(CliRunner().invoke(app, [command, old, "x"]), f"{command} {old} was renamed", f"use {new}")
+
+
+def test_the_old_stage_name_is_refused_naming_the_new_one():
+    for args in (["--stage", "head"], ["--stage=head"]):
+        one_line_error(CliRunner().invoke(app, ["train", *args]), "--stage head was renamed", "--stage fusion")
+
+
+def test_version_prints_the_packages():
+    from pipelines import __version__
+
+    result = CliRunner().invoke(app, ["--version"])
+    assert result.exit_code == 0 and result.output.strip() == f"sfcli {__version__}"
+
+
+def test_quiet_and_debug_are_sfclis_own_wherever_they_stand(tmp_path):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text("[synth]\nscenes = 'x'\n")
+    for args in (["--debug", "synth", str(tmp_path / "o"), "-c", str(cfg)], ["synth", str(tmp_path / "o"), "-c",
+                                                                              str(cfg), "--debug"]):
+        assert "Traceback" in sfcli(*args).stderr
+    assert hoisted(["synth", "out", "-q", "--seed", "3"]) == ["-q", "synth", "out", "--seed", "3"]

@@ -7,7 +7,7 @@ import json
 
 import pytest
 
-from conftest import TINY_TOML, small_sizes
+from conftest import TINY_TOML, sfcli, small_sizes
 from pipelines.core.config import load_config
 from pipelines.core.contract import StageRun
 from pipelines.stages.costvolume import costvolume
@@ -30,7 +30,7 @@ def pipeline(tmp_path_factory) -> dict:
         data=dataclasses.replace(base.data, flip=False, rotate_deg=0.0, resize_jitter=(0.0, 0.0),
                                        bev_flip=False, bev_rotate_deg=0.0, bev_scale=(1.0, 1.0)),
         train_encoder=dataclasses.replace(base.train_encoder, steps=40, lr=3e-3, checkpoint_every=1000),
-        train=dataclasses.replace(base.train, steps=160, batch_size=2, lr=4e-3, checkpoint_every=1000))
+        train_fusion=dataclasses.replace(base.train_fusion, steps=160, batch_size=2, lr=4e-3, checkpoint_every=1000))
     w = tmp_path_factory.mktemp("e2e")
     q = dict(quiet=True)
     synth(w / "data", cfg, preview=False, overwrite=False, resume=False, run=StageRun("synth", **q))
@@ -62,7 +62,7 @@ def test_head_overfits_two_short_scenes(pipeline):
 def test_eval_writes_the_submission_and_pictures(pipeline):
     out = pipeline["dir"] / "eval"
     sub = json.loads((out / "results_nusc.json").read_text())
-    assert sub["meta"]["use_camera"] is True and len(sub["results"]) == 2 * pipeline["cfg"].synth.frames
+    assert sub["meta"]["use_camera"] is True and len(sub["results"]) == 2 * pipeline["cfg"].synth.keyframes
     assert any(p.suffix == ".png" for p in (out / "plots").iterdir())
     assert any(p.suffix == ".png" for p in (out / "renders").iterdir())
 
@@ -82,3 +82,18 @@ def test_eval_refuses_to_replace_and_scores_its_own_submission_the_same(pipeline
     again = json.loads((w / "again" / "metrics_summary.json").read_text())
     assert again["mean_ap"] == pytest.approx(first["mean_ap"], abs=1e-9)
     assert again["nd_score"] == pytest.approx(first["nd_score"], abs=1e-9)
+
+
+@pytest.mark.slow
+def test_the_stages_chain_by_their_defaults_in_an_empty_folder(tmp_path):
+    """Each command with no flag but the config finds the previous stage's default output under work/."""
+    tiny = ["-c", str(TINY_TOML)]
+    steps = [["synth", "work/data", *tiny, "--scenes", "2"], ["ingest", "work/data", *tiny],
+             ["train", "--stage", "encoder", *tiny], ["features"], ["costvolume"], ["train", *tiny], ["eval"]]
+    for args in steps:
+        proc = sfcli("-q", *args, cwd=tmp_path)
+        assert proc.returncode == 0, (args, proc.stderr[-2000:])
+    work = tmp_path / "work"
+    assert {p.name for p in work.iterdir()} >= {"data", "ingest.zarr", "encoder.pt", "features.zarr",
+                                                "costvolume-16.zarr", "fusion.pt", "eval"}
+    assert json.loads((work / "eval" / "metrics_summary.json").read_text())["mean_ap"] >= 0.0

@@ -1,8 +1,9 @@
 """The package layering of docs/DESIGN.md section 10.1, read from the imports themselves (``ast``, nothing run).
 
 A package imports only from packages of lower layers (never a peer of its own layer), modules never import each
-other in a cycle, and no stage imports another stage except ``stages/common.py`` (and ``stages/demo.py``, which
-runs them all). The order is stated once, here; DESIGN shows the same.
+other in a cycle, and no stage imports another stage except ``stages/common.py`` (and the ``stages/demo/``
+package, which runs them all). A stage that is a package (``stages/demo/``: the runner and its budget planner) is
+one stage: its modules import each other freely. The order is stated once, here; DESIGN shows the same.
 """
 from __future__ import annotations
 
@@ -15,13 +16,14 @@ import pytest
 from conftest import REPO
 
 # Lowest first: a package may import from the layers before its own, nothing else.
-LAYERS = (("core",), ("data", "model"), ("evaluation", "analysis", "synth"), ("inference",), ("stages",), ("sfcli",))
+LAYERS = (("core",), ("data", "model"), ("evaluation", "synth"), ("analysis",), ("inference",), ("stages",),
+          ("sfcli",))
 SHARED_STAGE_MODULES = ("pipelines.stages.common",)      # every stage may import it
-STAGE_RUNNERS = ("pipelines.stages.demo",)               # imports the stages it runs
+STAGE_RUNNERS = ("pipelines.stages.demo",)               # imports the stages it runs (a package: all its modules)
 
 
 def module_name(path: Path) -> str:
-    """``pipelines/stages/demo.py`` -> ``pipelines.stages.demo``; a package's ``__init__`` -> the package."""
+    """``pipelines/stages/train.py`` -> ``pipelines.stages.train``; a package's ``__init__`` -> the package."""
     parts = list(path.relative_to(REPO).with_suffix("").parts)
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
@@ -139,10 +141,20 @@ def test_no_import_cycle_between_modules(graph):
     assert cycles(graph) == []
 
 
-def test_no_stage_imports_another_stage(graph):
+def stage_of(module: str) -> str:
+    """The stage a module of ``pipelines.stages`` belongs to: ``pipelines.stages.demo.budget`` -> ``...demo``."""
+    return ".".join(module.split(".")[:3])
+
+
+def cross_stage_edges(graph: dict[str, set[str]]) -> list[str]:
+    """Every import of one stage by another (the shared modules and the runners' imports allowed), as text."""
     stages = {m for m in graph if m.startswith("pipelines.stages.") and m not in SHARED_STAGE_MODULES}
-    bad = sorted(f"{a} -> {b}" for a in stages - set(STAGE_RUNNERS) for b in graph[a] & stages)
-    assert bad == []
+    return sorted(f"{a} -> {b}" for a in stages if stage_of(a) not in STAGE_RUNNERS
+                  for b in graph[a] & stages if stage_of(b) != stage_of(a))
+
+
+def test_no_stage_imports_another_stage(graph):
+    assert cross_stage_edges(graph) == []
 
 
 def test_the_checks_catch_what_they_forbid():
@@ -153,6 +165,11 @@ def test_the_checks_catch_what_they_forbid():
     assert [e.split(" (")[0] for e in upward_edges(fake)] == ["pipelines.core.trainer -> pipelines.evaluation.x",
                                                               "pipelines.data.pairs -> pipelines.model.stereo"]
     assert cycles(fake) == [["pipelines.model.a", "pipelines.model.b"]]
+    stages = {"pipelines.stages.train": {"pipelines.stages.common", "pipelines.stages.features"},
+              "pipelines.stages.features": set(), "pipelines.stages.common": set(),
+              "pipelines.stages.demo": {"pipelines.stages.demo.budget", "pipelines.stages.train"},
+              "pipelines.stages.demo.budget": {"pipelines.stages.train"}}
+    assert cross_stage_edges(stages) == ["pipelines.stages.train -> pipelines.stages.features"]  # the runner's allowed
 
 
 def test_design_states_the_same_order():

@@ -2,6 +2,8 @@
 import re
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -21,3 +23,27 @@ def test_readme_has_a_demo_command_that_installs_and_runs_sfcli_demo():
     assert len(blocks) == 2
     demo = [b for b in blocks if b.endswith("sfcli demo")]
     assert len(demo) == 1 and "torch==2.13.0" in demo[0]
+
+
+DOCS = [ROOT / "README.md", ROOT / "CONTRIBUTING.md", *sorted((ROOT / "docs").rglob("*.md"))]
+DIARY = re.compile(r"\bissue \d+|\bthis session\b|\bfinal code\b|\b(?=[0-9a-f]*[a-f])(?=[0-9a-f]*\d)[0-9a-f]{7,40}\b",
+                   flags=re.I)
+
+
+def test_the_readme_is_one_screenful_that_starts_with_what_it_does():
+    lines = (ROOT / "README.md").read_text().splitlines()
+    assert len(lines) <= 200
+    first = "\n".join(lines[:40])
+    assert "SOLOFusion" in first and first.count("python3 -m venv") == 2
+
+
+@pytest.mark.parametrize("path", DOCS, ids=lambda p: str(p.relative_to(ROOT)))
+def test_the_docs_read_as_todays_not_as_a_diary(path):
+    assert [m.group(0) for m in DIARY.finditer(path.read_text())] == []
+
+
+@pytest.mark.parametrize("path", [*DOCS, ROOT / "benchmarks" / "README.md"], ids=lambda p: str(p.relative_to(ROOT)))
+def test_every_relative_link_points_at_a_file(path):
+    links = re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", path.read_text())
+    missing = [link for link in links if "://" not in link and not (path.parent / link).exists()]
+    assert missing == []

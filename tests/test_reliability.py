@@ -25,7 +25,7 @@ from pipelines.core.checkpoint import load_checkpoint, save_checkpoint
 from pipelines.core.config import config_to_toml
 from pipelines.core.contract import StageRun
 from pipelines.core.geometry import BevGrid
-from pipelines.data.volumes import HistoryReader
+from pipelines.data.history_store import HistoryReader
 from pipelines.stages.costvolume import costvolume
 from pipelines.stages.ingest import ingest
 from pipelines.stages.synth import synth
@@ -101,9 +101,9 @@ def kill_refuse_resume(args: list[str], out: str, downstream: list[str], downstr
 
 def test_features_sigkill_then_resume_equals_uninterrupted(w):
     out, cv = str(w["root"] / "features-killed.zarr"), w["root"] / "cv-from-killed.zarr"
-    args = ["features", "--ingest", w["ingest"], "--checkpoint", str(w["encoder"]), "--out", out, "--device", "cpu",
+    args = ["features", "--ingest", w["ingest"], "--encoder", str(w["encoder"]), "--out", out, "--device", "cpu",
             "-q"]
-    downstream = ["costvolume", "--frames", "2", "--features", out, "--ingest", w["ingest"], "--checkpoint",
+    downstream = ["costvolume", "--frames", "2", "--features", out, "--ingest", w["ingest"], "--encoder",
                   str(w["encoder"]), "--out", str(cv), "--device", "cpu"]
     done = kill_refuse_resume(args, out, downstream, cv, "sfcli features")
     assert 2 <= done.sum() < len(done)  # the kill came part-way
@@ -111,18 +111,18 @@ def test_features_sigkill_then_resume_equals_uninterrupted(w):
     assert_same_stores(w["features"], out)
 
 
-def test_a_moved_dataset_is_read_with_dataroot(w, tmp_path):
-    """An ingest store whose dataset moved: features name --dataroot, and with it give the same arrays."""
+def test_a_moved_dataset_is_read_with_images_root(w, tmp_path):
+    """An ingest store whose dataset moved: features name --images-root, and with it give the same arrays."""
     shutil.copytree(w["data"], tmp_path / "before")
     ingest_url = str(tmp_path / "ingest.zarr")
     ingest(tmp_path / "before", version=None, split=None, out=ingest_url, cfg=w["cfg"], overwrite=False, resume=False,
            run=StageRun("ingest", **Q))
     (tmp_path / "before").rename(tmp_path / "after")
-    args = ["features", "--ingest", ingest_url, "--checkpoint", str(w["encoder"]), "--device", "cpu", "-q", "--out"]
-    one_line_error(sfcli(*args, str(tmp_path / "f.zarr")), "missing or unreadable image", "--dataroot",
+    args = ["features", "--ingest", ingest_url, "--encoder", str(w["encoder"]), "--device", "cpu", "-q", "--out"]
+    one_line_error(sfcli(*args, str(tmp_path / "f.zarr")), "missing or unreadable image", "--images-root",
                    str(tmp_path / "before"))
     assert stores.state(str(tmp_path / "f.zarr")) is not True
-    proc = sfcli(*args, str(tmp_path / "g.zarr"), "--dataroot", str(tmp_path / "after"))
+    proc = sfcli(*args, str(tmp_path / "g.zarr"), "--images-root", str(tmp_path / "after"))
     assert proc.returncode == 0, proc.stderr
     got, want = stores.open_store(str(tmp_path / "g.zarr")), stores.open_store(w["features"])
     for name in ("frames/context", "frames/depth", "frames/ida"):
@@ -131,7 +131,7 @@ def test_a_moved_dataset_is_read_with_dataroot(w, tmp_path):
 
 def test_costvolume_sigkill_then_resume_equals_uninterrupted(w):
     out, head = str(w["root"] / "cv-killed.zarr"), w["root"] / "h.pt"
-    args = ["costvolume", "--frames", "2", "--features", w["features"], "--ingest", w["ingest"], "--checkpoint",
+    args = ["costvolume", "--frames", "2", "--features", w["features"], "--ingest", w["ingest"], "--encoder",
             str(w["encoder"]), "--out", out, "--device", "cpu", "-q"]
     downstream = ["train", "--costvolume", out, "--ingest", w["ingest"], "--out", str(head), "-c", str(w["config"]),
                   "--device", "cpu"]
@@ -163,7 +163,7 @@ def test_train_encoder_sigkill_then_resume_equals_uninterrupted(w):
 # ----------------------------------------------------------------------------- 2. provenance, each edge
 def test_features_refuses_a_head_checkpoint(w):
     out = w["root"] / "f-head.zarr"
-    one_line_error(sfcli("features", "--ingest", w["ingest"], "--checkpoint", str(w["fusion"]), "--out", str(out),
+    one_line_error(sfcli("features", "--ingest", w["ingest"], "--encoder", str(w["fusion"]), "--out", str(out),
                          "--device", "cpu"), "expected 'encoder'", "sfcli train --stage encoder")
     assert not out.exists()
 
@@ -174,7 +174,7 @@ def test_costvolume_refuses_features_of_another_encoder(w):
     save_checkpoint(w["root"] / "other-encoder.pt", other)
     out = w["root"] / "cv-other.zarr"
     one_line_error(sfcli("costvolume", "--frames", "2", "--features", w["features"], "--ingest", w["ingest"],
-                         "--checkpoint", str(w["root"] / "other-encoder.pt"), "--out", str(out), "--device", "cpu"),
+                         "--encoder", str(w["root"] / "other-encoder.pt"), "--out", str(out), "--device", "cpu"),
                    "encoder fingerprint", "sfcli features")
     assert not out.exists()
 
@@ -182,7 +182,7 @@ def test_costvolume_refuses_features_of_another_encoder(w):
 def test_costvolume_refuses_features_of_another_ingest(w):
     out = w["root"] / "cv-i2.zarr"
     one_line_error(sfcli("costvolume", "--frames", "2", "--features", w["features"], "--ingest", w["ingest2"],
-                         "--checkpoint", str(w["encoder"]), "--out", str(out), "--device", "cpu"),
+                         "--encoder", str(w["encoder"]), "--out", str(out), "--device", "cpu"),
                    "ingest fingerprint", "sfcli features")
     assert not out.exists()
 
@@ -196,7 +196,7 @@ def test_train_refuses_a_costvolume_of_another_ingest(w):
 
 def test_eval_refuses_a_costvolume_with_other_frames(w):
     out = w["root"] / "eval-t1"
-    one_line_error(sfcli("eval", "--costvolume", w["cv1"], "--ingest", w["ingest"], "--checkpoint", str(w["fusion"]),
+    one_line_error(sfcli("eval", "--costvolume", w["cv1"], "--ingest", w["ingest"], "--fusion", str(w["fusion"]),
                          "--out", str(out), "--split", "synth_val", "--device", "cpu"),
                    "2 history frames", "sfcli costvolume --frames 2")
     assert not (out / "metrics_summary.json").exists()
@@ -209,13 +209,13 @@ def test_eval_every_logs_held_out_scores_and_draws_them(w, tmp_path):
     assert sfcli("train", "--stage", "encoder", "--out", str(enc), *base, "--set", "train_encoder.steps=2",
                  "--set", "train_encoder.checkpoint_every=100").returncode == 0
     assert sfcli("train", "--costvolume", w["cv"], "--out", str(head), *base).returncode == 0
-    for ckpt, steps in ((enc, 2), (head, w["cfg"].train.steps)):
+    for ckpt, steps in ((enc, 2), (head, w["cfg"].train_fusion.steps)):
         log = [json.loads(x) for x in ckpt.with_name(ckpt.stem + ".log.jsonl").read_text().splitlines()]
         evals = [r for r in log if "eval" in r]
         assert [r["step"] for r in evals] == list(range(1, steps + 1))
         assert {"mean_ap", "nd_score", "trans_err", "vel_err"} <= set(evals[-1]["eval"])
         assert cv2.imread(str(ckpt.with_name(ckpt.stem + ".loss.png"))).shape[1] == 1120  # losses + held-out panels
-    proc = sfcli("eval", "--costvolume", w["cv"], "--ingest", w["ingest"], "--checkpoint", str(head), "--out",
+    proc = sfcli("eval", "--costvolume", w["cv"], "--ingest", w["ingest"], "--fusion", str(head), "--out",
                  str(tmp_path / "eval"), "--device", "cpu", "-q")
     assert proc.returncode == 0, proc.stderr
     summary = json.loads((tmp_path / "eval" / "metrics_summary.json").read_text())
@@ -227,10 +227,11 @@ def test_bad_flags_are_usage_errors(w):
     for args in (["costvolume", "--frames", "abc"], ["features", "--no-such-flag"], ["eval", "--device"]):
         proc = sfcli(*args)
         assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
-    one_line_error(sfcli("train", "--stage", "decoder"), "--stage decoder")
+    one_line_error(sfcli("train", "--stage", "decoder"), "--stage", "'decoder' is not one of 'encoder', 'fusion'")
 
 
-@pytest.mark.parametrize("text, needle", [("[train]\nstepz = 3\n", "stepz"), ("[train]\nsteps = 'many'\n", "steps"),
+@pytest.mark.parametrize("text, needle", [("[train_fusion]\nstepz = 3\n", "stepz"),
+                                         ("[train_fusion]\nsteps = 'many'\n", "steps"),
                                           ("[train\n", "bad.toml")])
 def test_bad_train_config_is_one_line_and_writes_nothing(w, text, needle):
     bad = w["root"] / "bad.toml"
@@ -243,14 +244,14 @@ def test_bad_train_config_is_one_line_and_writes_nothing(w, text, needle):
 
 def test_missing_upstream_stores(w):
     missing = str(w["root"] / "absent.zarr")
-    one_line_error(sfcli("features", "--ingest", missing, "--checkpoint", str(w["encoder"]), "--out",
+    one_line_error(sfcli("features", "--ingest", missing, "--encoder", str(w["encoder"]), "--out",
                          str(w["root"] / "f-missing.zarr"), "--device", "cpu"), missing, "sfcli ingest")
-    one_line_error(sfcli("costvolume", "--frames", "2", "--features", missing, "--ingest", w["ingest"], "--checkpoint",
+    one_line_error(sfcli("costvolume", "--frames", "2", "--features", missing, "--ingest", w["ingest"], "--encoder",
                          str(w["encoder"]), "--out", str(w["root"] / "cv-missing.zarr"), "--device", "cpu"),
                    missing, "sfcli features")
-    one_line_error(sfcli("eval", "--costvolume", missing, "--ingest", w["ingest"], "--checkpoint", str(w["fusion"]),
+    one_line_error(sfcli("eval", "--costvolume", missing, "--ingest", w["ingest"], "--fusion", str(w["fusion"]),
                          "--out", str(w["root"] / "eval-missing"), "--device", "cpu"), missing, "sfcli costvolume")
-    one_line_error(sfcli("features", "--ingest", w["ingest"], "--checkpoint", str(w["root"] / "absent.pt"), "--out",
+    one_line_error(sfcli("features", "--ingest", w["ingest"], "--encoder", str(w["root"] / "absent.pt"), "--out",
                          str(w["root"] / "f-missing.zarr"), "--device", "cpu"), "absent.pt")
     assert not (w["root"] / "f-missing.zarr").exists()
 
@@ -262,7 +263,7 @@ def test_truncated_feature_chunk_is_refused_naming_the_store(w):
     chunk = next(f for f in chunk if f.is_file())
     chunk.write_bytes(chunk.read_bytes()[: chunk.stat().st_size // 2])
     one_line_error(sfcli("costvolume", "--frames", "2", "--features", str(bad), "--ingest", w["ingest"],
-                         "--checkpoint", str(w["encoder"]), "--out", str(w["root"] / "cv-trunc.zarr"), "-q",
+                         "--encoder", str(w["encoder"]), "--out", str(w["root"] / "cv-trunc.zarr"), "-q",
                          "--device", "cpu"), "features-truncated.zarr/frames/context", "unreadable", "sfcli features")
     assert stores.state(str(w["root"] / "cv-trunc.zarr")) is not True
 
@@ -276,12 +277,12 @@ def test_checkpoints_with_pickled_objects_are_refused(w):
     evil = w["root"] / "evil.pt"
     evil.write_bytes(pickle.dumps({"stage": "encoder", "complete": True, "x": Evil()}))
     r = w["root"]
-    for args in (["features", "--ingest", w["ingest"], "--checkpoint", str(evil), "--out", str(r / "f-evil.zarr")],
+    for args in (["features", "--ingest", w["ingest"], "--encoder", str(evil), "--out", str(r / "f-evil.zarr")],
                  ["costvolume", "--frames", "2", "--features", w["features"], "--ingest", w["ingest"],
-                  "--checkpoint", str(evil), "--out", str(r / "cv-evil.zarr")],
+                  "--encoder", str(evil), "--out", str(r / "cv-evil.zarr")],
                  ["train", "--costvolume", w["cv"], "--ingest", w["ingest"], "--init", str(evil), "-c",
                   str(w["config"]), "--out", str(r / "head-evil.pt")],
-                 ["eval", "--costvolume", w["cv"], "--ingest", w["ingest"], "--checkpoint", str(evil),
+                 ["eval", "--costvolume", w["cv"], "--ingest", w["ingest"], "--fusion", str(evil),
                   "--out", str(r / "eval-evil")]):
         proc = sfcli(*args, "--device", "cpu")
         one_line_error(proc, "weights-only")
@@ -293,14 +294,14 @@ def test_checkpoints_with_pickled_objects_are_refused(w):
 def test_negative_frames_is_refused(w):
     out = w["root"] / "cv-neg.zarr"
     one_line_error(sfcli("costvolume", "--frames", "-1", "--features", w["features"], "--ingest", w["ingest"],
-                         "--checkpoint", str(w["encoder"]), "--out", str(out), "--device", "cpu"), "--frames -1")
+                         "--encoder", str(w["encoder"]), "--out", str(out), "--device", "cpu"), "--frames -1")
     assert not out.exists()
 
 
 def test_scenes_of_one_frame_run_through_every_stage(w, tmp_path):
     """A one-keyframe scene is valid nuScenes-format data, not an error: stereo matches the frame against itself
     and every history slot holds the frame itself at age 0."""
-    cfg = dataclasses.replace(w["cfg"], synth=dataclasses.replace(w["cfg"].synth, frames=1))
+    cfg = dataclasses.replace(w["cfg"], synth=dataclasses.replace(w["cfg"].synth, keyframes=1))
     config = tmp_path / "one.toml"
     config.write_text(config_to_toml(cfg))
     p = {k: str(tmp_path / v) for k, v in (("data", "data"), ("ingest", "ingest.zarr"), ("encoder", "encoder.pt"),
@@ -310,13 +311,13 @@ def test_scenes_of_one_frame_run_through_every_stage(w, tmp_path):
                  ["ingest", p["data"], "--out", p["ingest"], "--config", str(config)],
                  ["train", "--stage", "encoder", "--ingest", p["ingest"], "--out", p["encoder"], "--config",
                   str(config), "--device", "cpu"],
-                 ["features", "--ingest", p["ingest"], "--checkpoint", p["encoder"], "--out", p["features"],
+                 ["features", "--ingest", p["ingest"], "--encoder", p["encoder"], "--out", p["features"],
                   "--device", "cpu"],
                  ["costvolume", "--frames", "2", "--features", p["features"], "--ingest", p["ingest"],
-                  "--checkpoint", p["encoder"], "--out", p["cv"], "--device", "cpu"],
+                  "--encoder", p["encoder"], "--out", p["cv"], "--device", "cpu"],
                  ["train", "--costvolume", p["cv"], "--ingest", p["ingest"], "--out", p["head"], "--config",
                   str(config), "--device", "cpu"],
-                 ["eval", "--costvolume", p["cv"], "--ingest", p["ingest"], "--checkpoint", p["head"], "--out",
+                 ["eval", "--costvolume", p["cv"], "--ingest", p["ingest"], "--fusion", p["head"], "--out",
                   p["eval"], "--device", "cpu"]):
         proc = sfcli(*args, "-q")
         assert proc.returncode == 0, (args[0], proc.stderr)

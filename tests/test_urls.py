@@ -222,19 +222,19 @@ def test_cli_missing_url_store_is_one_line_exit_2(cli, url_world, ref):
     base = url_world["base"]
     missing, out = f"{base}/absent-features.zarr", f"{base}/cv-from-absent.zarr"
     result = cli.invoke(app, ["costvolume", "--frames", str(FRAMES), "--features", missing, "--ingest",
-                              url_world["ingest"], "--checkpoint", str(ref["encoder"]), "--out", out, "--device",
+                              url_world["ingest"], "--encoder", str(ref["encoder"]), "--out", out, "--device",
                               "cpu", "-q"])
     one_line_error(result, missing, "sfcli features")
     assert stores.state(out) is None  # nothing written
     missing_ingest = f"{base}/absent-ingest.zarr"
-    result = cli.invoke(app, ["features", "--ingest", missing_ingest, "--checkpoint", str(ref["encoder"]), "--out",
+    result = cli.invoke(app, ["features", "--ingest", missing_ingest, "--encoder", str(ref["encoder"]), "--out",
                               f"{base}/features-from-absent.zarr", "--device", "cpu", "-q"])
     one_line_error(result, missing_ingest, "sfcli ingest")
     assert stores.state(f"{base}/features-from-absent.zarr") is None
     missing_cv = f"{base}/absent-cv.zarr"
     for args in (["train", "--costvolume", missing_cv, "--ingest", url_world["ingest"], "--out",
                   str(ref["root"] / "head-from-absent.pt")],
-                 ["eval", "--costvolume", missing_cv, "--ingest", url_world["ingest"], "--checkpoint",
+                 ["eval", "--costvolume", missing_cv, "--ingest", url_world["ingest"], "--fusion",
                   str(ref["fusion"]), "--out", str(ref["root"] / "eval-from-absent")]):
         one_line_error(cli.invoke(app, [*args, "--device", "cpu", "-q"]), missing_cv, "sfcli costvolume")
     assert not (ref["root"] / "head-from-absent.pt").exists()
@@ -254,7 +254,7 @@ def test_cli_profile_with_url_out_writes_nothing_stray(cli, url_world, ref, tmp_
     require_stage(url_world, "ingest")
     monkeypatch.chdir(tmp_path)
     out = f"{url_world['base']}/features-profiled.zarr"
-    result = cli.invoke(app, ["features", "--ingest", url_world["ingest"], "--checkpoint", str(ref["encoder"]),
+    result = cli.invoke(app, ["features", "--ingest", url_world["ingest"], "--encoder", str(ref["encoder"]),
                               "--out", out, "--device", "cpu", "-q", "--profile"])
     stray = sorted(p.name for p in tmp_path.iterdir() if p.name.endswith(":"))
     assert not stray, f"--profile --out {out} created {stray} in the working directory"

@@ -1,7 +1,8 @@
 """Write the embedded official nuScenes scene lists (``nuscenes_splits.json``) from the nuscenes-devkit.
 
-``python tools/make_splits.py [OUT]`` (a maintainer's script, not part of the package) writes ``{split name: [scene names]}`` for the splits named in
-:data:`pipelines.data.tables.VERSION_SPLITS` (train, val, test, mini_train, mini_val), keys sorted, one list
+``python tools/make_splits.py [OUT]`` (a maintainer's script, not part of the package) writes
+``{split name: [scene names]}`` for the splits named in
+:data:`pipelines.data.splits.VERSION_SPLITS` (train, val, test, mini_train, mini_val), keys sorted, one list
 per line, to ``OUT`` (default: the package's own ``pipelines/data/nuscenes_splits.json``).
 """
 from __future__ import annotations
@@ -11,7 +12,7 @@ import sys
 from pathlib import Path
 
 import pipelines.data
-from pipelines.data.tables import SPLITS_FILE, VERSION_SPLITS
+from pipelines.data.splits import SPLITS_FILE, VERSION_SPLITS
 
 SPLIT_NAMES: tuple[str, ...] = tuple(sorted(name for names in VERSION_SPLITS.values() for name in names))
 DEFAULT_OUT = Path(pipelines.data.__file__).with_name(SPLITS_FILE)

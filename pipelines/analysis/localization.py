@@ -10,7 +10,8 @@ sensor2ego_curr``, as the stereo module builds it. Pixels are those of the intri
 The potential is the analytic derivative of the full projection (rotation and translation, any intrinsics): with
 ``a = R ray``, ``q = d a + t`` and ``w = K q``, ``d(uv)/dd = (K a)[:2] / w_z - w[:2] (K a)_z / w_z^2``. Its x part
 equals the paper's closed form (eq. 3 and its time form) when B differs from A by a rotation about y and an xz
-translation (the closed form of the tests' ``oracles.closed_form_potential``); the norm of both image axes is used in general.
+translation (the closed form of the tests' ``oracles.closed_form_potential``); the norm of both image axes is used in
+general.
 
 Everything is numpy and broadcasts over leading dimensions, so a whole grid of pixels x depths x time differences
 is one call.

@@ -17,11 +17,14 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib.resources import files
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 from pipelines.core.contract import StageError
 from pipelines.core.geometry import BevGrid
 from pipelines.core.vocabulary import TASK_GROUPS
+
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
 
 
 @dataclass(frozen=True)
@@ -32,7 +35,7 @@ class SynthConfig:
     world: int = 2                      # shapes' version: 2 adds lights, a bus windscreen, hair (front/back cues)
     scenes: int = 4                     # scenes in total
     val_scenes: int = 1                 # of which the last ones form the val split
-    frames: int = 12                    # keyframes per scene (2 Hz)
+    keyframes: int = 12                 # keyframes per scene (2 Hz)
     image_scale: float = 0.2            # rendered size as a fraction of 1600 x 900
     sweeps: int = 0                     # camera sweeps between consecutive keyframes (per camera)
     seed: int = 0
@@ -89,7 +92,7 @@ class DataConfig:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """One training phase: ``[train_encoder]`` (phase 1, images) or ``[train]`` (phase 2, cached volumes)."""
+    """One training phase: ``[train_encoder]`` (phase 1, images) or ``[train_fusion]`` (phase 2, cached volumes)."""
 
     steps: int = 200                    # optimiser steps (used when epochs = 0)
     epochs: float = 0.0                 # > 0: the schedule in epochs of the training split (sets the steps, see
@@ -113,15 +116,12 @@ class TrainConfig:
     channels_last: bool = False         # 2D convolution weights in channels_last memory format (faster with bf16 on
                                         # CPU: benchmarks/bench_train_step.py)
     lr_schedule: Literal["constant", "cosine"] = "constant"  # constant: the paper's; cosine: decay to 0 at the last
-                                        # step (a deviation for short CPU schedules, README)
+                                        # step (a deviation for short CPU schedules: docs/experiments/long-recipe.md)
     warmup_steps: int = 0               # linear warm-up from 0 over this many steps (either schedule)
     ema_warmup: int = 0                 # > 0: the EMA's exponential warm-up in steps (the reference's
                                         # ExpMomentumEMA: 2000); 0: a constant decay from the first step
     depth_warmup: int = 0               # phase 1: > 0 trains the first this many of its steps on the depth loss alone
-                                        # (splat, BEV networks and head skipped: a cheaper step); [train]: 0
-    image_heading_weight: float = 0.0   # phase 1: > 0 adds the image-space heading loss (the context says each
-                                        # object's yaw relative to the ray: pipelines/model/image_heading.py);
-                                        # [train]: 0
+                                        # (splat, BEV networks and head skipped: a cheaper step); [train_fusion]: 0
 
 
 @dataclass(frozen=True)
@@ -159,12 +159,7 @@ class ModelConfig:
     bev_widths: tuple[int, ...] = (160, 320, 640)  # BEV encoder stage widths
     bev_strides: tuple[int, ...] = (2, 2, 2)       # BEV encoder stage strides (the reference's)
     bev_out_channels: int = 256         # BEV encoder neck output (4 levels of a quarter each), the head's input
-    bev_bearing: bool = False           # 2 more BEV encoder inputs: cos, sin of each cell's bearing from the ego (the
-                                        # reference has none; README "Heading")
     head_channels: int = 64             # CenterPoint shared and per-task head width
-    heading_frame: str = "ego"          # "ego": the head's rot maps are (sin, cos) of the yaw in the BEV frame (the
-                                        # reference's); "ray": of the yaw relative to each cell's bearing from the
-                                        # ego, turned back into the BEV frame inside the head (README "Heading")
 
     def __post_init__(self) -> None:
         if len(self.bev_widths) != 3 or len(self.bev_strides) != 3:
@@ -173,8 +168,6 @@ class ModelConfig:
         if self.bev_out_channels % 4:
             raise StageError(f"[model] bev_out_channels = {self.bev_out_channels}: must divide by 4 (the neck's "
                              "4 levels)")
-        if self.heading_frame not in ("ego", "ray"):
-            raise StageError(f"[model] heading_frame = {self.heading_frame!r}: must be \"ego\" or \"ray\"")
         if not -1 <= self.backbone_frozen_stages <= 4:
             raise StageError(f"[model] backbone_frozen_stages = {self.backbone_frozen_stages}: must be in [-1, 4]")
 
@@ -221,7 +214,7 @@ class Config:
     model: ModelConfig = field(default_factory=ModelConfig)
     data: DataConfig = field(default_factory=DataConfig)
     train_encoder: TrainConfig = field(default_factory=lambda: TrainConfig(velocity_weight=0.2))
-    train: TrainConfig = field(default_factory=TrainConfig)
+    train_fusion: TrainConfig = field(default_factory=TrainConfig)
     decode: DecodeConfig = field(default_factory=DecodeConfig)
 
     def __post_init__(self) -> None:
@@ -229,26 +222,16 @@ class Config:
             raise StageError(f"[data] image_size = {list(self.data.image_size)}: each side must be a multiple of 32 "
                              "(the backbone's stride 32, whose level the necks bring back to strides 4 and 16)")
         self._check_depth_warmup()
-        self._check_image_heading()
         step = math.prod(self.model.bev_strides)
         if self.grid.ny % step or self.grid.nx % step:
             raise StageError(f"[grid] {self.grid.ny} x {self.grid.nx} cells: the BEV encoder's strides "
                              f"{tuple(self.model.bev_strides)} need a multiple of {step} each way")
 
-    def _check_image_heading(self) -> None:
-        """The image-space heading loss reads the phase-1 context: phase 2 has none."""
-        if self.train.image_heading_weight:
-            raise StageError(f"[train] image_heading_weight = {self.train.image_heading_weight}: phase 2 has no image "
-                             "context; set it in [train_encoder]")
-        if self.train_encoder.image_heading_weight < 0:
-            raise StageError(f"[train_encoder] image_heading_weight = {self.train_encoder.image_heading_weight}: give "
-                             "0 (off) or a positive weight")
-
     def _check_depth_warmup(self) -> None:
         """Only phase 1 has a depth net; its warm-up must leave detection steps (where the steps are fixed)."""
-        if self.train.depth_warmup:
-            raise StageError(f"[train] depth_warmup = {self.train.depth_warmup}: phase 2 has no depth net; set it in "
-                             "[train_encoder]")
+        if self.train_fusion.depth_warmup:
+            raise StageError(f"[train_fusion] depth_warmup = {self.train_fusion.depth_warmup}: phase 2 has no "
+                             "depth net; set it in [train_encoder]")
         t = self.train_encoder
         if t.depth_warmup < 0 or (t.epochs == 0 and t.depth_warmup >= t.steps):
             raise StageError(f"[train_encoder] depth_warmup = {t.depth_warmup}: give 0 (off) or fewer steps than "
@@ -263,7 +246,7 @@ def _type_name(tp: object) -> str:
 def _coerce(value: object, tp: object, where: str) -> object:
     """Check ``value`` against the annotation ``tp`` (int, float, str, bool, tuple[...], dataclass)."""
     origin = typing.get_origin(tp)
-    if dataclasses.is_dataclass(tp):
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):  # an annotation: a class, never an instance
         if not isinstance(value, dict):
             raise StageError(f"{where}: expected a table, got {type(value).__name__}")
         return _build(tp, value, where)
@@ -314,8 +297,8 @@ def _coerce(value: object, tp: object, where: str) -> object:
 
 
 def _field_default(f: dataclasses.Field) -> object:
-    if f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
-        return f.default_factory()  # type: ignore[misc]
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
     return None if f.default is dataclasses.MISSING else f.default
 
 
@@ -338,14 +321,18 @@ def _build(cls: type, table: dict, where: str) -> object:
         raise StageError(f"{where}: '{retired[0]}' is from an earlier version of the model: {RETIRED_KEYS[retired[0]]}")
     if unknown:
         raise StageError(f"{where}: unknown key '{unknown[0]}' (known: {', '.join(fields)})")
-    kwargs = {}
+    kwargs: dict[str, object] = {}
     for k, v in table.items():
         if dataclasses.is_dataclass(hints[k]):
             if not isinstance(v, dict):
                 raise StageError(f"{where} [{k}]: expected a table, got {type(v).__name__}")
             base = _field_default(fields[k])
             section = _build(hints[k], v, f"{where} [{k}]")
-            kwargs[k] = dataclasses.replace(base, **{n: getattr(section, n) for n in v}) if base else section
+            if base:  # a section's default: an instance of its dataclass, the keys given replaced
+                assert dataclasses.is_dataclass(base) and not isinstance(base, type)
+                kwargs[k] = dataclasses.replace(base, **{n: getattr(section, n) for n in v})
+            else:
+                kwargs[k] = section
         else:
             kwargs[k] = _coerce(v, hints[k], f"{where} {k}")
     return cls(**kwargs)
@@ -361,9 +348,45 @@ def config_from_dict(data: dict, source: str = "config") -> Config:
         raise StageError(f"{source}: {e}") from None
 
 
+RENAMED_SECTIONS = {"train": "train_fusion"}           # a file's old section name -> today's
+RENAMED_KEYS = {("synth", "frames"): "keyframes"}      # (section, old key) -> today's key
+REMOVED_SWITCHES = {("model", "bev_bearing"): False, ("model", "heading_frame"): "ego",
+                    ("train_encoder", "image_heading_weight"): 0.0,
+                    ("train_fusion", "image_heading_weight"): 0.0}  # ablations removed, with their off value
+
+
+def refuse_old_names(data: dict, source: str) -> None:
+    """One line naming today's spelling for a file that uses a renamed section or key."""
+    for old, new in RENAMED_SECTIONS.items():
+        if old in data:
+            raise StageError(f"{source}: section [{old}] is now [{new}] (phase 2's training); rename it")
+    table = lambda name: data[name] if isinstance(data.get(name), dict) else {}  # noqa: E731
+    for (section, old), new in RENAMED_KEYS.items():
+        if old in table(section):
+            raise StageError(f"{source}: [{section}] {old} is now [{section}] {new}; rename it")
+    for section, key in REMOVED_SWITCHES:
+        if key in table(section):
+            raise StageError(f"{source}: [{section}] {key} was removed (an ablation that measured no gain: "
+                             "docs/experiments/heading.md); delete the key")
+
+
+def migrate_stored(data: dict) -> dict:
+    """A stored config of an earlier version in today's names: renamed sections and keys moved, removed switches
+    dropped where they hold their off value (a model trained with one switched on is refused)."""
+    out = {RENAMED_SECTIONS.get(k, k): dict(v) if isinstance(v, dict) else v for k, v in data.items()}
+    for (section, old), new in RENAMED_KEYS.items():
+        if old in out.get(section, {}):
+            out[section][new] = out[section].pop(old)
+    for (section, key), off in REMOVED_SWITCHES.items():
+        if key in out.get(section, {}) and out[section].pop(key) != off:
+            raise StageError(f"stored config: [{section}] {key} is switched on, an ablation this version removed; "
+                             "retrain with today's model")
+    return out
+
+
 def stored_config(data: dict) -> Config:
-    """The resolved config recorded in a checkpoint or store."""
-    return config_from_dict(data, "stored config")
+    """The resolved config recorded in a checkpoint or store (an earlier version's names migrated)."""
+    return config_from_dict(migrate_stored(data), "stored config")
 
 
 def require_same_sections(a: Config, b: Config, refusal: Callable[[str, str, object, object], str], *,
@@ -398,6 +421,7 @@ def load_config(path: str | Path | None) -> Config:
         data = tomllib.loads(p.read_text())
     except tomllib.TOMLDecodeError as e:
         raise StageError(f"{p}: not valid TOML: {e}") from None
+    refuse_old_names(data, str(p))
     return config_from_dict(data, str(p))
 
 
@@ -427,8 +451,10 @@ def _parse_override(item: str) -> tuple[str, str, object]:
     name, sep, text = item.partition("=")
     section, dot, key = name.strip().partition(".")
     if not sep or not dot or not key:
-        raise StageError(f"--set {item}: expected section.key=value (for example train.lr=2e-4)")
+        raise StageError(f"--set {item}: expected section.key=value (for example train_fusion.lr=2e-4)")
     sections = [f.name for f in dataclasses.fields(Config)]
+    if section in RENAMED_SECTIONS:
+        raise StageError(f"--set {item}: section [{section}] is now [{RENAMED_SECTIONS[section]}]")
     if section not in sections:
         raise StageError(f"--set {item}: unknown section [{section}] (known: {', '.join(sections)})")
     return section, key, _override_value(text.strip())
@@ -451,7 +477,7 @@ def _with_values(cfg: Config, values: list[tuple[str, str, object]], source: str
 
 
 # ----------------------------------------------------------------------------- saving
-def config_to_dict(cfg: object) -> dict:
+def config_to_dict(cfg: DataclassInstance) -> dict:
     """Resolved config as plain JSON-able data (tuples become lists)."""
     return json.loads(json.dumps(dataclasses.asdict(cfg)))
 

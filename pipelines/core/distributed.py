@@ -168,6 +168,7 @@ class SyncBatchNorm(nn.modules.batchnorm._BatchNorm):
     def forward(self, x: Tensor) -> Tensor:
         if not (self.training and active()):
             return super().forward(x)
+        assert self.running_mean is not None  # track_running_stats is required
         y, mean, var, count = _SyncBatchNormFn.apply(x, self.weight, self.bias, self.running_mean.detach().clone(),
                                                      self.eps)
         self._update_running(mean, var, count)
@@ -175,6 +176,7 @@ class SyncBatchNorm(nn.modules.batchnorm._BatchNorm):
 
     @torch.no_grad()
     def _update_running(self, mean: Tensor, var: Tensor, count: Tensor) -> None:
+        assert self.num_batches_tracked is not None and self.running_mean is not None and self.running_var is not None
         self.num_batches_tracked += 1
         m = self.momentum if self.momentum is not None else 1.0 / float(self.num_batches_tracked)
         self.running_mean.mul_(1 - m).add_(mean, alpha=m)
@@ -184,7 +186,8 @@ class SyncBatchNorm(nn.modules.batchnorm._BatchNorm):
 def sync_batchnorm(module: nn.Module) -> nn.Module:
     """``module`` with every BatchNorm1d / 2d / 3d replaced in place by a :class:`SyncBatchNorm` with the same state."""
     for name, child in module.named_children():
-        if type(child) in (nn.BatchNorm1d, nn.BatchNorm2d, nn.BatchNorm3d):
+        if isinstance(child, nn.modules.batchnorm._BatchNorm) \
+                and type(child) in (nn.BatchNorm1d, nn.BatchNorm2d, nn.BatchNorm3d):  # exactly these, no subclass
             if not (child.affine and child.track_running_stats):
                 raise ValueError(f"{name}: SyncBatchNorm needs affine=True and track_running_stats=True")
             sync = SyncBatchNorm(child.num_features, child.eps, child.momentum).to(child.weight.device,

@@ -175,6 +175,16 @@ def points_in_boxes(points: np.ndarray, center: np.ndarray, size_wlh: np.ndarray
     return np.all(np.abs(local) <= half, axis=-1)
 
 
+def in_boxes(points: np.ndarray, center: np.ndarray, size_wlh: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+    """Points ``[..., 3]`` inside boxes of centre ``[..., 3]``, size ``[..., 3]`` (w, l, h) and rotation (box ->
+    world) ``[..., 3, 3]``, all broadcast against each other -> ``[...]`` (surface inclusive; any rotation)."""
+    p = np.asarray(points, dtype=np.float64) - np.asarray(center, dtype=np.float64)
+    local = np.einsum("...ij,...j->...i", np.swapaxes(rotation, -1, -2), p)            # world -> box
+    size = np.asarray(size_wlh, dtype=np.float64)
+    half = np.stack([size[..., 1], size[..., 0], size[..., 2]], -1) / 2
+    return np.all(np.abs(local) <= half, axis=-1)
+
+
 # ----------------------------------------------------------------------------- BEV grid
 @dataclass(frozen=True)
 class BevGrid:

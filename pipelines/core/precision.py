@@ -2,14 +2,14 @@
 float32; :func:`resolve_precision`), float32, float64 (exactness checks, e.g. DDP against one process) or bfloat16
 (autocast: parameters, optimiser and gradients stay float32, convolutions and matrix products run in bfloat16).
 Natively means CUDA with bf16, or a CPU with AVX512-BF16 or AMX; elsewhere (AVX2 or plain AVX-512) bf16 is
-emulated and a step costs several times a float32 one, so ``auto`` picks float32 there. Float16 features read from stores are computed on in at least
-float32, and so are the parts that accumulate: splat sums, stereo correlation and the losses
-(:func:`full_precision`); batch norm keeps float32 weights and running statistics."""
+emulated and a step costs several times a float32 one, so ``auto`` picks float32 there. Float16 features read from
+stores are computed on in at least float32, and so are the parts that accumulate: splat sums, stereo correlation
+and the losses (:func:`full_precision`); batch norm keeps float32 weights and running statistics."""
 from __future__ import annotations
 
 import contextlib
 import functools
-from typing import Callable, Iterator
+from collections.abc import Callable, Iterator
 
 import torch
 from torch import Tensor
@@ -80,7 +80,7 @@ def batchnorm_in_float32(model: torch.nn.Module) -> torch.nn.Module:
     for m in model.modules():
         if isinstance(m, torch.nn.modules.batchnorm._BatchNorm) and not getattr(m, "_sfcli_fp32", False):
             m.register_forward_pre_hook(lambda _, args: tuple(_widen(a) for a in args))
-            m._sfcli_fp32 = True
+            setattr(m, "_sfcli_fp32", True)  # noqa: B010  (a flag: Module.__setattr__ is typed for tensors, modules)
     return model
 
 

@@ -11,10 +11,12 @@ from __future__ import annotations
 import os
 import time
 import warnings
+from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import Callable, Iterable
+from typing import TYPE_CHECKING, Any, Literal, cast
 
 import numpy as np
+import numpy.typing as npt
 import zarr
 import zarr.codecs
 
@@ -22,6 +24,9 @@ from pipelines import __version__
 from pipelines.core.config import fingerprint
 from pipelines.core.contract import StageError, is_url, remove_path
 from pipelines.core.distributed import barrier
+
+if TYPE_CHECKING:
+    from zarr.core.array import CompressorsLike
 
 STRING = np.dtypes.StringDType()
 _COMPRESSOR = zarr.codecs.ZstdCodec(level=3)
@@ -53,7 +58,7 @@ def state(url: str | os.PathLike) -> bool | None:
     return bool(zarr.open_group(_location(url), mode="r").attrs.get("complete", False))
 
 
-def open_store(url: str | os.PathLike, mode: str = "r") -> zarr.Group:
+def open_store(url: str | os.PathLike, mode: Literal["r", "r+"] = "r") -> zarr.Group:
     """Open an existing store (``r`` or ``r+``); a missing or unreadable store is a StageError."""
     loc = _location(url)
     try:
@@ -63,7 +68,7 @@ def open_store(url: str | os.PathLike, mode: str = "r") -> zarr.Group:
 
 
 def create_store(url: str | os.PathLike, stage: str, config: dict, upstream: dict[str, dict],
-                 **attrs: object) -> zarr.Group:
+                 **attrs: Any) -> zarr.Group:
     """Create (replacing anything there) a store stamped with its provenance and ``complete = False``."""
     loc = _location(url)
     if not is_url(loc):
@@ -92,7 +97,8 @@ def provenance(group: zarr.Group) -> dict:
 
 def upstream_fingerprint(group: zarr.Group, name: str) -> str | None:
     """The fingerprint of the upstream ``name`` (ingest, features, encoder, ...) a store was built from."""
-    return group.attrs.get("upstream", {}).get(name, {}).get("fingerprint")
+    upstream = cast(dict[str, dict[str, Any]], group.attrs.get("upstream", {}))  # name -> provenance record
+    return upstream.get(name, {}).get("fingerprint")
 
 
 def require_upstream(group: zarr.Group, url: str, name: str, want: str | None, *, source: str, fix: str) -> None:
@@ -199,6 +205,22 @@ def close_output(url: str, mode: str, finalize: Callable[[], str], shard: tuple[
 
 
 # ----------------------------------------------------------------------------- arrays
+def array_at(group: zarr.Group, path: str) -> zarr.Array:
+    """The array at ``path`` in ``group`` (zarr's ``group[path]`` is an array or a group; a group is a StageError)."""
+    node = group[path]
+    if not isinstance(node, zarr.Array):
+        raise StageError(f"{path}: a zarr group where an array is expected")
+    return node
+
+
+def group_at(group: zarr.Group, path: str) -> zarr.Group:
+    """The group at ``path`` in ``group`` (an array there is a StageError)."""
+    node = group[path]
+    if not isinstance(node, zarr.Group):
+        raise StageError(f"{path}: a zarr array where a group is expected")
+    return node
+
+
 def _chunks(shape: tuple[int, ...], rows: int) -> tuple[int, ...]:
     return (max(1, min(rows, shape[0])) if shape else 1,) + tuple(max(1, s) for s in shape[1:])
 
@@ -214,8 +236,8 @@ def put(group: zarr.Group, name: str, data: np.ndarray, chunk_rows: int = 1) -> 
     return arr
 
 
-def empty(group: zarr.Group, name: str, shape: tuple[int, ...], dtype: object, chunk_rows: int = 1,
-          fill_value: object = None, *, compressors: object = _COMPRESSOR) -> zarr.Array:
+def empty(group: zarr.Group, name: str, shape: tuple[int, ...], dtype: npt.DTypeLike, chunk_rows: int = 1,
+          fill_value: object = None, *, compressors: CompressorsLike = _COMPRESSOR) -> zarr.Array:
     """Create an array to be filled row by row (one chunk per ``chunk_rows`` rows), compressed by ``compressors``
     (zstd level 3 unless told; ``None``: stored raw)."""
     shape = tuple(int(s) for s in shape)
@@ -226,7 +248,7 @@ def empty(group: zarr.Group, name: str, shape: tuple[int, ...], dtype: object, c
 
 
 def put_ragged(group: zarr.Group, name: str, pieces: list[np.ndarray], trailing: tuple[int, ...] = (),
-               dtype: object = np.float32) -> None:
+               dtype: npt.DTypeLike = np.float32) -> None:
     """Write per-row arrays of varying length as ``name/values`` ``[sum(len), *trailing]`` + ``name/offsets``."""
     lengths = np.array([len(p) for p in pieces], dtype=np.int64)
     offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
@@ -239,27 +261,28 @@ def put_ragged(group: zarr.Group, name: str, pieces: list[np.ndarray], trailing:
 
 def ragged_offsets(group: zarr.Group, name: str) -> np.ndarray:
     """Offsets ``[rows + 1]`` of a ragged array."""
-    return np.asarray(group[f"{name}/offsets"][:])
+    return np.asarray(array_at(group, f"{name}/offsets")[:])
 
 
 def read_ragged(group: zarr.Group, name: str, row: int, offsets: np.ndarray | None = None) -> np.ndarray:
     """Values of one row of a ragged array ``[len, *trailing]``."""
     off = ragged_offsets(group, name) if offsets is None else offsets
-    return np.asarray(group[f"{name}/values"][int(off[row]):int(off[row + 1])])
+    return np.asarray(array_at(group, f"{name}/values")[int(off[row]):int(off[row + 1])])
 
 
 class RaggedAppender:
     """A ragged array written row by row in ``stores.put_ragged``'s layout (``name/values`` +
     ``name/offsets [rows + 1]``) without holding all values: they are appended in whole chunks."""
 
-    def __init__(self, group: zarr.Group, name: str, rows: int, trailing: tuple[int, ...], dtype: object,
+    def __init__(self, group: zarr.Group, name: str, rows: int, trailing: tuple[int, ...], dtype: npt.DTypeLike,
                  chunk: int = _RAGGED_CHUNK) -> None:
         self.group = group.require_group(name)
         self.values = empty(self.group, "values", (chunk,) + trailing, dtype, chunk_rows=chunk)
         self.values.resize((0,) + trailing)
         self.lengths = np.zeros(rows, dtype=np.int64)
         self.chunk, self.trailing, self.dtype = chunk, trailing, dtype
-        self.row, self.pending, self.buffered = 0, [], 0
+        self.row, self.buffered = 0, 0
+        self.pending: list[np.ndarray] = []  # rows' values not yet appended, each [len, *trailing]
 
     def add(self, piece: np.ndarray) -> None:
         """Append the next row's values ``[len, *trailing]``."""
@@ -293,14 +316,14 @@ def rows_done(group: zarr.Group) -> np.ndarray:
     """Per-row completion flags ``[rows]`` of a resumable stage (all False when absent)."""
     if "done" not in group:
         return np.zeros(0, dtype=bool)
-    return np.asarray(group["done"][:])
+    return np.asarray(array_at(group, "done")[:])
 
 
 def mark_done(group: zarr.Group, rows: Iterable[int]) -> None:
     """Flag rows complete; call only after the rows' data chunks are written."""
     idx = np.fromiter(rows, dtype=np.int64)
     if len(idx):
-        group["done"].set_coordinate_selection((idx,), np.ones(len(idx), dtype=bool))
+        array_at(group, "done").set_coordinate_selection((idx,), np.ones(len(idx), dtype=bool))
 
 
 def stored_bytes(group: zarr.Group) -> int:

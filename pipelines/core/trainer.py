@@ -16,10 +16,10 @@ from __future__ import annotations
 import json
 import math
 import time
+from collections.abc import Callable, Iterator, Sized
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterator
 
 import numpy as np
 import torch
@@ -310,6 +310,7 @@ def fit(model: torch.nn.Module, dataset: torch.utils.data.Dataset, collate: Call
     AdamW skips them, DDP is told to expect it).
     """
     torch.manual_seed(plan.seed)
+    assert isinstance(dataset, Sized)  # a map-style dataset of len(dataset) items
     items = rank_items(len(dataset), scenes, ranks, plan.batch_size)
     dtype = DTYPES[plan.precision]
     model = distributed.sync_batchnorm(model.to(dtype)) if ranks.size > 1 else model.to(dtype)

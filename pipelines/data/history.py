@@ -1,8 +1,8 @@
 """The long-term history (docs/DESIGN.md section 4.4): which earlier keyframe fills each slot, its age, the BEV -> BEV
 warp that carries its map into the current frame, and the ``[T+1, C, H, W]`` volume assembled from those maps.
 
-One definition, used by ``sfcli costvolume`` (both layouts), the compact store's reader
-(:mod:`pipelines.data.volumes`) and ``sfcli detect``, so the three give the same volumes bit for bit.
+One definition, used by ``sfcli costvolume`` (both layouts), the history store's reader
+(:mod:`pipelines.data.history_store`) and ``sfcli detect``, so the three give the same volumes bit for bit.
 
 - Slot ``j`` (0..T) of row ``r`` in a scene starting at row ``s`` shows row ``max(r - j, s)``: at a scene start the
   missing slots repeat the scene's first frame (the reference behaviour); scenes never mix.
@@ -13,7 +13,7 @@ One definition, used by ``sfcli costvolume`` (both layouts), the compact store's
 """
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import torch
@@ -23,7 +23,7 @@ from torch import Tensor
 from pipelines.core.geometry import BevGrid, invert_transform
 
 
-# ----------------------------------------------------------------------------- the schedule
+# ----------------------------------------------------------------------------- the slots
 def scene_first_rows(scene_start: np.ndarray) -> np.ndarray:
     """Row of each row's scene start ``[N]`` (int64) from the start-of-scene flags ``[N]``."""
     rows = np.arange(len(scene_start), dtype=np.int64)

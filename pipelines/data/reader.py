@@ -88,7 +88,7 @@ class IngestReader:
         path = self.dataroot / str(rel_path)
         img = cv2.imdecode(np.fromfile(path, np.uint8), cv2.IMREAD_COLOR) if path.is_file() else None
         if img is None:
-            where = "--dataroot" if self.moved else f"the dataroot recorded at ingest ({self.dataroot})"
+            where = "--images-root" if self.moved else f"the dataroot recorded at ingest ({self.dataroot})"
             raise StageError(f"{path}: missing or unreadable image under {where}; if the dataset moved, pass "
-                             f"--dataroot NEW_ROOT, else rerun `sfcli ingest`")
+                             f"--images-root NEW_ROOT, else rerun `sfcli ingest`")
         return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)

@@ -59,6 +59,27 @@ class Rig:
     def camera(self, name: str) -> Camera:
         return next(c for c in self.cameras if c.name == name)
 
+    # The cameras as arrays, in ``cameras`` order (the localization-potential analysis reads them vectorised).
+    @functools.cached_property
+    def names(self) -> tuple[str, ...]:
+        """Camera names ``[N]``."""
+        return tuple(c.name for c in self.cameras)
+
+    @functools.cached_property
+    def sensor2ego(self) -> np.ndarray:
+        """Sensor -> ego transforms ``[N, 4, 4]``."""
+        return np.stack([c.sensor2ego for c in self.cameras])
+
+    @functools.cached_property
+    def intrinsic(self) -> np.ndarray:
+        """Intrinsics ``[N, 3, 3]`` at the loaded image size."""
+        return np.stack([c.intrinsic for c in self.cameras])
+
+    @property
+    def hw(self) -> tuple[int, int]:
+        """(height, width) of the images (every camera of a rig file has the same size)."""
+        return self.cameras[0].height, self.cameras[0].width
+
 
 def camera_time_offset(rotation: list[float]) -> float:
     """When the sweep passes the camera's optical axis, relative to the sweep's end (s, in (-0.05, 0])."""

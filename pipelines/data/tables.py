@@ -28,13 +28,7 @@ and says what to do. What is checked:
   5-float32 points;
 - annotations of detection classes may carry at most one attribute (as the devkit's ``load_gt``).
 
-Splits. ``splits.json`` (a JSON object ``{split name: [scene names]}``, the devkit's custom-split format) is
-read from ``DATAROOT/VERSION/splits.json`` or else ``DATAROOT/splits.json`` and overrides everything. Without
-one, the devkit's official scene lists, embedded in ``pipelines/data/nuscenes_splits.json`` (written by
-``python tools/make_splits.py``; the devkit itself pins numpy<2 and is not imported at run time), give
-``v1.0-mini`` the splits ``mini_train`` / ``mini_val``, ``v1.0-trainval`` ``train`` / ``val`` and ``v1.0-test``
-``test``; an official split none of whose scenes the dataset has is dropped, and when none is left (or for any
-other version) every scene goes in one split ``all``. Either way scene names the dataset lacks are ignored.
+Splits: ``splits.json`` or the official lists (:mod:`pipelines.data.splits`, which says how).
 """
 from __future__ import annotations
 
@@ -42,28 +36,27 @@ import hashlib
 import json
 import os
 import posixpath
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
-from importlib.resources import files
 from pathlib import Path
-from typing import BinaryIO, Callable, Iterable, Iterator
+from typing import BinaryIO
 
 import numpy as np
 
 from pipelines.core.contract import StageError
 from pipelines.core.geometry import make_transform
 from pipelines.core.vocabulary import ATTRIBUTE_NAMES, BICYCLE_RACK, CAMERAS, CATEGORY_TO_DETECTION, LIDAR, VISIBILITY
+from pipelines.data.splits import (
+    parse_splits,
+    scene_splits,
+    version_splits,
+)
 
 TABLE_NAMES: tuple[str, ...] = (
     "category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log",
     "scene", "sample", "sample_data", "sample_annotation", "map",
 )
 SENSORS: tuple[str, ...] = CAMERAS + (LIDAR,)  # key-frame channels: the six cameras, then LIDAR_TOP
-SPLITS_FILE = "nuscenes_splits.json"  # embedded official scene lists, see official_splits()
-VERSION_SPLITS: dict[str, tuple[str, ...]] = {  # version -> its official splits (without a splits.json)
-    "v1.0-mini": ("mini_train", "mini_val"),
-    "v1.0-trainval": ("train", "val"),
-    "v1.0-test": ("test",),
-}
 QUATERNION_TOL = 1e-3
 POINT_BYTES = 5 * 4  # .pcd.bin: x, y, z, intensity, ring index as float32
 _TIMESTAMP_FIX = "timestamps are integer microseconds; write them without a fraction or exponent"
@@ -98,7 +91,7 @@ class Table:
             raise self.error(_row(i, rows), field, "the field is missing",
                              f"every {self.name} record needs '{field}'") from None
 
-    def refs(self, field: str, target: "Table", rows: np.ndarray | None = None,
+    def refs(self, field: str, target: Table, rows: np.ndarray | None = None,
              optional: bool = False) -> np.ndarray:
         """Row in ``target`` named by the token in ``field`` ``[n]`` int64 (-1 for '' when ``optional``)."""
         col = self.column(field, rows)
@@ -234,7 +227,7 @@ def load_dataset(dataroot: str | os.PathLike, version: str) -> Dataset:
     if not folder.is_dir():
         found = sorted(p.name for p in root.glob("*") if (p / "scene.json").is_file()) if root.is_dir() else []
         raise StageError(f"{folder}: no table folder for version '{version}' under {root}; "
-                         f"pass --version with one of: {', '.join(found) or '(none found)'}")
+                         f"pass --table-version with one of: {', '.join(found) or '(none found)'}")
     digest = hashlib.sha256()
     tables = {name: _load_table(folder / f"{name}.json", name, digest) for name in TABLE_NAMES}
     scene_names = tables["scene"].strings("name")
@@ -242,7 +235,7 @@ def load_dataset(dataroot: str | os.PathLike, version: str) -> Dataset:
     return Dataset(root, version, tables, digest.hexdigest(), splits, source)
 
 
-def _load_table(path: Path, name: str, digest: "hashlib._Hash") -> Table:
+def _load_table(path: Path, name: str, digest: hashlib._Hash) -> Table:
     """One table file -> :class:`Table` (missing / malformed / duplicate tokens are errors)."""
     if not path.is_file():
         raise StageError(f"{path}: table '{name}' is missing; a nuScenes version folder needs all 13 tables "
@@ -276,64 +269,22 @@ def _parse_json(path: Path, blob: bytes) -> object:
 
 
 def _read_splits(root: Path, version: str, scene_names: list[str],
-                 digest: "hashlib._Hash") -> tuple[dict[str, tuple[str, ...]], str]:
+                 digest: hashlib._Hash) -> tuple[dict[str, tuple[str, ...]], str]:
     """Split name -> scene names present in the dataset, and the lists' source."""
     present = set(scene_names)
     for path in (root / version / "splits.json", root / "splits.json"):
         if path.is_file():
             blob = path.read_bytes()
             digest.update(b"splits" + hashlib.sha256(blob).digest())
-            return _parse_splits(path, _parse_json(path, blob), present), str(path)
-    return _official_splits(version, scene_names)
-
-
-def official_splits() -> dict[str, tuple[str, ...]]:
-    """The devkit's official scene lists embedded in the package: split name -> scene names."""
-    data = json.loads((files("pipelines.data") / SPLITS_FILE).read_text())
-    return {name: tuple(scenes) for name, scenes in data.items()}
-
-
-def _official_splits(version: str, scene_names: list[str]) -> tuple[dict[str, tuple[str, ...]], str]:
-    """The official splits of ``version`` restricted to ``scene_names`` (empty ones dropped), or ``all``."""
-    present, lists = set(scene_names), official_splits()
-    splits = {k: tuple(n for n in lists[k] if n in present) for k in VERSION_SPLITS.get(version, ())}
-    splits = {k: v for k, v in splits.items() if v}
-    if splits:
-        return splits, f"official {version} lists"
-    why = f"none in the official {version} lists" if version in VERSION_SPLITS else "no splits.json"
-    return {"all": tuple(scene_names)}, f"all scenes ({why})"
-
-
-def _parse_splits(path: Path, data: object, present: set[str]) -> dict[str, tuple[str, ...]]:
-    if not isinstance(data, dict) or not data:
-        raise StageError(f"{path}: expected a JSON object {{split name: [scene names]}}; fix the file")
-    for name, scenes in data.items():
-        if not isinstance(scenes, list) or not all(isinstance(s, str) for s in scenes):
-            raise StageError(f"{path}: split '{name}': expected a list of scene names; fix the file")
-    return {name: tuple(s for s in scenes if s in present) for name, scenes in data.items()}
+            return parse_splits(path, _parse_json(path, blob), present), str(path)
+    return version_splits(version, scene_names)
 
 
 def select_scenes(ds: Dataset, split: str | None) -> tuple[np.ndarray, np.ndarray]:
-    """Scene rows to ingest (``scene.json`` order) and each one's split index ``[n]`` (-1: in no split).
-
-    A scene in several splits gets the first one listed; with ``split`` only that split's scenes are kept.
-    """
-    names = ds["scene"].strings("name")
-    order = list(ds.splits)
-    if split is not None and split not in ds.splits:
-        raise StageError(f"--split {split!r}: no such split in {ds.splits_source}; "
-                         f"available: {', '.join(order)}")
-    member = {}
-    for k in reversed(order):
-        member.update({s: order.index(k) for s in ds.splits[k]})
-    idx = np.array([member.get(n, -1) for n in names], dtype=np.int64)
-    keep = np.ones(len(names), bool) if split is None else idx == order.index(split)
-    if not keep.any():
-        what = f"split {split!r} ({ds.splits_source}) names none of its scenes" if split else "there are no scenes"
-        raise StageError(f"{ds['scene'].path}: {what}; nothing to ingest -- pick another split or dataset")
-    if split is not None:
-        idx[keep] = order.index(split)
-    return np.flatnonzero(keep), idx[keep]
+    """Scene rows to ingest (``scene.json`` order) and each one's split index ``[n]`` (-1: in no split):
+    :func:`pipelines.data.splits.scene_splits` of the dataset's scenes."""
+    return scene_splits(ds["scene"].strings("name"), ds.splits, split, source=ds.splits_source,
+                        where=ds["scene"].path)
 
 
 # ----------------------------------------------------------------------------- scenes and key frames
@@ -564,7 +515,7 @@ class Annotations:
     num_pts: np.ndarray      # A int32, num_lidar_pts + num_radar_pts
     instance: np.ndarray     # A int32, row in instance.json
 
-    def select(self, mask: np.ndarray) -> "Annotations":
+    def select(self, mask: np.ndarray) -> Annotations:
         """The annotations where ``mask`` ``[A]`` is true."""
         return Annotations(*(getattr(self, f)[mask] for f in self.__dataclass_fields__))
 

@@ -14,6 +14,7 @@ order, which is (scene, time) order: the same wherever ``sample.json`` lists sam
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
+from typing import cast
 
 import numpy as np
 import torch
@@ -21,10 +22,10 @@ import zarr
 
 from pipelines.core.contract import StageError
 from pipelines.core.precision import cast_batch
-from pipelines.core.stores import ragged_offsets
+from pipelines.core.stores import array_at, group_at, ragged_offsets
+from pipelines.data.history_store import VolumeDataset, collate_volumes
 from pipelines.data.pairs import PairDataset, collate_pairs
 from pipelines.data.splits import resolve_split, split_rows
-from pipelines.data.volumes import VolumeDataset, collate_volumes
 from pipelines.evaluation.decode import attribute_names, decode, global_boxes
 from pipelines.evaluation.metrics import ATTRIBUTE_INDEX, DetectionConfig, EvalBoxes, RackBoxes, score_detections
 from pipelines.model.encoder import EncoderModel
@@ -54,20 +55,20 @@ def read_ragged_rows(group: zarr.Group, names: Sequence[str], rows: np.ndarray) 
     offsets = ragged_offsets(group, names[0])
     index, sample = ragged_index(offsets, rows)
     lo, hi = (int(index.min()), int(index.max()) + 1) if len(index) else (0, 0)
-    return {n: np.asarray(group[f"{n}/values"][lo:hi])[index - lo] for n in names}, sample
+    return {n: np.asarray(array_at(group, f"{n}/values")[lo:hi])[index - lo] for n in names}, sample
 
 
 def gt_from_ingest(ingest: zarr.Group, rows: np.ndarray) -> tuple[EvalBoxes, RackBoxes, np.ndarray, list[str]]:
     """GT boxes and bicycle racks of ``rows`` (global frame, the stored values), the LIDAR_TOP ego translation of
     each sample ``[S, 3]`` and the sample tokens ``[S]``; boxes keep their stored (sample_annotation) order."""
     rows = np.asarray(rows, dtype=np.int64)
-    tokens = [str(t) for t in np.asarray(ingest["samples/token"].oindex[rows])]
-    ego = np.asarray(ingest["samples/lidar_ego2global"].oindex[rows], dtype=np.float64)[:, :3, 3]
-    b, sample = read_ragged_rows(ingest["boxes"], ("center_global", "size", "rotation_global", "label",
-                                                   "velocity_global", "attribute", "num_pts"), rows)
+    tokens = [str(t) for t in np.asarray(array_at(ingest, "samples/token").oindex[rows])]
+    ego = np.asarray(array_at(ingest, "samples/lidar_ego2global").oindex[rows], dtype=np.float64)[:, :3, 3]
+    b, sample = read_ragged_rows(group_at(ingest, "boxes"), ("center_global", "size", "rotation_global", "label",
+                                                                "velocity_global", "attribute", "num_pts"), rows)
     gt = EvalBoxes(tuple(tokens), sample, b["center_global"], b["size"], b["rotation_global"], b["label"],
                    b["velocity_global"], b["attribute"], np.full(len(sample), -1.0), b["num_pts"])
-    r, rack_sample = read_ragged_rows(ingest["racks"], ("center_global", "size", "rotation_global"), rows)
+    r, rack_sample = read_ragged_rows(group_at(ingest, "racks"), ("center_global", "size", "rotation_global"), rows)
     return gt, RackBoxes(rack_sample, r["center_global"], r["size"], r["rotation_global"]), ego, tokens
 
 
@@ -79,13 +80,13 @@ def predictions_to_boxes(preds: Sequence[Mapping[str, np.ndarray | torch.Tensor]
     rows = np.asarray(rows, dtype=np.int64)
     if len(preds) != len(rows):
         raise ValueError(f"predictions_to_boxes: {len(preds)} prediction sets for {len(rows)} samples")
-    tokens = tuple(str(t) for t in np.asarray(ingest["samples/token"].oindex[rows]))
-    ego2global = np.asarray(ingest["samples/lidar_ego2global"].oindex[rows], dtype=np.float64)
+    tokens = tuple(str(t) for t in np.asarray(array_at(ingest, "samples/token").oindex[rows]))
+    ego2global = np.asarray(array_at(ingest, "samples/lidar_ego2global").oindex[rows], dtype=np.float64)
     parts = [global_boxes(p, e2g) for p, e2g in zip(preds, ego2global)]
     if not parts:
         return EvalBoxes.empty(tokens)
     cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-    attrs = [ATTRIBUTE_INDEX.get(a, -1) for a in attribute_names(cat["label"], cat["speed"])]
+    attrs = np.array([ATTRIBUTE_INDEX.get(a, -1) for a in attribute_names(cat["label"], cat["speed"])], dtype=np.int64)
     sample = np.repeat(np.arange(len(parts)), [len(p["score"]) for p in parts])
     return EvalBoxes(tokens, sample, cat["translation"], cat["size"], cat["rotation"], cat["label"],
                      cat["velocity"], attrs, cat["score"])
@@ -124,7 +125,7 @@ def predict_frames(model: EncoderModel, dataset: PairDataset, batch_size: int,
 
 
 @torch.no_grad()
-def _decoded(model: torch.nn.Module, dataset: torch.utils.data.Dataset, batch_size: int,
+def _decoded(model: FusionDetector | EncoderModel, dataset: VolumeDataset | PairDataset, batch_size: int,
              head_maps: Callable[[list[dict]], list[dict[str, torch.Tensor]]],
              progress=lambda it, n: it) -> list[dict[str, np.ndarray]]:
     """Decoded boxes of every row of ``dataset``: ``head_maps`` turns a list of items into the head's maps."""
@@ -143,7 +144,8 @@ class HeldOutSplit:
 
     def __init__(self, ingest: zarr.Group, split: str | None = None) -> None:
         self.ingest = ingest
-        self.name = resolve_split(list(ingest.attrs.get("splits", [])), split, DEFAULT_SPLIT_SUFFIX)
+        names = cast(list[str], ingest.attrs.get("splits", []))  # the store's split names (a JSON list)
+        self.name = resolve_split(list(names), split, DEFAULT_SPLIT_SUFFIX)
         self.rows = split_rows(ingest, self.name, DEFAULT_SPLIT_SUFFIX)
         self.gt, self.racks, self.ego, self.tokens = gt_from_ingest(ingest, self.rows)
 

@@ -20,11 +20,12 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, replace
+from typing import cast
 
 import numpy as np
 
 from pipelines.core.contract import StageError
-from pipelines.core.geometry import quat_to_matrix, quat_to_yaw
+from pipelines.core.geometry import in_boxes, quat_to_matrix, quat_to_yaw
 from pipelines.core.vocabulary import ATTRIBUTE_NAMES, CLASS_INDEX, CLASS_RANGE, DETECTION_CLASSES
 
 NELEM = 101  # recall operating points 0, 0.01, ..., 1
@@ -97,6 +98,10 @@ def _column(value: object, n: int, width: int | None, dtype: type, fill: float, 
     return arr
 
 
+# An EvalBoxes column left out: None, which __post_init__ fills; typed as the filled column, what every reader sees.
+_FILLED = cast(np.ndarray, None)
+
+
 @dataclass(frozen=True, eq=False)
 class EvalBoxes:
     """All boxes (GT or predictions) of a split, one row per box, global frame.
@@ -111,11 +116,11 @@ class EvalBoxes:
     size: np.ndarray                     # N x 3 float64, w, l, h (m)
     rotation: np.ndarray                 # N x 4 float64, quaternion w, x, y, z (global)
     label: np.ndarray                    # N int64, index into pipelines.core.vocabulary.DETECTION_CLASSES
-    velocity: np.ndarray | None = None   # N x 2 float64, vx, vy (global, m/s); NaN allowed (unknown GT velocity)
-    attribute: np.ndarray | None = None  # N int64, index into pipelines.core.vocabulary.ATTRIBUTE_NAMES, -1 = none
-    score: np.ndarray | None = None      # N float64, detection score (-1 for GT)
-    num_pts: np.ndarray | None = None    # N int64, LiDAR + radar points in the GT box (-1 for predictions)
-    ego_dist: np.ndarray | None = None   # N float64, xy distance to the sample's LIDAR_TOP ego (NaN until set)
+    velocity: np.ndarray = _FILLED       # N x 2 float64, vx, vy (global, m/s); NaN allowed (unknown GT velocity)
+    attribute: np.ndarray = _FILLED      # N int64, index into pipelines.core.vocabulary.ATTRIBUTE_NAMES, -1 = none
+    score: np.ndarray = _FILLED          # N float64, detection score (-1 for GT)
+    num_pts: np.ndarray = _FILLED        # N int64, LiDAR + radar points in the GT box (-1 for predictions)
+    ego_dist: np.ndarray = _FILLED       # N float64, xy distance to the sample's LIDAR_TOP ego (NaN until set)
 
     def __post_init__(self) -> None:
         n = len(np.asarray(self.sample))
@@ -162,8 +167,10 @@ class EvalBoxes:
         n = len(d["sample"])
         return cls(d["sample_tokens"], d["sample"], np.reshape(d["translation"], (n, 3)),
                    np.reshape(d["size"], (n, 3)), np.reshape(d["rotation"], (n, 4)),
-                   [CLASS_INDEX[c] for c in d["detection_name"]], np.reshape(d["velocity"], (n, 2)),
-                   [ATTRIBUTE_INDEX.get(a, -1) for a in d["attribute_name"]], d["score"], d["num_pts"],
+                   np.array([CLASS_INDEX[c] for c in d["detection_name"]], dtype=np.int64),
+                   np.reshape(d["velocity"], (n, 2)),
+                   np.array([ATTRIBUTE_INDEX.get(a, -1) for a in d["attribute_name"]], dtype=np.int64), d["score"],
+                   d["num_pts"],
                    d["ego_dist"])
 
 
@@ -269,28 +276,6 @@ def class_range_mask(boxes: EvalBoxes, class_range: dict[str, float]) -> np.ndar
     return boxes.ego_dist < ranges[boxes.label]
 
 
-def box_edges(center: np.ndarray, size: np.ndarray, rotation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Boxes (``[R, 3]``, ``[R, 3]`` w,l,h, ``[R, 4]``) -> corner 0 ``[R, 3]`` and edges from it ``[R, 3, 3]``.
-
-    As the devkit's ``points_in_box``: corner 0 of ``Box.corners`` (front-left-top) and the vectors to
-    corners 4 (back), 1 (right) and 3 (bottom), all in the boxes' frame (global here).
-    """
-    w, l, h = size[:, 0] / 2, size[:, 1] / 2, size[:, 2] / 2
-    local = np.stack([np.stack([l, w, h], -1), np.stack([-l, w, h], -1),
-                      np.stack([l, -w, h], -1), np.stack([l, w, -h], -1)], 1)          # R x 4 x 3
-    corners = np.einsum("rij,rkj->rki", quat_to_matrix(rotation), local) + center[:, None]
-    return corners[:, 0], corners[:, 1:] - corners[:, :1]
-
-
-def in_box_edges(points: np.ndarray, corner: np.ndarray, edges: np.ndarray) -> np.ndarray:
-    """Point ``m`` inside box ``m`` given by :func:`box_edges` (``[M, 3]``, ``[M, 3]``, ``[M, 3, 3]``) -> ``[M]``.
-
-    Inclusive on the faces: ``0 <= e . (p - corner) <= e . e`` for the three edges.
-    """
-    proj = np.sum(edges * (points - corner)[:, None], axis=-1)                      # M x 3
-    return np.all((proj >= 0) & (proj <= np.sum(edges * edges, axis=-1)), axis=-1)
-
-
 def in_bike_rack(points: np.ndarray, sample: np.ndarray, racks: RackBoxes) -> np.ndarray:
     """Points ``[N, 3]`` (global) of samples ``[N]`` inside any rack box of the same sample -> ``[N]`` bool."""
     n_samples = max(int(sample.max(initial=-1)), int(racks.sample.max(initial=-1))) + 1
@@ -301,8 +286,7 @@ def in_bike_rack(points: np.ndarray, sample: np.ndarray, racks: RackBoxes) -> np
     point = np.repeat(np.arange(len(sample)), n_pair)     # P pairs
     offset = np.arange(len(point)) - np.repeat(np.cumsum(n_pair) - n_pair, n_pair)
     rack = by_sample[np.repeat(first[sample], n_pair) + offset]
-    corner, edges = box_edges(racks.translation, racks.size, racks.rotation)
-    hit = in_box_edges(points[point], corner[rack], edges[rack])
+    hit = in_boxes(points[point], racks.translation[rack], racks.size[rack], quat_to_matrix(racks.rotation)[rack])
     return np.bincount(point[hit], minlength=len(sample)) > 0
 
 
@@ -565,8 +549,9 @@ def summarise(data: dict[tuple[str, float], MetricData], cfg: DetectionConfig,
 def filtered(gt: EvalBoxes, gt_racks: RackBoxes, pred: EvalBoxes, ego_translations: np.ndarray,
              cfg: DetectionConfig) -> tuple[EvalBoxes, EvalBoxes]:
     """GT and predictions after the devkit's filtering (class range from the sample's ego, empty GT, bike racks)."""
-    return tuple(filter_eval_boxes(add_center_dist(b, ego_translations), gt_racks, cfg.class_range)
-                 for b in (gt, pred))
+    gt_kept, pred_kept = (filter_eval_boxes(add_center_dist(b, ego_translations), gt_racks, cfg.class_range)
+                          for b in (gt, pred))
+    return gt_kept, pred_kept
 
 
 def score_detections(gt: EvalBoxes, gt_racks: RackBoxes, pred: EvalBoxes, ego_translations: np.ndarray,

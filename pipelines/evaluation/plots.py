@@ -12,12 +12,13 @@ corners (m) whose first two corners are the front edge (see :func:`bev_footprint
 from __future__ import annotations
 
 import json
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
+import numpy.typing as npt
 
 from pipelines.core.contract import atomic_file
 from pipelines.core.geometry import apply_transform, box_corners, invert_transform, quat_to_matrix, yaw_of_matrix
@@ -48,7 +49,7 @@ class Axes:
     x_range: tuple[float, float]
     y_range: tuple[float, float]
 
-    def px(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    def px(self, x: npt.ArrayLike, y: npt.ArrayLike) -> np.ndarray:
         """Data coordinates ``[N]`` each -> pixel coordinates ``[N, 2]`` float (y grows upwards)."""
         (x0, x1), (y0, y1) = self.x_range, self.y_range
         col = self.left + (np.asarray(x, dtype=np.float64) - x0) / (x1 - x0) * self.width
@@ -72,7 +73,7 @@ def text(img: np.ndarray, s: str, org: tuple[float, float], scale: float = 0.45,
 def vertical_text(img: np.ndarray, s: str, centre: tuple[float, float], scale: float = 0.4) -> None:
     """Dark text ``s`` on a light image, reading bottom to top, centred on ``centre`` (its baseline side right)."""
     (w, h), base = cv2.getTextSize(s, FONT, scale, 1)
-    tile = np.full((h + base + 2, w + 2, 3), 255, dtype=np.uint8)
+    tile: np.ndarray = np.full((h + base + 2, w + 2, 3), 255, dtype=np.uint8)
     cv2.putText(tile, s, (1, h + 1), FONT, scale, BLACK, 1, cv2.LINE_AA)
     tile = cv2.rotate(tile, cv2.ROTATE_90_COUNTERCLOCKWISE)                # (w + 2) x (h + base + 2)
     r0, c0 = int(centre[1] - tile.shape[0] / 2), int(centre[0] - tile.shape[1])
@@ -80,7 +81,7 @@ def vertical_text(img: np.ndarray, s: str, centre: tuple[float, float], scale: f
     np.minimum(region, tile[:region.shape[0], :region.shape[1]], out=region)
 
 
-def draw_frame(img: np.ndarray, ax: Axes, title: str, xticks: Sequence[float], yticks: Sequence[float],
+def draw_frame(img: np.ndarray, ax: Axes, title: str, xticks: Iterable[float], yticks: Iterable[float],
                xlabel: str = "", ylabel: str = "") -> None:
     """Grid lines, tick labels, the axes box, axis labels and a title around ``ax``."""
     for x in xticks:
@@ -148,7 +149,7 @@ def pr_figure(data: Mapping[tuple[str, float], MetricData], label_aps: Mapping[s
         dashed(img, ax.px(np.array(min_recall), 0.0), ax.px(np.array(min_recall), 1.0), (150, 150, 150))
         dashed(img, ax.px(np.array(0.0), min_precision), ax.px(np.array(1.0), min_precision), (150, 150, 150))
         colours = [THRESHOLD_COLOURS[k % len(THRESHOLD_COLOURS)] for k in range(len(aps))]
-        for (th, ap), colour in zip(aps.items(), colours):
+        for th, colour in zip(aps, colours):
             md = data[(name, th)]
             cv2.polylines(img, [fixed(ax.px(md.recall, md.precision))], False, colour, 2, cv2.LINE_AA, shift=SHIFT)
         legend_row(img, [(f"{th:g}m {ap:.3f}", c) for (th, ap), c in zip(aps.items(), colours)],
@@ -250,7 +251,7 @@ def _draw_legend(img: np.ndarray, colours: np.ndarray) -> None:
     h = img.shape[0]
     cv2.rectangle(img, (12, h - 58), (32, h - 46), GT_COLOUR, 2)
     text(img, "ground truth", (40, h - 46), 0.42, WHITE)
-    bar = np.repeat(colours[None].astype(np.uint8), 12, axis=0)          # 12 x L x 3
+    bar: np.ndarray = np.repeat(colours[None].astype(np.uint8), 12, axis=0)  # 12 x L x 3
     bar = cv2.resize(bar, (160, 12), interpolation=cv2.INTER_NEAREST)
     img[h - 32:h - 20, 12:172] = bar
     text(img, "prediction score", (180, h - 21), 0.42, WHITE)

@@ -16,7 +16,7 @@ import zarr
 from rich.table import Table
 
 from pipelines.core.contract import StageError, StageRun, console, dir_bytes
-from pipelines.core.stores import require_complete
+from pipelines.core.stores import array_at, require_complete
 from pipelines.evaluation import plots
 from pipelines.evaluation.heading import flip_line, heading_errors
 from pipelines.evaluation.heldout import HeldOutSplit, check_box_counts, devkit_box_order, predictions_to_boxes
@@ -95,6 +95,7 @@ def load_predictions(ingest: zarr.Group, rows: np.ndarray, tokens: list[str], cf
     ``results_nusc.json``."""
     if submission is not None:
         return load_submission(submission, tuple(tokens), cfg.max_boxes_per_sample)
+    assert preds is not None  # run_eval gives exactly one of preds, submission
     pred = predictions_to_boxes(preds, ingest, rows)
     check_box_counts(pred, cfg)
     write_submission(out_dir / SUBMISSION_NAME, pred, DEFAULT_META)
@@ -132,7 +133,7 @@ def run_eval(ingest_url: str, out_dir: Path, split: str | None, run: StageRun,
     with run.phase("plots"):
         write_plots(out_dir, metrics, data)
     with run.phase("renders"):
-        e2g = np.asarray(ingest["samples/lidar_ego2global"].oindex[rows], dtype=np.float64)
+        e2g = np.asarray(array_at(ingest, "samples/lidar_ego2global").oindex[rows], dtype=np.float64)
         write_renders(out_dir, gt, pred, e2g, renders)
     summary = json.loads((out_dir / "metrics_summary.json").read_text())
     _summarise(run, summary, len(rows), out_dir)

@@ -14,6 +14,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import numpy.typing as npt
 
 from pipelines.core.contract import StageError, atomic_file
 from pipelines.core.vocabulary import ATTRIBUTE_NAMES, CLASS_INDEX, DETECTION_CLASSES
@@ -94,7 +95,7 @@ def _numeric(path: Path, boxes: list[dict], tokens: list[str], name: str, width:
     return arr.astype(np.float64)
 
 
-def _first_bad(path: Path, tokens: list[str], bad: np.ndarray, name: str, what: str) -> None:
+def _first_bad(path: Path, tokens: list[str], bad: npt.ArrayLike, name: str, what: str) -> None:
     """Raise for the first row of ``bad [N]`` (bool) if any."""
     rows = np.flatnonzero(bad)
     if len(rows):

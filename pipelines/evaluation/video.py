@@ -53,13 +53,15 @@ class SceneVideo:
     opens; :meth:`close` returns the file written."""
 
     def __init__(self, stem: Path) -> None:
-        self.stem, self.writer, self.gif = Path(stem), None, []
+        self.stem = Path(stem)
+        self.writer: cv2.VideoWriter | None = None
+        self.gif: list[np.ndarray] = []  # RGB frames H x W x 3, when no MP4 encoder opened
 
     def add(self, frame: np.ndarray) -> None:
         """Append one BGR frame ``H x W x 3`` (every frame of a scene has the same size)."""
         if self.writer is None and not self.gif:
             h, w = frame.shape[:2]
-            writer = cv2.VideoWriter(str(self.stem.with_suffix(".mp4")), cv2.VideoWriter_fourcc(*"mp4v"), FPS, (w, h))
+            writer = cv2.VideoWriter(str(self.stem.with_suffix(".mp4")), cv2.VideoWriter.fourcc(*"mp4v"), FPS, (w, h))
             self.writer = writer if writer.isOpened() else None
         if self.writer is not None:
             self.writer.write(frame)

@@ -64,7 +64,7 @@ def require_matching_graphs(folder: Path, manifest: dict, cfg: Config, fusion_in
 
 
 def require_sources(folder: Path, manifest: dict, *, encoder: str | None, fusion: str | None) -> None:
-    """With ``--checkpoint`` / ``--fusion`` given too, refuse graphs exported from other checkpoints (fingerprints)."""
+    """With ``--encoder`` / ``--fusion`` given too, refuse graphs exported from other checkpoints (fingerprints)."""
     s = Sources(**manifest["sources"])
     for given, have, name in ((encoder, s.encoder_fingerprint, "encoder"), (fusion, s.fusion_fingerprint, "fusion")):
         if given is not None and given != have:

@@ -9,30 +9,16 @@ The layout is the reference's (Divadi/SOLOFusion's R50 config):
   each stage back to the input's resolution (transposed convs by 1, 2, 4, 8) with ``out / 4`` channels each and
   concatenates them: the output has the BEV grid's resolution, the CenterPoint heatmap resolution.
   Paper widths (C = 80 BEV channels): stages ``(2C, 4C, 8C) = (160, 320, 640)``, neck ``4 x 64 = 256`` channels.
-  With a ``bearing`` grid (``[model] bev_bearing``, not the reference's) its input gains two channels, the cosine and
-  sine of each cell's bearing from the ego (:func:`bearing_map`): the network sees where the ray to a cell points,
-  which turns a view of a vehicle's front or back into a heading (README, "Heading").
 """
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
 
-import numpy as np
 import torch
 from torch import nn
 
-from pipelines.core.geometry import BevGrid
 from pipelines.model.layers import bev_stage, conv_bn_relu, resample
-
-BEARING_CHANNELS = 2  # cos, sin of a cell's bearing from the ego
-
-
-def bearing_map(grid: BevGrid) -> torch.Tensor:
-    """``2 x H x W``: cos and sin of the bearing of each cell centre from the ego (the BEV frame's origin)."""
-    xy = grid.centres()  # H x W x 2
-    phi = torch.as_tensor(np.arctan2(xy[..., 1], xy[..., 0]), dtype=torch.float32)
-    return torch.stack([phi.cos(), phi.sin()])
 
 
 class FrameBevLayers(nn.Module):
@@ -57,14 +43,12 @@ class BevEncoder(nn.Module):
     """
 
     def __init__(self, in_ch: int = 160, widths: Sequence[int] = (160, 320, 640),
-                 strides: Sequence[int] = (2, 2, 2), blocks: int = 2, out_ch: int = 256, *,
-                 bearing: BevGrid | None = None):
+                 strides: Sequence[int] = (2, 2, 2), blocks: int = 2, out_ch: int = 256):
         super().__init__()
         if len(widths) != 3 or len(strides) != 3 or out_ch % 4:
             raise ValueError(f"BevEncoder needs 3 stages and out_ch divisible by 4, got widths={widths}, "
                              f"strides={strides}, out_ch={out_ch}")
-        self.bearing = None if bearing is None else bearing_map(bearing)  # 2 x H x W (not a state: derived)
-        chans = [in_ch + (BEARING_CHANNELS if bearing is not None else 0), *widths]
+        chans = [in_ch, *widths]
         self.stages = nn.ModuleList(bev_stage(chans[i], chans[i + 1], strides[i], blocks) for i in range(3))
         ups = [math.prod(strides[:i]) for i in range(4)]  # 1, s0, s0 s1, s0 s1 s2
         self.neck = nn.ModuleList(resample(c, out_ch // 4, 1 / u) for c, u in zip(chans, ups))
@@ -74,17 +58,7 @@ class BevEncoder(nn.Module):
         """``B x in_ch x H x W`` -> ``B x out_ch x H x W`` (H, W multiples of the strides' product)."""
         if bev.shape[-2] % self.step or bev.shape[-1] % self.step:
             raise ValueError(f"BevEncoder: a {tuple(bev.shape[-2:])} map is not a multiple of its strides' {self.step}")
-        feats = [self.with_bearing(bev)]
+        feats = [bev]
         for stage in self.stages:
             feats.append(stage(feats[-1]))  # B x widths[i] x H_i x W_i
         return torch.cat([up(f) for up, f in zip(self.neck, feats)], dim=1)  # B x out_ch x H x W
-
-    def with_bearing(self, bev: torch.Tensor) -> torch.Tensor:
-        """``B x C x H x W`` -> ``B x (C + 2) x H x W`` with the bearing channels (unchanged without them)."""
-        if self.bearing is None:
-            return bev
-        bearing = self.bearing.to(bev.device, bev.dtype).expand(bev.shape[0], -1, -1, -1)  # B x 2 x H x W
-        out = torch.cat([bev, bearing], dim=1)
-        if bev.dim() == 4 and bev.is_contiguous(memory_format=torch.channels_last):  # keep the convs channels-last
-            out = out.contiguous(memory_format=torch.channels_last)
-        return out

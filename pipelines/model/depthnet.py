@@ -98,7 +98,8 @@ class DepthEncoder(nn.Module):
                                      head_widths=cfg.stereo_cost_widths) if cfg.stereo else None
 
     def matching_features(self, images: Tensor) -> Tensor:
-        """Matching features of a frame ``[B, N, 3, H, W]`` -> ``[B, N, C_match, H/4, W/4]`` (the previous keyframe's)."""
+        """Matching features of a frame ``[B, N, 3, H, W]`` -> ``[B, N, C_match, H/4, W/4]`` (the previous
+        keyframe's)."""
         b, n = images.shape[:2]
         feats = self.backbone(images.flatten(0, 1))
         match = self.stereo.features(feats)

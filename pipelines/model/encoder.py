@@ -20,7 +20,6 @@ from pipelines.core.precision import at_least_float32, full_precision
 from pipelines.model.bev import BevEncoder, FrameBevLayers
 from pipelines.model.depthnet import DepthEncoder, EncoderOutput
 from pipelines.model.head import CenterPointHead, build_targets, centerpoint_loss
-from pipelines.model.image_heading import ImageHeading, image_heading_loss, image_heading_targets
 from pipelines.model.splat import depth_bin_index, plan_splat, splat
 from pipelines.model.stereo import PrevFrame
 
@@ -29,7 +28,8 @@ STRIDE = 16
 
 def bev_to_frame(depth_probs: Tensor, context: Tensor, cam2bev: Tensor, intrinsics: Tensor, ida: Tensor,
                  *, image_size: tuple[int, int], depths: Tensor, grid: BevGrid, z_range: tuple[float, float]) -> Tensor:
-    """Lift-splat one frame per sample: probs ``B x N x D x h x w``, context ``B x N x C x h x w`` -> ``B x C x H x W``."""
+    """Lift-splat one frame per sample: probs ``B x N x D x h x w``, context ``B x N x C x h x w`` ->
+    ``B x C x H x W``."""
     plan = plan_splat(cam2bev, intrinsics, ida, image_size=image_size, feat_size=depth_probs.shape[-2:], depths=depths,
                       grid=grid, z_range=z_range)
     return splat(depth_probs, context, plan)
@@ -45,12 +45,9 @@ class EncoderModel(nn.Module):
         self.encoder = DepthEncoder(m)
         self.bev_layers = FrameBevLayers(m.context_channels)
         self.bev_encoder = BevEncoder(m.context_channels, widths=tuple(m.bev_widths), strides=tuple(m.bev_strides),
-                                      out_ch=m.bev_out_channels, bearing=cfg.grid if m.bev_bearing else None)
-        self.head = CenterPointHead(m.bev_out_channels, share_ch=m.head_channels, head_ch=m.head_channels,
-                                    bearing=cfg.grid if m.heading_frame == "ray" else None)
+                                      out_ch=m.bev_out_channels)
+        self.head = CenterPointHead(m.bev_out_channels, share_ch=m.head_channels, head_ch=m.head_channels)
         self.z_range = (m.z_min, m.z_max)
-        if cfg.train_encoder.image_heading_weight:  # phase 1's auxiliary readout of the context (image_heading.py)
-            self.image_heading = ImageHeading(m.context_channels)
 
     @property
     def depths(self) -> Tensor:
@@ -75,14 +72,13 @@ class EncoderModel(nn.Module):
         return self.bev_layers(bev)
 
     def forward(self, batch: dict, *, depth_only: bool = False) -> Phase1Output:
-        """Head predictions per task, the depth logits and the image-space heading readout (where the model has
-        one); ``depth_only``: depth logits alone (the splat, BEV networks, head and readout are skipped). Losses
-        call the model, not its parts, so that DistributedDataParallel sees every pass."""
+        """Head predictions per task and the depth logits; ``depth_only``: depth logits alone (the splat, BEV
+        networks and head are skipped). Losses call the model, not its parts, so that DistributedDataParallel sees
+        every pass."""
         out = self.encode(batch)
         if depth_only:
-            return Phase1Output([], out.depth_logits, None)
-        heading = self.image_heading(out.context) if hasattr(self, "image_heading") else None
-        return Phase1Output(self.head(self.bev_encoder(self.frame_bev(out, batch))), out.depth_logits, heading)
+            return Phase1Output([], out.depth_logits)
+        return Phase1Output(self.head(self.bev_encoder(self.frame_bev(out, batch))), out.depth_logits)
 
 
 class Phase1Output(NamedTuple):
@@ -90,7 +86,6 @@ class Phase1Output(NamedTuple):
 
     preds: list[dict[str, Tensor]]  # per task group: the head's maps B x n x H x W ([] with depth_only)
     depth_logits: Tensor            # B x N x D x h x w
-    image_heading: Tensor | None    # B x N x 2 x h x w: (sin, cos) read from the context; None without the readout
 
 
 @full_precision
@@ -122,8 +117,7 @@ def depth_warmup_loss(model: EncoderModel, batch: dict) -> tuple[Tensor, dict[st
 
 
 def phase1_loss(model: EncoderModel, batch: dict) -> tuple[Tensor, dict[str, float]]:
-    """Depth BCE (weighted) + CenterPoint detection loss (velocity weight from ``[train_encoder]``), + the
-    image-space heading loss where ``image_heading_weight`` > 0."""
+    """Depth BCE (weighted) + CenterPoint detection loss (velocity weight from ``[train_encoder]``)."""
     cfg, t = model.cfg, model.cfg.train_encoder
     out = model(batch)
     targets = build_targets(batch["boxes"], model.grid, max_objs=cfg.data.max_boxes, device=out.depth_logits.device)
@@ -132,14 +126,5 @@ def phase1_loss(model: EncoderModel, batch: dict) -> tuple[Tensor, dict[str, flo
     total = det["total"] + t.depth_weight * d
     logs = {"loss_depth": float(d.detach()), "loss_heatmap": float(det["heatmap"].detach()),
             "loss_bbox": float(det["bbox"].detach())}
-    if t.image_heading_weight:
-        h = readout_heading_loss(out.image_heading, batch)
-        total, logs["loss_image_heading"] = total + t.image_heading_weight * h, float(h.detach())
     return total, logs
 
-
-def readout_heading_loss(readout: Tensor, batch: dict) -> Tensor:
-    """The image-space heading loss of the readout ``B x N x 2 x h x w`` (pipelines/model/image_heading.py)."""
-    target, mask = image_heading_targets(batch["boxes"], batch["cam2bev"], batch["intrinsics"], batch["ida"],
-                                         feat_hw=tuple(readout.shape[-2:]), stride=STRIDE)
-    return image_heading_loss(readout, target, mask)

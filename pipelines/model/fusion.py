@@ -49,9 +49,8 @@ class FusionDetector(nn.Module):
         self.cfg, self.grid, self.frames = cfg, cfg.grid, frames
         self.fusion = HistoryFusion(m.context_channels, frames)
         self.bev_encoder = BevEncoder(m.context_channels, widths=tuple(m.bev_widths), strides=tuple(m.bev_strides),
-                                      out_ch=m.bev_out_channels, bearing=cfg.grid if m.bev_bearing else None)
-        self.head = CenterPointHead(m.bev_out_channels, share_ch=m.head_channels, head_ch=m.head_channels,
-                                    bearing=cfg.grid if m.heading_frame == "ray" else None)
+                                      out_ch=m.bev_out_channels)
+        self.head = CenterPointHead(m.bev_out_channels, share_ch=m.head_channels, head_ch=m.head_channels)
 
     def forward(self, batch: dict) -> list[dict[str, Tensor]]:
         """Per-task head maps for ``batch['volume']`` ``B x (T+1) x C x H x W``."""
@@ -68,11 +67,11 @@ def init_from(model: nn.Module, state: dict[str, Tensor]) -> list[str]:
 
 
 def phase2_loss(model: FusionDetector, batch: dict) -> tuple[Tensor, dict[str, float]]:
-    """CenterPoint loss with the ``[train]`` velocity weight."""
+    """CenterPoint loss with the ``[train_fusion]`` velocity weight."""
     preds = model(batch)
     targets = build_targets(batch["boxes"], model.grid, max_objs=model.cfg.data.max_boxes,
                             device=batch["volume"].device)
-    det = centerpoint_loss(preds, targets, vel_weight=model.cfg.train.velocity_weight)
+    det = centerpoint_loss(preds, targets, vel_weight=model.cfg.train_fusion.velocity_weight)
     return det["total"], {"loss_heatmap": float(det["heatmap"].detach()), "loss_bbox": float(det["bbox"].detach())}
 
 

@@ -8,10 +8,7 @@ Boxes are given in the BEV frame as a mapping of arrays (numpy or torch), the la
 
 Per object the regression code (:data:`CODE_NAMES`) is: sub-cell centre offset (du, dv) in cells, z, log w,
 log l, log h, sin yaw, cos yaw, vx, vy -- the head's ``reg (2), height (1), dim (3), rot (2), vel (2)`` maps, in
-that order. With a ``bearing`` grid (``[model] heading_frame = "ray"``) the rot branch predicts (sin, cos) of the
-yaw relative to the cell's bearing from the ego, what a camera sees of an object, and the head turns it by that
-bearing (:func:`ray_to_ego`), so its ``rot`` maps, the targets and the decode stay in the BEV frame. Heatmaps are
-drawn on the :class:`~pipelines.core.geometry.BevGrid`: an object lands in the cell containing
+that order. Heatmaps are drawn on the :class:`~pipelines.core.geometry.BevGrid`: an object lands in the cell containing
 its centre, ``u = (x - x_min) / cell`` (column), ``v = (y - y_min) / cell`` (row), offset = ``(u, v) - floor``.
 """
 from __future__ import annotations
@@ -26,7 +23,6 @@ from pipelines.core.distributed import mean_denominator
 from pipelines.core.geometry import BevGrid
 from pipelines.core.precision import at_least_float32, full_precision
 from pipelines.core.vocabulary import CLASS_INDEX, DETECTION_CLASSES, TASK_GROUPS
-from pipelines.model.bev import bearing_map
 from pipelines.model.layers import conv_bn_relu
 
 HEADS: tuple[tuple[str, int], ...] = (("reg", 2), ("height", 1), ("dim", 3), ("rot", 2), ("vel", 2))
@@ -55,34 +51,21 @@ class TaskHead(nn.Module):
         return {name: branch(x) for name, branch in self.branches.items()}
 
 
-def ray_to_ego(rot: torch.Tensor, bearing: torch.Tensor) -> torch.Tensor:
-    """(sin, cos) of a yaw relative to the ray ``B x 2 x H x W``, turned by each cell's bearing (cos, sin)
-    ``2 x H x W`` -> (sin, cos) of the yaw in the BEV frame ``B x 2 x H x W`` (an exact rotation, any length)."""
-    s, c = rot[:, 0], rot[:, 1]  # B x H x W each
-    cb, sb = bearing[0], bearing[1]  # H x W each
-    return torch.stack([s * cb + c * sb, c * cb - s * sb], 1)
-
-
 class CenterPointHead(nn.Module):
-    """Shared 3x3 conv then one :class:`TaskHead` per task group; with ``bearing`` (the BEV grid) the rot branches
-    predict the yaw relative to the ray from the ego (:func:`ray_to_ego`)."""
+    """Shared 3x3 conv then one :class:`TaskHead` per task group."""
 
     def __init__(self, in_ch: int, tasks: Sequence[Sequence[str]] = TASK_GROUPS, share_ch: int = 64,
-                 head_ch: int = 64, heatmap_bias: float = HEATMAP_BIAS, *, bearing: BevGrid | None = None):
+                 head_ch: int = 64, heatmap_bias: float = HEATMAP_BIAS):
         super().__init__()
         self.tasks = tuple(tuple(t) for t in tasks)
         self.shared = conv_bn_relu(in_ch, share_ch)
         self.task_heads = nn.ModuleList(TaskHead(share_ch, len(t), head_ch, heatmap_bias) for t in self.tasks)
-        self.register_buffer("bearing", None if bearing is None else bearing_map(bearing), persistent=False)
 
     def forward(self, bev: torch.Tensor) -> list[dict[str, torch.Tensor]]:
         """``B x in_ch x H x W`` -> per task {heatmap ``B x K_t x H x W``, reg ``B x 2``, height ``B x 1``,
         dim ``B x 3``, rot ``B x 2``, vel ``B x 2`` (each ``x H x W``)}."""
         x = self.shared(bev)  # B x share_ch x H x W
-        out = [head(x) for head in self.task_heads]
-        if self.bearing is not None:
-            out = [{**o, "rot": ray_to_ego(o["rot"], self.bearing)} for o in out]
-        return out
+        return [head(x) for head in self.task_heads]
 
 
 # ----------------------------------------------------------------------------- targets

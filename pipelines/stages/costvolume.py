@@ -7,31 +7,20 @@ calibration, scene boundaries) and the encoder checkpoint (the per-frame BEV lay
 - Per frame: lift-splat context x depth into the BEV grid (:mod:`pipelines.model.splat`, the plan cached per
   geometry) and apply the encoder's :class:`pipelines.model.bev.FrameBevLayers` -> map ``C x H x W``, rounded to
   float16, computed once per frame.
-- Per sample: the history schedule, ages and warps of :mod:`pipelines.data.history` (slot ``j`` of row ``r`` in a
+- Per sample: the history plan, ages and warps of :mod:`pipelines.data.history` (slot ``j`` of row ``r`` in a
   scene starting at ``s`` shows row ``max(r - j, s)``; scenes never mix).
 
-Two layouts (``--layout``; attribute ``layout``), one chunk per row, zstd; both hold ``ages [N, T+1]`` float32,
-``history [N]`` int32, ``rows [N]`` int64 (written whole when the store is created) and ``done [N]`` bool:
-
-- ``frames`` (default): ``maps [N, C, H, W]`` float16 (each keyframe's map once), ``slots [N, T+1]`` int64 and
-  ``transforms [N, T, 4, 4]`` float64 (bev_slot <- bev_row). The volume is assembled on read
-  (:class:`pipelines.data.volumes.HistoryReader`), bit-identical to the dense one. ~1/(T+1) of the dense size.
-- ``dense``: ``volume [N, T+1, C, H, W]`` float16, assembled here.
-
-Attributes: ``frames``, ``layout``, ``grid``, ``C``, ``upstream`` {features, ingest, encoder}, ``config``, and
-``complete`` (last) + ``fingerprint``. Rows marked done are skipped on resume: the frames layout lifts only those
-rows; the dense one goes through a scene's frames from its start with a ring of the last T+1 maps, so memory does
-not grow with the dataset.
+The history store's layouts (``--layout shared|dense``), plan, writer and reader are
+:mod:`pipelines.data.history_store`'s; this stage lifts the maps and runs the loop. Rows marked done are skipped on
+resume: the shared layout lifts only those rows; the dense one goes through a scene's frames from its start with a
+ring of the last T+1 maps (assembled here), so memory does not grow with the dataset.
 """
 from __future__ import annotations
 
-import concurrent.futures
-import dataclasses
-import os
 import time
 from collections import deque
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 import torch
@@ -39,23 +28,29 @@ import zarr
 from torch import Tensor
 
 from pipelines.core import stores
-from pipelines.core.config import Config, config_to_dict, require_same_sections, stored_config
+from pipelines.core.config import Config, require_same_sections, stored_config
 from pipelines.core.contract import StageError, StageRun
 from pipelines.core.distributed import shard_scenes
 from pipelines.core.geometry import BevGrid
-from pipelines.data.history import assemble_volume, history_counts, history_slots, slot_ages, slot_transforms
+from pipelines.data.history import assemble_volume
+from pipelines.data.history_store import (
+    DEFAULT_LAYOUT,
+    LAYOUTS,
+    HistoryPlan,
+    create_history_store,
+    finalize_history_store,
+    make_history_plan,
+    reopen_history_store,
+    store_layout,
+    write_rows,
+)
 from pipelines.data.scenes import scene_bounds
 from pipelines.model.bev import FrameBevLayers
 from pipelines.model.checkpoints import load_bev_layers, load_encoder_checkpoint, weights_name
 from pipelines.model.lifter import FrameLifter, make_lifter
 from pipelines.stages.common import claim_shared_output, data_shard, pick_device, save_config_beside
 
-STAGE = "costvolume"
 FRAME_BATCH = 4                                      # frames lifted together (one splat plan, one forward)
-WRITERS = max(1, min(8, (os.cpu_count() or 2) // 2))  # threads compressing + writing volumes (zstd drops the GIL)
-LAYOUTS = ("frames", "dense")
-DEFAULT_LAYOUT = "frames"                            # why: docs/DESIGN.md section 4.4
-CODEC = zarr.codecs.ZstdCodec(level=1)  # maps / volumes: level 3 packs them no smaller, slower (bench_costvolume)
 
 
 # ----------------------------------------------------------------------------- per-frame maps
@@ -86,59 +81,35 @@ def read_rows(group: zarr.Group, name: str, start: int, stop: int, rerun: str) -
                          f"{str(e).splitlines()[0] if str(e) else 'corrupt chunk'}); rerun `{rerun}`") from None
 
 
-# ----------------------------------------------------------------------------- the schedule
-@dataclasses.dataclass(frozen=True)
-class Schedule:
-    """The history of every ingest row (:mod:`pipelines.data.history`)."""
-
-    slots: np.ndarray       # [N, T+1] int64 ingest row shown in each slot
-    history: np.ndarray     # [N] int32 real history frames
-    ages: np.ndarray        # [N, T+1] float32 seconds
-    transforms: np.ndarray  # [N, T, 4, 4] float64 bev_slot <- bev_row of slots 1..T
-
-    @property
-    def frames(self) -> int:
-        return self.slots.shape[1] - 1
-
-
-def make_schedule(ingest: zarr.Group, frames: int) -> Schedule:
-    """The :class:`Schedule` of an ingest store's rows for T = ``frames``."""
-    s = ingest["samples"]
-    scene_start, timestamp = np.asarray(s["scene_start"][:]), np.asarray(s["timestamp"][:])
-    slots = history_slots(scene_start, frames)
-    return Schedule(slots, history_counts(scene_start, frames), slot_ages(timestamp, slots),
-                    slot_transforms(np.asarray(s["lidar_ego2global"][:]), slots))
-
-
 # ----------------------------------------------------------------------------- what is written per row
-def scene_volumes(maps: Iterator[Tensor], rows: range, todo: np.ndarray, schedule: Schedule, grid: BevGrid,
+def scene_volumes(maps: Iterator[Tensor], rows: range, todo: np.ndarray, plan: HistoryPlan, grid: BevGrid,
                   run: StageRun) -> Iterator[tuple[int, np.ndarray]]:
     """Dense layout: ``(row, volume [T+1, C, H, W] float16)`` for the rows of one scene (``rows``) flagged in
     ``todo`` ``[N]``. ``maps`` yields each row's map once, in order; a ring keeps the last T+1 (float16, as stored)."""
-    ring: deque = deque(maxlen=schedule.frames + 1)
+    ring: deque = deque(maxlen=plan.frames + 1)
     for row, bev in zip(rows, maps):
         ring.append(bev.to(torch.float16))
         if not todo[row]:
             continue
         with run.phase("warp"):
-            volume = assemble_volume(ring, int(schedule.history[row]), schedule.frames, schedule.transforms[row], grid)
+            volume = assemble_volume(ring, int(plan.history[row]), plan.frames, plan.transforms[row], grid)
             out = volume.cpu().numpy()
         yield row, out
 
 
 def dense_items(lifter: FrameLifter, features: zarr.Group, ingest: zarr.Group, bounds: np.ndarray, todo: np.ndarray,
-                schedule: Schedule, run: StageRun) -> Iterator[tuple[int, np.ndarray]]:
+                plan: HistoryPlan, run: StageRun) -> Iterator[tuple[int, np.ndarray]]:
     """``(row, volume)`` for every row flagged in ``todo``, scene by scene; scenes with nothing to do are skipped,
     a scene with something to do is lifted from its start (so its frame batches never depend on what is done)."""
     for start, stop in bounds:
         if todo[start:stop].any():
             maps = scene_maps(lifter, features, ingest, start, stop, run)
-            yield from scene_volumes(maps, range(start, stop), todo, schedule, lifter.grid, run)
+            yield from scene_volumes(maps, range(start, stop), todo, plan, lifter.grid, run)
 
 
-def frame_items(lifter: FrameLifter, features: zarr.Group, ingest: zarr.Group, todo: np.ndarray,
-                run: StageRun) -> Iterator[tuple[int, np.ndarray]]:
-    """Frames layout: ``(row, map [C, H, W] float16)`` for every row flagged in ``todo`` ``[N]`` (only those are
+def shared_items(lifter: FrameLifter, features: zarr.Group, ingest: zarr.Group, todo: np.ndarray,
+                 run: StageRun) -> Iterator[tuple[int, np.ndarray]]:
+    """Shared layout: ``(row, map [C, H, W] float16)`` for every row flagged in ``todo`` ``[N]`` (only those are
     lifted: a row's map depends on its own frame alone)."""
     for start, stop in true_runs(todo):
         for row, bev in zip(range(start, stop), scene_maps(lifter, features, ingest, start, stop, run)):
@@ -149,12 +120,6 @@ def true_runs(flags: np.ndarray) -> list[tuple[int, int]]:
     """``[start, stop)`` of every run of True in ``flags`` ``[N]``."""
     edges = np.diff(np.concatenate([[0], flags.astype(np.int8), [0]]))
     return list(zip(np.flatnonzero(edges == 1).tolist(), np.flatnonzero(edges == -1).tolist()))
-
-
-def write_row(group: zarr.Group, name: str, row: int, data: np.ndarray) -> None:
-    """Write one row's chunk of ``group[name]``, then flag the row done."""
-    group[name][row] = data
-    stores.mark_done(group, [row])
 
 
 # ----------------------------------------------------------------------------- inputs and the store
@@ -203,85 +168,37 @@ def upstream_record(features: zarr.Group, ingest: zarr.Group, enc_fp: str) -> di
             "encoder": {"fingerprint": enc_fp}}
 
 
-def create_volume_store(out: str, frames: int, cfg: Config, upstream: dict, schedule: Schedule,
-                        layout: str) -> zarr.Group:
-    """The empty output store of ``layout`` with its schedule arrays written, ``complete = False``."""
-    grid, c, n = cfg.grid, cfg.model.context_channels, len(schedule.history)
-    group = stores.create_store(out, STAGE, config_to_dict(cfg), upstream, frames=frames, layout=layout,
-                                grid=config_to_dict(cfg.grid), C=c, num_samples=n)
-    if layout == "dense":
-        stores.empty(group, "volume", (n, frames + 1, c, grid.ny, grid.nx), np.float16, fill_value=0,
-                     compressors=CODEC)
-    else:
-        stores.empty(group, "maps", (n, c, grid.ny, grid.nx), np.float16, fill_value=0, compressors=CODEC)
-        stores.put(group, "slots", schedule.slots, chunk_rows=n)
-        stores.put(group, "transforms", schedule.transforms, chunk_rows=n)
-    stores.put(group, "ages", schedule.ages, chunk_rows=n)
-    stores.put(group, "history", schedule.history, chunk_rows=n)
-    stores.put(group, "rows", np.arange(n, dtype=np.int64), chunk_rows=n)
-    stores.empty(group, "done", (n,), bool, fill_value=False)
-    return group
-
-
-def reopen_volume_store(out: str, frames: int, cfg: Config, upstream: dict, layout: str) -> zarr.Group:
-    """The interrupted output store, refused unless it was started with the same frames, layout, inputs and
-    config."""
-    group = stores.open_store(out, mode="r+")
-    a = group.attrs
-    same = {"stage": (a.get("stage"), STAGE), "frames": (a.get("frames"), frames),
-            "layout": (store_layout(group), layout), "config": (a.get("config"), config_to_dict(cfg)),
-            "upstream": (a.get("upstream"), upstream)}
-    stores.require_same_start(out, same, f"sfcli costvolume --frames {frames} --layout {layout} --overwrite")
-    return group
-
-
-def store_layout(group: zarr.Group) -> str:
-    """A costvolume store's layout (stores written before layouts existed are dense)."""
-    return str(group.attrs.get("layout", "dense"))
-
-
-def finalize_costvolume(out: str) -> str:
-    """Mark a costvolume store complete once every row is done (after sharded runs); returns its fingerprint."""
-    group = stores.open_store(out, mode="r+")
-    done = stores.rows_done(group)
-    if not done.all():
-        raise StageError(f"{out}: {int((~done).sum())} of {len(done)} samples are not written yet; "
-                         f"run the remaining `sfcli costvolume --shard i/n --resume` shards first")
-    return stores.finalize(group, {"frames": int(group.attrs["frames"]), "layout": store_layout(group),
-                                   "num_samples": len(done)})
-
-
 # ----------------------------------------------------------------------------- the stage
 def run_costvolume(features: str, ingest: str, checkpoint: Path, frames: int, out: str, *, cfg: Config, run: StageRun,
                    mode: str, shard: tuple[int, int] = (0, 1), device: str = "auto", layout: str = DEFAULT_LAYOUT,
                    encoder: dict | None = None) -> dict:
-    """Write ``out``: per ingest row its history (T = ``frames``) in ``layout`` ("frames": the row's map once plus
+    """Write ``out``: per ingest row its history (T = ``frames``) in ``layout`` ("shared": the row's map once plus
     its slots and warps; "dense": the assembled ``[T+1, C, H, W]`` volume), and its ages.
 
     ``mode`` is a :func:`pipelines.core.stores.open_output` mode. ``shard = (i, n)`` processes only the scenes with
     ordinal ``% n == i``; the store is marked complete by whichever process finds every row done after its own
-    (:func:`finalize_costvolume`). ``encoder``: the checkpoint already loaded (else it is loaded and checked here).
-    Returns counts and speeds.
+    (:func:`pipelines.data.history_store.finalize_history_store`). ``encoder``: the checkpoint already loaded (else
+    it is loaded and checked here). Returns counts and speeds.
     """
     check_arguments(frames, layout)
     encoder = encoder or load_encoder_checkpoint(Path(checkpoint))
     feat, ing, layers, enc_fp = open_inputs(features, ingest, encoder, Path(checkpoint), cfg)
-    bounds, schedule = scene_bounds(ing, ingest), make_schedule(ing, frames)
-    n, upstream = len(schedule.history), upstream_record(feat, ing, enc_fp)
+    bounds, plan = scene_bounds(ing, ingest), make_history_plan(ing, frames)
+    n, upstream = len(plan.history), upstream_record(feat, ing, enc_fp)
     mine = shard_rows(bounds, n, shard)
-    group = stores.open_output(out, mode, lambda loc: create_volume_store(loc, frames, cfg, upstream, schedule, layout),
-                               lambda: reopen_volume_store(out, frames, cfg, upstream, layout), shard[0])
+    group = stores.open_output(out, mode, lambda loc: create_history_store(loc, frames, cfg, upstream, plan, layout),
+                               lambda: reopen_history_store(out, frames, cfg, upstream, layout), shard[0])
     todo = mine & ~stores.rows_done(group)
     say_size(run, n, frames, cfg, int(todo.sum()), layout)
     lifter = make_lifter(layers, cfg, image_size=feat.attrs["image_size"], feature_hw=feat.attrs["feature_hw"],
                          device=pick_device(device))
     run.extra["weights"] = weights_name(encoder)
-    items = dense_items(lifter, feat, ing, bounds, todo, schedule, run) if layout == "dense" \
-        else frame_items(lifter, feat, ing, todo, run)
+    items = dense_items(lifter, feat, ing, bounds, todo, plan, run) if layout == "dense" \
+        else shared_items(lifter, feat, ing, todo, run)
     t0 = time.perf_counter()
     written = write_rows(group, "volume" if layout == "dense" else "maps", items, int(todo.sum()), run)
     wall = time.perf_counter() - t0
-    stores.close_output(out, mode, lambda: finalize_costvolume(out), shard, run.say)
+    stores.close_output(out, mode, lambda: finalize_history_store(out), shard, run.say)
     return {**report(run, stores.open_store(out), written, frames, wall),
             "splat_plans": {"built": lifter.plans.misses, "reused": lifter.plans.hits}}
 
@@ -304,37 +221,17 @@ def shard_rows(bounds: np.ndarray, n: int, shard: tuple[int, int]) -> np.ndarray
 
 
 def sample_bytes(frames: int, cfg: Config, layout: str) -> int:
-    """Uncompressed bytes stored per sample: one map (frames) or T+1 of them (dense), float16."""
+    """Uncompressed bytes stored per sample: one map (shared) or T+1 of them (dense), float16."""
     grid = cfg.grid
     return (frames + 1 if layout == "dense" else 1) * cfg.model.context_channels * grid.ny * grid.nx * 2
 
 
 def say_size(run: StageRun, n: int, frames: int, cfg: Config, todo: int, layout: str) -> None:
-    """Print the uncompressed size of the store (``costvolume: 320 samples x 2.6 MB = 0.8 GB (frames layout)``;
+    """Print the uncompressed size of the store (``costvolume: 320 samples x 2.6 MB = 0.8 GB (shared layout)``;
     run.say adds the stage name)."""
     mb = sample_bytes(frames, cfg, layout) / 1e6
     run.say(f"{n} samples x {mb:.1f} MB = {n * mb / 1e3:.1f} GB ({layout} layout)"
             + (f" ({todo} to write)" if todo != n else ""))
-
-
-def write_rows(group: zarr.Group, name: str, items: Iterator[tuple[int, np.ndarray]], total: int,
-               run: StageRun) -> int:
-    """Write ``(row, data)`` items into ``group[name]`` through ``WRITERS`` background threads (compression overlaps
-    the next rows' compute; at most ``WRITERS + 1`` rows pending); returns the number written. A failed write is
-    raised here."""
-    pending: deque = deque()
-    count = 0
-    with concurrent.futures.ThreadPoolExecutor(max_workers=WRITERS) as writer:
-        for row, data in run.track(items, total, "samples"):
-            with run.phase("write (waiting)"):
-                while len(pending) > WRITERS:
-                    pending.popleft().result()
-            pending.append(writer.submit(write_row, group, name, row, data))
-            count += 1
-        with run.phase("write (waiting)"):
-            for future in pending:
-                future.result()
-    return count
 
 
 def report(run: StageRun, group: zarr.Group, written: int, frames: int, wall_s: float) -> dict:

@@ -11,8 +11,8 @@ from pathlib import Path
 
 from pipelines.core import stores
 from pipelines.core.contract import StageError, StageRun, claim_output
+from pipelines.data.history_store import VolumeDataset
 from pipelines.data.splits import split_rows
-from pipelines.data.volumes import VolumeDataset
 from pipelines.evaluation.heldout import DEFAULT_SPLIT_SUFFIX, predict
 from pipelines.evaluation.report import run_eval
 from pipelines.model.checkpoints import fusion_model, load_fusion_checkpoint, require_same_encoder, weights_name
@@ -24,14 +24,14 @@ def evaluate(ingest_url: str, out_dir: Path, *, split: str | None, costvolume_ur
              overwrite: bool = False) -> dict:
     """``sfcli eval``: a phase-2 checkpoint on a costvolume store, or any submission file, against ingest GT."""
     if (submission is None) == (checkpoint is None):
-        raise StageError("pass either --checkpoint (with --costvolume) or --submission")
+        raise StageError("pass either --fusion (with --costvolume) or --submission")
     out_dir = Path(out_dir)
     claim_output(out_dir, overwrite, False, True if (out_dir / "metrics_summary.json").is_file() else None)
     if submission is not None:
         summary = run_eval(ingest_url, out_dir, split, run, submission=Path(submission))
         return {"metrics": summary, **run.print_summary()}
     if costvolume_url is None:
-        raise StageError("--costvolume is required with --checkpoint")
+        raise StageError("--costvolume is required with --fusion")
     cv = open_costvolume(costvolume_url, ingest_url)
     ckpt = load_fusion_checkpoint(Path(checkpoint))
     check_frames(ckpt, checkpoint, cv.attrs["frames"], costvolume_url)
@@ -42,7 +42,7 @@ def evaluate(ingest_url: str, out_dir: Path, *, split: str | None, costvolume_ur
     rows = split_rows(stores.open_store(ingest_url), split, DEFAULT_SPLIT_SUFFIX)
     ds = VolumeDataset(costvolume_url, ingest_url, rows, model.cfg, train=False)
     with run.phase("predict"):
-        preds = predict(model, ds, model.cfg.train.batch_size, dev, lambda it, n: run.track(it, n, "batches"))
+        preds = predict(model, ds, model.cfg.train_fusion.batch_size, dev, lambda it, n: run.track(it, n, "batches"))
     with run.phase("metric"):
         summary = run_eval(ingest_url, out_dir, split, run, preds=preds)
     run.items, run.item_name = len(rows), "samples"

@@ -27,16 +27,15 @@ from pathlib import Path
 import numpy as np
 import torch
 import zarr
-from rich.table import Table
 
 from pipelines.core import stores
 from pipelines.core.config import Config, config_to_dict, stored_config
-from pipelines.core.contract import StageRun, console, human_bytes, is_url
+from pipelines.core.contract import StageRun, human_bytes, is_url
 from pipelines.core.distributed import shard_scenes
 from pipelines.core.precision import autocast, batchnorm_in_float32, resolve_precision
 from pipelines.data.pairs import PairDataset
 from pipelines.data.reader import IngestReader
-from pipelines.data.splits import split_rows
+from pipelines.evaluation.depth import depth_report
 from pipelines.model.checkpoints import encoder_model, load_encoder_checkpoint, weights_name
 from pipelines.model.encoder import STRIDE, EncoderModel
 from pipelines.model.stereo import PrevFrame
@@ -45,6 +44,8 @@ from pipelines.stages.common import claim_shared_output, data_shard, save_config
 # m: the stored values under bfloat16 against float32, the same encoder and frames: depth probabilities' largest
 # absolute difference, and context's RMS difference over its RMS
 BF16_TOLERANCE = {"depth_abs": 0.05, "context_rel_rms": 0.05}
+
+CPU = torch.device("cpu")
 
 
 def encode_precision(cfg: Config, device: torch.device) -> str:
@@ -118,7 +119,7 @@ def features_bytes(cfg: Config, n: int) -> int:
 
 @torch.no_grad()
 def run_features(ingest: str, ckpt: dict, out: str, mode: str, run: StageRun,
-                 device: torch.device = torch.device("cpu"), shard: tuple[int, int] = (0, 1), *,
+                 device: torch.device = CPU, shard: tuple[int, int] = (0, 1), *,
                  dataroot: str | None = None) -> dict:
     """Encode every keyframe of ``ingest`` with the checkpoint's encoder into ``out`` (resumable).
 
@@ -182,7 +183,7 @@ def _encode_rows(rows, ds: PairDataset, model: EncoderModel, group, device: torc
 
 @torch.no_grad()
 def frame_seconds(ingest: str, ckpt: dict, out: str, *, frames: int = 3,
-                  device: torch.device = torch.device("cpu")) -> float:
+                  device: torch.device = CPU) -> float:
     """Seconds this stage spends on one frame (encode, stereo against the previous, write), timed over the first
     scene's frames 2 .. ``frames + 1`` into a scratch store ``out``: a probe for ``sfcli demo --budget``."""
     cfg, model = encoder_model(ckpt)
@@ -203,63 +204,6 @@ def frame_seconds(ingest: str, ckpt: dict, out: str, *, frames: int = 3,
     with autocast(precision, device):
         _encode_rows(timed(), ds, precise_model(model.to(device), precision), group, device)
     return (stamps[-1] - stamps[1]) / max(1, len(rows) - 1)
-
-
-# ----------------------------------------------------------------------------- depth quality
-# m: LiDAR depth bands of the depth report (the last holds every point)
-REPORT_DEPTH_BANDS = ((0.0, 20.0), (20.0, 40.0), (40.0, 58.0), (0.0, float("inf")))
-
-
-def depth_metrics(pred: np.ndarray, target: np.ndarray) -> dict[str, dict[str, float]]:
-    """abs-rel, RMSE and delta < 1.25 of depths ``[P]`` against LiDAR ``[P]`` (metres), per distance band."""
-    out = {}
-    for lo, hi in REPORT_DEPTH_BANDS:
-        m = (target >= lo) & (target < hi)
-        p, t = pred[m], target[m]
-        name = f"{lo:g}-{hi:g} m" if np.isfinite(hi) else "all"
-        out[name] = {"abs_rel": float(np.mean(np.abs(p - t) / t)) if m.any() else float("nan"),
-                     "rmse": float(np.sqrt(np.mean((p - t) ** 2))) if m.any() else float("nan"),
-                     "delta_1.25": float(np.mean(np.maximum(p / t, t / p) < 1.25)) if m.any() else float("nan"),
-                     "points": int(m.sum())}
-    return out
-
-
-@torch.no_grad()
-def depth_report(ingest: str, ckpt: dict, device: torch.device, run: StageRun, split: str | None = None, *,
-                 dataroot: str | None = None) -> dict:
-    """Depth (centre of the most probable bin) vs LiDAR at stride 16, mono only and mono + stereo, same weights."""
-
-    cfg, model = encoder_model(ckpt)
-    model.to(device)
-    reader = IngestReader(ingest, dataroot)
-    rows = split_rows(stores.open_store(ingest), split, "val")
-    ds = PairDataset(reader, rows, cfg.data, STRIDE, train=False)
-    depths = model.depths.cpu().numpy()
-    preds = {"mono": [], "mono+stereo": []}
-    targets = []
-    for i in run.track(range(len(rows)), len(rows), "depth report"):
-        batch = {k: v[None].to(device) for k, v in ds[(i, 0)].items() if torch.is_tensor(v)}
-        out = model.encode(batch)
-        target = batch["depth"][0].cpu().numpy()  # N x h x w
-        valid = (target >= cfg.model.depth_min) & (target < cfg.model.depth_max)
-        targets.append(target[valid])
-        for name, logits in (("mono", out.mono_logits), ("mono+stereo", out.depth_logits)):
-            preds[name].append(depths[logits[0].argmax(1).cpu().numpy()][valid])
-    target = np.concatenate(targets)
-    report = {name: depth_metrics(np.concatenate(p), target) for name, p in preds.items()}
-    _print_depth_report(report, run)
-    return report
-
-
-def _print_depth_report(report: dict, run: StageRun) -> None:
-    if run.quiet:
-        return
-    t = Table("model", "band", "abs-rel", "RMSE (m)", "δ<1.25", "points", title="depth vs LiDAR (stride 16)")
-    for name, bands in report.items():
-        for band, m in bands.items():
-            t.add_row(name, band, f"{m['abs_rel']:.3f}", f"{m['rmse']:.2f}", f"{m['delta_1.25']:.3f}",
-                      str(m["points"]))
-    console.print(t)
 
 
 def features(ingest_url: str, checkpoint: Path, out: str, *, report: bool, overwrite: bool, resume: bool,

@@ -270,7 +270,8 @@ def require_version(dataroot: Path, version: str) -> None:
     found = present_versions(Path(dataroot))
     if version not in found:
         have = ", ".join(found) if found else "no table folder (<version>/scene.json)"
-        raise StageError(f"{dataroot}: no {version} tables there (it has: {have}); pass --version with one of them")
+        raise StageError(f"{dataroot}: no {version} tables there (it has: {have}); pass --table-version with one of "
+                         "them")
 
 
 def detect_version(dataroot: Path) -> str:
@@ -278,7 +279,7 @@ def detect_version(dataroot: Path) -> str:
     found = present_versions(dataroot)
     if len(found) != 1:
         what = "no table folder (<version>/scene.json)" if not found else f"several versions {found}"
-        raise StageError(f"{dataroot}: {what}; pass --version")
+        raise StageError(f"{dataroot}: {what}; pass --table-version")
     return found[0]
 
 

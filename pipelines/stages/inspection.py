@@ -12,6 +12,7 @@ from rich.table import Table
 from pipelines.core import stores
 from pipelines.core.checkpoint import load_checkpoint
 from pipelines.core.contract import StageError, human_bytes, is_url
+from pipelines.data.history_store import FORMER_LAYOUTS
 
 _out = Console()
 
@@ -67,10 +68,11 @@ def describe_store(group: zarr.Group, path: str) -> dict:
 
 
 def _history(attrs: dict) -> str | None:
-    """A costvolume store's T and layout (``T = 16, frames layout``); None for other stores."""
+    """A history store's T and layout (``T = 16, shared layout``); None for other stores."""
     if attrs.get("stage") != "costvolume":
         return None
-    return f"T = {attrs.get('frames')}, {attrs.get('layout', 'dense')} layout"
+    stored = str(attrs.get("layout", "dense"))
+    return f"T = {attrs.get('frames')}, {FORMER_LAYOUTS.get(stored, stored)} layout"
 
 
 def describe_checkpoint(path: Path) -> dict:

@@ -16,10 +16,10 @@ from pipelines.core.contract import StageError, StageRun
 from pipelines.core.precision import autocast, cpu_capability, precision_line, resolve_precision
 from pipelines.core.trainer import EpochItems, Scorer, TrainPlan, fit
 from pipelines.data import cbgs
+from pipelines.data.history_store import VolumeDataset, collate_volumes
 from pipelines.data.pairs import PairDataset, collate_pairs
 from pipelines.data.reader import IngestReader
 from pipelines.data.splits import resolve_split, split_rows
-from pipelines.data.volumes import VolumeDataset, collate_volumes
 from pipelines.evaluation.heldout import HeldOutSplit, predict, predict_frames
 from pipelines.evaluation.plots import write_training_curves
 from pipelines.model.checkpoints import ENCODER_STAGE, FUSION_STAGES, load_encoder_checkpoint, trained_weights
@@ -35,9 +35,11 @@ from pipelines.stages.common import (
     torch_seed,
 )
 
+CPU = torch.device("cpu")
+
 
 def train_plan(t: TrainConfig, steps: int | None = None, eval_every: int | None = None, *,
-               device: torch.device = torch.device("cpu")) -> TrainPlan:
+               device: torch.device = CPU) -> TrainPlan:
     """The loop settings of a ``TrainConfig`` section (``steps``: from :func:`schedule_steps`, else ``t.steps``;
     ``eval_every``: the ``--eval-every`` flag, else the section's; the precision resolved for ``device``)."""
     every = t.eval_every if eval_every is None else eval_every
@@ -96,7 +98,7 @@ def volumes_scorer(costvolume_url: str, ingest_url: str, cfg: Config, device) ->
     """Held-out metrics of the phase-2 detector on the ingest store's ``*val`` split (``--eval-every``)."""
     split = HeldOutSplit(stores.open_store(ingest_url))
     ds = VolumeDataset(costvolume_url, ingest_url, split.rows, cfg, train=False)
-    return _scorer(split, cfg.train, device, lambda m: predict(m, ds, cfg.train.batch_size, device))
+    return _scorer(split, cfg.train_fusion, device, lambda m: predict(m, ds, cfg.train_fusion.batch_size, device))
 
 
 def _scorer(split: HeldOutSplit, t: TrainConfig, device, predictions) -> Scorer:
@@ -158,8 +160,8 @@ def train_fusion(costvolume_url: str, ingest_url: str, out: Path, *, init: Path 
     ranks, dev = join_ranks(device, run)
     ing = stores.open_store(ingest_url)
     rows = split_rows(ing, split, "train")
-    items, per_epoch = epoch_lists(ing, IngestReader(ingest_url), rows, cfg, cfg.train, split)
-    torch_seed(cfg.train.seed)
+    items, per_epoch = epoch_lists(ing, IngestReader(ingest_url), rows, cfg, cfg.train_fusion, split)
+    torch_seed(cfg.train_fusion.seed)
     model = FusionDetector(cfg, frames).to(dev)
     if init is not None:
         source = load_encoder_checkpoint(init)
@@ -170,13 +172,13 @@ def train_fusion(costvolume_url: str, ingest_url: str, out: Path, *, init: Path 
           "encoder": {"fingerprint": stores.upstream_fingerprint(cv, "encoder")}}
     meta = {"stage": FUSION_STAGES[0], "frames": frames, "config": config_to_dict(cfg), "upstream": up,
             "fingerprint": fingerprint({"stage": FUSION_STAGES[0], "config": config_to_dict(cfg), "upstream": up})}
-    steps = schedule_steps(cfg.train, per_epoch, ranks.size)
+    steps = schedule_steps(cfg.train_fusion, per_epoch, ranks.size)
     run.say(f"phase 2 on {len(rows)} samples x {frames + 1} frames{balance_text(items, per_epoch)}, "
-            f"{schedule_text(cfg.train, steps)} of "
-            f"{ranks_times(ranks)}{cfg.train.batch_size} on {dev}")
-    ds = VolumeDataset(costvolume_url, ingest_url, rows, cfg, train=True, seed=cfg.train.seed)
-    plan = train_plan(cfg.train, steps, eval_every, device=dev)
-    meta["precision"] = precision_record(cfg.train, plan, dev, run)
+            f"{schedule_text(cfg.train_fusion, steps)} of "
+            f"{ranks_times(ranks)}{cfg.train_fusion.batch_size} on {dev}")
+    ds = VolumeDataset(costvolume_url, ingest_url, rows, cfg, train=True, seed=cfg.train_fusion.seed)
+    plan = train_plan(cfg.train_fusion, steps, eval_every, device=dev)
+    meta["precision"] = precision_record(cfg.train_fusion, plan, dev, run)
     scorer = volumes_scorer(costvolume_url, ingest_url, cfg, dev) if plan.eval_every and ranks.main else None
     result = fit(model, ds, collate_volumes, phase2_loss, plan, out,
                  resume=mode == "resume", run=run, meta=meta, workers=cfg.data.workers, device=dev, ranks=ranks,

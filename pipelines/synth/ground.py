@@ -149,7 +149,8 @@ def paint(classes: np.ndarray, roads: list[Path], section: CrossSection, crossin
         c = (int(rng.integers(shape[1])), int(rng.integers(shape[0])))
         axes = (int(rng.integers(3, 25)), int(rng.integers(3, 12)))
         if classes[c[1], c[0]] == ROAD:
-            cv2.ellipse(img, c, axes, float(rng.uniform(0, 180)), 0, 360, (asphalt * rng.uniform(0.6, 1.3)).tolist(), -1)
+            angle = float(rng.uniform(0, 180))   # drawn before the colour: the world's random stream keeps its order
+            cv2.ellipse(img, c, axes, angle, 0, 360, (asphalt * rng.uniform(0.6, 1.3)).tolist(), -1)
     _sidewalk_joints(img, classes, roads, section, float(rng.uniform(0.8, 1.6)))
     main = roads[0]
     _markings(img, main, section, rng)

@@ -509,11 +509,11 @@ def place_structures(ctx: Context, cfg: SynthConfig) -> None:
         _building_row(ctx, side, count, e0 - 50.0)
     for _ in range(n_back):
         _retry(ctx, lambda: _building(ctx, _side(ctx), ctx.rng.uniform(e0 - 50, e1 + 90), True))
-    for i in range(n_poles):
+    for _ in range(n_poles):
         _retry(ctx, lambda: _lamp_post(ctx, _side(ctx), ctx.rng.uniform(e0 - 30, e1 + 60)))
-    for i in range(n_trees):
+    for _ in range(n_trees):
         _retry(ctx, lambda: _tree(ctx, _side(ctx), ctx.rng.uniform(e0 - 30, e1 + 60)))
-    for i in range(n_walls):
+    for _ in range(n_walls):
         _retry(ctx, lambda: _wall(ctx, _side(ctx), ctx.rng.uniform(e0 - 40, e1 + 70)))
 
 
@@ -633,12 +633,16 @@ def _context(cfg: SynthConfig, scene: int, route: Route, roads: list[Path], clas
     """The placement context (the ego's swept footprint already reserved) and the ego lane."""
     main = roads[0]
     ego_path = main.offset(route.ego_offset)
-    duration = (cfg.frames - 1) * KEYFRAME_DT
+    duration = (cfg.keyframes - 1) * KEYFRAME_DT
     placer = Placer(main, route.section, classes, np.arange(-0.3, duration + 0.35, CHECK_DT))
-    ego_dist = lambda t: LEAD_IN + route.profile.distance(np.asarray(t, dtype=np.float64))
+    def ego_dist(t):
+        return LEAD_IN + route.profile.distance(np.asarray(t, dtype=np.float64))
+
     ego_lo, ego_hi = np.array([EGO_BOX[0], -EGO_BOX[2]]), np.array([EGO_BOX[1], EGO_BOX[2]])
     placer.block(_rect(*ego_path.at(ego_dist(placer.times)), ego_lo, ego_hi), 0.0, EGO_BOX[3])
-    ego_s = lambda t: float(np.interp(ego_dist(np.array(t)), ego_path.length, main.length))
+    def ego_s(t):
+        return float(np.interp(ego_dist(np.array(t)), ego_path.length, main.length))
+
     rng = scene_rng(cfg, scene, "objects")
     workzones = [(ego_s(0.0) + float(rng.uniform(2.0, 18.0)), int(rng.choice([-1, 1])))]
     if rng.random() < 0.5:

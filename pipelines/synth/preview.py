@@ -127,7 +127,9 @@ def _bev(dataroot: Path, t: dict, by_token: dict, data: dict, sample: dict, boxe
     global2ego = invert_transform(ego2global)
     s = BEV_SIZE / (2 * BEV_RANGE)
     c = BEV_SIZE / 2
-    to_px = lambda p: np.stack([c - p[..., 1] * s, c - p[..., 0] * s], -1)   # x up, y left
+    def to_px(p):  # x up, y left
+        return np.stack([c - p[..., 1] * s, c - p[..., 0] * s], -1)
+
     panel = _map_background(dataroot, t, by_token, sample, ego2global, s, c)
     path = dataroot / lidar["filename"]
     if not path.is_file():

@@ -37,7 +37,7 @@ class Path:
     heading: np.ndarray   # P unwrapped tangent direction at each vertex (radians)
 
     @staticmethod
-    def from_points(xy: np.ndarray) -> "Path":
+    def from_points(xy: np.ndarray) -> Path:
         """Build from P x 2 vertices (P >= 2, no repeated points)."""
         xy = np.asarray(xy, dtype=np.float64)
         seg = np.diff(xy, axis=0)
@@ -58,16 +58,16 @@ class Path:
         y = np.interp(dist, self.length, self.xy[:, 1])
         return np.stack([x, y], -1), np.interp(dist, self.length, self.heading)
 
-    def offset(self, d: float) -> "Path":
+    def offset(self, d: float) -> Path:
         """The parallel path at lateral offset ``d`` (left positive); vertex i stays abeam of vertex i."""
         normal = np.stack([-np.sin(self.heading), np.cos(self.heading)], -1)
         return Path.from_points(self.xy + d * normal)
 
-    def reversed(self) -> "Path":
+    def reversed(self) -> Path:
         """The same path driven the other way."""
         return Path.from_points(self.xy[::-1])
 
-    def extended(self, extra: float) -> "Path":
+    def extended(self, extra: float) -> Path:
         """The path with straight extensions of ``extra`` metres at both ends (for traffic leaving the map)."""
         h0, h1 = self.heading[0], self.heading[-1]
         head = self.xy[0] - extra * np.array([np.cos(h0), np.sin(h0)])
@@ -222,7 +222,7 @@ def plan_route(cfg: SynthConfig, scene: int) -> Route:
     section = CrossSection(lanes=int(rng.integers(1, 3)), lane_width=float(rng.uniform(3.0, 3.7)),
                            parking=float(rng.uniform(2.2, 2.7)), sidewalk=float(rng.uniform(2.8, 5.0)))
     ego_d = section.lane_centre(int(rng.integers(section.lanes)), -1)
-    duration = (cfg.frames - 1) * KEYFRAME_DT
+    duration = (cfg.keyframes - 1) * KEYFRAME_DT
     plan = plan_scene(rng, duration, cfg.speed_min, cfg.speed_max, cfg.turn_prob, cfg.stop_prob, ego_d)
     lane_radius = plan.turn_radius - np.sign(plan.turn_angle) * ego_d
     profile = speed_profile(plan, abs(plan.turn_angle) * lane_radius)

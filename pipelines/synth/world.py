@@ -144,7 +144,7 @@ class World:
 
     @property
     def duration(self) -> float:
-        return (self.cfg.frames - 1) * KEYFRAME_DT
+        return (self.cfg.keyframes - 1) * KEYFRAME_DT
 
     def ego_pose(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Times ``[T]`` -> ego origin xy ``[T, 2]`` and yaw ``[T]`` (ego frame origin on the ground)."""
@@ -211,7 +211,7 @@ def _build_world_cached(cfg: SynthConfig, scene: int) -> World:
     az, el = sun_rng.uniform(-np.pi, np.pi), np.deg2rad(sun_rng.uniform(22, 60))
     sun = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
     scenery = build_scenery(lay.things, scene_rng(cfg, scene, "materials"), cfg.world)
-    desc = _describe(route.section, route.plan, (cfg.frames - 1) * KEYFRAME_DT)
+    desc = _describe(route.section, route.plan, (cfg.keyframes - 1) * KEYFRAME_DT)
     return World(cfg=cfg, index=scene, section=route.section, roads=lay.roads, crossings=lay.crossings,
                  ego_path=lay.ego_path, ego_start=lay.ego_start, profile=route.profile, plan=route.plan,
                  things=lay.things, scenery=scenery, classes=lay.classes, sun=sun,

@@ -30,7 +30,7 @@ from pipelines.core.contract import StageError, StageRun
 from pipelines.core.geometry import apply_transform, make_transform, points_in_boxes, quat_to_yaw, yaw_to_quat
 from pipelines.core.vocabulary import ATTRIBUTES, CAMERAS, CATEGORIES, LIDAR, MOVING_SPEED, VISIBILITY
 from pipelines.data.rig import Rig, load_rig
-from pipelines.data.tables import VERSION_SPLITS, official_splits
+from pipelines.data.splits import VERSION_SPLITS, official_splits
 from pipelines.synth import ground
 from pipelines.synth.render import render_camera, render_lidar
 from pipelines.synth.world import Thing, World, build_world, scene_time, sensor_timestamps
@@ -56,7 +56,7 @@ def check_config(cfg: SynthConfig) -> None:
     rules = [
         ("scenes", cfg.scenes >= 1, "must be at least 1"),
         ("val_scenes", 0 <= cfg.val_scenes <= cfg.scenes, "must be between 0 and scenes"),
-        ("frames", cfg.frames >= 1, "must be at least 1"),
+        ("keyframes", cfg.keyframes >= 1, "must be at least 1"),
         ("image_scale", 0.02 <= cfg.image_scale <= 2.0, "must be in [0.02, 2]"),
         ("sweeps", cfg.sweeps >= 0, "must be >= 0"),
         ("jpeg_quality", 1 <= cfg.jpeg_quality <= 100, "must be in [1, 100]"),
@@ -224,7 +224,7 @@ class SceneWriter:
             visible += out["visible"]
         with run.phase("annotations"):
             self._annotate(frame, sample, scene_time(self.scene, ts), points, lidar_pose, seen, visible)
-        if self.cfg.sweeps and frame < self.cfg.frames - 1:
+        if self.cfg.sweeps and frame < self.cfg.keyframes - 1:
             for cam in self.rig.cameras:
                 for sweep_ts in sensor_timestamps(self.scene, frame, cam.time_offset, self.cfg.sweeps)[1:]:
                     nearest = frame if sweep_ts - ts < 250_000 else frame + 1
@@ -277,7 +277,7 @@ class SceneWriter:
         for chain in self.chains.values():
             _link(chain)
         cat_tokens = {n: token(self.seed, "category", n) for n in CATEGORIES}
-        keep_single = self.cfg.frames == 1
+        keep_single = self.cfg.keyframes == 1
         for i, anns in sorted(self.tracks.items()):
             if len(anns) < 2 and not keep_single:
                 continue                 # seen at one keyframe only (at the edge of the range): no velocity
@@ -348,7 +348,7 @@ def estimate_bytes(cfg: SynthConfig) -> int:
     """Rough size of the dataset (JPEGs ~0.3 byte/pixel at quality 90, 20 bytes per LiDAR point)."""
     rig = load_rig(cfg.image_scale)
     pixels = rig.cameras[0].width * rig.cameras[0].height
-    keyframes = cfg.scenes * cfg.frames
+    keyframes = cfg.scenes * cfg.keyframes
     images = keyframes * 6 * (1 + cfg.sweeps)
     return int(images * pixels * 0.3 + keyframes * cfg.lidar_azimuths * cfg.lidar_beams * 20 * 0.95)
 
@@ -362,7 +362,7 @@ def render_scene(out_dir: Path, cfg: SynthConfig, scene: int) -> tuple[dict[str,
         writer = SceneWriter(out_dir, cfg, build_world(cfg, scene), load_rig(cfg.image_scale), tables)
         writer.start()
         writer.world.ground_colour()
-    for frame in range(cfg.frames):
+    for frame in range(cfg.keyframes):
         writer.keyframe(frame, run)
     writer.finish()
     return tables, writer.stats, run.phases
@@ -392,7 +392,7 @@ def generate(out_dir: Path, cfg: SynthConfig, run: StageRun, *, workers: int | N
     rig = load_rig(cfg.image_scale)
     workers = workers or os.cpu_count() or 1
     run.item_name = "keyframes"
-    run.say(f"{cfg.scenes} scenes x {cfg.frames} keyframes, 6 cameras at {rig.cameras[0].width}x"
+    run.say(f"{cfg.scenes} scenes x {cfg.keyframes} keyframes, 6 cameras at {rig.cameras[0].width}x"
             f"{rig.cameras[0].height} + LIDAR_TOP, ~{estimate_bytes(cfg) / 1e6:.0f} MB, "
             f"{min(workers, cfg.scenes)} rendering processes")
     tables = {name: [] for name in TABLES}
@@ -406,12 +406,12 @@ def generate(out_dir: Path, cfg: SynthConfig, run: StageRun, *, workers: int | N
             stats[k] += scene_stats[k]
         for k, v in phases.items():
             run.phases[k] = run.phases.get(k, 0.0) + v
-        run.items += cfg.frames
+        run.items += cfg.keyframes
     with run.phase("tables"):
         stats["bytes"] += write_tables(out_dir, cfg, tables)
     elapsed = time.perf_counter() - t0
     run.bytes_written = stats["bytes"]
-    keyframes = cfg.scenes * cfg.frames
+    keyframes = cfg.scenes * cfg.keyframes
     return {"scenes": cfg.scenes, "keyframes": keyframes, "images": stats["images"],
             "lidar_points": stats["lidar_points"], "annotations": len(tables["sample_annotation"]),
             "instances": len(tables["instance"]), "frames_per_s": round(keyframes / elapsed, 3),

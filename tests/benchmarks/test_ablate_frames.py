@@ -21,6 +21,9 @@ def test_ablation_runs_from_nothing_and_the_demo_reuses_its_upstream(tmp_path):
     assert [r["frames"] for r in doc["rows"]] == [0, 1] and all(keys <= set(r) for r in doc["rows"])
     from pipelines.core.precision import cpu_capability
     assert doc["machine"]["cpu_capability"] == cpu_capability()  # which CPU class gave the figures
+    prov = doc["provenance"]  # benchmarks/common.py: which code, CPU, precision and command gave them
+    assert prov["cpu_capability"] == cpu_capability() and prov["precision"] == "float32"
+    assert prov["argv"][1:3] == ["--workdir", str(w)] and len(prov["commit"]) == 40
     assert all(r["steps"] == 20 and r["stereo"] is True and r["wall_s"] > 0 for r in doc["rows"])
     for r in doc["rows"]:  # the bootstrap's full-split value is sfcli eval's own number
         summary = json.loads((w / "ablation" / f"eval-T{r['frames']}-seed0" / "metrics_summary.json").read_text())
@@ -36,9 +39,9 @@ def test_ablation_runs_from_nothing_and_the_demo_reuses_its_upstream(tmp_path):
     assert (w / "fusion.pt").is_file() and (w / "eval" / "metrics_summary.json").is_file()
 
 
-def test_demo_refuses_a_schedule_it_does_not_ship_and_two_recipes(tmp_path):
-    unknown = one_line_error(sfcli("demo", str(tmp_path), "--schedule", "forever"), "--schedule forever: unknown")
-    assert unknown.endswith("choose one of demo, long")
-    both = one_line_error(sfcli("demo", str(tmp_path), "--schedule", "long", "--config",
+def test_demo_refuses_a_recipe_it_does_not_ship_and_two_recipes(tmp_path):
+    unknown = sfcli("demo", str(tmp_path), "--recipe", "forever")
+    assert unknown.returncode == 2 and "forever" in unknown.stderr and "long" in unknown.stderr
+    both = one_line_error(sfcli("demo", str(tmp_path), "--recipe", "long", "--config",
                                 str(REPO / "configs" / "tiny.toml")), "not both")
-    assert "--schedule or --config" in both and not (tmp_path / "data").exists()  # refused before any stage ran
+    assert "--recipe or --config" in both and not (tmp_path / "data").exists()  # refused before any stage ran

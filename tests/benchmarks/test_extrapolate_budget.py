@@ -1,4 +1,4 @@
-"""benchmarks/extrapolate_budget.py: the power-law fit recovers a known curve, and the CLI reads a training log."""
+"""benchmarks/probes/extrapolate_budget.py: the power-law fit recovers a known curve; the CLI reads a training log."""
 import json
 import subprocess
 import sys
@@ -8,7 +8,7 @@ import pytest
 
 from conftest import REPO
 
-sys.path.insert(0, str(REPO / "benchmarks"))
+sys.path.insert(0, str(REPO / "benchmarks" / "probes"))
 from extrapolate_budget import held_out_points, power_fit  # noqa: E402
 
 
@@ -26,9 +26,11 @@ def test_cli_reads_held_out_records_and_sizes_the_target(tmp_path):
     log = tmp_path / "r.log.jsonl"
     log.write_text("".join(json.dumps(r) + "\n" for r in records))
     assert held_out_points(records, "mean_ap")[0].tolist() == [500, 1000, 2000]
-    out = subprocess.run([sys.executable, str(REPO / "benchmarks" / "extrapolate_budget.py"), "--log", str(log),
-                          "--targets", "0.4", "--wall-s", "1000"], capture_output=True, text=True, check=True)
+    script = REPO / "benchmarks" / "probes" / "extrapolate_budget.py"
+    out = subprocess.run([sys.executable, str(script), "--log", str(log), "--targets", "0.4", "--wall-s", "1000",
+                          "--out", str(tmp_path / "x.json")], capture_output=True, text=True, check=True)
     doc = json.loads(out.stdout)
+    assert json.loads((tmp_path / "x.json").read_text()) == doc and doc["provenance"]["precision"] is None
     assert doc["fit"]["k"] == pytest.approx(1.0) and doc["s_per_step"] == 0.5
     assert doc["needs"]["0.4"] == {"samples": pytest.approx(8000, abs=1), "steps": pytest.approx(4000, abs=1),
                                    "hours": pytest.approx(0.6, abs=0.05)}

@@ -1,5 +1,5 @@
-"""benchmarks/heading_probe.py: which cars count as end-on and which end shows, where a point lands on the feature
-map, that the probe separates what is separable and not noise, and the CLI on the tiny pipeline."""
+"""benchmarks/probes/heading_probe.py: which cars count as end-on and which end shows, where a point lands on the
+feature map, that the probe separates what is separable and not noise, and the CLI on the tiny pipeline."""
 import json
 import subprocess
 import sys
@@ -9,8 +9,8 @@ import numpy as np
 from conftest import REPO
 from pipelines.core.vocabulary import CLASS_INDEX
 
-sys.path.insert(0, str(REPO / "benchmarks"))
-from heading_probe import LAYERS, OWN_ANSWER, accuracy, end_on, fit_probe, image_cells  # noqa: E402
+sys.path.insert(0, str(REPO / "benchmarks" / "probes"))
+from heading_probe import LAYERS, accuracy, end_on, fit_probe, image_cells  # noqa: E402
 
 CAR, PED = CLASS_INDEX["car"], CLASS_INDEX["pedestrian"]
 
@@ -52,19 +52,13 @@ def test_the_probe_separates_a_separable_cue_and_not_noise():
     assert held["majority"] == round(max(noise[200:].mean(), 1 - noise[200:].mean()), 4)
 
 
-def test_the_readout_is_scored_by_the_sign_of_its_cos():
-    cos = np.array([[0.9], [0.2], [-0.3], [-0.8], [0.5]])
-    back = np.array([1, 0, 0, 0, 1])  # the back shows: relative yaw near 0, cos > 0
-    got = accuracy(OWN_ANSWER, cos, back)
-    assert got["accuracy"] == 0.8 and got["balanced_accuracy"] == round((1.0 + 2 / 3) / 2, 4)
-
-
 def test_cli_probes_a_phase_one_checkpoint(tiny_pipeline, tmp_path):
     out = tmp_path / "probe.json"
-    res = subprocess.run([sys.executable, str(REPO / "benchmarks" / "heading_probe.py"), "--ingest",
-                          str(tiny_pipeline.ingest), "--checkpoint", str(tiny_pipeline.encoder), "--train-every", "1",
+    res = subprocess.run([sys.executable, str(REPO / "benchmarks" / "probes" / "heading_probe.py"), "--ingest",
+                          str(tiny_pipeline.ingest), "--encoder", str(tiny_pipeline.encoder), "--train-every", "1",
                           "--out", str(out)], capture_output=True, text=True, cwd=REPO)
     assert res.returncode == 0, res.stderr[-3000:]
-    run = json.loads(out.read_text())["runs"][0]
-    assert run["heading_frame"] == "ego" and set(run["layers"]) == set(LAYERS)
+    doc = json.loads(out.read_text())
+    run = doc["runs"][0]
+    assert set(run["layers"]) == set(LAYERS) and doc["provenance"]["precision"] == "float32"
     assert all(v["train"]["n"] >= 0 and v["val"]["n"] >= 0 for v in run["layers"].values())

@@ -1,5 +1,6 @@
-"""benchmarks/reference_params.py: hand-derived pins of the reference SOLOFusion R50's parameter counts, and a few of
-its formulas against the same layers built in plain torch (on the meta device: shapes only)."""
+"""pipelines/model/reference_params.py: hand-derived pins of the reference SOLOFusion R50's parameter counts, a few
+of its formulas against the same layers built in plain torch (on the meta device: shapes only), and its script
+(benchmarks/probes/reference_params.py)."""
 import json
 import subprocess
 import sys
@@ -8,9 +9,7 @@ import torch
 from torch import nn
 
 from conftest import REPO
-
-sys.path.insert(0, str(REPO / "benchmarks"))
-import reference_params as rp  # noqa: E402
+from pipelines.model import reference_params as rp
 
 
 def numel(module: nn.Module) -> int:
@@ -58,7 +57,7 @@ def test_formulas_match_plain_torch_layers():
 
 def test_cli_writes_the_json(tmp_path):
     out = tmp_path / "p.json"
-    subprocess.run([sys.executable, str(REPO / "benchmarks" / "reference_params.py"), "--json", str(out)],
+    subprocess.run([sys.executable, str(REPO / "benchmarks" / "probes" / "reference_params.py"), "--out", str(out)],
                    check=True, capture_output=True, cwd=REPO)
     doc = json.loads(out.read_text())
     assert set(doc["reference"]) == {"phase1", "phase2"} and doc["totals"]["phase1"]["millions"] == 64.54

@@ -18,6 +18,7 @@ from pipelines.core.config import (
     require_same_sections,
     schedule_steps,
     shipped_config,
+    stored_config,
 )
 from pipelines.core.contract import StageError
 from pipelines.core.geometry import BevGrid
@@ -72,11 +73,14 @@ def test_configs_are_frozen():
     ("[model]\nbackbone_frozen_stages = 5\n", ["backbone_frozen_stages = 5", "[-1, 4]"]),
     ("[grid]\nx_min = -49.6\nx_max = 49.6\ncell = 0.8\n", ["[grid] 128 x 124 cells", "a multiple of 8"]),
     ("[data]\nimage_size = [128, 330]\n", ["image_size = [128, 330]", "multiple of 32"]),
-    ("[train]\ndepth_warmup = 10\n", ["[train] depth_warmup = 10", "phase 2 has no depth net"]),
+    ("[train_fusion]\ndepth_warmup = 10\n", ["[train_fusion] depth_warmup = 10", "phase 2 has no depth net"]),
     ("[train_encoder]\nsteps = 50\ndepth_warmup = 50\n", ["depth_warmup = 50", "fewer steps than the 50"]),
     ("[train_encoder]\ndepth_warmup = -1\n", ["depth_warmup = -1", "0 (off)"]),
-    ("[train]\nimage_heading_weight = 0.5\n", ["[train] image_heading_weight = 0.5", "phase 2 has no image context"]),
-    ("[train_encoder]\nimage_heading_weight = -1.0\n", ["image_heading_weight = -1.0", "a positive weight"]),
+    ("[train]\nsteps = 5\n", ["section [train] is now [train_fusion]"]),
+    ("[synth]\nframes = 5\n", ["[synth] frames is now [synth] keyframes"]),
+    ("[model]\nbev_bearing = false\n", ["[model] bev_bearing was removed", "docs/experiments/heading.md"]),
+    ("[model]\nheading_frame = \"ego\"\n", ["[model] heading_frame was removed"]),
+    ("[train_encoder]\nimage_heading_weight = 0.0\n", ["[train_encoder] image_heading_weight was removed"]),
 ])
 def test_bad_configs_name_the_key(tmp_path, text, words):
     with pytest.raises(StageError) as e:
@@ -84,6 +88,23 @@ def test_bad_configs_name_the_key(tmp_path, text, words):
     assert "c.toml" in str(e.value)
     for w in words:
         assert w in str(e.value)
+
+
+def test_a_stored_config_of_the_earlier_names_loads_and_a_switched_on_removed_ablation_is_refused():
+    old = config_to_dict(load_config(CONFIGS / "tiny.toml"))
+    old["train"] = old.pop("train_fusion")
+    old["synth"]["frames"] = old["synth"].pop("keyframes")
+    old["model"].update(bev_bearing=False, heading_frame="ego")
+    old["train_encoder"]["image_heading_weight"] = 0.0
+    assert stored_config(old) == load_config(CONFIGS / "tiny.toml")
+    old["model"]["heading_frame"] = "ray"
+    with pytest.raises(StageError, match=r"\[model\] heading_frame is switched on"):
+        stored_config(old)
+
+
+def test_an_old_section_in_set_names_the_new_one():
+    with pytest.raises(StageError, match=r"section \[train\] is now \[train_fusion\]"):
+        apply_overrides(Config(), ["train.lr=1e-3"])
 
 
 def test_an_encoder_of_the_earlier_stereo_cost_head_is_refused_in_one_line():
@@ -113,7 +134,7 @@ def test_a_section_keeps_its_own_defaults_for_keys_left_out(tmp_path):
     cfg = load_config(_write(tmp_path, "[train_encoder]\nsteps = 10\n"))
     assert cfg.train_encoder.steps == 10
     assert cfg.train_encoder.velocity_weight == Config().train_encoder.velocity_weight == 0.2
-    assert cfg.train.velocity_weight == 1.0
+    assert cfg.train_fusion.velocity_weight == 1.0
 
 
 # ----------------------------------------------------------------------------- shipped configs, schedules, --set
@@ -125,7 +146,7 @@ def test_shipped_configs_spell_out_every_key(name):
 
 def test_nuscenes_r50_resolves_to_the_papers_settings():
     cfg = load_config(CONFIGS / "nuscenes-r50.toml")
-    m, d, p1, p2 = cfg.model, cfg.data, cfg.train_encoder, cfg.train
+    m, d, p1, p2 = cfg.model, cfg.data, cfg.train_encoder, cfg.train_fusion
     assert d.image_size == (256, 704) and (m.backbone_depth, m.backbone_base) == (50, 64)
     assert (m.depth_bins, m.depth_min, m.depth_max, m.depth_step) == (112, 2.0, 58.0, 0.5)
     assert (m.context_channels, m.stereo_k, m.stereo_sigma, m.stereo) == (80, 7, 2.0, True)
@@ -146,39 +167,42 @@ def test_nuscenes_r50_resolves_to_the_papers_settings():
 def test_nuscenes_r50_cbgs_is_nuscenes_r50_with_the_references_cbgs_schedule():
     plain, cbgs = load_config(CONFIGS / "nuscenes-r50.toml"), load_config(CONFIGS / "nuscenes-r50-cbgs.toml")
     assert (plain.data.cbgs, cbgs.data.cbgs) == (False, False)     # the reference's "CBGS" resamples nothing
-    p1, p2 = cbgs.train_encoder, cbgs.train
+    p1, p2 = cbgs.train_encoder, cbgs.train_fusion
     # the reference's iterations at batch 64: phase 1 6 x 439 = 2634, phase 2 20 x 1999 - 2634 = 37346, its
     # "CBGS epochs" being int(28130 // 64 * 4.554) = 1999 iterations
     assert (p1.epochs, p2.epochs, p1.weight_decay, p2.weight_decay) == (6.0, 84.9677, 1e-2, 1e-2)
     assert int(28130 // 64 * 4.554) == 1999 and 0 < (20 * 1999 - 6 * 439) * 64 / 28130 - p2.epochs < 1e-4
     assert (schedule_steps(p1, 28130, ranks=8), schedule_steps(p2, 28130, ranks=8)) == (2638, 37346)
-    changed = {"train_encoder": {"weight_decay"}, "train": {"epochs", "weight_decay"}}
+    changed = {"train_encoder": {"weight_decay"}, "train_fusion": {"epochs", "weight_decay"}}
     a, b = config_to_dict(plain), config_to_dict(cbgs)
     assert {s: {k for k in a[s] if a[s][k] != b[s][k]} for s in a if a[s] != b[s]} == changed
 
 
 def test_synthetic_and_tiny_resolve_to_their_cpu_scale():
     syn, tiny = load_config(CONFIGS / "synthetic.toml"), load_config(CONFIGS / "tiny.toml")
-    assert (syn.synth.scenes, syn.synth.val_scenes, syn.synth.frames, syn.data.image_size) == (22, 2, 20, (128, 320))
+    assert (syn.synth.scenes, syn.synth.val_scenes, syn.synth.keyframes, syn.data.image_size) == (22, 2, 20, (128, 320))
     assert (syn.model.backbone_depth, syn.model.context_channels, syn.model.depth_bins) == (18, 32, 112)
-    assert (syn.train_encoder.steps, syn.train.steps, syn.train.lr, syn.train.epochs) == (800, 200, 2e-3, 0.0)
-    assert (syn.grid.shape, syn.train.precision, syn.train_encoder.channels_last) == ((64, 64), "auto", True)
-    assert (syn.train_encoder.lr_schedule, syn.train.lr_schedule, syn.train.warmup_steps) == ("constant", "constant", 0)
-    assert (syn.train_encoder.depth_warmup, syn.train.depth_warmup) == (0, 0)
-    assert (tiny.synth.scenes, tiny.synth.frames, tiny.data.image_size, tiny.train_encoder.steps) == (2, 4, (64, 160), 6)
-    assert (tiny.model.context_channels, tiny.model.bev_widths, tiny.train.steps) == (16, (16, 32, 64), 20)
+    f = syn.train_fusion
+    assert (syn.train_encoder.steps, f.steps, f.lr, f.epochs) == (800, 200, 2e-3, 0.0)
+    assert (syn.grid.shape, syn.train_fusion.precision, syn.train_encoder.channels_last) == ((64, 64), "auto", True)
+    assert (syn.train_encoder.lr_schedule, f.lr_schedule, f.warmup_steps) == ("constant", "constant", 0)
+    assert (syn.train_encoder.depth_warmup, syn.train_fusion.depth_warmup) == (0, 0)
+    assert (tiny.synth.scenes, tiny.synth.keyframes, tiny.data.image_size, tiny.train_encoder.steps) == \
+        (2, 4, (64, 160), 6)
+    assert (tiny.model.context_channels, tiny.model.bev_widths, tiny.train_fusion.steps) == (16, (16, 32, 64), 20)
 
 
 def test_the_long_recipe_changes_only_the_budget_and_its_lr_schedule():
     syn, long = load_config(CONFIGS / "synthetic.toml"), load_config(CONFIGS / "synthetic-long.toml")
-    assert (long.synth.scenes, long.synth.val_scenes, long.train_encoder.steps, long.train.steps) == (36, 6, 4500, 800)
+    assert (long.synth.scenes, long.synth.val_scenes, long.train_encoder.steps, long.train_fusion.steps) == \
+        (36, 6, 4500, 800)
     same_world = dataclasses.replace(long.synth, scenes=syn.synth.scenes, val_scenes=syn.synth.val_scenes)
     assert (same_world, long.model, long.grid, long.data) == (syn.synth, syn.model, syn.grid, syn.data)
-    assert (long.train_encoder.lr_schedule, long.train_encoder.warmup_steps, long.train.warmup_steps) == ("cosine", 100, 40)
-    assert long.train_encoder.depth_warmup == 0  # tried on the demo recipe only (README)
-    assert (long.train_encoder.image_heading_weight, long.model.heading_frame) == (0.0, "ego")  # tried: README
+    assert (long.train_encoder.lr_schedule, long.train_encoder.warmup_steps, long.train_fusion.warmup_steps) == \
+        ("cosine", 100, 40)
+    assert long.train_encoder.depth_warmup == 0  # tried on the demo recipe only (docs/experiments/demo.md)
     budget = ("steps", "eval_every", "lr_schedule", "warmup_steps", "checkpoint_every", "depth_warmup")
-    for a, b in ((long.train_encoder, syn.train_encoder), (long.train, syn.train)):
+    for a, b in ((long.train_encoder, syn.train_encoder), (long.train_fusion, syn.train_fusion)):
         assert dataclasses.replace(a, **{k: getattr(b, k) for k in budget}) == b
 
 
@@ -191,14 +215,15 @@ def test_schedule_in_epochs_becomes_steps_of_the_split():
 
 
 def test_set_overrides_are_typed_and_recorded():
-    cfg = apply_overrides(Config(), ["train.lr=1e-3", "data.image_size=[64, 160]", "model.stereo=false",
+    cfg = apply_overrides(Config(), ["train_fusion.lr=1e-3", "data.image_size=[64, 160]", "model.stereo=false",
                                      "synth.version=v1.0-x", "train_encoder.epochs=2"])
-    assert (cfg.train.lr, cfg.data.image_size, cfg.model.stereo, cfg.synth.version) == (1e-3, (64, 160), False, "v1.0-x")
+    assert (cfg.train_fusion.lr, cfg.data.image_size, cfg.model.stereo, cfg.synth.version) == \
+        (1e-3, (64, 160), False, "v1.0-x")
     assert cfg.train_encoder.epochs == 2.0 and "lr = 0.001" in config_to_toml(cfg)
     assert apply_overrides(cfg, []) is cfg
-    for bad, words in (("train.lr=fast", "expected a number"), ("train.nope=1", "unknown key 'nope'"),
-                       ("nope.x=1", "unknown section [nope]"), ("train.lr", "section.key=value"),
-                       ("lr=1", "section.key=value"), ("train.precision=float16", "is not one of")):
+    for bad, words in (("train_fusion.lr=fast", "expected a number"), ("train_fusion.nope=1", "unknown key 'nope'"),
+                       ("nope.x=1", "unknown section [nope]"), ("train_fusion.lr", "section.key=value"),
+                       ("lr=1", "section.key=value"), ("train_fusion.precision=float16", "is not one of")):
         with pytest.raises(StageError) as e:
             apply_overrides(Config(), [bad])
         assert all(w in str(e.value) for w in words.split("|")), str(e.value)
@@ -207,10 +232,10 @@ def test_set_overrides_are_typed_and_recorded():
 def test_cli_set_is_saved_beside_the_output(tmp_path):
     out = tmp_path / "w"
     proc = sfcli("synth", str(out), "-c", str(CONFIGS / "tiny.toml"), "--set", "synth.scenes=1",
-                 "--set", "synth.frames=2", "--set", "synth.val_scenes=0", "-q")
+                 "--set", "synth.keyframes=2", "--set", "synth.val_scenes=0", "-q")
     assert proc.returncode == 0, proc.stderr
     saved = load_config(out / "sfcli-config.toml")
-    assert (saved.synth.scenes, saved.synth.frames, saved.synth.val_scenes) == (1, 2, 0)
+    assert (saved.synth.scenes, saved.synth.keyframes, saved.synth.val_scenes) == (1, 2, 0)
     assert saved.model == load_config(CONFIGS / "tiny.toml").model
     line = one_line_error(sfcli("synth", str(tmp_path / "x"), "--set", "synth.scenes=many"), "--set", "scenes")
     assert "expected an integer" in line and not (tmp_path / "x").exists()

@@ -35,10 +35,11 @@ def ranks_config(base, steps: int):
     """small_config of tiny.toml with 4 scenes (1 val) of 3 frames and ``steps`` float64 steps of B in both phases."""
     cfg = small_config(base)
     return dataclasses.replace(
-        cfg, synth=dataclasses.replace(cfg.synth, scenes=4, frames=3),
+        cfg, synth=dataclasses.replace(cfg.synth, scenes=4, keyframes=3),
         train_encoder=dataclasses.replace(cfg.train_encoder, steps=steps, batch_size=B, checkpoint_every=100,
                                           precision="float64"),
-        train=dataclasses.replace(cfg.train, steps=steps, batch_size=B, checkpoint_every=100, precision="float64"))
+        train_fusion=dataclasses.replace(cfg.train_fusion, steps=steps, batch_size=B, checkpoint_every=100,
+                                         precision="float64"))
 
 
 def run_cli(*args: str, ranks: int = 1, env: dict | None = None) -> subprocess.CompletedProcess:
@@ -253,24 +254,22 @@ def test_torchrun_encoder_later_steps_have_the_losses_of_one_process(w):
     np.testing.assert_allclose(logged_losses(out), losses, rtol=1e-7)
 
 
-def test_torchrun_encoder_with_a_depth_warm_up_and_the_image_heading_loss_is_one_process(w):
-    """The warm-up step leaves the BEV networks, head and image-heading readout without gradients: DDP must expect
-    it. The readout's first update (step 2) is compared whole: the loss reaches it through the model's forward."""
-    t = dataclasses.replace(w["cfg"].train_encoder, depth_warmup=1, image_heading_weight=0.5)
+def test_torchrun_encoder_with_a_depth_warm_up_is_one_process(w):
+    """The warm-up step leaves the BEV networks and head without gradients: DDP must expect it. Their first update
+    (step 2) shows in step 3's loss: the loss reaches them through the model's forward."""
+    t = dataclasses.replace(w["cfg"].train_encoder, depth_warmup=1, steps=3)
     cfg = dataclasses.replace(w["cfg"], train_encoder=t)
     config, out = w["root"] / "warm.toml", w["root"] / "encoder-ddp-warm.pt"
     config.write_text(config_to_toml(cfg))
     run_cli("train", "--stage", "encoder", "--ingest", w["ingest"], "--out", str(out), "--config", str(config),
             "--device", "cpu", ranks=2)
-    model, losses = encoder_reference(w, steps=2, depth_warmup=1, cfg=cfg)
+    _, losses = encoder_reference(w, steps=3, depth_warmup=1, cfg=cfg)
+    assert len(losses) == 3
     np.testing.assert_allclose(logged_losses(out), losses, rtol=1e-7)
-    readout = lambda state: {k: v for k, v in state.items() if k.startswith("image_heading.")}  # noqa: E731
-    assert readout(model.state_dict())
-    assert_state_close(readout(load_checkpoint(out)["model"]), readout(model.state_dict()))
 
 
 def test_torchrun_head_two_ranks_equals_one_process_on_twice_the_batch(w):
-    from pipelines.data.volumes import VolumeDataset, collate_volumes
+    from pipelines.data.history_store import VolumeDataset, collate_volumes
     from pipelines.model.fusion import FusionDetector, phase2_loss
 
     out = w["root"] / "head-ddp.pt"
@@ -280,11 +279,11 @@ def test_torchrun_head_two_ranks_equals_one_process_on_twice_the_batch(w):
     cfg = _with_model_of(w["cfg"], stores.open_store(w["cv"]))
     ing = stores.open_store(w["ingest"])
     rows = split_rows(ing, None, "train")
-    torch.manual_seed(cfg.train.seed)
+    torch.manual_seed(cfg.train_fusion.seed)
     model = FusionDetector(cfg, 1)
-    ds = VolumeDataset(w["cv"], w["ingest"], rows, cfg, train=True, seed=cfg.train.seed)
+    ds = VolumeDataset(w["cv"], w["ingest"], rows, cfg, train=True, seed=cfg.train_fusion.seed)
     losses = reference_steps(model, ds, collate_volumes, phase2_loss,
-                             dataclasses.replace(train_plan(cfg.train), steps=1),
+                             dataclasses.replace(train_plan(cfg.train_fusion), steps=1),
                              np.asarray(ing["samples/scene"][:])[rows], steps=1)
     assert_state_close(ckpt["model"], model.state_dict())
     np.testing.assert_allclose(logged_losses(out), losses, rtol=1e-9)
@@ -304,12 +303,12 @@ def test_sync_batchnorm_converts_every_batchnorm_of_both_models(w):
 
 # ----------------------------------------------------------------------------- sharded data stages
 def features_args(w, out: str) -> list[str]:
-    return ["features", "--ingest", w["ingest"], "--checkpoint", str(w["encoder"]), "--out", out, "--device", "cpu",
+    return ["features", "--ingest", w["ingest"], "--encoder", str(w["encoder"]), "--out", out, "--device", "cpu",
             "-q"]
 
 
 def costvolume_args(w, out: str) -> list[str]:
-    return ["costvolume", "--frames", "1", "--features", w["features"], "--ingest", w["ingest"], "--checkpoint",
+    return ["costvolume", "--frames", "1", "--features", w["features"], "--ingest", w["ingest"], "--encoder",
             str(w["encoder"]), "--out", out, "--device", "cpu", "-q"]
 
 

@@ -135,7 +135,7 @@ def test_phase_2_trains_on_the_balanced_list(tiny_pipeline, tmp_path):
     store = stores.open_store(tiny_pipeline.ingest)
     n = balanced_length(store_class_sets(IngestReader(tiny_pipeline.ingest), split_rows(store, None, "train"),
                                          seen_only=True))
-    cfg = _cbgs(tiny_pipeline.cfg, "train", 1.5 / n)                      # batch 1: 2 steps
+    cfg = _cbgs(tiny_pipeline.cfg, "train_fusion", 1.5 / n)                      # batch 1: 2 steps
     train_fusion(tiny_pipeline.cv, tiny_pipeline.ingest, tmp_path / "f.pt", init=None, cfg=cfg, split=None,
                  overwrite=False, resume=False, device="cpu", run=StageRun("t", quiet=True))
     assert load_checkpoint(tmp_path / "f.pt")["step"] == 2

@@ -11,12 +11,8 @@ import pytest
 
 from conftest import REPO
 from pipelines.core.contract import StageError
-from pipelines.data.tables import (
-    TABLE_NAMES,
-    load_dataset,
-    official_splits,
-    select_scenes,
-)
+from pipelines.data.splits import official_splits
+from pipelines.data.tables import TABLE_NAMES, load_dataset, select_scenes
 
 
 def _load_tool(name: str):

@@ -1,4 +1,5 @@
-"""Parity of pipelines.evaluation.metrics with nuscenes-devkit 1.2.0 (test-time reference), hand-checked numbers, loader errors.
+"""Parity of pipelines.evaluation.metrics with nuscenes-devkit 1.2.0 (test-time reference), hand-checked numbers,
+loader errors.
 
 The devkit runs on the same synthetic boxes without a NuScenes database: a tiny fake ``nusc`` serves the
 ``sample`` / ``sample_data`` / ``ego_pose`` / ``sample_annotation`` records that ``add_center_dist`` and

@@ -5,7 +5,6 @@ missing extra and a killed export are refused or leave nothing complete-looking.
 Needs the ``export`` extra (onnx, onnxruntime, onnxscript); CI installs it."""
 from __future__ import annotations
 
-import dataclasses
 import json
 import shutil
 import signal
@@ -24,11 +23,10 @@ from pipelines.core import stores
 from pipelines.core.checkpoint import load_checkpoint, save_checkpoint
 from pipelines.data.reader import IngestReader
 from pipelines.data.scenes import scene_bounds
-from pipelines.inference.export import DEFAULT_OPSET, HOST_CONTRACT, fusion_example, write_onnx
-from pipelines.inference.graphs import CAMERA_INPUTS, PLAN_INPUTS, STEREO_INPUTS, FusionGraph
-from pipelines.inference.onnx_runtime import build_onnx_detector, session
+from pipelines.inference.export import HOST_CONTRACT
+from pipelines.inference.graphs import CAMERA_INPUTS, PLAN_INPUTS, STEREO_INPUTS
+from pipelines.inference.onnx_runtime import build_onnx_detector
 from pipelines.inference.streaming import build_detector, walk
-from pipelines.model.fusion import FusionDetector
 from sfcli.cli import app
 
 pytest.importorskip("onnxruntime", reason="the export extra is not installed (pip install -e '.[export]')")
@@ -38,7 +36,7 @@ pytest.importorskip("onnxscript", reason="the export extra is not installed (pip
 @pytest.fixture(scope="module")
 def exported(tiny_pipeline, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("export") / "model"
-    result = CliRunner().invoke(app, ["export", "--checkpoint", str(tiny_pipeline.encoder), "--fusion",
+    result = CliRunner().invoke(app, ["export", "--encoder", str(tiny_pipeline.encoder), "--fusion",
                                       str(tiny_pipeline.fusion), "--out", str(out), "--quiet"])
     assert result.exit_code == 0, result.output
     return out
@@ -82,7 +80,7 @@ def test_detect_runtime_onnx_writes_the_torch_runtime_outputs(exported, tiny_pip
         args = ["detect", "--ingest", tiny_pipeline.ingest, "--out", str(tmp_path / runtime), "--quiet",
                 "--device", "cpu", "--runtime", runtime]
         args += ["--model", str(exported)] if runtime == "onnx" else \
-            ["--checkpoint", str(tiny_pipeline.encoder), "--fusion", str(tiny_pipeline.fusion)]
+            ["--encoder", str(tiny_pipeline.encoder), "--fusion", str(tiny_pipeline.fusion)]
         result = CliRunner().invoke(app, args)
         assert result.exit_code == 0, result.output
         outs[runtime] = tmp_path / runtime
@@ -124,7 +122,7 @@ def test_a_manifest_of_another_grid_is_refused(exported, tiny_pipeline, tmp_path
 def test_graphs_of_another_encoder_are_refused(exported, tiny_pipeline, tmp_path):
     other = tmp_path / "other-encoder.pt"
     save_checkpoint(other, {**load_checkpoint(tiny_pipeline.encoder), "fingerprint": "another-encoder"})
-    result = detect_onnx(tiny_pipeline, exported, tmp_path, "--checkpoint", str(other))
+    result = detect_onnx(tiny_pipeline, exported, tmp_path, "--encoder", str(other))
     line = one_line_error(result, "another-encoder", "exported from encoder")
     assert load_checkpoint(tiny_pipeline.encoder)["fingerprint"] in line  # names the one exported from
     assert not (tmp_path / "detect").exists()
@@ -133,7 +131,7 @@ def test_graphs_of_another_encoder_are_refused(exported, tiny_pipeline, tmp_path
 def test_export_refuses_a_fusion_checkpoint_of_another_encoder(tiny_pipeline, tmp_path):
     other = tmp_path / "other-encoder.pt"
     save_checkpoint(other, {**load_checkpoint(tiny_pipeline.encoder), "fingerprint": "another-encoder"})
-    result = sfcli("export", "--checkpoint", str(other), "--fusion", str(tiny_pipeline.fusion), "--out",
+    result = sfcli("export", "--encoder", str(other), "--fusion", str(tiny_pipeline.fusion), "--out",
                    str(tmp_path / "model"))
     one_line_error(result, str(tiny_pipeline.fusion), "another-encoder")
     assert not (tmp_path / "model").exists() and not (tmp_path / "model.partial").exists()
@@ -141,7 +139,7 @@ def test_export_refuses_a_fusion_checkpoint_of_another_encoder(tiny_pipeline, tm
 
 def test_without_the_extra_export_and_detect_say_what_to_install(tiny_pipeline, tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "onnxruntime", None)  # import onnxruntime -> ImportError
-    for args in (["export", "--checkpoint", str(tiny_pipeline.encoder), "--fusion", str(tiny_pipeline.fusion)],
+    for args in (["export", "--encoder", str(tiny_pipeline.encoder), "--fusion", str(tiny_pipeline.fusion)],
                  ["detect", "--ingest", tiny_pipeline.ingest, "--runtime", "onnx", "--model", str(tmp_path)]):
         result = CliRunner().invoke(app, [*args, "--out", str(tmp_path / "out")])
         assert result.exit_code != 0
@@ -150,7 +148,7 @@ def test_without_the_extra_export_and_detect_say_what_to_install(tiny_pipeline, 
 
 def test_a_killed_export_leaves_no_complete_looking_folder(tiny_pipeline, tmp_path):
     out = tmp_path / "model"
-    proc = subprocess.Popen([sys.executable, "-m", "sfcli", "export", "--checkpoint", str(tiny_pipeline.encoder),
+    proc = subprocess.Popen([sys.executable, "-m", "sfcli", "export", "--encoder", str(tiny_pipeline.encoder),
                              "--fusion", str(tiny_pipeline.fusion), "--out", str(out), "--quiet"])
     partial = out.with_name("model.partial")
     deadline = time.monotonic() + 120
@@ -160,28 +158,3 @@ def test_a_killed_export_leaves_no_complete_looking_folder(tiny_pipeline, tmp_pa
     proc.wait()
     assert partial.exists() and not out.exists()
     one_line_error(detect_onnx(tiny_pipeline, partial, tmp_path), "no manifest.json", "sfcli export")
-
-
-def test_a_ray_frame_head_exports_and_onnx_runtime_gives_its_maps(tiny_pipeline, tmp_path):
-    """``[model] heading_frame = "ray"``: the head's turn by each cell's bearing is in the exported fusion graph."""
-    cfg = dataclasses.replace(tiny_pipeline.cfg, model=dataclasses.replace(tiny_pipeline.cfg.model,
-                                                                           heading_frame="ray"))
-    torch.manual_seed(0)
-    graph = FusionGraph(FusionDetector(cfg, frames=2))
-    example = fusion_example(graph)
-    write_onnx(graph, example, tmp_path / "fusion.onnx", inputs=("volume", "ages"), outputs=graph.output_names,
-               dynamic={}, opset=DEFAULT_OPSET)
-    got = session(tmp_path / "fusion.onnx", 1).run(None, {"volume": example[0].numpy(), "ages": example[1].numpy()})
-    with torch.no_grad():
-        want = graph(*example)
-    rot = [i for i, name in enumerate(graph.output_names) if name.endswith(".rot")]
-    assert rot and all(np.allclose(got[i], want[i].numpy(), atol=1e-4) for i in range(len(want)))
-    assert not np.allclose(want[rot[0]].numpy(), FusionGraph(_ego_twin(graph.fusion, tiny_pipeline.cfg))(*example)[
-        rot[0]].detach().numpy(), atol=1e-3)  # the turn is there: the same weights in the ego frame differ
-
-
-def _ego_twin(fusion: FusionDetector, cfg) -> FusionDetector:
-    """The same weights with the ego-frame head."""
-    twin = FusionDetector(cfg, frames=fusion.frames)
-    twin.load_state_dict(fusion.state_dict())
-    return twin.eval()

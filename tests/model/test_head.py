@@ -1,5 +1,4 @@
 """BEV side: per-frame layers / encoder shapes, CenterPoint targets, losses, decoding, NMS, BEV augmentation."""
-import dataclasses
 import math
 from collections.abc import Mapping
 
@@ -7,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import REPO, wrap_angle
+from conftest import wrap_angle
 from oracles import cell_index
 from pipelines.core import geometry as g
-from pipelines.core.config import DecodeConfig, ModelConfig, load_config
+from pipelines.core.config import DecodeConfig
 from pipelines.core.contract import StageError
 from pipelines.core.vocabulary import CLASS_INDEX, DETECTION_CLASSES, TASK_GROUPS
 from pipelines.data.augment import augment_bev, augment_boxes, bev_augment_matrix
@@ -25,9 +24,7 @@ from pipelines.evaluation.decode import (
     rotated_iou_pairs,
     rotated_nms,
 )
-from pipelines.model.bev import BevEncoder, FrameBevLayers, bearing_map
-from pipelines.model.encoder import EncoderModel
-from pipelines.model.fusion import FusionDetector
+from pipelines.model.bev import BevEncoder, FrameBevLayers
 from pipelines.model.head import (
     HEADS,
     CenterPointHead,
@@ -35,7 +32,6 @@ from pipelines.model.head import (
     centerpoint_loss,
     gaussian_focal_loss,
     gaussian_radius,
-    ray_to_ego,
 )
 
 GRID = g.BevGrid()
@@ -345,7 +341,7 @@ def test_nms_keeps_best_of_overlapping_and_all_disjoint():
 
 def test_greedy_keep_equals_sequential_greedy():
     rng = np.random.default_rng(3)
-    for trial in range(5):
+    for _ in range(5):
         n = 120
         rect = torch.tensor(np.c_[rng.uniform(-8, 8, (n, 2)), rng.uniform(0.5, 4, (n, 2)), rng.uniform(-3, 3, n)])
         iou = rotated_iou_matrix(rect, rect).numpy()
@@ -459,51 +455,3 @@ def to_global(boxes: Mapping[str, np.ndarray | torch.Tensor], lidar_ego2global: 
     if sample_token is not None:
         records = [{"sample_token": sample_token, **r} for r in records]
     return records
-
-
-# ----------------------------------------------------------------------------- heading relative to the ray
-def test_ray_to_ego_adds_the_cells_bearing_to_the_relative_yaw():
-    rng = np.random.default_rng(3)
-    alpha, phi = rng.uniform(-np.pi, np.pi, (2, 2, 3, 4))  # B x H x W each
-    rot = torch.as_tensor(np.stack([np.sin(alpha), np.cos(alpha)], 1))  # B x 2 x H x W
-    bearing = torch.as_tensor(np.stack([np.cos(phi[0]), np.sin(phi[0])]))  # 2 x H x W (one grid for the batch)
-    out = ray_to_ego(rot, bearing).numpy()
-    np.testing.assert_allclose(out[:, 0], np.sin(alpha + phi[0]), atol=1e-12)
-    np.testing.assert_allclose(out[:, 1], np.cos(alpha + phi[0]), atol=1e-12)
-    scaled = ray_to_ego(3 * rot, bearing).numpy()  # a rotation: any length is kept, so atan2 is unchanged
-    np.testing.assert_allclose(np.arctan2(scaled[:, 0], scaled[:, 1]), wrap_angle(alpha + phi[0]), atol=1e-9)
-
-
-def test_a_ray_head_is_the_ego_head_turned_by_each_cells_bearing_and_saves_the_same_weights():
-    grid = g.BevGrid(x_min=-4.0, x_max=4.0, y_min=-4.0, y_max=4.0, cell=2.0)
-    torch.manual_seed(0)
-    ego = CenterPointHead(8, share_ch=8, head_ch=8).eval()
-    ray = CenterPointHead(8, share_ch=8, head_ch=8, bearing=grid).eval()
-    assert set(ray.state_dict()) == set(ego.state_dict())  # the bearing is derived from the grid: not saved
-    ray.load_state_dict(ego.state_dict())
-    x = torch.randn(2, 8, 4, 4)
-    for e, r in zip(ego(x), ray(x)):
-        torch.testing.assert_close(r["rot"], ray_to_ego(e["rot"], bearing_map(grid)))
-        torch.testing.assert_close(r["heatmap"], e["heatmap"])
-        torch.testing.assert_close(r["vel"], e["vel"])
-    # a car ahead-left whose relative yaw is pi (it faces the ego) decodes to the yaw pointing back at the ego
-    cell = (3, 0)  # row 3 (y = +3 m), column 0 (x = -3 m): bearing 135 degrees
-    relative = torch.zeros(1, 2, 4, 4)
-    relative[0, 1] = -1.0  # sin 0, cos -1: yaw pi relative to the ray
-    s, c = ray_to_ego(relative, bearing_map(grid))[0, :, cell[0], cell[1]]
-    assert math.isclose(math.atan2(s, c), -math.pi / 4, abs_tol=1e-6)  # pointing at the origin from (-3, 3)
-
-
-def test_heading_frame_is_ego_or_ray():
-    assert ModelConfig().heading_frame == "ego"  # the reference's
-    with pytest.raises(StageError, match=r"heading_frame = 'local'.*\"ego\" or \"ray\""):
-        ModelConfig(heading_frame="local")
-
-
-def test_every_shipped_config_regresses_the_references_yaw_and_the_ray_head_builds_in_both_phases():
-    for name in ("tiny", "synthetic", "synthetic-long", "nuscenes-mini", "nuscenes-r50", "nuscenes-r50-cbgs"):
-        assert load_config(REPO / "configs" / f"{name}.toml").model.heading_frame == "ego", name
-    cfg = load_config(REPO / "configs" / "tiny.toml")
-    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, heading_frame="ray"))
-    for model in (EncoderModel(cfg), FusionDetector(cfg, 2)):
-        assert model.head.bearing.shape == (2, *cfg.grid.shape)

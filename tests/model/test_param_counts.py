@@ -1,5 +1,5 @@
 """Parameter counts of this project's modules at the R50 config (configs/nuscenes-r50.toml), pinned so that a drift
-shows. docs/DESIGN.md section 3.5 sets them beside the reference's (benchmarks/reference_params.py)."""
+shows. docs/DESIGN.md section 3.5 sets them beside the reference's (pipelines/model/reference_params.py)."""
 from __future__ import annotations
 
 from pathlib import Path

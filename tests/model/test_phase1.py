@@ -147,7 +147,7 @@ def test_features_cli_with_profile_trace(world, encoder, tmp_path):
     import sys
 
     out = tmp_path / "features-cli.zarr"
-    proc = subprocess.run([sys.executable, "-m", "sfcli", "features", "--ingest", world["ingest"], "--checkpoint",
+    proc = subprocess.run([sys.executable, "-m", "sfcli", "features", "--ingest", world["ingest"], "--encoder",
                            str(encoder), "--out", str(out), "--device", "cpu", "--profile", "-q"],
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
@@ -179,7 +179,7 @@ def test_a_bfloat16_step_matches_float32(world):
     gradient at cosine >= 0.95 (measured 0.988 on 2 threads, 0.969 on 1: the reduction order moves it). Gradients
     further back are not comparable at initialisation: the untrained net is ill-conditioned (fp32 and fp64
     gradients already differ by 0.36 %, a condition number near 4e4), so bf16's 0.4 % rounding leaves them at
-    cosine 0.1-0.4 (measured; training still learns, see the README's learning curves). What stays fp32 is
+    cosine 0.1-0.4 (measured; training still learns, see docs/experiments/demo.md's curves). What stays fp32 is
     checked exactly: parameters, gradients, batch-norm statistics, and the splat, stereo correlation and losses,
     which run with autocast off."""
     cfg = world["tiny"]

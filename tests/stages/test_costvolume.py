@@ -13,7 +13,8 @@ from pipelines.core.config import Config, config_to_dict, load_config, replace_s
 from pipelines.core.contract import StageError, StageRun
 from pipelines.core.geometry import invert_transform
 from pipelines.core.stores import create_store, finalize, open_store, provenance, put, state, stored_bytes
-from pipelines.data.volumes import HistoryReader
+from pipelines.data import history_store as hs
+from pipelines.data.history_store import HistoryReader
 from pipelines.model.bev import FrameBevLayers
 from pipelines.model.splat import depth_bin_centres, plan_splat, splat
 from pipelines.stages import costvolume as cv
@@ -26,7 +27,7 @@ ENCODER_FP = "enc-0123456789ab"
 def cv_config() -> Config:
     """tiny.toml shrunk to 2 scenes x 6 frames, a 64 x 64 grid and random features (no trained encoder)."""
     cfg = load_config(TINY_TOML)
-    cfg = replace_section(cfg, "synth", scenes=2, val_scenes=1, frames=6, image_scale=0.05, objects=4,
+    cfg = replace_section(cfg, "synth", scenes=2, val_scenes=1, keyframes=6, image_scale=0.05, objects=4,
                           distractors=0, structures=4, lidar_beams=4, lidar_azimuths=90)
     cfg = replace_section(cfg, "model", context_channels=8, depth_min=2.0, depth_max=34.0, depth_step=1.0)
     return replace_section(cfg, "grid", x_min=-25.6, x_max=25.6, y_min=-25.6, y_max=25.6, cell=0.8)
@@ -117,7 +118,7 @@ def volumes(upstream: dict) -> dict:
 
 @pytest.fixture(scope="module")
 def compact(upstream: dict) -> dict:
-    """Complete frames-layout stores for T = 0, 2, 16."""
+    """Complete shared-layout stores for T = 0, 2, 16."""
     return {t: (build(upstream, upstream["root"] / f"cvf-{t}.zarr", t), open_store(upstream["root"] / f"cvf-{t}.zarr"))
             for t in (0, 2, 16)}
 
@@ -187,11 +188,11 @@ def test_long_volume_starts_with_the_short_one(volumes: dict) -> None:
 
 
 @pytest.mark.parametrize("frames", [0, 2, 16])
-def test_frames_layout_assembles_the_dense_volume_bit_for_bit(upstream: dict, volumes: dict, compact: dict,
+def test_shared_layout_assembles_the_dense_volume_bit_for_bit(upstream: dict, volumes: dict, compact: dict,
                                                                frames: int) -> None:
     (_, dense), (report, g) = volumes[frames], compact[frames]
     n, grid, c = dense["rows"].shape[0], upstream["cfg"].grid, upstream["cfg"].model.context_channels
-    assert report["layout"] == "frames" and g.attrs["layout"] == "frames" and "volume" not in g
+    assert report["layout"] == "shared" and g.attrs["layout"] == "shared" and "volume" not in g
     assert g["maps"].shape == (n, c, grid.ny, grid.nx) and g["maps"].chunks == (1, c, grid.ny, grid.nx)
     assert g["slots"].shape == (n, frames + 1) and g["transforms"].shape == (n, frames, 4, 4)
     reader = HistoryReader(g, grid)
@@ -218,33 +219,33 @@ def test_the_reader_keeps_decoded_maps_within_its_budget(compact: dict, upstream
 
 
 # ----------------------------------------------------------------------------- resume, shards, refusals
-@pytest.mark.parametrize("layout", ["dense", "frames"])
+@pytest.mark.parametrize("layout", ["dense", "shared"])
 def test_interrupted_run_resumes_to_the_same_store(upstream: dict, volumes: dict, compact: dict, layout: str,
                                                    monkeypatch, tmp_path: Path) -> None:
-    out, write, k = tmp_path / "cv.zarr", cv.write_row, 8          # scene 0 is rows 0-5, scene 1 rows 6-11
+    out, write, k = tmp_path / "cv.zarr", hs.write_row, 8          # scene 0 is rows 0-5, scene 1 rows 6-11
 
     def flaky(group, name, row, data):
         if row >= k:
             raise RuntimeError("disk went away")
         write(group, name, row, data)
 
-    monkeypatch.setattr(cv, "WRITERS", 2)
-    monkeypatch.setattr(cv, "write_row", flaky)
+    monkeypatch.setattr(hs, "WRITERS", 2)
+    monkeypatch.setattr(hs, "write_row", flaky)
     with pytest.raises(RuntimeError, match="disk went away"):
         build(upstream, out, 2, layout=layout)
     assert state(out) is False and np.flatnonzero(open_store(out)["done"][:]).tolist() == list(range(k))
     lifted: list[int] = []
     scene_maps = cv.scene_maps
-    monkeypatch.setattr(cv, "write_row", write)
+    monkeypatch.setattr(hs, "write_row", write)
     monkeypatch.setattr(cv, "scene_maps", lambda lifter, f, i, start, stop, run: lifted.append(start) or
                         scene_maps(lifter, f, i, start, stop, run))
     with pytest.raises(StageError, match="layout differs"):
-        build(upstream, out, 2, mode="resume", layout="frames" if layout == "dense" else "dense")
+        build(upstream, out, 2, mode="resume", layout="shared" if layout == "dense" else "dense")
     run = Recorder()
     report = build(upstream, out, 2, mode="resume", run=run, layout=layout)
     mb = "0.2" if layout == "dense" else "0.1"                      # (3 or 1) x 8 x 64 x 64 float16
     assert report["samples"] == 12 - k and state(out) is True
-    assert lifted == ([6] if layout == "dense" else [k])            # dense: the scene from its start; frames: the rows
+    assert lifted == ([6] if layout == "dense" else [k])            # dense: the scene from its start; shared: the rows
     assert run.said == [f"12 samples x {mb} MB = 0.0 GB ({layout} layout) ({12 - k} to write)"]
     ref, got = (volumes if layout == "dense" else compact)[2][1], open_store(out)
     for name in ("volume" if layout == "dense" else "maps", "ages", "history", "rows", "done"):
@@ -252,18 +253,18 @@ def test_interrupted_run_resumes_to_the_same_store(upstream: dict, volumes: dict
     assert got.attrs["fingerprint"] == ref.attrs["fingerprint"]
 
 
-@pytest.mark.parametrize("layout", ["dense", "frames"])
+@pytest.mark.parametrize("layout", ["dense", "shared"])
 def test_shards_write_disjoint_scenes_and_finalise(upstream: dict, volumes: dict, compact: dict, layout: str,
                                                    tmp_path: Path) -> None:
     out = tmp_path / "cv.zarr"
     build(upstream, out, 2, shard=(1, 2), layout=layout)
     assert state(out) is False and open_store(out)["done"][:].tolist() == [False] * 6 + [True] * 6
     with pytest.raises(StageError, match="6 of 12 samples"):
-        cv.finalize_costvolume(str(out))
+        hs.finalize_history_store(str(out))
     build(upstream, out, 2, mode="shard", shard=(0, 2), layout=layout)
     assert state(out) is True  # the shard finishing last marks the store complete
     fp = open_store(out).attrs["fingerprint"]
-    assert cv.finalize_costvolume(str(out)) == fp  # idempotent: two shards finishing together both finalise
+    assert hs.finalize_history_store(str(out)) == fp  # idempotent: two shards finishing together both finalise
     name, ref = ("volume", volumes) if layout == "dense" else ("maps", compact)
     np.testing.assert_array_equal(open_store(out)[name][:], ref[2][1][name][:])
     assert fp == ref[2][1].attrs["fingerprint"]
@@ -297,7 +298,7 @@ def test_refuses_mismatched_or_incomplete_upstream(upstream: dict, volumes: dict
         build({**upstream, "cfg": other}, tmp_path / "cfg.zarr", 2)
     with pytest.raises(StageError, match="--frames 4 --layout dense --overwrite"):
         build(upstream, upstream["root"] / "cv-2.zarr", 4, mode="resume", layout="dense")
-    with pytest.raises(StageError, match="--layout sparse: must be one of frames, dense"):
+    with pytest.raises(StageError, match="--layout sparse: must be one of shared, dense"):
         build(upstream, tmp_path / "sparse.zarr", 2, layout="sparse")
     assert state(tmp_path / "sparse.zarr") is None
 
@@ -305,7 +306,7 @@ def test_refuses_mismatched_or_incomplete_upstream(upstream: dict, volumes: dict
 def test_inspect_names_the_layout(upstream: dict, volumes: dict, compact: dict, capsys) -> None:
     from pipelines.stages.inspection import describe, print_description
 
-    assert describe(str(upstream["root"] / "cvf-2.zarr"))["history"] == "T = 2, frames layout"
+    assert describe(str(upstream["root"] / "cvf-2.zarr"))["history"] == "T = 2, shared layout"
     info = describe(str(upstream["root"] / "cv-16.zarr"))
     print_description(info)
     assert info["history"] == "T = 16, dense layout" and "T = 16, dense layout" in capsys.readouterr().out
@@ -314,12 +315,12 @@ def test_inspect_names_the_layout(upstream: dict, volumes: dict, compact: dict, 
 
 @pytest.mark.parametrize("train", [False, True])
 def test_phase2_reads_both_layouts_alike(upstream: dict, volumes: dict, compact: dict, train: bool) -> None:
-    from pipelines.data.volumes import VolumeDataset, collate_volumes
+    from pipelines.data.history_store import VolumeDataset, collate_volumes
 
     rows, cfg = np.arange(12), upstream["cfg"]
-    dense, frames = (VolumeDataset(str(upstream["root"] / name), upstream["ingest"], rows, cfg, train=train, seed=3)
+    dense, shared = (VolumeDataset(str(upstream["root"] / name), upstream["ingest"], rows, cfg, train=train, seed=3)
                      for name in ("cv-16.zarr", "cvf-16.zarr"))
-    a, b = (collate_volumes([ds[(i, 1)] for i in range(12)]) for ds in (dense, frames))
+    a, b = (collate_volumes([ds[(i, 1)] for i in range(12)]) for ds in (dense, shared))
     assert a["volume"].dtype == torch.float32 and a["volume"].shape[1] == 17
     assert torch.equal(a["volume"], b["volume"]) and torch.equal(a["ages"], b["ages"])
     assert all(np.array_equal(x[k], y[k]) for x, y in zip(a["boxes"], b["boxes"]) for k in x)

@@ -19,9 +19,9 @@ import torch
 from conftest import one_line_error
 from pipelines.core import stores
 from pipelines.core.checkpoint import load_checkpoint, load_stage_checkpoint, save_checkpoint
+from pipelines.data.history_store import VolumeDataset
 from pipelines.data.reader import IngestReader
 from pipelines.data.scenes import scene_bounds
-from pipelines.data.volumes import VolumeDataset
 from pipelines.evaluation.heldout import predict
 from pipelines.inference import streaming as det
 from pipelines.model.checkpoints import FUSION_STAGES, load_fusion
@@ -119,7 +119,7 @@ def test_a_dropped_keyframe_gets_its_true_age(w, monkeypatch) -> None:
 
 # ----------------------------------------------------------------------------- the command
 def args(w, out: Path, *extra: str) -> list[str]:
-    return ["detect", "--ingest", w.ingest, "--checkpoint", str(w.encoder), "--fusion", str(w.fusion), "--out", str(out),
+    return ["detect", "--ingest", w.ingest, "--encoder", str(w.encoder), "--fusion", str(w.fusion), "--out", str(out),
             "--device", "cpu", "-q", *extra]
 
 
@@ -153,7 +153,7 @@ def test_a_missing_image_is_one_line_exit_2(w, cli, tmp_path) -> None:
     gone = moved / str(np.asarray(w.store["samples/image_path"][b0])[1])
     gone.unlink()
     out = tmp_path / "detect"
-    one_line_error(cli.invoke(app, args(w, out, "--dataroot", str(moved))), str(gone))
+    one_line_error(cli.invoke(app, args(w, out, "--images-root", str(moved))), str(gone))
     assert not out.exists() and not out.with_name(out.name + ".partial").exists()
 
 
@@ -189,7 +189,7 @@ def test_phase2_checkpoints_under_their_old_name_still_load(w, cli, tmp_path) ->
     _, new = load_fusion(w.fusion, torch.device("cpu"))
     assert all(torch.equal(a, b) for a, b in zip(model.state_dict().values(), new.state_dict().values()))
     out = tmp_path / "detect"
-    result = cli.invoke(app, ["detect", "--ingest", w.ingest, "--checkpoint", str(w.encoder), "--head",
+    result = cli.invoke(app, ["detect", "--ingest", w.ingest, "--encoder", str(w.encoder), "--fusion",
                               str(tmp_path / "head.pt"), "--out", str(out), "--device", "cpu", "-q"])
     assert result.exit_code == 0, (result.output, result.exception)
     assert (out / "timing.json").is_file()

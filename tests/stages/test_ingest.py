@@ -153,8 +153,8 @@ def ingested(dataset: Path, tmp_path_factory: pytest.TempPathFactory):
 
 
 def ingest(root: Path, out: Path | str, version: str = "v1.0-mini", split: str | None = None,
-           cfg: Config = Config()) -> dict:
-    return run_ingest(root, version, split, str(out), cfg, StageRun("ingest", quiet=True))
+           cfg: Config | None = None) -> dict:
+    return run_ingest(root, version, split, str(out), cfg or Config(), StageRun("ingest", quiet=True))
 
 
 def load_table(root: Path, name: str, version: str = "v1.0-mini") -> list[dict]:
@@ -493,8 +493,8 @@ def test_synth_gt_and_splits_match_devkit(synth) -> None:
     root, cfg, g = synth
     s = cfg.synth
     assert g.attrs["splits"] == [s.train_split, s.val_split]
-    assert g.attrs["split_counts"] == {s.train_split: (s.scenes - s.val_scenes) * s.frames,
-                                       s.val_split: s.val_scenes * s.frames}
+    assert g.attrs["split_counts"] == {s.train_split: (s.scenes - s.val_scenes) * s.keyframes,
+                                       s.val_split: s.val_scenes * s.keyframes}
     assert g["boxes/label/values"].shape[0] > 50
     assert_gt_matches_devkit(root, s.version, g)
 
@@ -522,7 +522,7 @@ def test_synth_split_restriction(synth, tmp_path: Path) -> None:
     root, cfg, _ = synth
     ingest(root, tmp_path / "val.zarr", version=cfg.synth.version, split=cfg.synth.val_split, cfg=cfg)
     g = open_store(tmp_path / "val.zarr")
-    assert g.attrs["num_samples"] == cfg.synth.val_scenes * cfg.synth.frames
+    assert g.attrs["num_samples"] == cfg.synth.val_scenes * cfg.synth.keyframes
     assert set(g["samples/split"][:].tolist()) == {1}
 
 

@@ -29,7 +29,7 @@ def test_eval_refuses_a_costvolume_of_another_encoder(tiny_pipeline, tmp_path):
     upstream = dict(group.attrs["upstream"])
     upstream["encoder"] = {"fingerprint": "another-encoder"}
     group.attrs["upstream"] = upstream
-    result = sfcli("eval", "--costvolume", str(other), "--ingest", tiny_pipeline.ingest, "--checkpoint",
+    result = sfcli("eval", "--costvolume", str(other), "--ingest", tiny_pipeline.ingest, "--fusion",
                    str(tiny_pipeline.fusion), "--out", str(tmp_path / "eval"), "--device", "cpu")
     one_line_error(result, str(tiny_pipeline.fusion), "another-encoder", str(other))
     assert not (tmp_path / "eval" / "metrics_summary.json").exists()
@@ -38,7 +38,7 @@ def test_eval_refuses_a_costvolume_of_another_encoder(tiny_pipeline, tmp_path):
 def test_detect_refuses_a_fusion_checkpoint_of_another_encoder(tiny_pipeline, tmp_path):
     other = tmp_path / "other-encoder.pt"
     save_checkpoint(other, {**load_checkpoint(tiny_pipeline.encoder), "fingerprint": "another-encoder"})
-    result = sfcli("detect", "--ingest", tiny_pipeline.ingest, "--checkpoint", str(other), "--fusion",
+    result = sfcli("detect", "--ingest", tiny_pipeline.ingest, "--encoder", str(other), "--fusion",
                    str(tiny_pipeline.fusion), "--out", str(tmp_path / "detect"), "--device", "cpu")
     one_line_error(result, str(tiny_pipeline.fusion), "another-encoder", str(other))
     assert not (tmp_path / "detect").exists()

@@ -1,5 +1,6 @@
 """`sfcli potential` end to end through the CLI: the embedded rig, a tiny synthetic ingest store (the session's
-shared ``tiny_world``), the probes and the refusals."""
+shared ``tiny_world``), a rig file and the refusals. The straight-motion probes:
+tests/analysis/test_potential_tables.py."""
 from __future__ import annotations
 
 import json
@@ -11,12 +12,8 @@ import pytest
 from typer.testing import CliRunner
 
 from conftest import one_line_error
-from oracles import closed_form_potential
-from pipelines.analysis import localization as pot
 from pipelines.data.rig import load_rig, rig_path
 from sfcli.cli import app
-
-PROBE_KEYS = {"camera", "column", "depth", "frames", "px_per_m"}
 
 
 @pytest.fixture(scope="module")
@@ -45,25 +42,6 @@ def test_embedded_rig_outputs(tmp_path: Path) -> None:
     assert grids["optimal"].max() == 8 and grids["optimal"].min() == 0      # k = 1..T; 0 where nothing projects
     front = tables["straight"]["CAM_FRONT"]["by_depth"]
     assert front["10"]["median_optimal_k"] < front["30"]["median_optimal_k"] <= front["50"]["median_optimal_k"]
-
-
-def test_probes_schema_and_values(tmp_path: Path) -> None:
-    """45 CAM_FRONT probes at 1600 x 900; non-decreasing in frames; frames = 1 is eq. 3's time form (theta = 0)."""
-    assert run("--out", str(tmp_path), "-q").exit_code == 0
-    probes = json.loads((tmp_path / "potential.json").read_text())["probes"]
-    k = load_rig(1.0).camera("CAM_FRONT").intrinsic
-    assert len(probes) == 45 and all(set(p) == PROBE_KEYS and p["camera"] == "CAM_FRONT" for p in probes)
-    assert {p["column"] for p in probes} == {round(k[0, 2], 3), round(k[0, 2] + 400, 3), 1590.0}
-    assert {p["depth"] for p in probes} == {10.0, 30.0, 50.0} and {p["frames"] for p in probes} == {1, 2, 4, 8, 16}
-    by = {(p["column"], p["depth"], p["frames"]): p["px_per_m"] for p in probes}
-    for (col, depth, frames), v in by.items():
-        if frames > 1:
-            assert v >= by[(col, depth, frames // 2)]
-        else:
-            tx, _, tz = pot.PAPER_STEP
-            want = closed_form_potential(col, depth, focal=k[0, 0], cx=k[0, 2], tx=tx, tz=tz)
-            assert v == pytest.approx(float(want), rel=1e-3, abs=1e-4)
-    assert by[(1590.0, 50.0, 16)] > 4 * by[(1590.0, 50.0, 1)]
 
 
 def test_with_ingest(tmp_path: Path, ingest_url: str) -> None:

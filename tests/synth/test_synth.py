@@ -29,7 +29,7 @@ from pipelines.synth.shapes import CUE_SLOTS, CUES, SIZE_PRIOR, SIZE_VARIATION, 
 from pipelines.synth.world import build_world, plan_route
 from pipelines.synth.writer import TABLES, generate
 
-TINY = SynthConfig(scenes=2, val_scenes=1, frames=4, image_scale=0.1, sweeps=1, lidar_azimuths=360,
+TINY = SynthConfig(scenes=2, val_scenes=1, keyframes=4, image_scale=0.1, sweeps=1, lidar_azimuths=360,
                    objects=24, structures=16)
 HEX32 = re.compile(r"^[0-9a-f]{32}$")
 
@@ -96,7 +96,7 @@ def test_devkit_loads_and_a_gt_submission_scores_one(data, tables, tmp_path):
             assert HEX32.match(rec["token"]) or name == "visibility", (name, rec["token"])
     cfg = config_factory("detection_cvpr_2019")
     tokens = get_samples_of_custom_split(TINY.val_split, nusc)
-    assert len(tokens) == TINY.val_scenes * TINY.frames
+    assert len(tokens) == TINY.val_scenes * TINY.keyframes
     gt = add_center_dist(nusc, load_gt_of_sample_tokens(nusc, tokens, DetectionBox))
     gt = filter_eval_boxes(nusc, gt, cfg.class_range)
     assert set(b.detection_name for b in gt.all) == set(DETECTION_CLASSES)   # every class is evaluated
@@ -169,9 +169,13 @@ def test_same_seed_same_bytes_other_seed_differs(data, tables, tmp_path):
     assert (again / TINY.version / name).read_bytes() == (data / TINY.version / name).read_bytes()
     jpg = next(sd["filename"] for sd in tables["sample_data"] if sd["filename"].endswith(".jpg"))
     assert (again / jpg).read_bytes() == (data / jpg).read_bytes()
-    first = lambda root: sorted((root / "samples" / "CAM_FRONT").iterdir())[0].read_bytes()
+    def first(root):
+        return sorted((root / "samples" / "CAM_FRONT").iterdir())[0].read_bytes()
+
+    def boxes(root):
+        return [a["translation"] for a in json.loads((root / TINY.version / name).read_text())]
+
     assert first(other) != first(data)
-    boxes = lambda root: [a["translation"] for a in json.loads((root / TINY.version / name).read_text())]
     assert boxes(other) != boxes(data)
 
 
@@ -204,7 +208,7 @@ def test_prev_next_chains(tables, index):
     assert len(chains) == TINY.scenes * 7
     for (_, channel), chain in chains.items():
         chain.sort(key=lambda r: r["timestamp"])
-        expect = TINY.frames + (TINY.frames - 1) * (TINY.sweeps if channel in CAMERAS else 0)
+        expect = TINY.keyframes + (TINY.keyframes - 1) * (TINY.sweeps if channel in CAMERAS else 0)
         assert len(chain) == expect and chain[0]["prev"] == "" and chain[-1]["next"] == ""
         for a, b in zip(chain[:-1], chain[1:]):
             assert a["next"] == b["token"] and b["prev"] == a["token"]
@@ -213,7 +217,7 @@ def test_prev_next_chains(tables, index):
         while s["next"]:
             assert by["sample"][s["next"]]["prev"] == s["token"]
             s, n = by["sample"][s["next"]], n + 1
-        assert s["token"] == scene["last_sample_token"] and n == scene["nbr_samples"] == TINY.frames
+        assert s["token"] == scene["last_sample_token"] and n == scene["nbr_samples"] == TINY.keyframes
     for inst in tables["instance"]:
         a, n = by["sample_annotation"][inst["first_annotation_token"]], 1
         while a["next"]:
@@ -225,11 +229,11 @@ def test_prev_next_chains(tables, index):
 
 
 def test_ego_motion_statistics():
-    cfg = SynthConfig(frames=20)
+    cfg = SynthConfig(keyframes=20)
     steps, stopped, turned = [], 0, 0
     for scene in range(60):
         route = plan_route(cfg, scene)
-        d = np.diff(route.profile.distance(np.arange(cfg.frames) * 0.5))
+        d = np.diff(route.profile.distance(np.arange(cfg.keyframes) * 0.5))
         steps.append(d)
         stopped += bool(np.any(d < 1e-9))
         turned += route.turn is not None

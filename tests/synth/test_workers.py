@@ -23,7 +23,7 @@ def test_any_number_of_workers_writes_the_same_bytes(tmp_path):
         root.mkdir()
         run = StageRun("synth", quiet=True)
         stats = generate(root, cfg, run, workers=workers)
-        assert stats["workers"] == min(workers, cfg.scenes) and run.items == cfg.scenes * cfg.frames
+        assert stats["workers"] == min(workers, cfg.scenes) and run.items == cfg.scenes * cfg.keyframes
         assert {"world", "lidar", "cameras", "jpeg", "tables"} <= set(run.phases)
         out[workers] = files(root)
     assert len(out[1]) > 10 and out[1].keys() == out[3].keys()

@@ -1,4 +1,4 @@
-"""``sfcli demo --dataroot D --version v1.0-mini``: the demo's chain on a nuScenes copy (here the synthetic world
+"""``sfcli demo --dataroot D --table-version v1.0-mini``: the demo's chain on a nuScenes copy (here the synthetic world
 written under v1.0-mini with the official mini scene names and no splits.json, as the real one): ingest of D, phase
 1 on mini_train, phase 2, eval on mini_val; a dataroot without that version is refused naming what it has. The
 demo runs under ``--budget``: its phases take the steps the budget chose, and are the fixed runs of those steps."""
@@ -15,9 +15,9 @@ from conftest import one_line_error
 from pipelines.core import stores
 from pipelines.core.config import config_to_toml
 from pipelines.core.contract import StageError, StageRun
-from pipelines.data.tables import official_splits
-from pipelines.stages import budget
+from pipelines.data.splits import official_splits
 from pipelines.stages import demo as demo_stage
+from pipelines.stages.demo import budget
 from pipelines.stages.synth import synth
 from pipelines.synth.writer import check_official_version
 from sfcli.cli import app
@@ -51,14 +51,14 @@ def mini_demo(mini):
     step, 0.01 s a features frame), phase 1's real step set to 2 s too, and the time left set (82.6 s before phase 1
     and after it, 55 s before phase 2), so that phase 1 gets 3 of its recipe's 4 steps, is then resumed to 6 more
     (its constant schedule: 58.6 s left after the 24 s margin, less ~45.6 s for the rest, is 6 steps of 2 s), and
-    phase 2 gets 1 of its 2 (pipelines/stages/budget.py's arithmetic: 12 steps of set-up a phase); the CLI's result
+    phase 2 gets 1 of its 2 (pipelines/stages/demo/budget.py's arithmetic: 12 steps of set-up a phase); the CLI's result
     and the probes' names and real timings."""
     left, probed = {"s": 82.6}, []
 
     def probe(train, cfg, section, scratch):
         real = budget_probe(train, cfg, section, scratch)
         probed.append((section, real))
-        left["s"] = 55.0 if section == "train" else left["s"]
+        left["s"] = 55.0 if section == "train_fusion" else left["s"]
         return 2.0
 
     def frame(*args, **kwargs):
@@ -72,7 +72,7 @@ def mini_demo(mini):
         mp.setattr(budget.Budget, "left", lambda self: left["s"])
         mp.setattr(demo_stage, "frame_seconds", frame)
         result = CliRunner().invoke(app, ["demo", str(mini / "work"), "--dataroot", str(mini / "nuscenes"),
-                                          "--version", "v1.0-mini", "-c", str(mini / "mini.toml"), "--quiet",
+                                          "--table-version", "v1.0-mini", "-c", str(mini / "mini.toml"), "--quiet",
                                           "--budget", "10m"])
     return result, probed
 
@@ -91,12 +91,13 @@ def test_demo_runs_on_the_mini_copy(mini, mini_demo):
 
 def test_a_budgeted_demo_runs_the_steps_it_chose(mini, mini_demo):
     result, probed = mini_demo
-    assert [name for name, _ in probed] == ["train_encoder", "features", "train"]
+    assert [name for name, _ in probed] == ["train_encoder", "features", "train_fusion"]
     assert all(seconds > 0 for _, seconds in probed)  # each probe ran the real stage and timed it
     work = mini / "work"
     kept = json.loads((work / "budget.json").read_text())
-    assert (kept["train_encoder"]["steps"], kept["train_encoder"]["extended_from"], kept["train"]["steps"]) == (9, 3, 1)
-    assert (kept["train_encoder"]["recipe_steps"], kept["train"]["recipe_steps"]) == (4, 2)
+    phase1, phase2 = kept["train_encoder"], kept["train_fusion"]
+    assert (phase1["steps"], phase1["extended_from"], phase2["steps"]) == (9, 3, 1)
+    assert (kept["train_encoder"]["recipe_steps"], kept["train_fusion"]["recipe_steps"]) == (4, 2)
     assert kept["train_encoder"]["frame_s"] == 0.01 and kept["wall"]["this_run_s"] > 0
     assert torch.load(work / "encoder.pt", weights_only=False)["step"] == 9
     assert not (work / "encoder.pt.resume").exists()
@@ -120,15 +121,15 @@ def test_a_budgeted_phase_is_the_fixed_run_of_its_printed_steps(mini, mini_demo,
 
 
 def test_a_rerun_reuses_the_budgets_choices(mini, mini_demo):
-    result = CliRunner().invoke(app, ["demo", str(mini / "work"), "--dataroot", str(mini / "nuscenes"), "--version",
-                                      "v1.0-mini", "-c", str(mini / "mini.toml"), "--budget", "10m"])
+    result = CliRunner().invoke(app, ["demo", str(mini / "work"), "--dataroot", str(mini / "nuscenes"),
+                                      "--table-version", "v1.0-mini", "-c", str(mini / "mini.toml"), "--budget", "10m"])
     assert result.exit_code == 0, result.output
     assert "complete, reusing it" in result.output and "probe" not in result.output
 
 
 def test_a_dataroot_without_the_version_is_refused_naming_what_it_has(mini, tmp_path):
     result = CliRunner().invoke(app, ["demo", str(tmp_path / "work"), "--dataroot", str(mini / "nuscenes"),
-                                      "--version", "v1.0-trainval", "-c", str(mini / "mini.toml")])
+                                      "--table-version", "v1.0-trainval", "-c", str(mini / "mini.toml")])
     one_line_error(result, "v1.0-trainval", "it has: v1.0-mini")
     assert not (tmp_path / "work").exists()
 

@@ -8,7 +8,7 @@ given the steps that fit:
 
 - phase 1, after ingest: the time left, less an estimate of what follows it (features, costvolume, the held-out and
   final evals, phase 2 at the recipe's ratio of steps), all in units of the measured phase-1 step;
-- phase 1, once its steps are done: where its schedule is constant (a longer run's first steps are the same steps),
+- phase 1, once its steps are done: where its lr schedule is constant (a longer run's first steps are the same steps),
   the time left is re-estimated from phase 1's real seconds per step (its own log: data and held-out evals
   included) and phase 1 is resumed to more steps where they fit, so the probe's slack is not left unused;
 - phase 2, after costvolume: timed itself, its steps what fits before the final eval, never more than its recipe's
@@ -26,10 +26,10 @@ import math
 import re
 import shutil
 import time
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterator
 
 from pipelines.core import stores
 from pipelines.core.config import Config, TrainConfig
@@ -37,21 +37,21 @@ from pipelines.core.contract import StageError, StageRun
 from pipelines.core.trainer import training_log
 from pipelines.data.splits import split_rows
 
-DEMO_BUDGET_S = 15 * 60.0      # ``sfcli demo``'s default budget (the demo schedule only; fixed recipes keep theirs)
+DEMO_BUDGET_S = 15 * 60.0      # ``sfcli demo``'s default budget (the demo recipe only; fixed recipes keep theirs)
 PROBE_STEPS = 4                # steps a probe runs; the first (allocations, kernel choice) is not counted
 MIN_STEPS = 10                 # the fewest steps a phase gets, whatever the budget (a shorter recipe keeps its own)
 MAX_SCALE = 4.0                # phase 1 never runs more than 4x its recipe's steps (fast machines)
 # How the probes' figures become the stages' costs: ratios measured in this project's demo runs on a 2-core Xeon
 # with AVX-512 only (float32) and checked against the stage times of a run on a 2-core Xeon with AMX (bfloat16
-# training), rounded up (README, "A demo sized to its budget"). ``s1`` / ``s2``: a probe's seconds per phase-1 /
-# phase-2 step; ``f``: a probe's seconds per features frame.
+# training), rounded up (docs/experiments/demo.md, "How the budget decides"). ``s1`` / ``s2``: a probe's seconds per
+# phase-1 / phase-2 step; ``f``: a probe's seconds per features frame.
 STEP_SLACK = 1.15              # a real step over its probe's (phase 1 1.08; phase 2, data-heavy, 1.37 over 10 steps)
 FRAME_SLACK = 1.2              # a real features frame over its probe's (1.18)
 EVAL_SHARE = 1.4               # a held-out or final eval, seconds per scored sample, in features frames (0.8-1.4)
 COSTVOLUME_SHARE = 0.35        # costvolume over every frame, relative to features (0.14; 0.33 on the AMX CPU)
 PHASE2_STEP_SHARE = 0.75       # a phase-2 step relative to a phase-1 step (0.71; 0.62 on the AMX CPU)
 DEPTH_STEP_SHARE = 0.65        # a depth warm-up step relative to a whole phase-1 step (0.42-0.46 s vs 0.70-0.72 s on
-                               # the AVX2 EPYC: README, "The depth warm-up")
+                               # the AVX2 EPYC: docs/experiments/demo.md)
 SETUP_STEPS = 12               # a training stage's probe, model and data set-up, final checkpoint and curves, in its
                                # own steps (23 and 12 measured)
 MARGIN = 0.04                  # of the budget, kept free
@@ -190,7 +190,7 @@ def held_out_evals(t: TrainConfig) -> int:
 def workload(ingest_url: str, cfg: Config) -> Workload:
     """The demo's work after phase 1 on this ingest store and recipe."""
     store = stores.open_store(ingest_url)
-    evals = held_out_evals(cfg.train_encoder) + held_out_evals(cfg.train) + 1
+    evals = held_out_evals(cfg.train_encoder) + held_out_evals(cfg.train_fusion) + 1
     return Workload(int(store["samples/split"].shape[0]), int(len(split_rows(store, None, "val"))), evals)
 
 
@@ -252,19 +252,20 @@ class Budget:
             s1 = probe(train, cfg, "train_encoder", d)
             f = frame(d / "probe.pt", d / "features.zarr")
         t = cfg.train_encoder
-        steps = phase1_steps(self.left() - MARGIN * self.seconds, s1, f, recipe=(t.steps, cfg.train.steps),
+        steps = phase1_steps(self.left() - MARGIN * self.seconds, s1, f, recipe=(t.steps, cfg.train_fusion.steps),
                              work=workload(ingest_url, cfg), depth_share=t.depth_warmup / t.steps)
         return self.choose(cfg, "train_encoder", steps, s1, run, frame_s=f)
 
     def extended_phase1(self, cfg: Config, done: Config, ingest_url: str, s1: float, run: StageRun) -> Config | None:
         """The recipe ``cfg`` with more phase-1 steps than the finished run of ``done``, whose real steps took
-        ``s1`` seconds each, where they left time and its schedule allows it; None otherwise (or once extended)."""
+        ``s1`` seconds each, where they left time and its lr schedule allows it; None otherwise (or once extended)."""
         entry, t = self.chosen.get("train_encoder", {}), done.train_encoder
         if not entry or "extended_from" in entry or not extendable(t):
             return None
         whole_s = s1 / mean_step_share(t.depth_warmup / t.steps)  # what an added (whole) step costs
         extra = extra_phase1_steps(self.left() - MARGIN * self.seconds, whole_s, entry["frame_s"], done=t.steps,
-                                   recipe=(cfg.train_encoder.steps, cfg.train.steps), work=workload(ingest_url, cfg))
+                                   recipe=(cfg.train_encoder.steps, cfg.train_fusion.steps),
+                                   work=workload(ingest_url, cfg))
         if not extra:
             return None
         run.say(f"budget: phase 1's {t.steps} steps took {s1:.2f} s each (its probe {entry['probe_s_per_step']:.2f}"
@@ -275,13 +276,14 @@ class Budget:
 
     def phase2(self, cfg: Config, ingest_url: str, train: Callable[[Config, Path], object], run: StageRun) -> Config:
         """``cfg`` with phase 2's steps: reused, or fitted before the final eval from a probe of phase 2."""
-        kept = self.reused(cfg, "train", run)
+        kept = self.reused(cfg, "train_fusion", run)
         if kept is not None:
             return kept
         with scratch_dir(self.scratch) as d:
-            s2 = probe(train, cfg, "train", d)
+            s2 = probe(train, cfg, "train_fusion", d)
         f = self.chosen.get("train_encoder", {}).get("frame_s", 0.0)
-        eval_s = (1 + held_out_evals(cfg.train)) * workload(ingest_url, cfg).val_samples * EVAL_SHARE * FRAME_SLACK * f
+        val = workload(ingest_url, cfg).val_samples
+        eval_s = (1 + held_out_evals(cfg.train_fusion)) * val * EVAL_SHARE * FRAME_SLACK * f
         # at most the recipe's steps: past them phase 2 memorises small training sets
-        steps = phase2_steps(self.left() - MARGIN * self.seconds, s2, planned=cfg.train.steps, eval_s=eval_s)
-        return self.choose(cfg, "train", steps, s2, run)
+        steps = phase2_steps(self.left() - MARGIN * self.seconds, s2, planned=cfg.train_fusion.steps, eval_s=eval_s)
+        return self.choose(cfg, "train_fusion", steps, s2, run)

@@ -1,6 +1,6 @@
 """``sfcli demo --budget``: the steps each training phase gets from a measured step time and the time left (exact
 numbers on made-up timings), the probe's reading of a training log and the record a rerun reuses. A budgeted demo
-end to end (real probes, its phases ordinary runs of the steps it printed): tests/stages/test_demo.py."""
+end to end (real probes, its phases ordinary runs of the steps it printed): tests/stages/demo/test_demo.py."""
 from __future__ import annotations
 
 import dataclasses
@@ -9,7 +9,7 @@ import json
 import pytest
 
 from pipelines.core.contract import StageError, StageRun
-from pipelines.stages import budget as b
+from pipelines.stages.demo import budget as b
 from pipelines.stages.demo import budget_for, budgeted
 
 WORK = b.Workload(samples=440, val_samples=40, evals=5)
@@ -28,7 +28,7 @@ def test_a_budget_that_is_not_a_duration_is_refused_in_one_line(text):
     assert "\n" not in str(e.value)
 
 
-def test_the_default_budget_is_the_demo_schedules_only():
+def test_the_default_budget_is_the_demo_recipes_only():
     assert budget_for(None, None, None, None) == 900.0 and budget_for(None, "demo", None, None) == 900.0
     assert budget_for(None, "long", None, None) is None
     assert budget_for(None, None, "x.toml", None) is None
@@ -89,7 +89,8 @@ def test_an_extension_is_recorded_once_with_its_real_step(tiny_world, tmp_path, 
     budget = b.Budget(900.0, record, clock=clock)
     cfg = tiny_world.cfg
     phase1 = dataclasses.replace(cfg.train_encoder, steps=800, eval_every=400, lr_schedule="constant", epochs=0.0)
-    recipe = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, steps=200), train_encoder=phase1)
+    recipe = dataclasses.replace(cfg, train_fusion=dataclasses.replace(cfg.train_fusion, steps=200),
+                                 train_encoder=phase1)
     planned = budget.choose(recipe, "train_encoder", 500, 1.2, run, frame_s=0.25)
     monkeypatch.setattr(b, "workload", lambda url, cfg: WORK)
     clock.now += 900.0 - 36.0 - 600.0   # 600 s left after the 4 % margin, as in the test above
@@ -113,7 +114,8 @@ def test_a_depth_warm_up_keeps_its_share_its_probe_takes_whole_steps_and_an_exte
     cfg = tiny_world.cfg
     phase1 = dataclasses.replace(cfg.train_encoder, steps=800, eval_every=400, lr_schedule="constant", epochs=0.0,
                                  depth_warmup=200)
-    recipe = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, steps=200), train_encoder=phase1)
+    recipe = dataclasses.replace(cfg, train_fusion=dataclasses.replace(cfg.train_fusion, steps=200),
+                                 train_encoder=phase1)
     assert b.probe_config(recipe, "train_encoder").train_encoder.depth_warmup == 0
     assert b.scaled_depth_warmup(phase1, 8) == 2
     assert b.scaled_depth_warmup(dataclasses.replace(phase1, depth_warmup=799), 10) == 9  # one detection step left
@@ -156,7 +158,7 @@ def test_a_choice_is_kept_and_a_rerun_reuses_it(tiny_world, tmp_path):
     assert "--set train_encoder.steps=189" in kept["train_encoder"]["set"]
     again = b.Budget(300.0, record, clock=clock)
     assert again.reused(tiny_world.cfg, "train_encoder", run).train_encoder.steps == 189
-    assert again.reused(tiny_world.cfg, "train", run) is None
+    assert again.reused(tiny_world.cfg, "train_fusion", run) is None
 
 
 def test_a_phase_resumed_without_a_recorded_choice_keeps_its_recipe(tiny_world, tmp_path):

@@ -1,7 +1,7 @@
 """What training budget a target needs, extrapolated from a run's measured held-out curve.
 
-    python benchmarks/extrapolate_budget.py --log W/encoder.log.jsonl [--metric mean_ap] [--targets 0.10 0.25]
-        [--from-step 1000]
+    python benchmarks/probes/extrapolate_budget.py --log W/encoder.log.jsonl [--metric mean_ap] [--targets 0.10 0.25]
+        [--from-step 1000] [--out JSON]
 Fits ``metric = c * samples ** k`` (least squares in log-log) to the held-out points (``{"step", "eval"}``
 records of ``--eval-every``) from ``--from-step`` on, and prints JSON: the points, the fit, and for each target
 the samples, steps and hours of this run's measured seconds per step that the fit asks for. A power law fitted
@@ -12,9 +12,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/: common
+from common import add_out, emit  # noqa: E402
 
 
 def held_out_points(records: list[dict], metric: str) -> tuple[np.ndarray, np.ndarray]:
@@ -41,7 +45,7 @@ def main() -> None:
     p.add_argument("--batch-size", type=int, default=2, help="samples per step of the run")
     p.add_argument("--wall-s", type=float, default=None, help="the run's measured wall time (s); default: from "
                    "its last record's samples/s")
-    a = p.parse_args()
+    a = add_out(p).parse_args()
     records = [json.loads(line) for line in a.log.read_text().splitlines() if line.strip()]
     steps, values = held_out_points(records, a.metric)
     use = steps >= a.from_step
@@ -51,9 +55,9 @@ def main() -> None:
     s_per_step = wall / last["step"]
     need = {f"{t:g}": {"samples": int((t / c) ** (1 / k)), "steps": int((t / c) ** (1 / k) / a.batch_size),
                        "hours": round((t / c) ** (1 / k) / a.batch_size * s_per_step / 3600, 1)} for t in a.targets}
-    print(json.dumps({"log": str(a.log), "metric": a.metric, "points": dict(zip(steps.astype(int).tolist(), values)),
-                      "fit": {"c": c, "k": round(k, 3), "from_step": a.from_step}, "s_per_step": round(s_per_step, 3),
-                      "needs": need}, indent=2))
+    emit({"log": str(a.log), "metric": a.metric, "points": dict(zip(steps.astype(int).tolist(), values)),
+          "fit": {"c": c, "k": round(k, 3), "from_step": a.from_step}, "s_per_step": round(s_per_step, 3),
+          "needs": need}, a.out)
 
 
 if __name__ == "__main__":

@@ -2,29 +2,27 @@
 both (``sfcli detect`` and ``sfcli detect --runtime onnx``, after ``sfcli export``), their metrics and the largest
 box differences.
 
-    python benchmarks/onnx_vs_torch.py --workdir W [--fusion F] [--out benchmarks/results/onnx-vs-torch.json]
+    python benchmarks/ablate_onnx.py --workdir W [--fusion F] [--out benchmarks/results/onnx-vs-torch.json]
 
 ``W`` is a demo work directory (``ingest.zarr``, ``encoder.pt``, ``fusion.pt``); the export and both detections are
-written under ``W/onnx-vs-torch/``. Boxes are compared per keyframe: their count, and each ONNX box matched to the nearest torch
-box of its class, the largest difference of each field; ``score_above`` repeats it for the boxes scored above the
-decode threshold by a margin (where a rounding cannot move a box across it).
+written under ``W/onnx-vs-torch/``. Boxes are compared per keyframe: their count, and each ONNX box matched to the
+nearest torch box of its class, the largest difference of each field; ``score_above`` repeats it for the boxes
+scored above the decode threshold by a margin (where a rounding cannot move a box across it).
 """
 from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
+from common import add_out, emit  # (benchmarks/, the script's folder)
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from jsonout import emit  # noqa: E402  (benchmarks/, the script's folder)
-from pipelines.core.contract import StageRun  # noqa: E402
-from pipelines.stages.detect import detect  # noqa: E402
-from pipelines.stages.export import export  # noqa: E402
+from pipelines.core.contract import StageRun
+from pipelines.stages.detect import detect
+from pipelines.stages.export import export
 
 FIELDS = ("center", "size", "yaw", "velocity", "score")
 MARGIN = 0.02  # score margin above the 0.1 threshold for the "clear" boxes
@@ -85,15 +83,14 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--workdir", type=Path, required=True)
     p.add_argument("--fusion", type=Path, default=None, help="the phase-2 checkpoint (default WORKDIR/fusion.pt)")
-    p.add_argument("--out", type=Path, default=None, help="also write the JSON here")
-    args = p.parse_args()
+    args = add_out(p).parse_args()
     folder = args.workdir / "onnx-vs-torch"
     fusion = args.fusion or args.workdir / "fusion.pt"
     done = run(args.workdir, fusion, folder)
     m = {r: done["runs"][r]["metrics"] for r in ("torch", "onnx")}
     torch_boxes, onnx_boxes = frames_boxes(folder / "detect-torch"), frames_boxes(folder / "detect-onnx")
     timing = {r: done["runs"][r]["timing"]["total_ms"] for r in ("torch", "onnx")}
-    result = {"benchmark": "onnx_vs_torch", "workdir": str(args.workdir), "fusion": str(fusion),
+    result = {"benchmark": "ablate_onnx", "workdir": str(args.workdir), "fusion": str(fusion),
               "torch": torch.__version__,
               "cpu_capability": torch.backends.cpu.get_cpu_capability(), "threads": torch.get_num_threads(),
               "frames": len(torch_boxes), "history_frames": done["runs"]["onnx"]["timing"]["history_frames"],
@@ -103,7 +100,7 @@ def main() -> None:
                         "score_above": {"threshold": 0.1 + MARGIN,
                                         **box_differences(onnx_boxes, torch_boxes, 0.1 + MARGIN)}},
               "latency_ms": timing, "wall_s": {k: round(v, 1) for k, v in done["walls"].items()}}
-    emit(result, args.out)
+    emit(result, args.out, precision="float32")
 
 
 if __name__ == "__main__":

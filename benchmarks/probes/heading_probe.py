@@ -1,6 +1,6 @@
 """Where a phase-1 encoder loses a car's front/back cue: linear probes of its features at each car seen end-on.
 
-    python benchmarks/heading_probe.py --ingest W/ingest.zarr --checkpoint W/encoder.pt [more.pt ...] \\
+    python benchmarks/probes/heading_probe.py --ingest W/ingest.zarr --encoder W/encoder.pt [more.pt ...] \\
         [--train-every 3] [--max-range 40] [--out OUT.json]
 
 For every car with LiDAR points within ``--max-range`` metres that the ego sees end-on (its heading within 45° of
@@ -10,9 +10,7 @@ sample per camera that sees it), the per-frame BEV map after the BEV layers, and
 head's input), both at the car's BEV cell and (``_face``) at the cell of the end the ego sees, half a length
 nearer along the ray, where the splat puts what the camera saw of it. A logistic regression fitted on every
 ``--train-every``-th training keyframe is scored on the held-out split. A probe at chance says the cue is gone by
-that point; the majority share is what a constant answer scores (README "Heading"). A checkpoint trained with
-``[train_encoder] image_heading_weight`` > 0 also gets its readout's own answer scored (``image_heading``: the sign
-of its cos at the same cells, nothing fitted).
+that point; the majority share is what a constant answer scores (docs/experiments/heading.md).
 """
 from __future__ import annotations
 
@@ -23,14 +21,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from jsonout import emit  # noqa: E402  (benchmarks/, the script's folder)
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/: common
+from common import add_out, emit  # noqa: E402
 
 from pipelines.analysis.localization import project  # noqa: E402
 from pipelines.core import stores  # noqa: E402
 from pipelines.core.checkpoint import load_checkpoint  # noqa: E402
 from pipelines.core.geometry import apply_transform, invert_transform  # noqa: E402
-from pipelines.core.precision import cpu_capability  # noqa: E402
 from pipelines.core.vocabulary import CLASS_INDEX  # noqa: E402
 from pipelines.data.pairs import PairDataset, collate_pairs  # noqa: E402
 from pipelines.data.reader import IngestReader  # noqa: E402
@@ -40,8 +37,6 @@ from pipelines.model.checkpoints import encoder_model  # noqa: E402
 from pipelines.model.encoder import STRIDE  # noqa: E402
 
 LAYERS = ("context", "frame_bev", "bev_encoder", "frame_bev_face", "bev_encoder_face")
-READOUT = "image_heading"  # the image-space heading readout's cos, where the model has one (not fitted)
-OWN_ANSWER = (np.zeros(1), np.ones(1), np.array([1.0, 0.0]))  # a probe whose answer is "cos > 0"
 
 
 def end_on(boxes: dict, origin: np.ndarray, *, max_range: float) -> tuple[np.ndarray, np.ndarray]:
@@ -68,15 +63,11 @@ def layer_maps(model, batch: dict) -> dict[str, torch.Tensor]:
     """context ``B x N x C x h x w``, frame_bev ``B x C x H x W`` and bev_encoder ``B x C' x H x W``."""
     out = model.encode(batch)
     frame = model.frame_bev(out, batch)
-    maps = {"context": out.context.float(), "frame_bev": frame.float(), "bev_encoder": model.bev_encoder(frame).float()}
-    if hasattr(model, "image_heading"):  # image_heading_weight > 0: its readout's cos ``B x N x 1 x h x w``
-        maps[READOUT] = model.image_heading(out.context).float()[:, :, 1:2]
-    return maps
+    return {"context": out.context.float(), "frame_bev": frame.float(), "bev_encoder": model.bev_encoder(frame).float()}
 
 
-def context_features(maps: dict, item: dict, boxes: dict, *, max_range: float,
-                     name: str = "context") -> tuple[np.ndarray, np.ndarray]:
-    """The image map ``name`` (``[n, C]``) at the cell of each end-on car's centre, per camera that sees it; labels
+def context_features(maps: dict, item: dict, boxes: dict, *, max_range: float) -> tuple[np.ndarray, np.ndarray]:
+    """The image context (``[n, C]``) at the cell of each end-on car's centre, per camera that sees it; labels
     ``[n]``."""
     xs, ys = [], []
     for n in range(item["cam2bev"].shape[0]):
@@ -85,7 +76,7 @@ def context_features(maps: dict, item: dict, boxes: dict, *, max_range: float,
         rc = image_cells(boxes["center"][idx], cam2bev, item["intrinsics"][n].double().numpy(),
                          item["ida"][n].double().numpy(), tuple(maps["context"].shape[-2:]))
         seen = rc[:, 0] >= 0
-        xs.append(maps[name][0, n][:, rc[seen, 0], rc[seen, 1]].T.numpy())  # k x C
+        xs.append(maps["context"][0, n][:, rc[seen, 0], rc[seen, 1]].T.numpy())  # k x C
         ys.append(lab[seen])
     return np.concatenate(xs), np.concatenate(ys)
 
@@ -94,8 +85,7 @@ def sample_features(model, item: dict, boxes: dict, *, max_range: float) -> dict
     """Per layer: feature vectors ``[n, C]`` and labels ``[n]`` of the end-on cars among one keyframe's ``boxes``
     (BEV frame)."""
     maps = layer_maps(model, collate_pairs([item]))
-    got = {name: context_features(maps, item, boxes, max_range=max_range, name=name)
-           for name in ("context", READOUT) if name in maps}
+    got = {"context": context_features(maps, item, boxes, max_range=max_range)}
     idx, lab = end_on(boxes, np.zeros(2), max_range=max_range)
     xy = boxes["center"][idx, :2]  # n x 2
     face = xy - 0.5 * boxes["size"][idx, 1:2] * xy / np.linalg.norm(xy, axis=1, keepdims=True).clip(1e-6)
@@ -113,7 +103,7 @@ def collect(model, ds: PairDataset, *, max_range: float) -> dict[str, tuple[np.n
     per_row = [sample_features(model, ds[(i, 0)], ds.reader.boxes(int(ds.rows[i]), seen_only=True),
                                max_range=max_range) for i in range(len(ds))]  # a car with no LiDAR point: no cue
     return {k: (np.concatenate([r[k][0] for r in per_row]).astype(np.float64),
-                np.concatenate([r[k][1] for r in per_row])) for k in LAYERS + (READOUT,) if k in per_row[0]}
+                np.concatenate([r[k][1] for r in per_row])) for k in LAYERS}
 
 
 def fit_probe(x: np.ndarray, y: np.ndarray, *, l2: float = 1e-3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -153,8 +143,6 @@ def probe_checkpoint(path: Path, reader: IngestReader, train_rows, val_rows, *, 
     data = {name: collect(model, PairDataset(reader, rows, cfg.data, STRIDE, train=False), max_range=max_range)
             for name, rows in (("train", train_rows), ("val", val_rows))}
     layers = {}
-    if READOUT in data["val"]:  # no fit: the readout's own answer (cos > 0: the back shows)
-        layers[READOUT] = {split: accuracy(OWN_ANSWER, *data[split][READOUT]) for split in ("train", "val")}
     for name in LAYERS:
         (x, y), (xv, yv) = data["train"][name], data["val"][name]
         if len(np.unique(y)) < 2 or not len(yv):  # nothing to separate, or nothing to score
@@ -162,25 +150,22 @@ def probe_checkpoint(path: Path, reader: IngestReader, train_rows, val_rows, *, 
             continue
         probe = fit_probe(x, y)
         layers[name] = {"train": accuracy(probe, x, y), "val": accuracy(probe, xv, yv)}
-    return {"checkpoint": str(path), "step": ckpt.get("step"), "heading_frame": cfg.model.heading_frame,
-            "layers": layers}
+    return {"checkpoint": str(path), "step": ckpt.get("step"), "layers": layers}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ingest", required=True)
-    ap.add_argument("--checkpoint", type=Path, nargs="+", required=True)
+    ap.add_argument("--encoder", type=Path, nargs="+", required=True, help="phase-1 checkpoints (or .resume states)")
     ap.add_argument("--train-every", type=int, default=3, help="fit on every k-th training keyframe")
     ap.add_argument("--max-range", type=float, default=40.0)
-    ap.add_argument("--out", type=Path)
-    args = ap.parse_args()
+    args = add_out(ap).parse_args()
     ingest = stores.open_store(args.ingest)
     reader = IngestReader(args.ingest)
     train_rows, val_rows = split_rows(ingest, None, "train")[:: args.train_every], split_rows(ingest, None, "val")
     emit({"ingest": args.ingest, "max_range_m": args.max_range, "train_every": args.train_every,
-          "machine": {"cpu_capability": cpu_capability(), "torch": torch.__version__},
           "runs": [probe_checkpoint(p, reader, train_rows, val_rows, max_range=args.max_range)
-                   for p in args.checkpoint]}, args.out)
+                   for p in args.encoder]}, args.out, precision="float32")
 
 
 if __name__ == "__main__":

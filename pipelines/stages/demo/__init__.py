@@ -1,8 +1,11 @@
 """``sfcli demo``: every stage end to end on the embedded default config, reusing the stages already complete.
 
-With ``--dataroot D [--version v1.0-mini]`` the same chain runs on a real nuScenes copy: ingest D (no synth), train
-on its ``*train`` split (``mini_train``), evaluate on its ``*val`` split (``mini_val``), with the recipe of
-``configs/nuscenes-mini.toml`` unless ``--config`` names another.
+A package: this module runs the demo; :mod:`pipelines.stages.demo.budget` sizes its training phases to a
+``--budget``.
+
+With ``--dataroot D [--table-version v1.0-mini]`` the same chain runs on a real nuScenes copy: ingest D (no
+synth), train on its ``*train`` split (``mini_train``), evaluate on its ``*val`` split (``mini_val``), with the
+recipe of ``configs/nuscenes-mini.toml`` unless ``--config`` names another.
 
 The work directory's layout (``data/``, ``ingest.zarr``, ``encoder.pt``, ``features.zarr``, then one detector's
 ``costvolume-<T>.zarr``, ``fusion.pt``, ``eval/``) is shared with ``benchmarks/ablate_frames.py``, which runs the
@@ -10,36 +13,36 @@ same upstream stages and one detector per history length.
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 from pipelines.core import stores
 from pipelines.core.config import Config, load_config, shipped_config
 from pipelines.core.contract import StageError, StageRun
 from pipelines.core.trainer import resume_path, training_log
 from pipelines.model.checkpoints import load_encoder_checkpoint
-from pipelines.stages.budget import DEMO_BUDGET_S, Budget, parse_budget, probe_step_seconds
 from pipelines.stages.common import checkpoint_state, pick_device
 from pipelines.stages.costvolume import costvolume
+from pipelines.stages.demo.budget import DEMO_BUDGET_S, Budget, parse_budget, probe_step_seconds
 from pipelines.stages.evaluate import evaluate
 from pipelines.stages.features import features, frame_seconds
 from pipelines.stages.ingest import ingest, require_version
 from pipelines.stages.synth import synth, synth_state
 from pipelines.stages.train import train_encoder, train_fusion
 
-# ``sfcli demo --schedule NAME``: the shipped config each schedule runs (README, "The demo" and "The long recipe").
-SCHEDULES = {"demo": "synthetic.toml", "long": "synthetic-long.toml"}
+# ``sfcli demo --recipe NAME``: the shipped config each recipe runs (docs/experiments/demo.md, long-recipe.md).
+RECIPES = {"demo": "synthetic.toml", "long": "synthetic-long.toml"}
 DATASET_CONFIG = "nuscenes-mini.toml"   # ``sfcli demo --dataroot D``: the recipe for a real nuScenes copy
 
 Step = tuple[str, Callable[[], object], Callable[[StageRun, bool], dict]]  # name, state, run(run, resume)
 
 
-def schedule_config(name: str) -> Config:
-    """The shipped config of a ``--schedule`` name."""
-    if name not in SCHEDULES:
-        raise StageError(f"--schedule {name}: unknown; choose one of {', '.join(SCHEDULES)}")
-    return load_config(shipped_config(SCHEDULES[name]))
+def recipe_config(name: str) -> Config:
+    """The shipped config of a ``--recipe`` name."""
+    if name not in RECIPES:
+        raise StageError(f"--recipe {name}: unknown; choose one of {', '.join(RECIPES)}")
+    return load_config(shipped_config(RECIPES[name]))
 
 
 @dataclass(frozen=True)
@@ -77,16 +80,16 @@ class Dataset:
     version: str
 
 
-def choose_config(schedule: str | None, config: Path | None, dataset: Dataset | None) -> Config:
-    """``--config``, else ``configs/nuscenes-mini.toml`` with a dataset, else the ``--schedule``'s (default demo)."""
-    if schedule is not None and config is not None:
-        raise StageError("demo: pass --schedule or --config, not both")
-    if dataset is not None and schedule is not None:
-        raise StageError(f"demo: --schedule picks a synthetic recipe; with --dataroot pass --config (default "
+def choose_config(recipe: str | None, config: Path | None, dataset: Dataset | None) -> Config:
+    """``--config``, else ``configs/nuscenes-mini.toml`` with a dataset, else the ``--recipe``'s (default demo)."""
+    if recipe is not None and config is not None:
+        raise StageError("demo: pass --recipe or --config, not both")
+    if dataset is not None and recipe is not None:
+        raise StageError(f"demo: --recipe picks a synthetic recipe; with --dataroot pass --config (default "
                          f"configs/{DATASET_CONFIG})")
     if config is not None:
         return load_config(config)
-    return load_config(shipped_config(DATASET_CONFIG)) if dataset is not None else schedule_config(schedule or "demo")
+    return load_config(shipped_config(DATASET_CONFIG)) if dataset is not None else recipe_config(recipe or "demo")
 
 
 def source_steps(w: Workdir, cfg: Config, dataset: Dataset | None) -> list[Step]:
@@ -101,12 +104,12 @@ def source_steps(w: Workdir, cfg: Config, dataset: Dataset | None) -> list[Step]
                                resume=res, run=r))]
 
 
-def budget_for(text: str | None, schedule: str | None, config: Path | None, dataset: Dataset | None) -> float | None:
-    """``--budget``'s seconds: as given, else 15 min for the demo schedule and none for a fixed recipe (``--schedule
-    long``, ``--config``, ``--dataroot``)."""
+def budget_for(text: str | None, recipe: str | None, config: Path | None, dataset: Dataset | None) -> float | None:
+    """``--budget``'s seconds: as given, else 15 min for the demo recipe and none for a fixed one (``--recipe long``,
+    ``--config``, ``--dataroot``)."""
     if text is not None:
         return parse_budget(text)
-    return DEMO_BUDGET_S if schedule in (None, "demo") and config is None and dataset is None else None
+    return DEMO_BUDGET_S if recipe in (None, "demo") and config is None and dataset is None else None
 
 
 def budgeted(cfg: Config, budget: Budget | None, section: str, resume: bool, run: StageRun,
@@ -172,7 +175,7 @@ def fusion_config(w: Workdir, cfg: Config, frames: int, budget: Budget | None, r
         return train_fusion(w.costvolume(frames), w.ingest, out, init=w.encoder, cfg=c, split=None, overwrite=True,
                             resume=False, device="auto", run=probe_run())
 
-    return budgeted(cfg, budget, "train", res, r, lambda c, run: budget.phase2(c, w.ingest, train, run))
+    return budgeted(cfg, budget, "train_fusion", res, r, lambda c, run: budget.phase2(c, w.ingest, train, run))
 
 
 def detector_steps(w: Workdir, cfg: Config, frames: int, fusion: Path, budget: Budget | None = None) -> list[Step]:

@@ -2,8 +2,8 @@
 computed once, decoded with the reference's ``[decode]`` (the default) and with each of its rules undone in turn,
 then the project's earlier decoding (every rule undone), scored on the same split.
 
-    python benchmarks/decode_ablation.py --costvolume W/costvolume-16.zarr --ingest W/ingest.zarr \\
-        --checkpoint W/fusion.pt [--out benchmarks/results/decode-ablation.json]
+    python benchmarks/ablate_decode.py --costvolume W/costvolume-16.zarr --ingest W/ingest.zarr \\
+        --fusion W/fusion.pt [--out benchmarks/results/decode-ablation.json]
 
 Rules (issue 19, row 3): no 3x3 max-pool peak filter (``max_pool``), Scale-NMS factors per class (``nms_scale``),
 IoU 0.5 for the pedestrian / traffic-cone task (``nms_iou``).
@@ -16,17 +16,16 @@ import sys
 from pathlib import Path
 
 import torch
+from common import add_out, emit  # (benchmarks/, the script's folder)
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from jsonout import emit  # noqa: E402  (benchmarks/, the script's folder)
-from pipelines.core import stores  # noqa: E402
-from pipelines.core.config import DecodeConfig, config_to_dict  # noqa: E402
-from pipelines.core.vocabulary import TASK_GROUPS  # noqa: E402
-from pipelines.data.splits import split_rows  # noqa: E402
-from pipelines.data.volumes import VolumeDataset, collate_volumes  # noqa: E402
-from pipelines.evaluation.decode import decode  # noqa: E402
-from pipelines.evaluation.heldout import DEFAULT_SPLIT_SUFFIX, HeldOutSplit  # noqa: E402
-from pipelines.model.checkpoints import load_fusion  # noqa: E402
+from pipelines.core import stores
+from pipelines.core.config import DecodeConfig, config_to_dict
+from pipelines.core.vocabulary import TASK_GROUPS
+from pipelines.data.history_store import VolumeDataset, collate_volumes
+from pipelines.data.splits import split_rows
+from pipelines.evaluation.decode import decode
+from pipelines.evaluation.heldout import DEFAULT_SPLIT_SUFFIX, HeldOutSplit
+from pipelines.model.checkpoints import load_fusion
 
 REFERENCE = DecodeConfig()
 UNDONE = {"max_pool": True, "nms_scale": tuple((1.0,) * len(t) for t in TASK_GROUPS), "nms_iou": (0.2,) * 6}
@@ -47,11 +46,10 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--costvolume", required=True)
     p.add_argument("--ingest", required=True)
-    p.add_argument("--checkpoint", type=Path, required=True)
+    p.add_argument("--fusion", type=Path, required=True, help="the phase-2 checkpoint")
     p.add_argument("--split", default=None)
-    p.add_argument("--out", type=Path, default=None)
-    args = p.parse_args()
-    _, model = load_fusion(args.checkpoint, torch.device("cpu"))
+    args = add_out(p).parse_args()
+    _, model = load_fusion(args.fusion, torch.device("cpu"))
     ingest = stores.open_store(args.ingest)
     held = HeldOutSplit(ingest, args.split)
     rows = split_rows(ingest, held.name, DEFAULT_SPLIT_SUFFIX)
@@ -64,8 +62,9 @@ def main() -> None:
         rows_out[name] = {k: round(float(v), 4) for k, v in scores.items()} | {
             "boxes_per_sample": round(sum(len(d["score"]) for d in preds) / len(preds), 1)}
         print(name, rows_out[name], file=sys.stderr)
-    emit({"benchmark": "decode_ablation", "checkpoint": str(args.checkpoint), "split": held.name,
-          "samples": len(rows), "reference": config_to_dict(REFERENCE), "variants": rows_out}, args.out)
+    emit({"benchmark": "ablate_decode", "fusion": str(args.fusion), "split": held.name,
+          "samples": len(rows), "reference": config_to_dict(REFERENCE), "variants": rows_out}, args.out,
+         precision="float32")
 
 
 if __name__ == "__main__":

@@ -1,21 +1,15 @@
 """The reference SOLOFusion's (Divadi/SOLOFusion) parameter count per module group at its R50 config, phase 1 and 2.
 
-    python benchmarks/reference_params.py [--json OUT]
-
 Rebuilt by formula from the reference's module definitions (no mmcv / mmdet needed): configs/solofusion/
 r50-fp16_phase1.py and r50-fp16_phase2.py give the sizes; each function below names the reference file and class its
 count comes from. A parameter is what the module registers as a learnable weight of a layer: conv / linear weights and
 biases and BatchNorm's affine weight and bias (its running statistics are buffers, not counted). The reference also
 registers a few fixed tensors as ``nn.Parameter(requires_grad=False)`` (the frustum, the BEV grid, the stereo sampling
 tables); they are not layers, so they stay out of the groups and are listed apart under ``fixed_nn_parameters``.
-Prints JSON: {"reference": {"phase1": {group: n}, "phase2": {...}}, "breakdown", "totals", "fixed_nn_parameters"}.
+:func:`report` is the whole table: {"reference": {"phase1": {group: n}, "phase2": {...}}, "breakdown", "totals",
+"fixed_nn_parameters"}; ``python benchmarks/probes/reference_params.py [--out JSON]`` prints it.
 """
 from __future__ import annotations
-
-import argparse
-from pathlib import Path
-
-from jsonout import emit  # (benchmarks/, the script's folder)
 
 # The R50 config's sizes (configs/solofusion/r50-fp16_phase{1,2}.py).
 BEV_C = 80                                  # base_bev_channels = numC_Trans
@@ -249,12 +243,3 @@ def report() -> dict:
             "totals": totals(), "fixed_nn_parameters": fixed_nn_parameters(), "stem_frozen": stem_frozen(),
             "source": "github.com/Divadi/SOLOFusion configs/solofusion/r50-fp16_phase{1,2}.py"}
 
-
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--json", type=Path, default=None, help="also write the JSON here")
-    emit(report(), p.parse_args().json)
-
-
-if __name__ == "__main__":
-    main()

@@ -1,6 +1,6 @@
 """Check `sfcli potential`'s prediction against the frames ablation: matched translation error by distance and camera.
 
-    python benchmarks/potential_vs_ablation.py --workdir W [--frames 0 16] [--out FILE]
+    python benchmarks/probes/potential_vs_ablation.py --workdir W [--frames 0 16] [--out JSON]
 
 ``W`` is the ablation's work directory (``benchmarks/ablate_frames.py --workdir W``): GT from ``W/ingest.zarr``
 (the held-out ``*val`` split), predictions from ``W/ablation/eval-T<T>-seed0/results_nusc.json``. Matching is the
@@ -16,18 +16,20 @@ between runs. Prints JSON; ``--out`` also writes it.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
 
-from pipelines.core import stores
-from pipelines.core.geometry import apply_transform, invert_transform
-from pipelines.core.vocabulary import CAMERAS, DETECTION_CLASSES
-from pipelines.evaluation.heldout import HeldOutSplit, devkit_box_order
-from pipelines.evaluation.metrics import DetectionConfig, EvalBoxes, center_distance, class_matches, filtered
-from pipelines.evaluation.submission import load_submission
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/: common
+from common import add_out, emit  # noqa: E402
+
+from pipelines.core import stores  # noqa: E402
+from pipelines.core.geometry import apply_transform, invert_transform  # noqa: E402
+from pipelines.core.vocabulary import CAMERAS, DETECTION_CLASSES  # noqa: E402
+from pipelines.evaluation.heldout import HeldOutSplit, devkit_box_order  # noqa: E402
+from pipelines.evaluation.metrics import DetectionConfig, EvalBoxes, center_distance, class_matches, filtered  # noqa: E402
+from pipelines.evaluation.submission import load_submission  # noqa: E402
 
 BANDS = ((0.0, 20.0), (20.0, 30.0), (30.0, 40.0), (40.0, np.inf))
 
@@ -90,8 +92,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workdir", type=Path, required=True)
     ap.add_argument("--frames", type=int, nargs="+", default=[0, 16])
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", type=Path)
-    a = ap.parse_args(argv)
+    a = add_out(ap).parse_args(argv)
     ingest = a.workdir / "ingest.zarr"
     if not stores.exists(str(ingest)):
         print(f"error: {ingest}: no ingest store (run benchmarks/ablate_frames.py --workdir {a.workdir})",
@@ -111,11 +112,7 @@ def main(argv: list[str] | None = None) -> int:
             for name, err in runs.items()}
     result = {"workdir": str(a.workdir), "split": split.name, "samples": len(split.rows), "seed": a.seed,
               "match_threshold_m": cfg.dist_th_tp, "runs": runs}
-    text = json.dumps(result, indent=1)
-    print(text)
-    if a.out:
-        a.out.parent.mkdir(parents=True, exist_ok=True)
-        a.out.write_text(text + "\n")
+    emit(result, a.out)
     return 0
 
 

@@ -2,11 +2,11 @@
 (``pipelines.evaluation.heading.end_views``), for one or more encoder checkpoints (finished, or ``.resume`` states
 copied during a run) on the same held-out split.
 
-    python benchmarks/heading_by_view.py --ingest W/ingest.zarr --checkpoint W/encoder.pt [more.pt ...] \\
+    python benchmarks/probes/heading_by_view.py --ingest W/ingest.zarr --encoder W/encoder.pt [more.pt ...] \\
         [--classes car truck bus] [--out OUT.json]
 
 A detector that reads a vehicle's ends is right in every cell. One that gives the class a single heading in the
-ego's frame is right in two cells and flipped in the other two (README, "Heading").
+ego's frame is right in two cells and flipped in the other two (docs/experiments/heading.md).
 """
 from __future__ import annotations
 
@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from jsonout import emit  # noqa: E402  (benchmarks/, the script's folder)
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/: common
+from common import add_out, emit  # noqa: E402
 
 from pipelines.core import stores  # noqa: E402
 from pipelines.core.checkpoint import load_checkpoint  # noqa: E402
@@ -56,14 +56,14 @@ def checkpoint_views(path: Path, split: HeldOutSplit, ingest_url: str, classes: 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ingest", required=True)
-    ap.add_argument("--checkpoint", type=Path, nargs="+", required=True)
+    ap.add_argument("--encoder", type=Path, nargs="+", required=True, help="phase-1 checkpoints (or .resume states)")
     ap.add_argument("--classes", nargs="+", default=["car", "truck", "bus"])
     ap.add_argument("--split")
-    ap.add_argument("--out", type=Path)
-    args = ap.parse_args()
+    args = add_out(ap).parse_args()
     split = HeldOutSplit(stores.open_store(args.ingest), args.split)
     emit({"ingest": args.ingest, "split": split.name,
-          "runs": [checkpoint_views(p, split, args.ingest, args.classes) for p in args.checkpoint]}, args.out)
+          "runs": [checkpoint_views(p, split, args.ingest, args.classes) for p in args.encoder]}, args.out,
+         precision="float32")
 
 
 if __name__ == "__main__":
