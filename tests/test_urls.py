@@ -173,7 +173,7 @@ def test_costvolume_at_url_equals_local(url_world, ref):
     require_stage(url_world, "costvolume")
     assert stores.state(url_world["cv"]) is True
     g = stores.open_store(url_world["cv"])
-    assert g.attrs["frames"] == FRAMES and g.attrs["layout"] == "frames" and g["slots"].shape[1] == FRAMES + 1
+    assert g.attrs["frames"] == FRAMES and g.attrs["layout"] == "shared" and g["slots"].shape[1] == FRAMES + 1
     assert float(np.abs(np.asarray(g["maps"][...], np.float32)).max()) > 0  # not an all-fill store
     assert_same_store(url_world["cv"], ref["cv"], min_arrays=5)
 

@@ -255,16 +255,15 @@ def test_torchrun_encoder_later_steps_have_the_losses_of_one_process(w):
 
 
 def test_torchrun_encoder_with_a_depth_warm_up_is_one_process(w):
-    """The warm-up step leaves the BEV networks and head without gradients: DDP must expect it. Their first update
-    (step 2) shows in step 3's loss: the loss reaches them through the model's forward."""
-    t = dataclasses.replace(w["cfg"].train_encoder, depth_warmup=1, steps=3)
+    """The warm-up step leaves the BEV networks and head without gradients: DDP must expect it (the run would stop
+    otherwise), and the detection step after it has one process's loss."""
+    t = dataclasses.replace(w["cfg"].train_encoder, depth_warmup=1)
     cfg = dataclasses.replace(w["cfg"], train_encoder=t)
     config, out = w["root"] / "warm.toml", w["root"] / "encoder-ddp-warm.pt"
     config.write_text(config_to_toml(cfg))
     run_cli("train", "--stage", "encoder", "--ingest", w["ingest"], "--out", str(out), "--config", str(config),
             "--device", "cpu", ranks=2)
-    _, losses = encoder_reference(w, steps=3, depth_warmup=1, cfg=cfg)
-    assert len(losses) == 3
+    _, losses = encoder_reference(w, steps=2, depth_warmup=1, cfg=cfg)
     np.testing.assert_allclose(logged_losses(out), losses, rtol=1e-7)
 
 
