@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from common import add_out, cpu_name, write_json  # (benchmarks/, the script's folder)
+from common import add_out, cpu_name, emit  # (benchmarks/, the script's folder)
 
 from pipelines.core import stores
 from pipelines.core.checkpoint import load_stage_checkpoint
@@ -166,7 +166,7 @@ def main() -> None:
     cfg = load_config(a.config) if a.config else recipe_config(a.recipe)
     doc = ablate(a.workdir, cfg, frames=a.frames, seeds=a.seeds, draws=a.draws, quiet=a.quiet)
     doc["recipe"] = str(a.config) if a.config else f"--recipe {a.recipe}"
-    doc = write_json(doc, a.out, precision=precision_of(cfg))
+    doc = emit(doc, a.out, precision=precision_of(cfg), echo=False)
     print(tables(doc))
     print(f"wrote {a.out} ({doc['wall_s'] / 60:.1f} min)")
 

@@ -352,7 +352,7 @@ def main() -> None:
     result["rss"] = rss_flatness(work, tuple(int(x) for x in args.rss_scenes.split(",")), 4, args.rss_frames,
                                  args.device)
     result = {**headline(result), **result}
-    emit(result, args.out, precision="bfloat16 (the phase-2 step)")
+    emit(result, args.out, precision="bfloat16")
     if args.workdir is None:
         shutil.rmtree(work)
 

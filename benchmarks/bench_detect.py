@@ -67,7 +67,7 @@ def random_encoder(config: Path, out: Path, seed: int = 0) -> Path:
 
 
 def detectors(args: argparse.Namespace, device: torch.device, tmp: Path) -> dict[str, StreamingLoop]:
-    """``T<frames>`` -> torch detector, from ``--heads`` or ``--random-heads``; with ``--onnx`` also
+    """``T<frames>`` -> torch detector, from ``--fusion`` or ``--random-heads``; with ``--onnx`` also
     ``T<frames> onnx``, the longest-history pair exported into ``tmp`` and run by ONNX Runtime."""
     heads = [random_head(args.encoder, t) for t in args.frames] if args.random_heads else args.fusion
     made = {f"T{d.frames}": d for d in (build_detector(args.encoder, h, device) for h in heads)}

@@ -213,7 +213,7 @@ def main() -> None:
                                     cfg.train_encoder, a.steps)
             out["phase2"] = measure({v: variant_model(fus, v) for v in VARIANTS}, volumes, phase2_loss,
                                     cfg.train_fusion, a.steps)
-    emit(out, a.out, precision=f"{out['auto_picks']} (the paired steps; each variant names its own)")
+    emit(out, a.out, precision=out['auto_picks'])
 
 
 if __name__ == "__main__":

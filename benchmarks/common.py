@@ -20,6 +20,8 @@ if str(REPO) not in sys.path:  # the checkout's pipelines, also without an insta
 
 import torch  # noqa: E402
 
+from pipelines.core.precision import cpu_capability  # noqa: E402
+
 PROVENANCE_KEYS = ("commit", "dirty", "cpu", "cpu_capability", "precision", "torch", "argv")
 
 
@@ -52,12 +54,12 @@ def cpu_name() -> str:
 
 
 def provenance(*, precision: str | None = None) -> dict:
-    """Where a result comes from: the commit (and whether the tree was dirty), the CPU's model and torch's capability
-    class of it (``AVX2``, ``AVX512``, ...), the precision the figures ran at (``None``: the script has no one
-    precision), the torch version and the command line."""
+    """Where a result comes from: the commit (and whether the tree was dirty), the CPU's model and its capability
+    (:func:`pipelines.core.precision.cpu_capability`: ``AVX2``, ``AVX512 + AVX512_BF16 + AMX``, ...), the precision
+    the figures ran at (``None``: the script has no one precision), the torch version and the command line."""
     commit, dirty = git_state()
     return {"commit": commit, "dirty": dirty, "cpu": cpu_name(),
-            "cpu_capability": torch.backends.cpu.get_cpu_capability(), "precision": precision,
+            "cpu_capability": cpu_capability(), "precision": precision,
             "torch": torch.__version__, "argv": list(sys.argv)}
 
 
@@ -66,19 +68,13 @@ def with_provenance(result: dict, *, precision: str | None = None) -> dict:
     return {**result, "provenance": provenance(precision=precision)}
 
 
-def write_json(result: dict, out: Path, *, precision: str | None = None) -> dict:
-    """Write ``result`` with its provenance to ``out`` (folders made); the document written."""
-    doc = with_provenance(result, precision=precision)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(doc, indent=2) + "\n")
-    return doc
-
-
-def emit(result: dict, out: Path | None, *, precision: str | None = None) -> dict:
-    """Print ``result`` with its provenance as indented JSON; also write it to ``out`` when given. The document."""
+def emit(result: dict, out: Path | None, *, precision: str | None = None, echo: bool = True) -> dict:
+    """Print ``result`` with its provenance as indented JSON (unless not ``echo``); also write it to ``out`` when
+    given (folders made). The document."""
     doc = with_provenance(result, precision=precision)
     text = json.dumps(doc, indent=2)
-    print(text)
+    if echo:
+        print(text)
     if out:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(text + "\n")

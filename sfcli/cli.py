@@ -69,9 +69,14 @@ def removed_flag(command: str, args: list[str]) -> str | None:
     return None
 
 
+def command_index(args: list[str]) -> int:
+    """Where the command stands in sfcli's ``args`` (its own options take no value); ``len(args)`` without one."""
+    return next((i for i, a in enumerate(args) if not a.startswith("-")), len(args))
+
+
 def hoisted(args: list[str]) -> list[str]:
     """``args`` with sfcli's own flags moved before the command (``sfcli train -q`` = ``sfcli -q train``)."""
-    cmd = next((i for i, a in enumerate(args) if not a.startswith("-")), len(args))
+    cmd = command_index(args)
     moved = [a for a in args[cmd:] if a in GLOBAL_FLAGS]
     return args[:cmd] + moved + [a for a in args[cmd:] if a not in GLOBAL_FLAGS]
 
@@ -81,8 +86,8 @@ class SfcliGroup(TyperGroup):
 
     def parse_args(self, ctx: typer.Context, args: list[str]) -> list[str]:
         args = hoisted(list(args))
-        command = next((a for a in args if not a.startswith("-")), None)
-        why = removed_flag(command, args[args.index(command) + 1:]) if command else None
+        i = command_index(args)
+        why = removed_flag(args[i], args[i + 1:]) if i < len(args) else None
         if why:
             fail(why)
             ctx.exit(2)
@@ -98,10 +103,7 @@ class SfcliGroup(TyperGroup):
 
 
 app = typer.Typer(cls=SfcliGroup, add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
-                  rich_markup_mode=None,
-                  help="SOLOFusion, staged: synth -> ingest -> train --stage encoder -> features -> costvolume -> "
-                       "train -> eval. Every stage reads and writes explicit stores; --debug and --quiet may "
-                       "stand anywhere on the line.")
+                  rich_markup_mode=None)
 FLAGS = {"debug": False, "quiet": False}   # sfcli's own flags, set by :func:`main_options` before a command runs
 
 

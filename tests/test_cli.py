@@ -123,12 +123,16 @@ def test_a_help_with_brackets_is_printed_whole():
 
 @pytest.mark.parametrize("command, old, new", sorted((c, o, n) for (c, o), n in REMOVED_FLAGS.items()))
 def test_a_removed_spelling_is_refused_in_one_line_naming_the_new_one(command, old, new):
-    one_line_error(CliRunner().invoke(app, [command, old, "x"]), f"{command} {old} was renamed", f"use {new}")
+    result = CliRunner().invoke(app, [command, old, "x"])
+    assert result.exit_code == 2
+    assert one_line_error(result) == f"error: {command} {old} was renamed: use {new}"
 
 
 def test_the_old_stage_name_is_refused_naming_the_new_one():
     for args in (["--stage", "head"], ["--stage=head"]):
-        one_line_error(CliRunner().invoke(app, ["train", *args]), "--stage head was renamed", "--stage fusion")
+        result = CliRunner().invoke(app, ["train", *args])
+        assert result.exit_code == 2
+        assert one_line_error(result) == "error: train --stage head was renamed: use --stage fusion"
 
 
 def test_version_prints_the_packages():

@@ -302,14 +302,26 @@ def _field_default(f: dataclasses.Field) -> object:
     return None if f.default is dataclasses.MISSING else f.default
 
 
+# A stored config (checkpoint, store) of an earlier version is read in today's names: sections and keys renamed, and
+# the removed ablations dropped where they hold their off value (a model trained with one switched on is refused);
+# a config file that still spells one is refused by RETIRED_KEYS.
+RENAMED_SECTIONS = {"train": "train_fusion"}
+RENAMED_KEYS = {("synth", "frames"): "keyframes"}
+REMOVED_SWITCHES = {("model", "bev_bearing"): False, ("model", "heading_frame"): "ego",
+                    ("train_encoder", "image_heading_weight"): 0.0, ("train_fusion", "image_heading_weight"): 0.0}
+
 RETIRED_KEYS = {  # keys of earlier versions, each with what replaced it (a stored config naming one needs a rerun)
     "neck_channels": "the image neck, depth net, stereo neck and BEV networks now have the reference's layout "
                      "(the neck's output is its levels concatenated); retrain phase 1 (`sfcli train --stage encoder`) "
                      "and what follows it",
     "stereo_head_channels": "its 3D-conv stereo cost head is now the reference's pointwise cost net "
                             "(stereo_cost_widths); retrain phase 1 (`sfcli train --stage encoder`) and what follows it",
+    **{old: f"section [{old}] is now [{new}] (phase 2's training); rename it" for old, new in RENAMED_SECTIONS.items()},
+    **{old: f"[{section}] {old} is now [{section}] {new}; rename it" for (section, old), new in RENAMED_KEYS.items()},
+    # reversed: a key removed from several sections is named with its first
+    **{key: f"[{section}] {key} was removed (an ablation that measured no gain: docs/experiments/heading.md); delete "
+            "the key" for section, key in reversed(list(REMOVED_SWITCHES))},
 }
-
 
 def _build(cls: type, table: dict, where: str) -> object:
     """Instance of ``cls`` from ``table``; keys left out keep the field defaults (a section's own defaults too)."""
@@ -318,7 +330,7 @@ def _build(cls: type, table: dict, where: str) -> object:
     unknown = sorted(set(table) - set(fields))
     retired = [k for k in unknown if k in RETIRED_KEYS]
     if retired:
-        raise StageError(f"{where}: '{retired[0]}' is from an earlier version of the model: {RETIRED_KEYS[retired[0]]}")
+        raise StageError(f"{where}: '{retired[0]}' is from an earlier version: {RETIRED_KEYS[retired[0]]}")
     if unknown:
         raise StageError(f"{where}: unknown key '{unknown[0]}' (known: {', '.join(fields)})")
     kwargs: dict[str, object] = {}
@@ -348,31 +360,9 @@ def config_from_dict(data: dict, source: str = "config") -> Config:
         raise StageError(f"{source}: {e}") from None
 
 
-RENAMED_SECTIONS = {"train": "train_fusion"}           # a file's old section name -> today's
-RENAMED_KEYS = {("synth", "frames"): "keyframes"}      # (section, old key) -> today's key
-REMOVED_SWITCHES = {("model", "bev_bearing"): False, ("model", "heading_frame"): "ego",
-                    ("train_encoder", "image_heading_weight"): 0.0,
-                    ("train_fusion", "image_heading_weight"): 0.0}  # ablations removed, with their off value
-
-
-def refuse_old_names(data: dict, source: str) -> None:
-    """One line naming today's spelling for a file that uses a renamed section or key."""
-    for old, new in RENAMED_SECTIONS.items():
-        if old in data:
-            raise StageError(f"{source}: section [{old}] is now [{new}] (phase 2's training); rename it")
-    table = lambda name: data[name] if isinstance(data.get(name), dict) else {}  # noqa: E731
-    for (section, old), new in RENAMED_KEYS.items():
-        if old in table(section):
-            raise StageError(f"{source}: [{section}] {old} is now [{section}] {new}; rename it")
-    for section, key in REMOVED_SWITCHES:
-        if key in table(section):
-            raise StageError(f"{source}: [{section}] {key} was removed (an ablation that measured no gain: "
-                             "docs/experiments/heading.md); delete the key")
-
-
 def migrate_stored(data: dict) -> dict:
-    """A stored config of an earlier version in today's names: renamed sections and keys moved, removed switches
-    dropped where they hold their off value (a model trained with one switched on is refused)."""
+    """A stored config of an earlier version in today's names (:data:`RENAMED_SECTIONS`, :data:`RENAMED_KEYS`,
+    :data:`REMOVED_SWITCHES`)."""
     out = {RENAMED_SECTIONS.get(k, k): dict(v) if isinstance(v, dict) else v for k, v in data.items()}
     for (section, old), new in RENAMED_KEYS.items():
         if old in out.get(section, {}):
@@ -421,7 +411,6 @@ def load_config(path: str | Path | None) -> Config:
         data = tomllib.loads(p.read_text())
     except tomllib.TOMLDecodeError as e:
         raise StageError(f"{p}: not valid TOML: {e}") from None
-    refuse_old_names(data, str(p))
     return config_from_dict(data, str(p))
 
 
@@ -454,7 +443,7 @@ def _parse_override(item: str) -> tuple[str, str, object]:
         raise StageError(f"--set {item}: expected section.key=value (for example train_fusion.lr=2e-4)")
     sections = [f.name for f in dataclasses.fields(Config)]
     if section in RENAMED_SECTIONS:
-        raise StageError(f"--set {item}: section [{section}] is now [{RENAMED_SECTIONS[section]}]")
+        raise StageError(f"--set {item}: {RETIRED_KEYS[section]}")
     if section not in sections:
         raise StageError(f"--set {item}: unknown section [{section}] (known: {', '.join(sections)})")
     return section, key, _override_value(text.strip())

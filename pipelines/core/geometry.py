@@ -167,12 +167,9 @@ def clip_to_near(corners_cam: np.ndarray, near: float) -> tuple[np.ndarray, np.n
 
 def points_in_boxes(points: np.ndarray, center: np.ndarray, size_wlh: np.ndarray, yaw: np.ndarray) -> np.ndarray:
     """Points ``[P, 3]`` inside boxes (``[B, 3]``, ``[B, 3]``, ``[B]``) -> mask ``[B, P]`` (surface inclusive)."""
-    p = np.asarray(points, dtype=np.float64)[None] - np.asarray(center, dtype=np.float64)[:, None]  # B x P x 3
-    r = rot_z(-np.asarray(yaw, dtype=np.float64))  # B x 3 x 3, world -> box
-    local = np.einsum("bij,bpj->bpi", r, p)
-    size = np.asarray(size_wlh, dtype=np.float64)
-    half = np.stack([size[:, 1], size[:, 0], size[:, 2]], -1)[:, None] / 2
-    return np.all(np.abs(local) <= half, axis=-1)
+    center, size = np.asarray(center, dtype=np.float64), np.asarray(size_wlh, dtype=np.float64)
+    rotation = rot_z(np.asarray(yaw, dtype=np.float64))[:, None]                      # B x 1 x 3 x 3
+    return in_boxes(np.asarray(points, dtype=np.float64)[None], center[:, None], size[:, None], rotation)
 
 
 def in_boxes(points: np.ndarray, center: np.ndarray, size_wlh: np.ndarray, rotation: np.ndarray) -> np.ndarray:

@@ -29,7 +29,7 @@ import concurrent.futures
 import dataclasses
 import os
 from collections import OrderedDict, deque
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -112,9 +112,14 @@ def reopen_history_store(out: str, frames: int, cfg: Config, upstream: dict, lay
 
 
 def store_layout(group: zarr.Group) -> str:
-    """A history store's layout, one of :data:`LAYOUTS` (stores written before layouts existed are dense; "frames"
-    is the shared layout's former name)."""
-    stored = str(group.attrs.get("layout", "dense"))
+    """A history store's layout, one of :data:`LAYOUTS`."""
+    return layout_of(group.attrs)
+
+
+def layout_of(attrs: Mapping) -> str:
+    """The layout a history store's attributes name, in today's words (stores written before layouts existed are
+    dense; "frames" is the shared layout's former name)."""
+    stored = str(attrs.get("layout", "dense"))
     return FORMER_LAYOUTS.get(stored, stored)
 
 

@@ -12,7 +12,7 @@ from rich.table import Table
 from pipelines.core import stores
 from pipelines.core.checkpoint import load_checkpoint
 from pipelines.core.contract import StageError, human_bytes, is_url
-from pipelines.data.history_store import FORMER_LAYOUTS
+from pipelines.data.history_store import layout_of
 
 _out = Console()
 
@@ -71,8 +71,7 @@ def _history(attrs: dict) -> str | None:
     """A history store's T and layout (``T = 16, shared layout``); None for other stores."""
     if attrs.get("stage") != "costvolume":
         return None
-    stored = str(attrs.get("layout", "dense"))
-    return f"T = {attrs.get('frames')}, {FORMER_LAYOUTS.get(stored, stored)} layout"
+    return f"T = {attrs.get('frames')}, {layout_of(attrs)} layout"
 
 
 def describe_checkpoint(path: Path) -> dict:

@@ -52,6 +52,15 @@ def test_the_probe_separates_a_separable_cue_and_not_noise():
     assert held["majority"] == round(max(noise[200:].mean(), 1 - noise[200:].mean()), 4)
 
 
+def test_the_balanced_accuracy_is_the_mean_of_the_two_recalls():
+    """A hand-set probe (no scaling, weight 1 on the one feature, no bias): it says "back" where x > 0."""
+    x = np.array([[0.9], [0.2], [-0.3], [-0.8], [0.5]])
+    back = np.array([1, 0, 0, 0, 1])
+    got = accuracy((np.zeros(1), np.ones(1), np.array([1.0, 0.0])), x, back)
+    assert got["accuracy"] == 0.8 and got["balanced_accuracy"] == round((1.0 + 2 / 3) / 2, 4)
+    assert got["n"] == 5 and got["majority"] == 0.6
+
+
 def test_cli_probes_a_phase_one_checkpoint(tiny_pipeline, tmp_path):
     out = tmp_path / "probe.json"
     res = subprocess.run([sys.executable, str(REPO / "benchmarks" / "probes" / "heading_probe.py"), "--ingest",

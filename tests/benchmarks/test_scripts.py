@@ -16,8 +16,11 @@ SCRIPTS = sorted(p for p in [*BENCH.glob("*.py"), *(BENCH / "probes").glob("*.py
 HELP_ALL = """
 import contextlib, io, json, runpy, sys
 out = {}
-for path in sys.argv[1:]:
-    sys.argv, sys.path[0] = [path, "--help"], path.rsplit("/", 1)[0]
+start = list(sys.path)
+for path in sys.argv[1:]:  # each as a fresh process would: its own folder first, nothing imported by the last one
+    sys.path[:] = [path.rsplit("/", 1)[0], *start[1:]]
+    sys.modules.pop("common", None)
+    sys.argv = [path, "--help"]
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
         try:
@@ -59,9 +62,12 @@ def test_the_readme_lists_every_script_and_every_result():
     assert not (BENCH / "results" / "README.md").exists()  # merged into benchmarks/README.md
 
 
-def test_provenance_has_its_keys_and_emit_writes_it(tmp_path, capsys):
-    sys.path.insert(0, str(BENCH))
+def test_provenance_has_its_keys_and_emit_writes_it(tmp_path, capsys, monkeypatch):
+    monkeypatch.syspath_prepend(str(BENCH))
+    monkeypatch.setattr(sys, "argv", ["bench_x.py", "--out", "r.json"])
     import common
+
+    from pipelines.core.precision import cpu_capability
 
     prov = common.provenance(precision="float32")
     assert tuple(prov) == common.PROVENANCE_KEYS == ("commit", "dirty", "cpu", "cpu_capability", "precision",
@@ -69,8 +75,9 @@ def test_provenance_has_its_keys_and_emit_writes_it(tmp_path, capsys):
     commit, dirty = common.git_state()
     assert prov["commit"] == commit and len(commit) == 40 and isinstance(dirty, bool)
     import torch
-    assert prov["cpu_capability"] == torch.backends.cpu.get_cpu_capability() and prov["torch"] == torch.__version__
-    assert prov["precision"] == "float32" and prov["argv"] == sys.argv and prov["cpu"]
+    assert prov["cpu_capability"] == cpu_capability() and prov["torch"] == torch.__version__
+    assert prov["cpu_capability"].startswith(torch.backends.cpu.get_cpu_capability())
+    assert prov["precision"] == "float32" and prov["argv"] == ["bench_x.py", "--out", "r.json"] and prov["cpu"]
     out = tmp_path / "sub" / "r.json"
     doc = common.emit({"x": 1}, out)
     assert json.loads(out.read_text()) == json.loads(capsys.readouterr().out) == doc
