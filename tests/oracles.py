@@ -48,3 +48,26 @@ def cell_index(grid: BevGrid, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, n
     col, row = uv[..., 0], uv[..., 1]
     inside = (col >= 0) & (col < grid.nx) & (row >= 0) & (row < grid.ny)
     return row, col, inside
+
+
+def one_car_world(world: int, *, distance: float, front: bool, sun_azimuth: float, image_scale: float = 0.2):
+    """Scene 0 of the default world with everything but one parked car removed: the car stands ``distance`` m
+    ahead of the ego's CAM_FRONT, end on, its front towards the camera if ``front``; the sun 35 deg up at
+    ``sun_azimuth`` from the ego's heading (0: behind the car, lighting its far end). Returns the world, the car's
+    box (centre ``[3]``, size ``[3]``, yaw)."""
+    import dataclasses
+
+    from pipelines.synth.layout import Thing
+    from pipelines.synth.world import build_scenery
+
+    base = build_world(SynthConfig(world=world, image_scale=image_scale), 0)
+    xy, yaw = base.ego_pose(np.array([0.0]))
+    ahead = np.array([np.cos(yaw[0]), np.sin(yaw[0])])
+    size = np.array([1.9, 4.6, 1.7])
+    car = Thing(template="car", category="vehicle.car", size=size, role="parked",
+                xy=xy[0] + ahead * (distance + 1.7), yaw=float(yaw[0] + (np.pi if front else 0.0)))
+    el, az = np.deg2rad(35.0), yaw[0] + sun_azimuth
+    sun = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+    world_ = dataclasses.replace(base, things=[car], scenery=build_scenery([car], np.random.default_rng(0), world),
+                                 sun=sun, _colour=None)
+    return world_, np.array([*car.xy, size[2] / 2]), size, car.yaw

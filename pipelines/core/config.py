@@ -32,7 +32,7 @@ class SynthConfig:
     """The procedural nuScenes-format world (``sfcli synth``)."""
 
     version: str = "v1.0-synth"
-    world: int = 2                      # shapes' version: 2 adds lights, a bus windscreen, hair (front/back cues)
+    world: int = 3                      # shapes' version: 2 adds small front/back cues, 3 real ones (synth/shapes.py)
     scenes: int = 4                     # scenes in total
     val_scenes: int = 1                 # of which the last ones form the val split
     keyframes: int = 12                 # keyframes per scene (2 Hz)
@@ -55,9 +55,9 @@ class SynthConfig:
     val_split: str = "synth_val"
 
     def __post_init__(self) -> None:
-        if self.world not in (1, 2):
-            raise StageError(f"[synth] world = {self.world}: the world versions are 1 (as first written) and 2 "
-                             f"(with front/back cues)")
+        if self.world not in (1, 2, 3):
+            raise StageError(f"[synth] world = {self.world}: the world versions are 1 (as first written), 2 (small "
+                             f"front/back cues) and 3 (the front and back of real road users)")
 
 
 @dataclass(frozen=True)
@@ -362,8 +362,10 @@ def config_from_dict(data: dict, source: str = "config") -> Config:
 
 def migrate_stored(data: dict) -> dict:
     """A stored config of an earlier version in today's names (:data:`RENAMED_SECTIONS`, :data:`RENAMED_KEYS`,
-    :data:`REMOVED_SWITCHES`)."""
+    :data:`REMOVED_SWITCHES`; a ``[synth]`` section with no world version is world 1's)."""
     out = {RENAMED_SECTIONS.get(k, k): dict(v) if isinstance(v, dict) else v for k, v in data.items()}
+    if "synth" in out:
+        out["synth"].setdefault("world", 1)   # stored before world versions existed: the world as first written
     for (section, old), new in RENAMED_KEYS.items():
         if old in out.get(section, {}):
             out[section][new] = out[section].pop(old)

@@ -115,10 +115,13 @@ def lidar_windows(centres: np.ndarray, yaws: np.ndarray, size_wlh: np.ndarray, o
 
 
 # ----------------------------------------------------------------------------- casting
-def _slab(o: np.ndarray, inv: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """Rays (origin ``[3]``, inverse directions ``[P, 3]``, object frame) vs. axis-aligned boxes ``[K, 3]``.
+def _slab(o: np.ndarray, inv: np.ndarray, lo: np.ndarray, hi: np.ndarray, planes: np.ndarray | None = None,
+          d: np.ndarray | None = None) -> np.ndarray:
+    """Rays (origin ``[3]``, inverse directions ``[P, 3]``, object frame) vs. axis-aligned boxes ``[K, 3]``, each
+    cut by its half-spaces ``planes [K, 2, 4]`` when given (then with the directions ``d [P, 3]``).
 
-    Returns the entry parameter ``[K, P]`` (inf where a ray misses) by the slab method, axis by axis.
+    Returns the entry parameter ``[K, P]`` (inf where a ray misses) by the slab method, axis by axis, then plane
+    by plane (a convex part: the latest entry and the earliest exit).
     """
     t_in = t_out = None
     for a in range(3):
@@ -127,18 +130,32 @@ def _slab(o: np.ndarray, inv: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.
         near, far = np.minimum(ta, tb), np.maximum(ta, tb)
         t_in = near if t_in is None else np.maximum(t_in, near)
         t_out = far if t_out is None else np.minimum(t_out, far)
+    for j in range(0 if planes is None else planes.shape[1]):
+        n, c = planes[:, j, :3], planes[:, j, 3]
+        nd = n @ d.T                                                                    # K x P
+        room = (c - n @ o)[:, None]                                                     # K x 1
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tp = room / nd
+        t_in = np.where(nd < 0, np.maximum(t_in, tp), t_in)
+        t_out = np.where(nd > 0, np.minimum(t_out, tp), np.where((nd == 0) & (room < 0), -np.inf, t_out))
     return np.where((t_in <= t_out) & (t_in > NEAR), t_in, np.float32(np.inf))
 
 
-def _hit_thing(o: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Nearest part hit ``[P]`` (t, inf for none) and part index of rays against one thing's parts."""
+def _hit_thing(o: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+               planes: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest part hit ``[P]`` (t, inf for none) and part index of rays ``d [P, 3]`` against one thing's parts
+    (boxes ``[K, 3]``, cut by ``planes [K, 2, 4]`` where given)."""
     with np.errstate(divide="ignore", over="ignore"):
         inv = (1.0 / np.where(np.abs(d) < 1e-9, np.float32(1e-9), d)).astype(np.float32)
     box = _slab(o, inv, lo.min(0, keepdims=True), hi.max(0, keepdims=True))[0]
     t = np.full(d.shape[0], np.inf, dtype=np.float32)
     k = np.zeros(d.shape[0], dtype=np.int64)
     idx = np.nonzero(np.isfinite(box))[0]
-    if len(idx) and len(lo) > 1:
+    if len(idx) and planes is not None:
+        t_parts = _slab(o, inv[idx], lo, hi, planes, d[idx])
+        k[idx] = np.argmin(t_parts, 0)
+        t[idx] = t_parts[k[idx], np.arange(len(idx))]
+    elif len(idx) and len(lo) > 1:
         t_parts = _slab(o, inv[idx], lo, hi)
         k[idx] = np.argmin(t_parts, 0)
         t[idx] = t_parts[k[idx], np.arange(len(idx))]
@@ -174,7 +191,9 @@ def cast(world: World, origin: np.ndarray, dirs: np.ndarray, *, centres: np.ndar
         d_local = (d.reshape(-1, 3) @ rot.T).astype(np.float32)
         p0 = sc.first_part[i]
         parts = slice(p0, p0 + sc.n_parts[i])
-        t_i, k = _hit_thing(o_local, d_local, sc.lo32[parts], sc.hi32[parts])
+        planes = sc.planes32[parts]
+        t_i, k = _hit_thing(o_local, d_local, sc.lo32[parts], sc.hi32[parts],
+                            planes if planes[..., :3].any() else None)
         t_i, k = t_i.reshape(shape).astype(np.float64), k.reshape(shape)
         hit = np.isfinite(t_i)
         seen[i] = int(hit.sum())
@@ -222,7 +241,8 @@ def _frac(x: np.ndarray) -> np.ndarray:
 
 
 def _surface(world: World, part: np.ndarray, p_local: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Face axis ``[P]`` (0 x, 1 y, 2 z), outward sign ``[P]`` and face coordinates ``[P, 2]`` (m) of hits."""
+    """Face axis ``[P]`` (0 x, 1 y, 2 z; a chamfer counts as 0), outward normal ``[P, 3]`` and face coordinates
+    ``[P, 2]`` (m) of hits, in their thing's frame."""
     sc = world.scenery
     lo, hi = sc.lo32[part], sc.hi32[part]
     gap = np.minimum(np.abs(p_local - lo), np.abs(p_local - hi))
@@ -230,14 +250,24 @@ def _surface(world: World, part: np.ndarray, p_local: np.ndarray) -> tuple[np.nd
     idx = np.arange(len(part))
     sign = np.where(np.abs(p_local[idx, axis] - hi[idx, axis]) < np.abs(p_local[idx, axis] - lo[idx, axis]),
                     np.float32(1), np.float32(-1))
+    normal = np.zeros_like(p_local)
+    normal[idx, axis] = sign
     a = np.where(axis == 0, p_local[:, 1], p_local[:, 0])
     b = np.where(axis == 2, p_local[:, 1], p_local[:, 2])
-    return axis, sign, np.stack([a, b], 1)
+    planes = sc.planes32[part]                                                          # P x 2 x 4
+    cut = np.abs(np.einsum("pjk,pk->pj", planes[..., :3], p_local) - planes[..., 3])   # P x 2
+    cut = np.where(planes[..., :3].any(-1), cut, np.inf)
+    j = np.argmin(cut, 1)
+    on = np.nonzero(cut[idx, j] < gap[idx, axis])[0]                                    # hits on a chamfer
+    axis[on], normal[on] = 0, planes[on, j[on], :3]
+    a[on], b[on] = p_local[on, 1], p_local[on, 2]
+    return axis, normal, np.stack([a, b], 1)
 
 
 def _albedo(world: World, part: np.ndarray, p_local: np.ndarray, axis: np.ndarray, uv: np.ndarray,
-            footprint: np.ndarray) -> np.ndarray:
-    """Albedo ``[P, 3]`` float32 of part hits: noisy base colour, then per surface kind its pattern."""
+            footprint: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Albedo ``[P, 3]`` float32 of part hits: noisy base colour, then per surface kind its pattern; and the hits
+    on glossy glass (indices ``[G]``)."""
     sc = world.scenery
     kind, scale, seed = sc.kind[part], sc.scale[part], sc.seed[part]
     lo, hi = sc.lo32[part], sc.hi32[part]
@@ -247,9 +277,12 @@ def _albedo(world: World, part: np.ndarray, p_local: np.ndarray, axis: np.ndarra
     fine = noise(uv[:, 0] / (0.3 * scale) + seed[:, 1], uv[:, 1] / (0.3 * scale) + seed[:, 0]) * 2.0 - 1.0
     tex = grain * _lod(scale, footprint) + 0.5 * fine * _lod(0.3 * scale, footprint)
     out = sc.colour[part] * (1.0 + sc.amp[part] * tex)[:, None]
-    glass = np.nonzero(((kind == shapes.CABIN) & side & (np.minimum(z_frac, 1 - z_frac) > 0.12))
-                       | ((kind == shapes.BUS) & side & (z_frac > 0.48) & (z_frac < 0.86)))[0]
+    cabin, bus = np.isin(kind, (shapes.CABIN, shapes.GLOSSY_CABIN)), np.isin(kind, (shapes.BUS, shapes.GLOSSY_BUS))
+    glass = np.nonzero((cabin & side & (np.minimum(z_frac, 1 - z_frac) > 0.12))
+                       | (bus & side & (z_frac > 0.48) & (z_frac < 0.86)))[0]
     out[glass] = _GLASS * (1.0 + 0.35 * tex[glass])[:, None]
+    glossy = np.isin(kind[glass], (shapes.GLOSSY_CABIN, shapes.GLOSSY_BUS))
+    gloss = np.concatenate([glass[glossy], np.nonzero(kind == shapes.SCREEN)[0]])
     st = np.nonzero(kind == shapes.STRIPES)[0]
     white = st[_frac((uv[st, 0] + uv[st, 1]) / 0.5) < 0.5]
     out[white] = _WHITE * (1.0 + 0.05 * tex[white])[:, None]
@@ -265,7 +298,7 @@ def _albedo(world: World, part: np.ndarray, p_local: np.ndarray, axis: np.ndarra
     out[walls] = _facade(out[walls], uv[walls, 0], p_local[walls, 2] - lo[walls, 2], scale[walls], seed[walls],
                          footprint[walls])
     out[roofs] = out[roofs] * 0.55 + 0.12
-    return out
+    return out, gloss
 
 
 _GLASS = np.array([0.09, 0.11, 0.14], dtype=np.float32)
@@ -352,20 +385,37 @@ def shade(world: World, hits: Hits, origin: np.ndarray, dirs: np.ndarray, centre
 
 def _shade_parts(world: World, part: np.ndarray, p: np.ndarray, unit_d: np.ndarray, spread: np.ndarray,
                  centres: np.ndarray, yaws: np.ndarray) -> np.ndarray:
-    """Lambertian radiance ``[P, 3]`` of hits on parts (global points ``[P, 3]``)."""
+    """Lambertian radiance ``[P, 3]`` of hits on parts (global points ``[P, 3]``); lamps emit, and glossy glass
+    adds the sky it mirrors."""
     owner = owners(world, part)
     c, s = np.cos(yaws[owner]).astype(np.float32), np.sin(yaws[owner]).astype(np.float32)
     rel = (p - centres[owner]).astype(np.float32)
     p_local = np.stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1], rel[:, 2]], 1)
-    axis, sign, uv = _surface(world, part, p_local)
-    n_local = np.zeros_like(p_local)
-    n_local[np.arange(len(part)), axis] = sign
+    axis, n_local, uv = _surface(world, part, p_local)
     normal = np.stack([c * n_local[:, 0] - s * n_local[:, 1], s * n_local[:, 0] + c * n_local[:, 1], n_local[:, 2]], 1)
     cos_view = np.abs(np.sum(normal * unit_d, 1))
     footprint = spread / np.maximum(cos_view, 0.1)
-    albedo = _albedo(world, part, p_local, axis, uv, footprint)
+    albedo, gloss = _albedo(world, part, p_local, axis, uv, footprint)
     light = world.ambient * (0.8 + 0.2 * normal[:, 2]) + world.sun_strength * np.maximum(normal @ world.sun32, 0)
-    return albedo * light[:, None]
+    out = albedo * light[:, None]
+    lamp = np.nonzero(world.scenery.kind[part] == shapes.LAMP)[0]
+    out[lamp] = albedo[lamp] * np.float32(LAMP_RADIANCE)
+    if len(gloss):
+        out[gloss] += _reflection(world, unit_d[gloss], normal[gloss], cos_view[gloss])
+    return out
+
+
+LAMP_RADIANCE = 1.1     # a lamp's radiance per unit of its colour, whatever the sun (a sunlit white wall: ~1)
+
+
+def _reflection(world: World, unit_d: np.ndarray, normal: np.ndarray, cos_view: np.ndarray) -> np.ndarray:
+    """What glass ``[P]`` mirrors ``[P, 3]``: the sky above its horizon, the dim street below, more at grazing
+    angles (a Schlick-like weight)."""
+    r = unit_d - 2 * np.sum(unit_d * normal, 1, keepdims=True) * normal
+    sky = sky_colour(world, r / np.linalg.norm(r, axis=1, keepdims=True))
+    seen = np.where((r[:, 2] > 0)[:, None], sky, np.float32(world.ambient * 0.5))
+    weight = 0.2 + 0.6 * (1 - cos_view) ** 2
+    return (seen * weight[:, None]).astype(np.float32)
 
 
 # ----------------------------------------------------------------------------- sensors

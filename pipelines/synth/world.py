@@ -8,6 +8,7 @@ y to its left (width), z up, origin at the centre of its box.
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass
 
@@ -58,6 +59,11 @@ class Scenery:
     amp: np.ndarray           # M texture contrast
     reflect: np.ndarray       # M LiDAR reflectivity
     seed: np.ndarray          # M texture offsets (m)
+    planes: np.ndarray        # M x 2 x 4 chamfer half-spaces in its thing's frame (shapes.chamfer_planes)
+
+    @functools.cached_property
+    def planes32(self) -> np.ndarray:
+        return self.planes.astype(np.float32)
 
     @functools.cached_property
     def lo32(self) -> np.ndarray:
@@ -68,41 +74,41 @@ class Scenery:
         return self.hi.astype(np.float32)
 
 
-def _thing_parts(thing: Thing, world: int) -> tuple[np.ndarray, np.ndarray, list[str]]:
-    if thing.rider:
-        lo, hi, slots = shapes.rider_parts(thing.template, world)
-    else:
-        lo, hi, slots = shapes.template_parts(thing.template, world)
+def _thing_parts(thing: Thing, world: int) -> tuple[shapes.Parts, np.ndarray]:
+    """A thing's parts in its own frame (m) and their chamfer half-spaces ``[K, 2, 4]``."""
+    unit = (shapes.rider_parts if thing.rider else shapes.template_parts)(thing.template, world)
     w, l, h = thing.size
     scale = np.array([l, w, h])
     shift = np.array([0.0, 0.0, h / 2])
-    return lo * scale - shift, hi * scale - shift, slots
+    parts = dataclasses.replace(unit, lo=unit.lo * scale - shift, hi=unit.hi * scale - shift)
+    return parts, shapes.chamfer_planes(parts.lo, parts.hi, parts.chamfers)
 
 
 def build_scenery(things: list[Thing], rng: np.random.Generator, world: int = shapes.WORLD_VERSION) -> Scenery:
     """Flatten things into part arrays, drawing each instance's materials (``world``: the shapes' version)."""
-    cols = {k: [] for k in ("lo", "hi", "colour", "kind", "scale", "amp", "reflect", "seed")}
+    cols = {k: [] for k in ("lo", "hi", "planes", "colour", "kind", "scale", "amp", "reflect", "seed")}
     n_parts = []
     for thing in things:
-        lo, hi, slots = _thing_parts(thing, world)
+        parts, planes = _thing_parts(thing, world)
         mats = shapes.materials(rng, _detection_class(thing))
-        n_parts.append(len(slots))
-        cols["lo"].append(lo)
-        cols["hi"].append(hi)
-        for slot in slots:
+        n_parts.append(len(parts.slots))
+        cols["lo"].append(parts.lo)
+        cols["hi"].append(parts.hi)
+        cols["planes"].append(planes)
+        for slot, drawn in zip(parts.slots, parts.drawn):
             m = mats[slot]
             cols["colour"].append(m.colour)
             cols["kind"].append(m.kind)
             cols["scale"].append(m.scale)
             cols["amp"].append(m.amp)
             cols["reflect"].append(m.reflect)
-            cols["seed"].append(np.zeros(2) if slot in shapes.CUE_SLOTS else rng.uniform(0, 1000, 2))
+            cols["seed"].append(rng.uniform(0, 1000, 2) if drawn else np.zeros(2))
     n = np.array(n_parts, dtype=np.int64)
     return Scenery(
         size=np.array([t.size for t in things], dtype=np.float64).reshape(-1, 3),
         annotated=np.array([t.category != "" for t in things], dtype=bool),
         first_part=np.concatenate([[0], np.cumsum(n)[:-1]]).astype(np.int64), n_parts=n,
-        lo=np.concatenate(cols["lo"]), hi=np.concatenate(cols["hi"]),
+        lo=np.concatenate(cols["lo"]), hi=np.concatenate(cols["hi"]), planes=np.concatenate(cols["planes"]),
         colour=np.array(cols["colour"], dtype=np.float32), kind=np.array(cols["kind"], dtype=np.int64),
         scale=np.array(cols["scale"], dtype=np.float32), amp=np.array(cols["amp"], dtype=np.float32),
         reflect=np.array(cols["reflect"], dtype=np.float32), seed=np.array(cols["seed"], dtype=np.float32))

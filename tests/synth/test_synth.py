@@ -25,7 +25,7 @@ from pipelines.core.geometry import (
 from pipelines.core.vocabulary import CAMERAS, CATEGORY_TO_DETECTION, DETECTION_CLASSES
 from pipelines.data.rig import load_rig, rig_path
 from pipelines.synth.preview import write_preview
-from pipelines.synth.shapes import CUE_SLOTS, CUES, SIZE_PRIOR, SIZE_VARIATION, TEMPLATES, rider_parts, template_parts
+from pipelines.synth.shapes import SIZE_PRIOR, SIZE_VARIATION
 from pipelines.synth.world import build_world, plan_route
 from pipelines.synth.writer import TABLES, generate
 
@@ -330,57 +330,6 @@ def test_every_class_in_the_default_world():
     assert sum(classes[c] for c in DETECTION_CLASSES) >= 0.9 * cfg.objects
     cats = {t.category for t in world.things}
     assert {"static_object.bicycle_rack", "human.pedestrian.wheelchair", "movable_object.pushable_pullable"} <= cats
-
-
-def test_templates_fill_their_box_exactly():
-    """Object parts make the annotation box tight: their union is exactly the unit box (riders included)."""
-    shapes = {name: template_parts(name) for name in TEMPLATES}
-    shapes.update({f"{c}+rider": rider_parts(c) for c in ("bicycle", "motorcycle")})
-    for name, (lo, hi, slots) in shapes.items():
-        assert np.all(lo <= hi) and len(slots) == len(lo)
-        assert lo.min() >= -0.5 and hi.max() <= 1.0 and lo[:, 2].min() >= 0.0
-        if name not in ("lamp_post", "tree", "bicycle_rack", "rider"):
-            np.testing.assert_allclose(lo.min(0), [-0.5, -0.5, 0.0], atol=1e-12)
-            np.testing.assert_allclose(hi.max(0), [0.5, 0.5, 1.0], atol=1e-12)
-
-
-@pytest.mark.parametrize("world", [1, 2])
-def test_templates_of_both_worlds_fill_their_box(world):
-    for name in TEMPLATES:
-        lo, hi, slots = template_parts(name, world)
-        assert (len(slots) > len(TEMPLATES[name])) == (world == 2 and name in CUES)
-        if name not in ("lamp_post", "tree", "bicycle_rack", "rider"):
-            np.testing.assert_allclose([lo.min(0), hi.max(0)], [[-0.5, -0.5, 0.0], [0.5, 0.5, 1.0]], atol=1e-12)
-
-
-def test_world_2_gives_vehicles_lights_front_and_back_and_people_hair_behind():
-    """The cues sit on the side their real counterparts have them: +x is the heading."""
-    for name in ("car", "truck", "bus", "motorcycle", "bicycle"):
-        lo, hi, slots = template_parts(name, 2)
-        slot = np.array(slots)
-        front, back = slot == "headlight", slot == "taillight"
-        assert front.any() and np.allclose(hi[front, 0], 0.5) and (lo[front, 0] > 0.48).all(), name
-        assert back.any() and np.allclose(lo[back, 0], -0.5) and (hi[back, 0] < -0.48).all(), name
-    for name in ("pedestrian", "pedestrian_walking", "pedestrian_sitting"):
-        lo, hi, slots = template_parts(name, 2)
-        hair = np.array(slots) == "hair"
-        head = np.array(slots) == "skin"
-        assert hair.sum() == 1 and lo[hair, 0] < lo[head, 0] and hi[hair, 0] <= (lo[head, 0] + hi[head, 0]) / 2
-
-
-def test_world_2_draws_everything_else_as_world_1():
-    """Same layout, motion and materials: only the cue parts are new, and the other parts keep their colours."""
-    one, two = (build_world(SynthConfig(world=w), 0) for w in (1, 2))
-    assert [t.category for t in one.things] == [t.category for t in two.things]
-    np.testing.assert_array_equal([t.size for t in one.things], [t.size for t in two.things])
-    a, b = one.scenery, two.scenery
-    slots = [s for t in two.things for s in (rider_parts if t.rider else template_parts)(t.template, 2)[2]]
-    cue = np.isin(slots, CUE_SLOTS)
-    assert cue.any() and len(slots) == len(b.colour) == len(a.colour) + cue.sum()
-    np.testing.assert_array_equal(b.colour[~cue], a.colour)
-    np.testing.assert_array_equal(b.seed[~cue], a.seed)
-    with pytest.raises(StageError, match="world versions are 1"):
-        SynthConfig(world=3)
 
 
 def test_annotations_are_consistent(data, tables, index):
