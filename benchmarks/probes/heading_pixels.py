@@ -1,16 +1,19 @@
 """How much of an object's front/back shows in the pixels alone: a linear probe on small crops of its end face.
 
     python benchmarks/probes/heading_pixels.py --ingest world2=W2/ingest.zarr world3=W3/ingest.zarr \\
-        [--train-every 2] [--max-range 40] [--out OUT.json]
+        [--every 2] [--folds 4] [--max-range 40] [--out OUT.json]
 
 No network is involved. For every annotated object of a class with a front and a back (not cones or barriers)
 that has LiDAR points, lies within ``--max-range`` m and is seen end-on by a camera (its heading within 45° of
 the ray: ``heading.SIDE_VIEW``), the end face towards that camera is projected into its image (the recorded
 JPEG, at the recorded size) and its window resized to a ``--crop`` x ``--crop`` RGB patch; the label is which end
-shows (1: its back). Per class, an L2 logistic regression on the patches of the training split's keyframes
-(every ``--train-every``-th) is scored as balanced accuracy on the training rows and on the held-out split, by
-distance band. Each ``NAME=STORE`` is one world (or one real dataset) and is probed on its own; the same seed's
-worlds 2 and 3 hold the same boxes, so their numbers differ by appearance only (docs/experiments/heading.md).
+shows (1: its back). Per class, an L2 logistic regression is fitted and scored scene-out: every ``--every``-th
+keyframe of every scene (both splits), the scenes dealt into ``--folds`` folds, each fold scored by the probe
+fitted on the others; the balanced accuracy (mean of the two ends' recalls) of the pooled out-of-fold answers is
+reported in all and by distance band, beside the mean in-fold (fitted) score. Each ``NAME=STORE`` is one world
+(or one real dataset) and is probed on its own; the same seed's worlds hold the same boxes, so their numbers
+differ by appearance only, and world 1 (no cues at all) measures what the context alone gives away
+(docs/experiments/heading.md).
 """
 from __future__ import annotations
 
@@ -29,7 +32,6 @@ from pipelines.core import stores  # noqa: E402
 from pipelines.core.geometry import apply_transform, box_corners, invert_transform  # noqa: E402
 from pipelines.core.vocabulary import DETECTION_CLASSES  # noqa: E402
 from pipelines.data.reader import IngestReader  # noqa: E402
-from pipelines.data.splits import split_rows  # noqa: E402
 from pipelines.evaluation.heading import SIDE_VIEW, relative_yaw  # noqa: E402
 
 CLASSES = tuple(c for c in DETECTION_CLASSES if c not in ("traffic_cone", "barrier"))
@@ -77,48 +79,76 @@ def face_patches(image: np.ndarray, intrinsic: np.ndarray, cam2bev: np.ndarray, 
 
 
 def collect(reader: IngestReader, rows: np.ndarray, *, crop: int, max_range: float) -> tuple[np.ndarray, ...]:
-    """Every camera of every row: patches, labels, classes, distances (concatenated)."""
+    """Every camera of every row: patches, labels, classes, distances and scene indices (concatenated)."""
+    scene = np.asarray(stores.open_store(reader.url)["samples/scene"][:])
     parts = []
     for row in rows:
         s, boxes = reader.sample(int(row)), reader.boxes(int(row), seen_only=True)
         for n, path in enumerate(s["image_path"]):
-            parts.append(face_patches(reader.image(path), s["cam_intrinsic"][n], s["cam2bev"][n], boxes, crop=crop,
-                                      max_range=max_range))
-    return tuple(np.concatenate([p[k] for p in parts]) for k in range(4))
+            got = face_patches(reader.image(path), s["cam_intrinsic"][n], s["cam2bev"][n], boxes, crop=crop,
+                               max_range=max_range)
+            parts.append((*got, np.full(len(got[1]), scene[row])))
+    return tuple(np.concatenate([p[k] for p in parts]) for k in range(5))
 
 
-def probe_store(store: str, *, train_every: int, crop: int, max_range: float) -> dict:
-    """Per class: the probe's scores on the training rows and on the held-out split, in all and by band."""
-    ingest, reader = stores.open_store(store), IngestReader(store)
-    train = collect(reader, split_rows(ingest, None, "train")[::train_every], crop=crop, max_range=max_range)
-    val = collect(reader, split_rows(ingest, None, "val"), crop=crop, max_range=max_range)
+def balanced(pred: np.ndarray, y: np.ndarray) -> dict[str, float]:
+    """n, accuracy, balanced accuracy (mean of the two labels' recalls) and the majority share."""
+    recalls = [float((pred[y == k] == k).mean()) for k in (0, 1) if (y == k).any()]
+    return {"n": int(len(y)), "accuracy": round(float((pred == y).mean()), 4),
+            "balanced_accuracy": round(float(np.mean(recalls)), 4),
+            "majority": round(float(max(y.mean(), 1 - y.mean())), 4)}
+
+
+def scene_out(x: np.ndarray, y: np.ndarray, scene: np.ndarray, *, folds: int) -> tuple[np.ndarray, float]:
+    """Out-of-fold answers ``[n]`` (-1: a fold with one label only to fit on) and the mean in-fold balanced
+    accuracy, the scenes dealt into ``folds`` folds by index."""
+    pred, fitted = np.full(len(y), -1), []
+    fold = np.unique(scene, return_inverse=True)[1] % folds
+    for k in range(folds):
+        fit, out = fold != k, fold == k
+        if len(np.unique(y[fit])) < 2 or not out.any():
+            continue
+        mean, scale, w = fit_probe(x[fit], y[fit], l2=1e-2)
+        pred[out] = (((x[out] - mean) / scale) @ w[:-1] + w[-1]) > 0
+        fitted.append(accuracy((mean, scale, w), x[fit], y[fit])["balanced_accuracy"])
+    return pred, round(float(np.mean(fitted)), 4) if fitted else float("nan")
+
+
+def probe_store(store: str, *, every: int, folds: int, crop: int, max_range: float) -> dict:
+    """Per class: the pooled out-of-fold scores, in all and by band, and the mean fitted score."""
+    reader = IngestReader(store)
+    rows = np.flatnonzero(np.asarray(stores.open_store(store)["samples/frame"][:]) % every == 0)
+    x, y, label, dist, scene = collect(reader, rows, crop=crop, max_range=max_range)
     classes = {}
     for k, name in enumerate(DETECTION_CLASSES):
-        tr, va = train[2] == k, val[2] == k
-        if name not in CLASSES or min((train[1][tr] == 0).sum(), (train[1][tr] == 1).sum()) < 8 or not va.any():
-            classes[name] = {"train": {"n": int(tr.sum())}, "val": {"n": int(va.sum())}}
+        mine = np.flatnonzero(label == k)
+        if name not in CLASSES or min((y[mine] == 0).sum(), (y[mine] == 1).sum()) < 8:
+            classes[name] = {"n": int(len(mine))}
             continue
-        probe = fit_probe(train[0][tr], train[1][tr], l2=1e-2)
-        got = {"train": accuracy(probe, train[0][tr], train[1][tr]), "val": accuracy(probe, val[0][va], val[1][va])}
+        pred, fitted = scene_out(x[mine], y[mine], scene[mine], folds=folds)
+        ok = pred >= 0
+        got = {"scene_out": balanced(pred[ok], y[mine][ok]), "fitted_balanced_accuracy": fitted}
         for lo, hi in BANDS:
-            band = va & (val[3] >= lo) & (val[3] < hi)
+            band = ok & (dist[mine] >= lo) & (dist[mine] < hi)
             if band.any():
-                got[f"val_{lo:.0f}_{hi:.0f}m"] = accuracy(probe, val[0][band], val[1][band])
+                got[f"scene_out_{lo:.0f}_{hi:.0f}m"] = balanced(pred[band], y[mine][band])
         classes[name] = got
-    return {"ingest": store, "classes": classes}
+    return {"ingest": store, "scenes": int(len(np.unique(scene))), "keyframes": int(len(rows)), "classes": classes}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ingest", nargs="+", required=True, metavar="NAME=STORE", help="one ingest store per world")
-    ap.add_argument("--train-every", type=int, default=2, help="fit on every k-th training keyframe")
+    ap.add_argument("--every", type=int, default=2, help="every k-th keyframe of each scene")
+    ap.add_argument("--folds", type=int, default=4, help="scene folds")
     ap.add_argument("--crop", type=int, default=8, help="patch side (pixels)")
     ap.add_argument("--max-range", type=float, default=40.0)
     args = add_out(ap).parse_args()
     named = [a.split("=", 1) if "=" in a else (Path(a).parent.name, a) for a in args.ingest]
-    emit({"crop": args.crop, "max_range_m": args.max_range, "train_every": args.train_every,
-          "worlds": {name: probe_store(store, train_every=args.train_every, crop=args.crop, max_range=args.max_range)
-                     for name, store in named}}, args.out, precision="float32")
+    emit({"crop": args.crop, "max_range_m": args.max_range, "every": args.every, "folds": args.folds,
+          "worlds": {name: probe_store(store, every=args.every, folds=args.folds, crop=args.crop,
+                                       max_range=args.max_range) for name, store in named}},
+         args.out, precision="float32")
 
 
 if __name__ == "__main__":
