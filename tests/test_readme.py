@@ -26,7 +26,8 @@ def test_readme_has_a_demo_command_that_installs_and_runs_sfcli_demo():
 
 
 DOCS = [ROOT / "README.md", ROOT / "CONTRIBUTING.md", *sorted((ROOT / "docs").rglob("*.md"))]
-DIARY = re.compile(r"\bissue \d+|\bthis session\b|\bfinal code\b|\b(?=[0-9a-f]*[a-f])(?=[0-9a-f]*\d)[0-9a-f]{7,40}\b",
+DIARY = re.compile(r"\bissue \d+|\bthis session\b|\bfinal code\b"
+                   r"|(?<!-)\b(?=[0-9a-f]*[a-f])(?=[0-9a-f]*\d)[0-9a-f]{7,40}\b",   # a hash, not a file's (resnet50-0676ba61)
                    flags=re.I)
 
 
@@ -35,6 +36,12 @@ def test_the_readme_is_one_screenful_that_starts_with_what_it_does():
     assert len(lines) <= 200
     first = "\n".join(lines[:40])
     assert "SOLOFusion" in first and first.count("python3 -m venv") == 2
+
+
+def test_the_diary_pattern_finds_hashes_and_issue_numbers_but_not_file_names():
+    assert [m.group(0) for m in DIARY.finditer("ran at 45e7846 for issue 35, this session")] == [
+        "45e7846", "issue 35", "this session"]
+    assert DIARY.search("resnet50-0676ba61.pth, 2026-12-24, deadbeef, 1234567") is None
 
 
 @pytest.mark.parametrize("path", DOCS, ids=lambda p: str(p.relative_to(ROOT)))

@@ -135,7 +135,9 @@ class ModelConfig:
 
     backbone_depth: int = 50            # ResNet 18, 34, 50 or 101
     backbone_base: int = 64             # stem / stage-1 width (torchvision: 64); state-dict names never change
-    backbone_weights: str = ""          # local torchvision-layout checkpoint; "" -> random init
+    backbone_weights: str = ""          # phase 1's start: "imagenet" (torchvision's file in the torch hub cache), a
+                                        # local torchvision-layout checkpoint, "none" (from scratch on purpose) or ""
+                                        # (from scratch; on real data phase 1 says what that costs)
     backbone_frozen_stages: int = -1    # with backbone_weights: -1 train everything; 0 the stem (conv1, bn1) frozen,
                                         # as the reference; k > 0 the stem and stages 1..k (without weights: none)
     neck_level_channels: int = 128      # per backbone level after resampling to stride 16; the neck's output (the

@@ -2,6 +2,8 @@
 
 - :class:`ResNet` (depth 18 / 34 / 50 / 101) -> features at strides 4, 8, 16, 32; ``base`` scales every
   width for CPU configs (64 = torchvision, so its checkpoints load with :func:`load_backbone_weights`).
+- :func:`backbone_weights_file`: the file ``model.backbone_weights`` names (``"imagenet"``: torchvision's ImageNet
+  file in the torch hub cache, :func:`imagenet_file`; ``""`` / ``"none"``: none), refused in one line when absent.
 - :class:`Neck`: every level resampled to stride 16 and concatenated (the depth net's input).
 - :class:`StereoNeck`: a SECOND-FPN over the *detached* 4 levels to stride 4, then 3x3 / 1x1 convs -> 64-channel
   matching features, L2-normalised (temporal stereo).
@@ -113,6 +115,53 @@ class ResNet(nn.Module):
         return out
 
 
+# ----------------------------------------------------------------------------- ImageNet weights
+IMAGENET = "imagenet"         # model.backbone_weights: torchvision's ImageNet file from the torch hub cache
+NO_WEIGHTS = ("", "none")     # model.backbone_weights: from scratch ("" the synthetic configs', "none" on purpose)
+IMAGENET_URL = "https://download.pytorch.org/models/"
+# torchvision's ResNet IMAGENET1K_V1 files (torchvision.models.resnet*; mmcv's ``torchvision://resnet50``, which
+# the reference loads, is resnet50-0676ba61.pth), as torch.hub names them in its checkpoints folder
+IMAGENET_FILES = {18: "resnet18-f37072fd.pth", 34: "resnet34-b627a593.pth", 50: "resnet50-0676ba61.pth",
+                  101: "resnet101-63fe2227.pth"}
+
+
+def has_backbone_weights(spec: str) -> bool:
+    """Whether ``model.backbone_weights`` starts the backbone from weights (a path or ``"imagenet"``)."""
+    return spec not in NO_WEIGHTS
+
+
+def imagenet_file(depth: int) -> Path:
+    """Where torch.hub keeps torchvision's ImageNet ResNet-``depth``: ``$TORCH_HOME/hub/checkpoints/<file>``
+    (``torch.hub.get_dir()``, by default ``~/.cache/torch/hub``). Nothing is downloaded."""
+    name = IMAGENET_FILES.get(depth)
+    if name is None:
+        raise StageError(f'model.backbone_weights = "{IMAGENET}": no torchvision ImageNet file is known for '
+                         f"ResNet-{depth} (known: {sorted(IMAGENET_FILES)}); set a local checkpoint path or \"none\"")
+    return Path(torch.hub.get_dir()) / "checkpoints" / name
+
+
+def backbone_weights_file(spec: str, depth: int) -> Path | None:
+    """The file ``model.backbone_weights`` names: None for ``""`` / ``"none"``, :func:`imagenet_file` for
+    ``"imagenet"``, else the path itself; a file that is not there is refused in one line saying how to get it."""
+    if not has_backbone_weights(spec):
+        return None
+    path = imagenet_file(depth) if spec == IMAGENET else Path(spec)
+    if not path.is_file():
+        raise StageError(missing_weights_line(spec, path, depth))
+    return path
+
+
+def missing_weights_line(spec: str, path: Path, depth: int) -> str:
+    """The refusal of an absent weights file: the key, the path looked for and how to get the file there."""
+    if spec != IMAGENET:
+        return (f'model.backbone_weights = "{spec}": backbone checkpoint not found; set it to a local file, '
+                f'"{IMAGENET}" or "none"')
+    fetch = f"import torchvision; torchvision.models.resnet{depth}(weights='IMAGENET1K_V1')"
+    return (f'model.backbone_weights = "{IMAGENET}": {path} not found (nothing is downloaded); get it on a machine '
+            f'with network by `python -c "{fetch}"` (torch hub saves it as {path.name}) or from '
+            f"{IMAGENET_URL}{path.name}, and put it in {path.parent}")
+
+
 def load_backbone_weights(model: ResNet, path: str | Path) -> None:
     """Load a local torchvision-layout ResNet state dict (``fc.*`` ignored, every backbone key required).
 
@@ -121,7 +170,8 @@ def load_backbone_weights(model: ResNet, path: str | Path) -> None:
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except FileNotFoundError:
-        raise StageError(f"{path}: backbone checkpoint not found; set model.backbone_weights to a local file") from None
+        raise StageError(f"{path}: backbone checkpoint not found; set model.backbone_weights to a local file, "
+                         f'"{IMAGENET}" or "none"') from None
     except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError) as e:
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise StageError(f"{path}: not a weights-only torch state dict ({first})") from None
@@ -130,7 +180,8 @@ def load_backbone_weights(model: ResNet, path: str | Path) -> None:
     state = {k: v for k, v in state.items() if not k.startswith("fc.")}
     bad = first_bad_key(model.state_dict(), state)
     if bad:
-        raise StageError(f"{path}: {bad} (a torchvision-layout ResNet with stage widths {model.channels})")
+        raise StageError(f"model.backbone_weights {path}: {bad}; the backbone is a torchvision-layout ResNet with "
+                         f"stage widths {model.channels} (torchvision's files fit model.backbone_base = 64)")
     model.load_state_dict(state, strict=False)  # only num_batches_tracked may be absent (older checkpoints)
 
 

@@ -47,7 +47,7 @@ def load_encoder_checkpoint(path: Path) -> dict:
 def encoder_model(ckpt: dict) -> tuple[Config, EncoderModel]:
     """The resolved config of an encoder checkpoint and its model with the trained weights (eval mode, CPU)."""
     cfg = stored_config(ckpt["config"])
-    model = EncoderModel(cfg)
+    model = EncoderModel(cfg, pretrained=False)  # the checkpoint's weights follow: model.backbone_weights is not read
     model.load_state_dict(trained_weights(ckpt))
     return cfg, model.eval()
 

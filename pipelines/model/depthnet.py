@@ -17,7 +17,7 @@ from torch import Tensor, nn
 
 from pipelines.core.config import ModelConfig
 from pipelines.core.precision import at_least_float32
-from pipelines.model.backbone import Neck, ResNet, load_backbone_weights
+from pipelines.model.backbone import Neck, ResNet, backbone_weights_file, has_backbone_weights, load_backbone_weights
 from pipelines.model.dcn import ModulatedDeformConv2d
 from pipelines.model.layers import bev_stage
 from pipelines.model.splat import depth_bin_centres
@@ -79,14 +79,21 @@ class EncoderOutput(NamedTuple):
 
 
 class DepthEncoder(nn.Module):
-    """Phase-1 per-frame encoder: ``B x N`` images -> depth logits and context (stride 16)."""
+    """Phase-1 per-frame encoder: ``B x N`` images -> depth logits and context (stride 16).
 
-    def __init__(self, cfg: ModelConfig):
+    ``pretrained``: load the file ``cfg.backbone_weights`` names into the backbone (phase 1's start only; a model
+    rebuilt from a checkpoint gets the checkpoint's weights instead, so it never needs that file). Either way a
+    config with weights (a path or ``"imagenet"``; not ``""`` / ``"none"``) freezes ``cfg.backbone_frozen_stages``.
+    """
+
+    def __init__(self, cfg: ModelConfig, *, pretrained: bool = False):
         super().__init__()
-        frozen = cfg.backbone_frozen_stages if cfg.backbone_weights else -1  # a random stem is not worth keeping
+        weighted = has_backbone_weights(cfg.backbone_weights)
+        frozen = cfg.backbone_frozen_stages if weighted else -1  # a random stem is not worth keeping
         self.backbone = ResNet(cfg.backbone_depth, cfg.backbone_base, frozen_stages=frozen)
-        if cfg.backbone_weights:
-            load_backbone_weights(self.backbone, cfg.backbone_weights)
+        if pretrained and weighted:
+            path = backbone_weights_file(cfg.backbone_weights, cfg.backbone_depth)
+            load_backbone_weights(self.backbone, path)
         self.neck = Neck(self.backbone.channels, cfg.neck_level_channels)
         self.depthnet = DepthNet(self.neck.out_channels, cfg.depth_channels, cfg.depth_bins, cfg.context_channels,
                                  cfg.depth_blocks, dcn=cfg.depth_dcn)

@@ -36,13 +36,17 @@ def bev_to_frame(depth_probs: Tensor, context: Tensor, cam2bev: Tensor, intrinsi
 
 
 class EncoderModel(nn.Module):
-    """Single-frame detector with short-term stereo: the phase-1 network."""
+    """Single-frame detector with short-term stereo: the phase-1 network.
 
-    def __init__(self, cfg: Config):
+    ``pretrained``: the backbone starts from ``[model] backbone_weights`` (phase 1's start); off, as whenever a
+    checkpoint's weights follow, that file is never read (:class:`pipelines.model.depthnet.DepthEncoder`).
+    """
+
+    def __init__(self, cfg: Config, *, pretrained: bool = False):
         super().__init__()
         m = cfg.model
         self.cfg, self.grid = cfg, cfg.grid
-        self.encoder = DepthEncoder(m)
+        self.encoder = DepthEncoder(m, pretrained=pretrained)
         self.bev_layers = FrameBevLayers(m.context_channels)
         self.bev_encoder = BevEncoder(m.context_channels, widths=tuple(m.bev_widths), strides=tuple(m.bev_strides),
                                       out_ch=m.bev_out_channels)

@@ -22,6 +22,7 @@ from pipelines.data.reader import IngestReader
 from pipelines.data.splits import resolve_split, split_rows
 from pipelines.evaluation.heldout import HeldOutSplit, predict, predict_frames
 from pipelines.evaluation.plots import write_training_curves
+from pipelines.model.backbone import backbone_weights_file
 from pipelines.model.checkpoints import ENCODER_STAGE, FUSION_STAGES, load_encoder_checkpoint, trained_weights
 from pipelines.model.encoder import STRIDE, EncoderModel, depth_warmup_loss, phase1_loss
 from pipelines.model.fusion import FusionDetector, init_from, phase2_loss
@@ -71,14 +72,21 @@ def epoch_lists(ingest: zarr.Group, reader: IngestReader, rows: np.ndarray, cfg:
     return functools.partial(cbgs.balanced_items, has, t.seed), cbgs.balanced_length(has)
 
 
+def require_backbone_weights(cfg: Config) -> None:
+    """Refuse, in one line and before any image is read, a ``[model] backbone_weights`` file that is not there
+    (``"imagenet"``: torchvision's file in the torch hub cache; nothing is downloaded)."""
+    backbone_weights_file(cfg.model.backbone_weights, cfg.model.backbone_depth)
+
+
 def no_weights_line(cfg: Config, version: str) -> str | None:
     """The one line phase 1 says on real images (a version other than the synthetic world's ``[synth] version``)
-    without ImageNet weights, else None."""
+    with ``backbone_weights = ""``, else None (``"none"``: from scratch on purpose, silent)."""
     if cfg.model.backbone_weights or version == cfg.synth.version:
         return None
     return ("phase 1: no ImageNet weights (model.backbone_weights is empty), so the backbone trains from random init "
             "(its stem too); the paper's accuracy assumes ImageNet weights, and from scratch the same schedule scores "
-            "far lower: set model.backbone_weights to a local torchvision ResNet checkpoint")
+            'far lower: set model.backbone_weights = "imagenet" (torchvision\'s file in the torch hub cache), a local '
+            'torchvision ResNet checkpoint, or "none" to train from scratch on purpose')
 
 
 def balance_text(items: EpochItems | None, per_epoch: int) -> str:
@@ -116,13 +124,16 @@ def train_encoder(ingest_url: str, out: Path, cfg: Config, *, split: str | None,
     ``eval_every`` the held-out split is scored every that many steps."""
     out = Path(out)
     mode = claim_output(out, overwrite, resume, checkpoint_state(out))
+    pretrained = mode != "resume"  # a resumed run's state holds the backbone: no weights file needed
+    if pretrained:
+        require_backbone_weights(cfg)
     ranks, dev = join_ranks(device, run)
     reader, store = IngestReader(ingest_url, dataroot), stores.open_store(ingest_url)
     rows = split_rows(store, split, "train")
     t = cfg.train_encoder
     items, per_epoch = epoch_lists(store, reader, rows, cfg, t, split)
     torch_seed(t.seed)
-    model = EncoderModel(cfg).to(dev)
+    model = EncoderModel(cfg, pretrained=pretrained).to(dev)
     ingest_prov = stores.provenance(store)
     meta = {"stage": ENCODER_STAGE, "config": config_to_dict(cfg), "upstream": {"ingest": ingest_prov},
             "fingerprint": fingerprint({"stage": ENCODER_STAGE, "config": config_to_dict(cfg), "ingest": ingest_prov,

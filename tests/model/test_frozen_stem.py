@@ -34,7 +34,7 @@ def test_the_encoder_freezes_the_stem_of_loaded_weights_only(tmp_path):
                       context_channels=4, stereo=False, backbone_frozen_stages=0)
     assert DepthEncoder(cfg).backbone.conv1.weight.requires_grad          # a random stem is not kept
     torch.save(ResNet(18, 8).state_dict(), tmp_path / "r18.pth")
-    enc = DepthEncoder(dataclasses.replace(cfg, backbone_weights=str(tmp_path / "r18.pth")))
+    enc = DepthEncoder(dataclasses.replace(cfg, backbone_weights=str(tmp_path / "r18.pth")), pretrained=True)
     assert not enc.backbone.conv1.weight.requires_grad and enc.backbone.layer1[0].conv1.weight.requires_grad
 
 
