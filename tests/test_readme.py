@@ -26,9 +26,9 @@ def test_readme_has_a_demo_command_that_installs_and_runs_sfcli_demo():
 
 
 DOCS = [ROOT / "README.md", ROOT / "CONTRIBUTING.md", *sorted((ROOT / "docs").rglob("*.md"))]
+# issue numbers, session words and commit hashes (not a hash inside a file name: resnet50-0676ba61)
 DIARY = re.compile(r"\bissue \d+|\bthis session\b|\bfinal code\b"
-                   r"|(?<!-)\b(?=[0-9a-f]*[a-f])(?=[0-9a-f]*\d)[0-9a-f]{7,40}\b",   # a hash, not a file's (resnet50-0676ba61)
-                   flags=re.I)
+                   r"|(?<!-)\b(?=[0-9a-f]*[a-f])(?=[0-9a-f]*\d)[0-9a-f]{7,40}\b", flags=re.I)
 
 
 def test_the_readme_is_one_screenful_that_starts_with_what_it_does():
