@@ -2,14 +2,17 @@
 (imported as ``from oracles import ...``; pytest puts ``tests/`` on the path)."""
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from pipelines.core.config import SynthConfig
 from pipelines.core.geometry import BevGrid
 from pipelines.data.rig import load_rig
+from pipelines.synth.layout import Thing
 from pipelines.synth.preview import BEV_SIZE, TILE
 from pipelines.synth.render import render_camera
-from pipelines.synth.world import build_world, scene_time, sensor_timestamps
+from pipelines.synth.world import build_scenery, build_world, scene_time, sensor_timestamps
 
 
 def closed_form_potential(u: np.ndarray, depth: np.ndarray, *, focal: float, cx: float, tx: float, tz: float,
@@ -55,11 +58,6 @@ def one_car_world(world: int, *, distance: float, front: bool, sun_azimuth: floa
     ahead of the ego's CAM_FRONT, end on, its front towards the camera if ``front``; the sun 35 deg up at
     ``sun_azimuth`` from the ego's heading (0: behind the car, lighting its far end). Returns the world, the car's
     box (centre ``[3]``, size ``[3]``, yaw)."""
-    import dataclasses
-
-    from pipelines.synth.layout import Thing
-    from pipelines.synth.world import build_scenery
-
     base = build_world(SynthConfig(world=world, image_scale=image_scale), 0)
     xy, yaw = base.ego_pose(np.array([0.0]))
     ahead = np.array([np.cos(yaw[0]), np.sin(yaw[0])])

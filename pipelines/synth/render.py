@@ -151,12 +151,8 @@ def _hit_thing(o: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray,
     t = np.full(d.shape[0], np.inf, dtype=np.float32)
     k = np.zeros(d.shape[0], dtype=np.int64)
     idx = np.nonzero(np.isfinite(box))[0]
-    if len(idx) and planes is not None:
-        t_parts = _slab(o, inv[idx], lo, hi, planes, d[idx])
-        k[idx] = np.argmin(t_parts, 0)
-        t[idx] = t_parts[k[idx], np.arange(len(idx))]
-    elif len(idx) and len(lo) > 1:
-        t_parts = _slab(o, inv[idx], lo, hi)
+    if len(idx) and (len(lo) > 1 or planes is not None):
+        t_parts = _slab(o, inv[idx], lo, hi, planes, None if planes is None else d[idx])
         k[idx] = np.argmin(t_parts, 0)
         t[idx] = t_parts[k[idx], np.arange(len(idx))]
     elif len(idx):
@@ -191,9 +187,8 @@ def cast(world: World, origin: np.ndarray, dirs: np.ndarray, *, centres: np.ndar
         d_local = (d.reshape(-1, 3) @ rot.T).astype(np.float32)
         p0 = sc.first_part[i]
         parts = slice(p0, p0 + sc.n_parts[i])
-        planes = sc.planes32[parts]
         t_i, k = _hit_thing(o_local, d_local, sc.lo32[parts], sc.hi32[parts],
-                            planes if planes[..., :3].any() else None)
+                            sc.planes32[parts] if sc.chamfered[parts].any() else None)
         t_i, k = t_i.reshape(shape).astype(np.float64), k.reshape(shape)
         hit = np.isfinite(t_i)
         seen[i] = int(hit.sum())
@@ -254,12 +249,14 @@ def _surface(world: World, part: np.ndarray, p_local: np.ndarray) -> tuple[np.nd
     normal[idx, axis] = sign
     a = np.where(axis == 0, p_local[:, 1], p_local[:, 0])
     b = np.where(axis == 2, p_local[:, 1], p_local[:, 2])
-    planes = sc.planes32[part]                                                          # P x 2 x 4
-    cut = np.abs(np.einsum("pjk,pk->pj", planes[..., :3], p_local) - planes[..., 3])   # P x 2
+    cand = np.nonzero(sc.chamfered[part])[0]                                            # hits on chamfered parts
+    planes = sc.planes32[part[cand]]                                                    # C x 2 x 4
+    cut = np.abs(np.einsum("pjk,pk->pj", planes[..., :3], p_local[cand]) - planes[..., 3])   # C x 2
     cut = np.where(planes[..., :3].any(-1), cut, np.inf)
     j = np.argmin(cut, 1)
-    on = np.nonzero(cut[idx, j] < gap[idx, axis])[0]                                    # hits on a chamfer
-    axis[on], normal[on] = 0, planes[on, j[on], :3]
+    near = cut[np.arange(len(cand)), j] < gap[cand, axis[cand]]
+    on, j = cand[near], j[near]                                                         # hits on a chamfer
+    axis[on], normal[on] = 0, sc.planes32[part[on], j, :3]
     a[on], b[on] = p_local[on, 1], p_local[on, 2]
     return axis, normal, np.stack([a, b], 1)
 

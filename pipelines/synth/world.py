@@ -66,6 +66,11 @@ class Scenery:
         return self.planes.astype(np.float32)
 
     @functools.cached_property
+    def chamfered(self) -> np.ndarray:
+        """M bool: the part is cut by a chamfer plane."""
+        return self.planes[..., :3].any((1, 2))
+
+    @functools.cached_property
     def lo32(self) -> np.ndarray:
         return self.lo.astype(np.float32)
 
