@@ -283,7 +283,8 @@ def train(
                                       eval_every=eval_every)
         else:
             train_stage.train_fusion(costvolume, ingest, out, init=init, cfg=cfg, split=split, overwrite=overwrite,
-                                     resume=resume, device=device.value, run=quiet_run("train"), eval_every=eval_every)
+                                     resume=resume, device=device.value, run=quiet_run("train"), eval_every=eval_every,
+                                     dataroot=images_root)
 
 
 @app.command()
@@ -361,6 +362,10 @@ def eval_(
                                               "--costvolume (any tool's)."),
     out: Path = typer.Option(Path("work/eval"), help="Output folder."),
     split: str | None = typer.Option(None, help="Evaluated split (default: the store's *val split)."),
+    encoder: Path | None = typer.Option(None, "--encoder", help="An end-to-end phase 2's fine-tuned encoder "
+                                           "(fusion.encoder.pt): the current keyframe from its images through it, "
+                                           "only the history from --costvolume (which may be the one it trained on)."),
+    images_root: str | None = ImagesRootOpt,
     device: Device = DeviceOpt,
     overwrite: bool = OverwriteOpt,
 ) -> None:
@@ -369,7 +374,8 @@ def eval_(
 
     model = (None, None) if submission is not None else (costvolume, fusion)
     stage.evaluate(ingest, out, split=split, costvolume_url=model[0], checkpoint=model[1], submission=submission,
-                   device=device.value, run=quiet_run("eval"), overwrite=overwrite)
+                   device=device.value, run=quiet_run("eval"), overwrite=overwrite, encoder=encoder,
+                   dataroot=images_root)
 
 
 @app.command()

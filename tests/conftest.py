@@ -75,6 +75,15 @@ def assert_same_stores(a: str, b: str) -> None:
 
 
 # ----------------------------------------------------------------------------- the shared tiny world and pipeline
+def randomised(model: torch.nn.Module) -> torch.nn.Module:
+    """Every float tensor (BN statistics included) drawn in [0.5, 1.5), so copied weights are not defaults."""
+    torch.manual_seed(0)
+    for p in model.state_dict().values():
+        if p.is_floating_point():
+            p.copy_(torch.rand_like(p) + 0.5)
+    return model
+
+
 def small_sizes(base: Config) -> Config:
     """``base`` (tiny.toml) with small images (32 x 96) and a coarser BEV grid (1.6 m cells, 64 x 64): a few times
     cheaper to train on a CPU than tiny.toml's 64 x 160 images and 128 x 128 grid."""

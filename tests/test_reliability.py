@@ -160,6 +160,32 @@ def test_train_encoder_sigkill_then_resume_equals_uninterrupted(w):
         assert torch.equal(a["model"][k], b["model"][k]), k
 
 
+@pytest.mark.parametrize("encoder", ["frozen", "trained"])
+def test_train_fusion_sigkill_then_resume_equals_uninterrupted(w, encoder):
+    """Phase 2 in either encoder mode, 4 steps with a checkpoint every 2: killed once its state is saved, refused
+    without --resume, resumed to the uninterrupted run's weights (and, end to end, the same fine-tuned encoder)."""
+    root = w["root"] / f"resume-{encoder}"
+    root.mkdir()
+    base = ["train", "--costvolume", w["cv"], "--ingest", w["ingest"], "--init", str(w["encoder"]), "-c",
+            str(w["config"]), "--set", "train_fusion.steps=4", "--set", "train_fusion.checkpoint_every=2", "--set",
+            f"train_fusion.encoder={encoder}", "--device", "cpu", "-q"]
+    ref, out = root / "ref.pt", root / "killed.pt"
+    assert sfcli(*base, "--out", str(ref)).returncode == 0
+    args = [*base, "--out", str(out)]
+    resume = out.with_name(out.name + ".resume")
+    kill_when(args, resume.is_file)
+    assert not out.exists() and resume.is_file()
+    one_line_error(sfcli(*args), "--resume")
+    proc = sfcli(*args, "--resume")
+    assert proc.returncode == 0, proc.stderr
+    pairs = [(ref, out)] + ([(ref.with_name("ref.encoder.pt"), out.with_name("killed.encoder.pt"))]
+                            if encoder == "trained" else [])
+    for a, b in ((load_checkpoint(x), load_checkpoint(y)) for x, y in pairs):
+        assert b["complete"] is True and a["model"].keys() == b["model"].keys()
+        for k in a["model"]:
+            assert torch.equal(a["model"][k], b["model"][k]), k
+
+
 # ----------------------------------------------------------------------------- 2. provenance, each edge
 def test_features_refuses_a_head_checkpoint(w):
     out = w["root"] / "f-head.zarr"

@@ -92,7 +92,8 @@ class DataConfig:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """One training phase: ``[train_encoder]`` (phase 1, images) or ``[train_fusion]`` (phase 2, cached volumes)."""
+    """One training phase: ``[train_encoder]`` (phase 1, images) or ``[train_fusion]`` (phase 2: the history store,
+    and with ``encoder = "trained"`` the current keyframe's images)."""
 
     steps: int = 200                    # optimiser steps (used when epochs = 0)
     epochs: float = 0.0                 # > 0: the schedule in epochs of the training split (sets the steps, see
@@ -120,6 +121,9 @@ class TrainConfig:
     warmup_steps: int = 0               # linear warm-up from 0 over this many steps (either schedule)
     ema_warmup: int = 0                 # > 0: the EMA's exponential warm-up in steps (the reference's
                                         # ExpMomentumEMA: 2000); 0: a constant decay from the first step
+    encoder: Literal["frozen", "trained"] = "frozen"  # [train_fusion]: phase 2's image side. frozen: the cached
+                                        # history store alone (fast); trained: the current keyframe from its images
+                                        # through the encoder, trained on (the reference's phase 2). Phase 1: frozen
     depth_warmup: int = 0               # phase 1: > 0 trains the first this many of its steps on the depth loss alone
                                         # (splat, BEV networks and head skipped: a cheaper step); [train_fusion]: 0
 
@@ -162,6 +166,11 @@ class ModelConfig:
     bev_strides: tuple[int, ...] = (2, 2, 2)       # BEV encoder stage strides (the reference's)
     bev_out_channels: int = 256         # BEV encoder neck output (4 levels of a quarter each), the head's input
     head_channels: int = 64             # CenterPoint shared and per-task head width
+    fusion: Literal["residual", "concat"] = "residual"  # phase 2's history fusion: residual (a zero-initialised
+                                        # correction added to the current map, C wide) or concat (the reference's:
+                                        # conv-BN-ReLU of the stacked maps to fusion_channels) (docs/DESIGN.md 3.2)
+    fusion_channels: int = 160          # concat: the fused map's width, the BEV encoder's input in phase 2 (the
+                                        # reference's 160); residual: C, and this key is not read
 
     def __post_init__(self) -> None:
         if len(self.bev_widths) != 3 or len(self.bev_strides) != 3:
@@ -170,6 +179,9 @@ class ModelConfig:
         if self.bev_out_channels % 4:
             raise StageError(f"[model] bev_out_channels = {self.bev_out_channels}: must divide by 4 (the neck's "
                              "4 levels)")
+        if self.fusion == "concat" and self.fusion_channels < 1:
+            raise StageError(f"[model] fusion_channels = {self.fusion_channels}: the concat fusion's width must be "
+                             "at least 1 (the reference's: 160)")
         if not -1 <= self.backbone_frozen_stages <= 4:
             raise StageError(f"[model] backbone_frozen_stages = {self.backbone_frozen_stages}: must be in [-1, 4]")
 
@@ -224,6 +236,9 @@ class Config:
             raise StageError(f"[data] image_size = {list(self.data.image_size)}: each side must be a multiple of 32 "
                              "(the backbone's stride 32, whose level the necks bring back to strides 4 and 16)")
         self._check_depth_warmup()
+        if self.train_encoder.encoder != "frozen":
+            raise StageError(f"[train_encoder] encoder = {self.train_encoder.encoder!r}: phase 1 always trains its "
+                             "encoder; the key is phase 2's ([train_fusion] encoder)")
         step = math.prod(self.model.bev_strides)
         if self.grid.ny % step or self.grid.nx % step:
             raise StageError(f"[grid] {self.grid.ny} x {self.grid.nx} cells: the BEV encoder's strides "
@@ -233,7 +248,7 @@ class Config:
         """Only phase 1 has a depth net; its warm-up must leave detection steps (where the steps are fixed)."""
         if self.train_fusion.depth_warmup:
             raise StageError(f"[train_fusion] depth_warmup = {self.train_fusion.depth_warmup}: phase 2 has no "
-                             "depth net; set it in [train_encoder]")
+                             "depth-only warm-up; set it in [train_encoder]")
         t = self.train_encoder
         if t.depth_warmup < 0 or (t.epochs == 0 and t.depth_warmup >= t.steps):
             raise StageError(f"[train_encoder] depth_warmup = {t.depth_warmup}: give 0 (off) or fewer steps than "
@@ -383,6 +398,11 @@ def stored_config(data: dict) -> Config:
     return config_from_dict(migrate_stored(data), "stored config")
 
 
+# [model] keys only phase 2 builds from: an encoder, its features and its history store do not depend on them, so they
+# are the phase-2 run's own and are not compared with an encoder's
+PHASE2_MODEL_KEYS = (("model", "fusion"), ("model", "fusion_channels"))
+
+
 def require_same_sections(a: Config, b: Config, refusal: Callable[[str, str, object, object], str], *,
                           sections: tuple[str, ...] = ("model", "grid")) -> None:
     """Refuse (a StageError of ``refusal(section, key, a's value, b's value)``) the first value of ``sections``
@@ -390,7 +410,7 @@ def require_same_sections(a: Config, b: Config, refusal: Callable[[str, str, obj
     for name in sections:
         x, y = dataclasses.asdict(getattr(a, name)), dataclasses.asdict(getattr(b, name))
         for key in x:
-            if x[key] != y[key]:
+            if x[key] != y[key] and (name, key) not in PHASE2_MODEL_KEYS:
                 raise StageError(refusal(name, key, x[key], y[key]))
 
 

@@ -117,6 +117,17 @@ def assemble_slots(maps: Sequence[Tensor], history: int, frames: int, transforms
     return out
 
 
+def assemble_previous(maps: Sequence[Tensor], frames: int, warps: np.ndarray, grid: BevGrid) -> Tensor:
+    """A sample's T = ``frames`` (>= 1) previous maps ``[T, C, H, W]`` float32 from its slots 1..n (``maps``, n =
+    ``max(history, 1)``, ``[C, H, W]`` each, rounded to float16 as stored), each warped once by ``warps``
+    ``[n, 4, 4]`` (slot <- the output frame); slots past the real history repeat slot n, as :func:`assemble_slots`."""
+    out = torch.empty((frames, *maps[0].shape))  # T x C x H x W
+    for j, m in enumerate(maps):
+        out[j] = warp_bev(m.to(torch.float16).float()[None], warps[j:j + 1], grid)[0]
+    out[len(maps):] = out[len(maps) - 1]
+    return out
+
+
 def assemble_volume(ring: Sequence[Tensor], history: int, frames: int, transforms: np.ndarray,
                     grid: BevGrid) -> Tensor:
     """One sample's ``[T+1, C, H, W]`` float16 from a ring of the scene's latest maps (oldest .. current,

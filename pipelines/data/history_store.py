@@ -41,7 +41,14 @@ from pipelines.core.config import Config, DataConfig, config_to_dict
 from pipelines.core.contract import StageError, StageRun
 from pipelines.core.geometry import BevGrid
 from pipelines.data.augment import augment_bev, augment_boxes, random_bev_augment
-from pipelines.data.history import assemble_slots, history_counts, history_slots, slot_ages, slot_transforms
+from pipelines.data.history import (
+    assemble_previous,
+    assemble_slots,
+    history_counts,
+    history_slots,
+    slot_ages,
+    slot_transforms,
+)
 from pipelines.data.reader import IngestReader
 
 STAGE = "costvolume"                                 # the stage that writes it (its ``stage`` attribute)
@@ -203,6 +210,7 @@ class HistoryReader:
 
     def __init__(self, group: zarr.Group, grid: BevGrid, *, cache_bytes: int = MAP_CACHE_BYTES):
         self.layout, self.frames, self.grid = store_layout(group), int(group.attrs["frames"]), grid
+        self.channels = int(group.attrs["C"])
         if self.layout == "dense":
             self._volume = group["volume"]  # the array handle once: a group lookup costs a zarr read
             return
@@ -218,6 +226,21 @@ class HistoryReader:
         n = max(history, 1) if self.frames else 0
         maps = self._maps.rows(self._slots[row, :n + 1])
         return assemble_slots(maps, history, self.frames, self._transforms[row], self.grid)
+
+    def previous(self, row: int, bda: np.ndarray) -> Tensor:
+        """The T previous maps of ingest row ``row`` in its BEV frame moved by the augmentation ``bda`` ``[4, 4]``:
+        ``[T, C, H, W]`` float32 (the end-to-end phase 2's history). Shared layout: each slot map warped once,
+        ``bda`` composed into its warp (bev_slot <- bev_row <- augmented); dense: the stored slots resampled by
+        ``bda`` (:func:`pipelines.data.augment.augment_bev`). With ``bda`` the identity, :meth:`volume`'s slots."""
+        if self.layout == "dense":
+            stored = torch.from_numpy(np.asarray(self._volume[row, 1:])).float()
+            return stored if np.allclose(bda, np.eye(4)) else augment_bev(stored, bda, self.grid)
+        if not self.frames:
+            return torch.empty((0, self.channels, self.grid.ny, self.grid.nx))
+        n = max(int(self._history[row]), 1)
+        maps = self._maps.rows(self._slots[row, 1:n + 1])
+        warps = self._transforms[row, :n] @ np.linalg.inv(bda)  # n x 4 x 4: bev_slot <- augmented bev_row
+        return assemble_previous(maps, self.frames, warps, self.grid)
 
 
 class VolumeDataset(torch.utils.data.Dataset):

@@ -117,11 +117,14 @@ def predict(model: FusionDetector, dataset: VolumeDataset, batch_size: int, devi
     return _decoded(model, dataset, batch_size, head_maps, progress)
 
 
-def predict_frames(model: EncoderModel, dataset: PairDataset, batch_size: int,
-                   device: torch.device) -> list[dict[str, np.ndarray]]:
-    """The phase-1 (single-frame + stereo) detector's decoded BEV-frame boxes for every row of ``dataset``."""
+def predict_frames(model: EncoderModel, dataset: PairDataset, batch_size: int, device: torch.device, *,
+                   collate: Callable[[list[dict]], dict] = collate_pairs,
+                   progress=lambda it, n: it) -> list[dict[str, np.ndarray]]:
+    """The decoded BEV-frame boxes for every row of ``dataset`` of a detector that reads images: phase 1's
+    (single-frame + stereo), or the end-to-end phase 2's (``collate``: :func:`collate_end_to_end`)."""
     dtype = next(model.parameters()).dtype
-    return _decoded(model, dataset, batch_size, lambda items: model(cast_batch(collate_pairs(items), device, dtype))[0])
+    return _decoded(model, dataset, batch_size, lambda items: model(cast_batch(collate(items), device, dtype))[0],
+                    progress)
 
 
 @torch.no_grad()

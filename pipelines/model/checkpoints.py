@@ -19,6 +19,7 @@ from pipelines.core.config import Config, require_same_sections, stored_config
 from pipelines.core.contract import StageError
 from pipelines.model.bev import FrameBevLayers
 from pipelines.model.encoder import EncoderModel
+from pipelines.model.end_to_end import FUSION_SIDE, IMAGE_SIDE, EndToEndDetector, split_weights
 from pipelines.model.fusion import FusionDetector
 from pipelines.model.layers import rename_legacy_keys
 
@@ -82,8 +83,8 @@ def load_fusion_checkpoint(path: Path) -> dict:
 def fusion_model(ckpt: dict, device: torch.device) -> FusionDetector:
     """The phase-2 model of a loaded fusion checkpoint (T from the checkpoint; eval mode, on ``device``)."""
     model = FusionDetector(stored_config(ckpt["config"]), int(ckpt["frames"]))
-    try:
-        model.load_state_dict(trained_weights(ckpt))
+    try:  # an end-to-end phase 2's weights hold its image side too: the fine-tuned encoder checkpoint's part
+        model.load_state_dict(split_weights(trained_weights(ckpt), FUSION_SIDE))
     except RuntimeError as e:
         first = next((ln.strip() for ln in str(e).splitlines() if "size mismatch" in ln or "Missing" in ln), "")
         raise StageError(f"phase-2 checkpoint: its weights do not fit this version's FusionDetector ({first}); one "
@@ -96,6 +97,30 @@ def load_fusion(path: Path, device: torch.device) -> tuple[dict, FusionDetector]
     """The phase-2 checkpoint at ``path`` and its model (eval mode, on ``device``)."""
     ckpt = load_fusion_checkpoint(path)
     return ckpt, fusion_model(ckpt, device)
+
+
+def fine_tuned_encoder_path(fusion: Path) -> Path:
+    """Where an end-to-end phase 2 writes its fine-tuned encoder: ``fusion.pt`` -> ``fusion.encoder.pt``."""
+    return Path(fusion).with_name(Path(fusion).stem + ".encoder.pt")
+
+
+def fine_tuned_encoder(start: dict, fusion_ckpt: dict, *, fingerprint: str, upstream: dict) -> dict:
+    """The encoder checkpoint of an end-to-end phase 2: the start encoder's weights (``start``, its phase-1 BEV
+    encoder and head kept) with the image side (``encoder.*``, ``bev_layers.*``) of the run's weights (EMA where
+    kept), under its own ``fingerprint``."""
+    weights = {**trained_weights(start), **split_weights(trained_weights(fusion_ckpt), IMAGE_SIDE)}
+    return {"model": weights, "ema": None, "stage": ENCODER_STAGE, "complete": True, "config": fusion_ckpt["config"],
+            "fingerprint": fingerprint, "upstream": upstream, "precision": fusion_ckpt.get("precision"),
+            "step": fusion_ckpt.get("step")}
+
+
+def end_to_end_model(encoder_ckpt: dict, fusion_ckpt: dict, device: torch.device) -> EndToEndDetector:
+    """The end-to-end detector (eval mode, on ``device``) of an encoder checkpoint's image side and a phase-2
+    checkpoint's fusion, BEV encoder and head (T and the config from the phase-2 checkpoint)."""
+    model = EndToEndDetector(stored_config(fusion_ckpt["config"]), int(fusion_ckpt["frames"]))
+    fusion = fusion_model(fusion_ckpt, torch.device("cpu"))
+    model.load_state_dict({**split_weights(trained_weights(encoder_ckpt), IMAGE_SIDE), **fusion.state_dict()})
+    return model.to(device).eval()
 
 
 def require_same_model(encoder: Config, fusion: Config, encoder_path: Path, fusion_path: Path) -> None:

@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from pipelines.core.config import Config
+from pipelines.core.config import Config, TrainConfig
 from pipelines.core.distributed import mean_denominator
 from pipelines.core.geometry import BevGrid
 from pipelines.core.precision import at_least_float32, full_precision
@@ -46,12 +46,17 @@ class EncoderModel(nn.Module):
         super().__init__()
         m = cfg.model
         self.cfg, self.grid = cfg, cfg.grid
-        self.encoder = DepthEncoder(m, pretrained=pretrained)
-        self.bev_layers = FrameBevLayers(m.context_channels)
+        self.build_image_side(cfg, pretrained=pretrained)
         self.bev_encoder = BevEncoder(m.context_channels, widths=tuple(m.bev_widths), strides=tuple(m.bev_strides),
                                       out_ch=m.bev_out_channels)
         self.head = CenterPointHead(m.bev_out_channels, share_ch=m.head_channels, head_ch=m.head_channels)
-        self.z_range = (m.z_min, m.z_max)
+
+    def build_image_side(self, cfg: Config, *, pretrained: bool) -> None:
+        """The modules up to the per-frame BEV map: ``encoder`` (backbone, neck, depth net, stereo), ``bev_layers``
+        (the end-to-end phase 2 builds them too)."""
+        self.encoder = DepthEncoder(cfg.model, pretrained=pretrained)
+        self.bev_layers = FrameBevLayers(cfg.model.context_channels)
+        self.z_range = (cfg.model.z_min, cfg.model.z_max)
 
     @property
     def depths(self) -> Tensor:
@@ -122,13 +127,16 @@ def depth_warmup_loss(model: EncoderModel, batch: dict) -> tuple[Tensor, dict[st
 
 def phase1_loss(model: EncoderModel, batch: dict) -> tuple[Tensor, dict[str, float]]:
     """Depth BCE (weighted) + CenterPoint detection loss (velocity weight from ``[train_encoder]``)."""
-    cfg, t = model.cfg, model.cfg.train_encoder
-    out = model(batch)
-    targets = build_targets(batch["boxes"], model.grid, max_objs=cfg.data.max_boxes, device=out.depth_logits.device)
+    return detection_and_depth(model(batch), batch, model.cfg, model.cfg.train_encoder, model.grid)
+
+
+def detection_and_depth(out: Phase1Output, batch: dict, cfg: Config, t: TrainConfig,
+                        grid: BevGrid) -> tuple[Tensor, dict[str, float]]:
+    """CenterPoint loss (``t``'s velocity weight) + ``t.depth_weight`` x depth BCE of a model's output."""
+    targets = build_targets(batch["boxes"], grid, max_objs=cfg.data.max_boxes, device=out.depth_logits.device)
     det = centerpoint_loss(out.preds, targets, vel_weight=t.velocity_weight)
     d = depth_loss(out.depth_logits, batch["depth"], (cfg.model.depth_min, cfg.model.depth_max, cfg.model.depth_step))
     total = det["total"] + t.depth_weight * d
     logs = {"loss_depth": float(d.detach()), "loss_heatmap": float(det["heatmap"].detach()),
             "loss_bbox": float(det["bbox"].detach())}
     return total, logs
-

@@ -9,35 +9,60 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from pipelines.core.config import Config
+from pipelines.core.config import Config, ModelConfig
 from pipelines.model.bev import BevEncoder
 from pipelines.model.head import CenterPointHead, build_targets, centerpoint_loss
 from pipelines.model.layers import conv_bn_relu, rename_legacy_keys
 
 
 class HistoryFusion(nn.Module):
-    """[current, T previous] maps + their ages -> the current map plus what the history adds (SOLOFusion's
-    long-term fusion, as a residual).
+    """[current, T previous] maps + their ages -> the fused map (SOLOFusion's long-term fusion), in one of two forms
+    (``[model] fusion``, docs/DESIGN.md 3.2).
 
-    Each frame gets its age in seconds as an extra channel and a shared 1x1 conv (C+1 -> C, BN, ReLU); a 1x1 conv
-    over the (T+1) C stacked channels (-> C) is the history's correction, added to the current map. That conv
-    starts at zero, so an untrained fusion passes the current map through: with the BEV encoder and head copied from
-    phase 1, phase 2 at step 0 is phase 1's single-frame detector (docs/DESIGN.md 3.2). Every one of its weights has
-    a gradient from the first step (no normalisation or ReLU after it), so the correction grows at once.
+    Both give each frame its age in seconds as an extra channel and a shared 1x1 conv-BN-ReLU (C+1 -> C), then
+    stack the (T+1) frames to (T+1) C channels:
+
+    - ``residual``: a 1x1 conv of the stack (-> C), the history's correction, added to the current map. It starts at
+      zero, so an untrained fusion passes the current map through: with the BEV encoder and head copied from phase
+      1, phase 2 at step 0 is phase 1's single-frame detector. Every one of its weights has a gradient from the
+      first step (no normalisation or ReLU after it), so the correction grows at once.
+    - ``concat``: the reference's, a 1x1 conv-BN-ReLU of the stack to ``out_channels`` (160 at the R50 config), the
+      BEV encoder's phase-2 input width.
     """
 
-    def __init__(self, channels: int, frames: int):
+    def __init__(self, channels: int, frames: int, *, form: str = "residual", out_channels: int | None = None):
         super().__init__()
+        self.form = form
         self.per_frame = conv_bn_relu(channels + 1, channels, kernel=1)
-        self.fuse = nn.Conv2d((frames + 1) * channels, channels, 1, bias=False)
-        nn.init.zeros_(self.fuse.weight)
+        stacked = (frames + 1) * channels
+        if form == "residual":
+            self.fuse = nn.Conv2d(stacked, channels, 1, bias=False)
+            nn.init.zeros_(self.fuse.weight)
+        else:
+            self.fuse = conv_bn_relu(stacked, out_channels or channels, kernel=1)
 
     def forward(self, volume: Tensor, ages: Tensor) -> Tensor:
-        """volume ``B x (T+1) x C x H x W``, ages ``B x (T+1)`` seconds -> ``B x C x H x W``."""
+        """volume ``B x (T+1) x C x H x W``, ages ``B x (T+1)`` seconds -> ``B x C' x H x W`` (C' = C, or
+        ``out_channels`` for ``concat``)."""
         b, f, c, h, w = volume.shape
         age = ages.to(volume.dtype)[:, :, None, None, None].expand(b, f, 1, h, w)
         x = self.per_frame(torch.cat([volume, age], 2).flatten(0, 1))  # (B F) x C x H x W
-        return volume[:, 0] + self.fuse(x.view(b, f * c, h, w))
+        fused = self.fuse(x.view(b, f * c, h, w))
+        return volume[:, 0] + fused if self.form == "residual" else fused
+
+
+def fused_channels(m: ModelConfig) -> int:
+    """The fused map's width, the phase-2 BEV encoder's input: C (residual) or ``fusion_channels`` (concat)."""
+    return m.context_channels if m.fusion == "residual" else m.fusion_channels
+
+
+def detector_parts(cfg: Config, frames: int) -> tuple[HistoryFusion, BevEncoder, CenterPointHead]:
+    """The phase-2 modules after the per-frame maps: history fusion, BEV encoder (phase-2 input width), head."""
+    m = cfg.model
+    fusion = HistoryFusion(m.context_channels, frames, form=m.fusion, out_channels=fused_channels(m))
+    bev = BevEncoder(fused_channels(m), widths=tuple(m.bev_widths), strides=tuple(m.bev_strides),
+                     out_ch=m.bev_out_channels)
+    return fusion, bev, CenterPointHead(m.bev_out_channels, share_ch=m.head_channels, head_ch=m.head_channels)
 
 
 class FusionDetector(nn.Module):
@@ -45,12 +70,8 @@ class FusionDetector(nn.Module):
 
     def __init__(self, cfg: Config, frames: int):
         super().__init__()
-        m = cfg.model
         self.cfg, self.grid, self.frames = cfg, cfg.grid, frames
-        self.fusion = HistoryFusion(m.context_channels, frames)
-        self.bev_encoder = BevEncoder(m.context_channels, widths=tuple(m.bev_widths), strides=tuple(m.bev_strides),
-                                      out_ch=m.bev_out_channels)
-        self.head = CenterPointHead(m.bev_out_channels, share_ch=m.head_channels, head_ch=m.head_channels)
+        self.fusion, self.bev_encoder, self.head = detector_parts(cfg, frames)
 
     def forward(self, batch: dict) -> list[dict[str, Tensor]]:
         """Per-task head maps for ``batch['volume']`` ``B x (T+1) x C x H x W``."""

@@ -9,20 +9,36 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+import torch
+import zarr
+
 from pipelines.core import stores
 from pipelines.core.contract import StageError, StageRun, claim_output
+from pipelines.data.end_to_end import EndToEndDataset, collate_end_to_end
 from pipelines.data.history_store import VolumeDataset
+from pipelines.data.reader import IngestReader
 from pipelines.data.splits import split_rows
-from pipelines.evaluation.heldout import DEFAULT_SPLIT_SUFFIX, predict
+from pipelines.evaluation.heldout import DEFAULT_SPLIT_SUFFIX, predict, predict_frames
 from pipelines.evaluation.report import run_eval
-from pipelines.model.checkpoints import fusion_model, load_fusion_checkpoint, require_same_encoder, weights_name
+from pipelines.model.checkpoints import (
+    end_to_end_model,
+    fusion_model,
+    load_encoder_checkpoint,
+    load_fusion_checkpoint,
+    require_same_encoder,
+    weights_name,
+)
+from pipelines.model.encoder import STRIDE
 from pipelines.stages.common import open_costvolume, pick_device
 
 
 def evaluate(ingest_url: str, out_dir: Path, *, split: str | None, costvolume_url: str | None,
              checkpoint: Path | None, submission: Path | None, device: str, run: StageRun,
-             overwrite: bool = False) -> dict:
-    """``sfcli eval``: a phase-2 checkpoint on a costvolume store, or any submission file, against ingest GT."""
+             overwrite: bool = False, encoder: Path | None = None, dataroot: str | None = None) -> dict:
+    """``sfcli eval``: a phase-2 checkpoint on a costvolume store, or any submission file, against ingest GT. With
+    ``encoder`` (the end-to-end phase 2's fine-tuned encoder) the current keyframe is read from its images through
+    it and only the T previous maps come from the store, which may be the one that phase 2 trained on."""
     if (submission is None) == (checkpoint is None):
         raise StageError("pass either --fusion (with --costvolume) or --submission")
     out_dir = Path(out_dir)
@@ -35,18 +51,48 @@ def evaluate(ingest_url: str, out_dir: Path, *, split: str | None, costvolume_ur
     cv = open_costvolume(costvolume_url, ingest_url)
     ckpt = load_fusion_checkpoint(Path(checkpoint))
     check_frames(ckpt, checkpoint, cv.attrs["frames"], costvolume_url)
-    require_same_encoder(ckpt, Path(checkpoint), stores.upstream_fingerprint(cv, "encoder"), costvolume_url)
     dev = pick_device(device)
-    model = fusion_model(ckpt, dev)
     run.extra["weights"] = weights_name(ckpt)
     rows = split_rows(stores.open_store(ingest_url), split, DEFAULT_SPLIT_SUFFIX)
-    ds = VolumeDataset(costvolume_url, ingest_url, rows, model.cfg, train=False)
+    progress = lambda it, n: run.track(it, n, "batches")  # noqa: E731
     with run.phase("predict"):
-        preds = predict(model, ds, model.cfg.train_fusion.batch_size, dev, lambda it, n: run.track(it, n, "batches"))
+        if encoder is None:
+            require_same_encoder(ckpt, Path(checkpoint), stores.upstream_fingerprint(cv, "encoder"), costvolume_url)
+            model = fusion_model(ckpt, dev)
+            ds = VolumeDataset(costvolume_url, ingest_url, rows, model.cfg, train=False)
+            preds = predict(model, ds, model.cfg.train_fusion.batch_size, dev, progress)
+        else:
+            preds = _predict_from_images(ckpt, Path(checkpoint), Path(encoder), cv, costvolume_url, ingest_url, rows,
+                                         dev, progress, dataroot)
     with run.phase("metric"):
         summary = run_eval(ingest_url, out_dir, split, run, preds=preds)
     run.items, run.item_name = len(rows), "samples"
     return {"metrics": summary, **run.print_summary()}
+
+
+def _predict_from_images(ckpt: dict, checkpoint: Path, encoder: Path, cv: zarr.Group, costvolume_url: str,
+                         ingest_url: str, rows: np.ndarray, dev: torch.device, progress,
+                         dataroot: str | None) -> list[dict]:
+    """The end-to-end detector's predictions: the current keyframe through ``encoder``, the history from ``cv``."""
+    enc = load_encoder_checkpoint(encoder)
+    require_same_encoder(ckpt, checkpoint, str(enc["fingerprint"]), str(encoder))
+    require_history_encoder(ckpt, checkpoint, stores.upstream_fingerprint(cv, "encoder"), str(enc["fingerprint"]),
+                            costvolume_url)
+    model = end_to_end_model(enc, ckpt, dev)
+    ds = EndToEndDataset(costvolume_url, IngestReader(ingest_url, dataroot), rows, model.cfg, STRIDE, train=False)
+    return predict_frames(model, ds, model.cfg.train_fusion.batch_size, dev, collate=collate_end_to_end,
+                          progress=progress)
+
+
+def require_history_encoder(ckpt: dict, checkpoint: Path, store_encoder: str | None, encoder: str,
+                            costvolume_url: str) -> None:
+    """Refuse a history store built with an encoder other than ``encoder`` or the one ``ckpt``'s end-to-end phase 2
+    read its history from."""
+    allowed = {encoder, ckpt.get("upstream", {}).get("history_encoder", {}).get("fingerprint")}
+    if store_encoder not in allowed:
+        raise StageError(f"{costvolume_url}: built with encoder {store_encoder}, but {checkpoint} pairs with encoder "
+                         f"{encoder} and trained on the history of {sorted(a for a in allowed if a)[0]}; pass a "
+                         "history store of either")
 
 
 def check_frames(ckpt: dict, checkpoint: Path, frames: int, costvolume_url: str) -> None:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -11,11 +13,21 @@ import torch
 import zarr
 
 from pipelines.core import stores
-from pipelines.core.config import Config, TrainConfig, config_to_dict, fingerprint, schedule_steps, stored_config
+from pipelines.core.checkpoint import save_checkpoint
+from pipelines.core.config import (
+    PHASE2_MODEL_KEYS,
+    Config,
+    TrainConfig,
+    config_to_dict,
+    fingerprint,
+    schedule_steps,
+    stored_config,
+)
 from pipelines.core.contract import StageError, StageRun
 from pipelines.core.precision import autocast, cpu_capability, precision_line, resolve_precision
-from pipelines.core.trainer import EpochItems, Scorer, TrainPlan, fit
+from pipelines.core.trainer import EpochItems, Scorer, TrainPlan, fit, training_log
 from pipelines.data import cbgs
+from pipelines.data.end_to_end import EndToEndDataset, collate_end_to_end
 from pipelines.data.history_store import VolumeDataset, collate_volumes
 from pipelines.data.pairs import PairDataset, collate_pairs
 from pipelines.data.reader import IngestReader
@@ -23,8 +35,17 @@ from pipelines.data.splits import resolve_split, split_rows
 from pipelines.evaluation.heldout import HeldOutSplit, predict, predict_frames
 from pipelines.evaluation.plots import write_training_curves
 from pipelines.model.backbone import backbone_weights_file
-from pipelines.model.checkpoints import ENCODER_STAGE, FUSION_STAGES, load_encoder_checkpoint, trained_weights
+from pipelines.model.checkpoints import (
+    ENCODER_STAGE,
+    FUSION_STAGES,
+    fine_tuned_encoder,
+    fine_tuned_encoder_path,
+    load_encoder_checkpoint,
+    load_fusion_checkpoint,
+    trained_weights,
+)
 from pipelines.model.encoder import STRIDE, EncoderModel, depth_warmup_loss, phase1_loss
+from pipelines.model.end_to_end import EndToEndDetector, end_to_end_loss
 from pipelines.model.fusion import FusionDetector, init_from, phase2_loss
 from pipelines.stages.common import (
     checkpoint_state,
@@ -102,13 +123,6 @@ def frames_scorer(ingest_url: str, cfg: Config, device, *, dataroot: str | None 
                                                                               device))
 
 
-def volumes_scorer(costvolume_url: str, ingest_url: str, cfg: Config, device) -> Scorer:
-    """Held-out metrics of the phase-2 detector on the ingest store's ``*val`` split (``--eval-every``)."""
-    split = HeldOutSplit(stores.open_store(ingest_url))
-    ds = VolumeDataset(costvolume_url, ingest_url, split.rows, cfg, train=False)
-    return _scorer(split, cfg.train_fusion, device, lambda m: predict(m, ds, cfg.train_fusion.batch_size, device))
-
-
 def _scorer(split: HeldOutSplit, t: TrainConfig, device, predictions) -> Scorer:
     """``split``'s metrics of ``predictions(model)`` (decoded boxes per row), the forward pass in ``t``'s
     precision (resolved for ``device``)."""
@@ -160,41 +174,126 @@ def train_encoder(ingest_url: str, out: Path, cfg: Config, *, split: str | None,
 
 def train_fusion(costvolume_url: str, ingest_url: str, out: Path, *, init: Path | None, cfg: Config,
                  split: str | None, overwrite: bool, resume: bool, device: str, run: StageRun,
-                 eval_every: int | None = None) -> dict:
-    """``sfcli train``: phase 2 on cached volumes (history fusion + BEV encoder + head); with ``eval_every`` the
-    held-out split is scored every that many steps."""
+                 eval_every: int | None = None, dataroot: str | None = None) -> dict:
+    """``sfcli train``: phase 2, history fusion + BEV encoder + head on the history store; with ``[train_fusion]
+    encoder = "trained"`` the current keyframe from its images through the encoder, trained on (end to end; it also
+    writes the fine-tuned encoder, ``fusion.encoder.pt``). With ``eval_every`` the held-out split is scored every
+    that many steps."""
     out = Path(out)
     cv = open_costvolume(costvolume_url, ingest_url)
-    mode = claim_output(out, overwrite, resume, checkpoint_state(out))
     cfg = _with_model_of(cfg, cv)
-    frames = int(cv.attrs["frames"])
+    frames, trained = int(cv.attrs["frames"]), cfg.train_fusion.encoder == "trained"
+    mode = claim_output(out, overwrite, resume, phase2_state(out, trained=trained))
+    history_encoder = stores.upstream_fingerprint(cv, "encoder")
+    source = start_encoder(init, history_encoder, costvolume_url, required=trained)
     ranks, dev = join_ranks(device, run)
     ing = stores.open_store(ingest_url)
     rows = split_rows(ing, split, "train")
     items, per_epoch = epoch_lists(ing, IngestReader(ingest_url), rows, cfg, cfg.train_fusion, split)
     torch_seed(cfg.train_fusion.seed)
-    model = FusionDetector(cfg, frames).to(dev)
-    if init is not None:
-        source = load_encoder_checkpoint(init)
-        stored_config(source["config"])  # an encoder of an earlier model layout is refused in one line
+    model = (EndToEndDetector if trained else FusionDetector)(cfg, frames).to(dev)
+    if source is not None:
         copied = init_from(model, trained_weights(source))
         run.say(f"initialised {len(copied)} tensors from {init}")
-    up = {"costvolume": stores.provenance(cv), "ingest": stores.provenance(ing),
-          "encoder": {"fingerprint": stores.upstream_fingerprint(cv, "encoder")}}
-    meta = {"stage": FUSION_STAGES[0], "frames": frames, "config": config_to_dict(cfg), "upstream": up,
-            "fingerprint": fingerprint({"stage": FUSION_STAGES[0], "config": config_to_dict(cfg), "upstream": up})}
+    meta = fusion_meta(cfg, frames, cv, ing, history_encoder, trained=trained)
     steps = schedule_steps(cfg.train_fusion, per_epoch, ranks.size)
     run.say(f"phase 2 on {len(rows)} samples x {frames + 1} frames{balance_text(items, per_epoch)}, "
-            f"{schedule_text(cfg.train_fusion, steps)} of "
-            f"{ranks_times(ranks)}{cfg.train_fusion.batch_size} on {dev}")
-    ds = VolumeDataset(costvolume_url, ingest_url, rows, cfg, train=True, seed=cfg.train_fusion.seed)
+            f"{schedule_text(cfg.train_fusion, steps)} of {ranks_times(ranks)}{cfg.train_fusion.batch_size} on {dev}"
+            + (", the encoder trained on from the images" if trained else ""))
     plan = train_plan(cfg.train_fusion, steps, eval_every, device=dev)
     meta["precision"] = precision_record(cfg.train_fusion, plan, dev, run)
-    scorer = volumes_scorer(costvolume_url, ingest_url, cfg, dev) if plan.eval_every and ranks.main else None
-    result = fit(model, ds, collate_volumes, phase2_loss, plan, out,
+    if mode == "resume" and out.is_file():  # trained, then stopped before its fine-tuned encoder was written
+        write_fine_tuned_encoder(out, source, meta, run)
+        return _finish(run, out, cfg, ranks.main, {"final_loss": last_loss(out), "log": str(training_log(out))})
+    ds, collate, loss = phase2_data(costvolume_url, ingest_url, rows, cfg, trained=trained, dataroot=dataroot)
+    scorer = phase2_scorer(costvolume_url, ingest_url, cfg, dev, trained=trained, dataroot=dataroot) \
+        if plan.eval_every and ranks.main else None
+    result = fit(model, ds, collate, loss, plan, out,
                  resume=mode == "resume", run=run, meta=meta, workers=cfg.data.workers, device=dev, ranks=ranks,
                  scenes=np.asarray(ing["samples/scene"][:])[rows], scorer=scorer, epoch_items=items)
+    if trained and ranks.main:
+        write_fine_tuned_encoder(out, source, meta, run)
     return _finish(run, out, cfg, ranks.main, result)
+
+
+def phase2_state(out: Path, *, trained: bool) -> bool | None:
+    """:func:`checkpoint_state` of a phase-2 output; end to end it is complete once its fine-tuned encoder is
+    written too (``fusion.pt`` is written first)."""
+    state = checkpoint_state(out)
+    return False if state and trained and not fine_tuned_encoder_path(out).is_file() else state
+
+
+def last_loss(out: Path) -> float:
+    """The last loss a finished run logged beside ``out``."""
+    lines = [json.loads(line) for line in training_log(out).read_text().splitlines()]
+    return next(r["loss"] for r in reversed(lines) if "loss" in r)
+
+
+def start_encoder(init: Path | None, history_encoder: str | None, costvolume_url: str, *,
+                  required: bool) -> dict | None:
+    """The ``--init`` encoder checkpoint (None without one). The end-to-end phase 2 (``required``) needs it, and
+    the encoder the history store was built with: another is refused in one line."""
+    if init is None:
+        if required:
+            raise StageError('[train_fusion] encoder = "trained": pass --init ENCODER.pt, the phase-1 encoder the '
+                             f"history store {costvolume_url} was built with")
+        return None
+    source = load_encoder_checkpoint(init)
+    stored_config(source["config"])  # an encoder of an earlier model layout is refused in one line
+    if required and source["fingerprint"] != history_encoder:
+        raise StageError(f"--init {init} is encoder {source['fingerprint']}, but {costvolume_url} was built with "
+                         f"encoder {history_encoder}; pass that encoder, or rebuild the history store from this one "
+                         "(`sfcli features` + `sfcli costvolume`)")
+    return source
+
+
+def fusion_meta(cfg: Config, frames: int, cv: zarr.Group, ing: zarr.Group, history_encoder: str | None, *,
+                trained: bool) -> dict:
+    """The phase-2 checkpoint's metadata. Its ``upstream.encoder`` is the encoder its fusion pairs with: the
+    history store's (frozen), or the fine-tuned one this run writes (trained; ``history_encoder`` then names the
+    store's)."""
+    up = {"costvolume": stores.provenance(cv), "ingest": stores.provenance(ing),
+          "encoder": {"fingerprint": history_encoder}}
+    run_id = fingerprint({"stage": FUSION_STAGES[0], "config": config_to_dict(cfg), "upstream": up})
+    if trained:
+        up = {**up, "encoder": {"fingerprint": fingerprint({"stage": ENCODER_STAGE, "fine_tuned_by": run_id})},
+              "history_encoder": {"fingerprint": history_encoder}}
+    return {"stage": FUSION_STAGES[0], "frames": frames, "config": config_to_dict(cfg), "upstream": up,
+            "fingerprint": fingerprint({"stage": FUSION_STAGES[0], "config": config_to_dict(cfg), "upstream": up})}
+
+
+def phase2_data(costvolume_url: str, ingest_url: str, rows: np.ndarray, cfg: Config, *, trained: bool,
+                dataroot: str | None) -> tuple[torch.utils.data.Dataset, Callable, Callable]:
+    """Phase 2's training samples, their collate function and the loss, for either encoder mode."""
+    seed = cfg.train_fusion.seed
+    if trained:
+        ds = EndToEndDataset(costvolume_url, IngestReader(ingest_url, dataroot), rows, cfg, STRIDE, train=True,
+                             seed=seed)
+        return ds, collate_end_to_end, end_to_end_loss
+    return VolumeDataset(costvolume_url, ingest_url, rows, cfg, train=True, seed=seed), collate_volumes, phase2_loss
+
+
+def phase2_scorer(costvolume_url: str, ingest_url: str, cfg: Config, device, *, trained: bool,
+                  dataroot: str | None) -> Scorer:
+    """Held-out metrics of the phase-2 detector on the ingest store's ``*val`` split (``--eval-every``)."""
+    split = HeldOutSplit(stores.open_store(ingest_url))
+    if not trained:
+        ds = VolumeDataset(costvolume_url, ingest_url, split.rows, cfg, train=False)
+        return _scorer(split, cfg.train_fusion, device, lambda m: predict(m, ds, cfg.train_fusion.batch_size, device))
+    ds = EndToEndDataset(costvolume_url, IngestReader(ingest_url, dataroot), split.rows, cfg, STRIDE, train=False)
+    return _scorer(split, cfg.train_fusion, device, lambda m: predict_frames(
+        m, ds, cfg.train_fusion.batch_size, device, collate=collate_end_to_end))
+
+
+def write_fine_tuned_encoder(out: Path, start: dict, meta: dict, run: StageRun) -> None:
+    """Write the end-to-end phase 2's encoder checkpoint beside ``out`` (its fingerprint: the one ``out`` pairs
+    with)."""
+    path = fine_tuned_encoder_path(out)
+    up = {"ingest": meta["upstream"]["ingest"], "encoder": {"fingerprint": start["fingerprint"]},
+          "fusion": {"fingerprint": meta["fingerprint"]}}
+    save_checkpoint(path, fine_tuned_encoder(start, load_fusion_checkpoint(out),
+                                             fingerprint=meta["upstream"]["encoder"]["fingerprint"], upstream=up))
+    run.extra["fine-tuned encoder"] = str(path)
 
 
 def _finish(run: StageRun, out: Path, cfg: Config, main: bool, result: dict) -> dict:
@@ -209,6 +308,8 @@ def _finish(run: StageRun, out: Path, cfg: Config, main: bool, result: dict) -> 
 
 
 def _with_model_of(cfg: Config, cv: zarr.Group) -> Config:
-    """``cfg`` with the [model] and [grid] the costvolume was built with (they fix the volume's shape)."""
+    """``cfg`` with the [model] and [grid] the costvolume was built with (they fix the volume's shape), but for the
+    [model] keys only phase 2 builds from (``config.PHASE2_MODEL_KEYS``: the fusion form), which stay ``cfg``'s."""
     built = stored_config(cv.attrs["config"])
-    return dataclasses.replace(cfg, model=built.model, grid=built.grid)
+    own = {key: getattr(cfg.model, key) for section, key in PHASE2_MODEL_KEYS if section == "model"}
+    return dataclasses.replace(cfg, model=dataclasses.replace(built.model, **own), grid=built.grid)

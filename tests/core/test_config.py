@@ -34,7 +34,7 @@ def _write(tmp_path: Path, text: str) -> Path:
 
 
 SHIPPED = ["tiny.toml", "synthetic.toml", "synthetic-long.toml", "nuscenes-r50.toml", "nuscenes-r50-cbgs.toml",
-           "nuscenes-mini.toml"]
+           "nuscenes-r50-cached.toml", "nuscenes-mini.toml"]
 
 
 @pytest.mark.parametrize("name", SHIPPED)
@@ -73,9 +73,13 @@ def test_configs_are_frozen():
     ("[model]\nbackbone_frozen_stages = 5\n", ["backbone_frozen_stages = 5", "[-1, 4]"]),
     ("[grid]\nx_min = -49.6\nx_max = 49.6\ncell = 0.8\n", ["[grid] 128 x 124 cells", "a multiple of 8"]),
     ("[data]\nimage_size = [128, 330]\n", ["image_size = [128, 330]", "multiple of 32"]),
-    ("[train_fusion]\ndepth_warmup = 10\n", ["[train_fusion] depth_warmup = 10", "phase 2 has no depth net"]),
+    ("[train_fusion]\ndepth_warmup = 10\n", ["[train_fusion] depth_warmup = 10", "phase 2 has no depth-only warm-up"]),
     ("[train_encoder]\nsteps = 50\ndepth_warmup = 50\n", ["depth_warmup = 50", "fewer steps than the 50"]),
     ("[train_encoder]\ndepth_warmup = -1\n", ["depth_warmup = -1", "0 (off)"]),
+    ("[train_encoder]\nencoder = \"trained\"\n", ["[train_encoder] encoder = 'trained'", "[train_fusion] encoder"]),
+    ("[train_fusion]\nencoder = \"end_to_end\"\n", ["'end_to_end' is not one of 'frozen', 'trained'"]),
+    ("[model]\nfusion = \"sum\"\n", ["'sum' is not one of 'residual', 'concat'"]),
+    ("[model]\nfusion = \"concat\"\nfusion_channels = 0\n", ["fusion_channels = 0", "at least 1"]),
     ("[train]\nsteps = 5\n", ["section [train] is now [train_fusion]"]),
     ("[synth]\nframes = 5\n", ["[synth] frames is now [synth] keyframes"]),
     ("[model]\nbev_bearing = false\n", ["[model] bev_bearing was removed", "docs/experiments/heading.md"]),
@@ -162,6 +166,20 @@ def test_nuscenes_r50_resolves_to_the_papers_settings():
     assert (m.bev_widths, m.bev_strides, m.bev_out_channels, m.head_channels) == ((160, 320, 640), (2, 2, 2), 256, 64)
     assert (m.z_min, m.z_max, d.test_resize) == (-10.0, 10.0, 0.04)
     assert (m.stereo_channels, m.stereo_cost_widths) == (64, (16, 8))
+    # the reference's experiment: phase 2 end to end, the concat fusion to 160, resize_lim (0.38, 0.55) of 0.44
+    assert (p2.encoder, m.fusion, m.fusion_channels) == ("trained", "concat", 160)
+    assert abs(0.44 * (1 + d.resize_jitter[0]) - 0.38) < 1e-6 and abs(0.44 * (1 + d.resize_jitter[1]) - 0.55) < 1e-9
+    assert (schedule_steps(p1, 28130, ranks=8), schedule_steps(p2, 28130, ranks=8)) == (2638, 7912)  # the header's
+
+
+def test_nuscenes_r50_cached_is_nuscenes_r50_staged_with_the_whole_image_schedule_in_phase_1():
+    plain, cached = load_config(CONFIGS / "nuscenes-r50.toml"), load_config(CONFIGS / "nuscenes-r50-cached.toml")
+    p1, p2 = cached.train_encoder, cached.train_fusion
+    assert (p1.epochs, p2.epochs, p2.encoder) == (24.0, 18.0, "frozen")
+    assert (schedule_steps(p1, 28130, ranks=8), schedule_steps(p2, 28130, ranks=8)) == (10549, 7912)  # the header's
+    a, b = config_to_dict(plain), config_to_dict(cached)
+    assert {s: {k for k in a[s] if a[s][k] != b[s][k]} for s in a if a[s] != b[s]} == {
+        "train_encoder": {"epochs"}, "train_fusion": {"encoder"}}
 
 
 def test_nuscenes_r50_cbgs_is_nuscenes_r50_with_the_references_cbgs_schedule():

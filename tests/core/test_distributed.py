@@ -288,6 +288,38 @@ def test_torchrun_head_two_ranks_equals_one_process_on_twice_the_batch(w):
     np.testing.assert_allclose(logged_losses(out), losses, rtol=1e-9)
 
 
+def test_torchrun_end_to_end_two_ranks_equals_one_process_on_twice_the_batch(w):
+    """The end-to-end phase 2 (the image side trained on, its history from the store) under torchrun: rank 0's
+    checkpoint and logged loss are one process's on the union batch."""
+    from pipelines.data.end_to_end import EndToEndDataset, collate_end_to_end
+    from pipelines.data.reader import IngestReader
+    from pipelines.model.checkpoints import trained_weights
+    from pipelines.model.encoder import STRIDE
+    from pipelines.model.end_to_end import EndToEndDetector, end_to_end_loss
+    from pipelines.model.fusion import init_from
+
+    out = w["root"] / "e2e-ddp.pt"
+    run_cli("train", "--costvolume", w["cv"], "--ingest", w["ingest"], "--init", str(w["encoder"]), "--out",
+            str(out), "--config", str(w["one_step"]), "--set", "train_fusion.encoder=trained", "--device", "cpu",
+            ranks=2)
+    ckpt = load_checkpoint(out)
+    cfg = _with_model_of(w["cfg"], stores.open_store(w["cv"]))
+    cfg = dataclasses.replace(cfg, train_fusion=dataclasses.replace(cfg.train_fusion, encoder="trained"))
+    ing = stores.open_store(w["ingest"])
+    rows = split_rows(ing, None, "train")
+    torch.manual_seed(cfg.train_fusion.seed)
+    model = EndToEndDetector(cfg, 1)
+    init_from(model, trained_weights(load_checkpoint(w["encoder"])))
+    ds = EndToEndDataset(w["cv"], IngestReader(w["ingest"]), rows, cfg, STRIDE, train=True,
+                         seed=cfg.train_fusion.seed)
+    losses = reference_steps(model, ds, collate_end_to_end, end_to_end_loss,
+                             dataclasses.replace(train_plan(cfg.train_fusion), steps=1),
+                             np.asarray(ing["samples/scene"][:])[rows], steps=1)
+    assert_state_close(ckpt["model"], model.state_dict())
+    np.testing.assert_allclose(logged_losses(out), losses, rtol=1e-9)
+    assert (out.with_name("e2e-ddp.encoder.pt")).is_file()
+
+
 def test_sync_batchnorm_converts_every_batchnorm_of_both_models(w):
     from pipelines.model.encoder import EncoderModel
     from pipelines.model.fusion import FusionDetector

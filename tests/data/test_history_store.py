@@ -79,3 +79,35 @@ def test_a_store_written_as_frames_is_read_resumed_and_fingerprinted_as_shared(i
         hs.reopen_history_store(str(tmp_path / "old.zarr"), FRAMES, cfg, {"features": {}}, "dense")
     assert stores.open_store(str(tmp_path / "old.zarr")).attrs["layout"] == "frames"   # the stored name is kept
     assert hs.finalize_history_store(str(tmp_path / "old.zarr")) == before != new.attrs["fingerprint"]
+
+
+def random_store(path: Path, cfg, plan: hs.HistoryPlan, layout: str) -> zarr.Group:
+    """A complete history store of ``layout`` holding seeded random maps (volumes)."""
+    group = hs.create_history_store(str(path), FRAMES, cfg, {"features": {}}, plan, layout)
+    name = "volume" if layout == "dense" else "maps"
+    rng = np.random.default_rng(0)
+    for row in range(len(plan.history)):
+        hs.write_row(group, name, row, rng.random(group[name].shape[1:]).astype(np.float16))
+    hs.finalize_history_store(str(path))
+    return stores.open_store(str(path))
+
+
+FLIP_X = np.diag([-1.0, 1.0, 1.0, 1.0])   # an exact permutation of the grid's cells: no interpolation either way
+
+
+@pytest.mark.parametrize("layout", hs.LAYOUTS)
+def test_the_end_to_end_history_is_the_volume_s_previous_slots_moved_by_the_augmentation(ingest, cfg, tmp_path,
+                                                                                         layout: str) -> None:
+    """``previous(row, bda)``: with the identity, the volume's slots 1..T; with a flip, those slots flipped (the
+    shared layout composes the flip into each slot's one warp, the dense one resamples the stored slots)."""
+    from pipelines.data.augment import augment_bev
+
+    g = random_store(tmp_path / "cv.zarr", cfg, hs.make_history_plan(ingest, FRAMES), layout)
+    reader = hs.HistoryReader(g, cfg.grid)
+    for row in range(5):
+        slots = reader.volume(row)[1:].float()                          # T x C x H x W
+        same, flipped = reader.previous(row, np.eye(4)), reader.previous(row, FLIP_X)
+        assert same.shape == (FRAMES, 4, cfg.grid.ny, cfg.grid.nx) and same.dtype == torch.float32
+        torch.testing.assert_close(same, slots, atol=1e-3, rtol=0)   # the volume rounds its warps to float16
+        torch.testing.assert_close(flipped, augment_bev(slots, FLIP_X, cfg.grid), atol=1e-3, rtol=0)
+        assert not torch.allclose(flipped, same)

@@ -7,21 +7,12 @@ from __future__ import annotations
 import pytest
 import torch
 
-from conftest import REPO
+from conftest import REPO, randomised
 from pipelines.core.config import config_to_dict, load_config
 from pipelines.core.contract import StageError
 from pipelines.model.checkpoints import fusion_model
 from pipelines.model.encoder import EncoderModel
 from pipelines.model.fusion import FusionDetector, init_from
-
-
-def randomised(model: torch.nn.Module) -> torch.nn.Module:
-    """Every float tensor (BN statistics included) drawn in [0.5, 1.5), so copied weights are not defaults."""
-    torch.manual_seed(0)
-    for p in model.state_dict().values():
-        if p.is_floating_point():
-            p.copy_(torch.rand_like(p) + 0.5)
-    return model
 
 
 def pair(frames: int):
@@ -74,3 +65,23 @@ def test_a_checkpoint_of_the_earlier_fusion_layout_is_refused_in_one_line():
     with pytest.raises(StageError, match=r"size mismatch for .*needs phase 2 retrained") as e:
         fusion_model(ckpt, torch.device("cpu"))
     assert "\n" not in str(e.value)
+
+
+def test_the_concat_fusion_is_fusion_channels_wide_and_re_initialises_what_reads_it():
+    """``fusion = "concat"`` (the reference's form): the fused map is ``fusion_channels`` wide, the BEV encoder reads
+    that width, and a phase-1 start copies everything but the fusion and the BEV encoder's tensors whose shape
+    depends on its input width (as the reference's non-strict load leaves them at their initialisation)."""
+    from pipelines.core.config import replace_section
+
+    cfg = load_config(REPO / "configs" / "tiny.toml")
+    cfg = replace_section(cfg, "model", fusion="concat", fusion_channels=2 * cfg.model.context_channels)
+    enc, fus = randomised(EncoderModel(cfg)), FusionDetector(cfg, 2)
+    copied = init_from(fus, enc.state_dict())
+    fresh = {k for k in fus.state_dict() if k not in copied}
+    widened = {k for k, v in fus.state_dict().items() if k.startswith("bev_encoder.")
+               and v.shape != enc.state_dict()[k].shape}
+    assert widened and fresh == {k for k in fus.state_dict() if k.startswith("fusion.")} | widened
+    assert all(k.startswith(("bev_encoder.stages.0.", "bev_encoder.neck.0.")) for k in widened)
+    c = cfg.model.context_channels
+    volume = torch.rand(2, 3, c, cfg.grid.ny, cfg.grid.nx)
+    assert fus.fusion(volume, torch.zeros(2, 3)).shape == (2, 2 * c, cfg.grid.ny, cfg.grid.nx)

@@ -24,7 +24,9 @@ PHASE1 = {
     "bev_encoder": 22_359_392,             # strides 2, 2, 2 + SECOND-FPN 4 x 64: the reference's phase 1
     "head": 1_519_686,                     # CenterPoint, 6 tasks, 64 wide: the reference's
 }
-PHASE2 = {"fusion": 115_440, "bev_encoder": 22_359_392, "head": 1_519_686}
+PHASE2 = {"fusion": 224_560,            # the reference's 224,800 less the biases of its two convs before BN (240)
+          "bev_encoder": 22_594_912,       # input 160 (the fused width): the reference's phase 2
+          "head": 1_519_686}
 
 
 def counts(model: torch.nn.Module) -> dict[str, int]:
@@ -54,6 +56,26 @@ def test_phase2_counts_at_the_r50_config(r50):
     with torch.device("meta"):
         model = FusionDetector(r50, 16)
     assert counts(model) == PHASE2
+
+
+def test_the_end_to_end_phase2_is_the_reference_s_within_1_percent_per_module_group(r50):
+    """The R50 config's end-to-end phase 2 (image side + fusion + BEV encoder + head) against the reference's phase 2
+    (pipelines/model/reference_params.py), per module group and in all."""
+    from pipelines.model import reference_params as rp
+    from pipelines.model.end_to_end import EndToEndDetector
+
+    with torch.device("meta"):
+        model = EndToEndDetector(r50, 16)
+    ours, ref = counts(model), rp.groups("phase2")
+    pairs = {"encoder.backbone": ["img_backbone"], "encoder.neck": ["img_neck"], "encoder.depthnet": ["depth_net"],
+             "encoder.stereo.neck": ["stereo_neck"], "encoder.stereo.head": ["similarity_net"],
+             "bev_layers": ["pre_process", "embed"], "fusion": ["history_fusion"],
+             "bev_encoder": ["img_bev_encoder_backbone", "img_bev_encoder_neck"], "head": ["pts_bbox_head"]}
+    assert set(pairs) == set(ours)
+    for group, names in pairs.items():
+        theirs = sum(ref[n] for n in names)
+        assert abs(ours[group] - theirs) <= 0.01 * theirs, (group, ours[group], theirs)
+    assert abs(sum(ours.values()) - sum(ref.values())) <= 0.001 * sum(ref.values())
 
 
 def test_the_frozen_stem_is_the_reference_s_9536_parameters(r50):
