@@ -45,6 +45,7 @@ from pipelines.evaluation.submission import load_submission
 from pipelines.model.checkpoints import fine_tuned_encoder_path
 from pipelines.stages.common import pick_device
 from pipelines.stages.costvolume import costvolume
+from pipelines.stages.demo import Workdir
 from pipelines.stages.evaluate import evaluate
 from pipelines.stages.features import features
 from pipelines.stages.train import train_fusion
@@ -52,27 +53,19 @@ from pipelines.stages.train import train_fusion
 
 @dataclasses.dataclass(frozen=True)
 class Inputs:
-    """The finished demo's stores this script reads."""
+    """The finished demo's stores this script reads (its :class:`Workdir` layout) and where its runs go."""
 
-    root: Path
+    w: Workdir
     frames: int
     history_store: str | None = None
 
     @property
-    def ingest(self) -> str:
-        return str(self.root / "ingest.zarr")
-
-    @property
-    def encoder(self) -> Path:
-        return self.root / "encoder.pt"
-
-    @property
     def history(self) -> str:
-        return self.history_store or str(self.root / f"costvolume-{self.frames}.zarr")
+        return self.history_store or self.w.costvolume(self.frames)
 
     @property
     def out(self) -> Path:
-        return self.root / "phase2"
+        return self.w.root / "phase2"
 
 
 def arm_config(base: Config, steps: int, *, encoder: str = "frozen", fusion: str = "residual") -> Config:
@@ -88,7 +81,7 @@ def train(i: Inputs, name: str, cfg: Config) -> dict:
     timing = out.with_name(name + ".timing.json")
     if not (out.is_file() and timing.is_file()):
         t0 = time.perf_counter()
-        train_fusion(i.history, i.ingest, out, init=i.encoder, cfg=cfg, split=None, overwrite=True, resume=False,
+        train_fusion(i.history, i.w.ingest, out, init=i.w.encoder, cfg=cfg, split=None, overwrite=True, resume=False,
                      device="cpu", run=StageRun(f"train {name}", quiet=True))
         wall = time.perf_counter() - t0
         timing.write_text(json.dumps({"wall_s": round(wall, 1), "s_per_step": round(wall / cfg.train_fusion.steps, 4)}))
@@ -110,7 +103,7 @@ def score(i: Inputs, name: str, fusion: str, history: str, *, encoder: Path | No
     """``sfcli eval`` of ``fusion`` on ``history`` (with ``encoder``: the current frame from the images)."""
     out = i.out / f"eval-{name}"
     if not (out / "metrics_summary.json").is_file():
-        evaluate(i.ingest, out, split=None, costvolume_url=history, checkpoint=Path(fusion), submission=None,
+        evaluate(i.w.ingest, out, split=None, costvolume_url=history, checkpoint=Path(fusion), submission=None,
                  device="cpu", run=StageRun(f"eval {name}", quiet=True), overwrite=True, encoder=encoder)
     s = json.loads((out / "metrics_summary.json").read_text())
     tp = s["tp_errors"]
@@ -122,23 +115,23 @@ def refreshed_history(i: Inputs, encoder: Path) -> str:
     """The history store rebuilt with ``encoder`` (features + costvolume; reused when complete)."""
     feats, cv = str(i.out / "features-fine-tuned.zarr"), str(i.out / f"costvolume-{i.frames}-fine-tuned.zarr")
     if stores.state(cv) is not True:
-        features(i.ingest, encoder, feats, report=False, overwrite=True, resume=False, device="cpu",
+        features(i.w.ingest, encoder, feats, report=False, overwrite=True, resume=False, device="cpu",
                  run=StageRun("features", quiet=True))
-        costvolume(feats, i.ingest, encoder, i.frames, cv, overwrite=True, resume=False, device="cpu",
+        costvolume(feats, i.w.ingest, encoder, i.frames, cv, overwrite=True, resume=False, device="cpu",
                    run=StageRun("costvolume", quiet=True))
     return cv
 
 
 def abs_rel(i: Inputs, encoder: Path) -> float:
     """Mono + stereo depth abs-rel of ``encoder`` on the held-out split, all depths."""
-    report = depth_report(i.ingest, load_checkpoint(encoder), pick_device("cpu"), StageRun("depth", quiet=True))
+    report = depth_report(i.w.ingest, load_checkpoint(encoder), pick_device("cpu"), StageRun("depth", quiet=True))
     return report["mono+stereo"]["all"]["abs_rel"]
 
 
 def ablate(i: Inputs, base: Config, steps: int, *, equal_wall_steps: list[int] | None = None) -> dict:
     """The four runs and their rows."""
     i.out.mkdir(exist_ok=True)
-    depth0 = abs_rel(i, i.encoder)
+    depth0 = abs_rel(i, i.w.encoder)
     rows = {}
     cached = train(i, "cached", arm_config(base, steps))
     rows["cached"] = {**cached, "steps": steps, **score(i, "cached", cached["checkpoint"], i.history),
@@ -164,7 +157,7 @@ def ablate(i: Inputs, base: Config, steps: int, *, equal_wall_steps: list[int] |
 def intervals(i: Inputs, rows: dict, *, draws: int) -> None:
     """Add each row's paired scene-bootstrap intervals (``interval``) and its difference from ``cached`` on the
     same draws (``vs_cached``); the full-split scores must be ``sfcli eval``'s."""
-    split, tokens, name = held_out(i.ingest)
+    split, tokens, name = held_out(i.w.ingest)
     preds = {k: devkit_box_order(load_submission(Path(r["eval"]) / "results_nusc.json", tokens)[0], name)
              for k, r in rows.items()}
     full = {k: bootstrap.scores(split, p) for k, p in preds.items()}
@@ -206,8 +199,8 @@ def main() -> None:
                    help="steps of cached runs at about the end-to-end run's wall-clock (default: by the step times)")
     p.add_argument("--draws", type=int, default=200, help="scene bootstrap draws")
     a = p.parse_args()
-    i = Inputs(a.workdir, a.frames, a.history)
-    base = stored_config(load_checkpoint(i.encoder)["config"])
+    i = Inputs(Workdir(a.workdir, a.workdir), a.frames, a.history)
+    base = stored_config(load_checkpoint(i.w.encoder)["config"])
     t0 = time.perf_counter()
     rows = ablate(i, base, a.steps, equal_wall_steps=a.equal_wall_steps)
     intervals(i, rows, draws=a.draws)

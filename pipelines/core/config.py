@@ -105,7 +105,7 @@ class TrainConfig:
     seed: int = 0
     log_every: int = 10
     checkpoint_every: int = 50
-    depth_weight: float = 3.0           # BCE depth loss weight (phase 1)
+    depth_weight: float = 3.0           # BCE depth loss weight (phase 1, and the end-to-end phase 2)
     velocity_weight: float = 1.0        # velocity channels of the L1 regression loss
     ema: float = 0.0                    # EMA decay of the weights (0: off; the reference: 0.999, its momentum
                                         # 0.001); eval, detect, features and costvolume load the averaged weights
@@ -126,6 +126,9 @@ class TrainConfig:
                                         # through the encoder, trained on (the reference's phase 2). Phase 1: frozen
     depth_warmup: int = 0               # phase 1: > 0 trains the first this many of its steps on the depth loss alone
                                         # (splat, BEV networks and head skipped: a cheaper step); [train_fusion]: 0
+
+
+FusionForm = Literal["residual", "concat"]   # [model] fusion: HistoryFusion's two forms (model/fusion.py)
 
 
 @dataclass(frozen=True)
@@ -166,7 +169,7 @@ class ModelConfig:
     bev_strides: tuple[int, ...] = (2, 2, 2)       # BEV encoder stage strides (the reference's)
     bev_out_channels: int = 256         # BEV encoder neck output (4 levels of a quarter each), the head's input
     head_channels: int = 64             # CenterPoint shared and per-task head width
-    fusion: Literal["residual", "concat"] = "residual"  # phase 2's history fusion: residual (a zero-initialised
+    fusion: FusionForm = "residual"     # phase 2's history fusion: residual (a zero-initialised
                                         # correction added to the current map, C wide) or concat (the reference's:
                                         # conv-BN-ReLU of the stacked maps to fusion_channels) (docs/DESIGN.md 3.2)
     fusion_channels: int = 160          # concat: the fused map's width, the BEV encoder's input in phase 2 (the

@@ -102,26 +102,22 @@ def assemble_slots(maps: Sequence[Tensor], history: int, frames: int, transforms
 
     ``maps``: the current map then the previous ones (slots 0..n, n = ``max(history, 1)``, each ``[C, H, W]``, any
     float dtype; rounded to float16 first), ``transforms`` ``[>= n, 4, 4]`` bev_slot <- bev_curr of slots 1..n.
-    Each previous map is warped once (:func:`warp_bev` in float32, one map at a time: the working set stays in cache,
-    1.6x faster than one batched call at 80 x 128 x 128); slots past the real history repeat slot n.
+    Each previous map is warped once (:func:`warp_slots`); slots past the real history repeat slot n.
     """
     current = maps[0].to(torch.float16)
     out = current.new_empty((frames + 1, *current.shape))  # (T+1) x C x H x W
     out[0] = current
-    if frames == 0:
-        return out
-    n = max(history, 1)
-    for j in range(1, n + 1):
-        out[j] = warp_bev(maps[j].to(torch.float16).float()[None], transforms[j - 1:j], grid)[0]
-    out[n + 1:] = out[n]
+    if frames:
+        n = max(history, 1)
+        warp_slots(out[1:], maps[1:n + 1], transforms[:n], grid)
     return out
 
 
-def assemble_previous(maps: Sequence[Tensor], frames: int, warps: np.ndarray, grid: BevGrid) -> Tensor:
-    """A sample's T = ``frames`` (>= 1) previous maps ``[T, C, H, W]`` float32 from its slots 1..n (``maps``, n =
-    ``max(history, 1)``, ``[C, H, W]`` each, rounded to float16 as stored), each warped once by ``warps``
-    ``[n, 4, 4]`` (slot <- the output frame); slots past the real history repeat slot n, as :func:`assemble_slots`."""
-    out = torch.empty((frames, *maps[0].shape))  # T x C x H x W
+def warp_slots(out: Tensor, maps: Sequence[Tensor], warps: np.ndarray, grid: BevGrid) -> Tensor:
+    """Fill ``out`` ``[T, C, H, W]`` with ``maps`` (n <= T of them, ``[C, H, W]`` each, rounded to float16 first),
+    map ``j`` warped once by ``warps[j]`` (slot <- the output frame, :func:`warp_bev` in float32, one map at a
+    time: the working set stays in cache, 1.6x faster than one batched call at 80 x 128 x 128); the slots past n
+    repeat the last. Returns ``out`` (its dtype: float16 rounds the warped maps as the stores hold them)."""
     for j, m in enumerate(maps):
         out[j] = warp_bev(m.to(torch.float16).float()[None], warps[j:j + 1], grid)[0]
     out[len(maps):] = out[len(maps) - 1]

@@ -42,12 +42,12 @@ from pipelines.core.contract import StageError, StageRun
 from pipelines.core.geometry import BevGrid
 from pipelines.data.augment import augment_bev, augment_boxes, random_bev_augment
 from pipelines.data.history import (
-    assemble_previous,
     assemble_slots,
     history_counts,
     history_slots,
     slot_ages,
     slot_transforms,
+    warp_slots,
 )
 from pipelines.data.reader import IngestReader
 
@@ -229,18 +229,34 @@ class HistoryReader:
 
     def previous(self, row: int, bda: np.ndarray) -> Tensor:
         """The T previous maps of ingest row ``row`` in its BEV frame moved by the augmentation ``bda`` ``[4, 4]``:
-        ``[T, C, H, W]`` float32 (the end-to-end phase 2's history). Shared layout: each slot map warped once,
-        ``bda`` composed into its warp (bev_slot <- bev_row <- augmented); dense: the stored slots resampled by
-        ``bda`` (:func:`pipelines.data.augment.augment_bev`). With ``bda`` the identity, :meth:`volume`'s slots."""
+        ``[T, C, H, W]`` (float16 values, as the store holds them, in float32), the end-to-end phase 2's history.
+        Shared layout: each slot map warped once, ``bda`` composed into its warp (bev_slot <- bev_row <- augmented);
+        dense: the stored slots resampled by ``bda`` (:func:`pipelines.data.augment.augment_bev`). With ``bda`` the
+        identity, :meth:`volume`'s slots 1..T, bitwise."""
         if self.layout == "dense":
             stored = torch.from_numpy(np.asarray(self._volume[row, 1:])).float()
-            return stored if np.allclose(bda, np.eye(4)) else augment_bev(stored, bda, self.grid)
+            return stored if np.array_equal(bda, np.eye(4)) else augment_bev(stored, bda, self.grid).half().float()
+        out = torch.empty((self.frames, self.channels, self.grid.ny, self.grid.nx), dtype=torch.float16)
         if not self.frames:
-            return torch.empty((0, self.channels, self.grid.ny, self.grid.nx))
+            return out.float()
         n = max(int(self._history[row]), 1)
-        maps = self._maps.rows(self._slots[row, 1:n + 1])
         warps = self._transforms[row, :n] @ np.linalg.inv(bda)  # n x 4 x 4: bev_slot <- augmented bev_row
-        return assemble_previous(maps, self.frames, warps, self.grid)
+        return warp_slots(out, self._maps.rows(self._slots[row, 1:n + 1]), warps, self.grid).float()
+
+
+class OpenedHistory:
+    """A history store's :class:`HistoryReader` and ages ``[N, T+1]``, opened on first use in each process (zarr's
+    event loop does not survive the fork of DataLoader workers)."""
+
+    def __init__(self, url: str, grid: BevGrid):
+        self.url, self.grid, self._pid = url, grid, -1
+
+    def opened(self) -> tuple[HistoryReader, np.ndarray]:
+        if self._pid != os.getpid():
+            group = stores.open_store(self.url)
+            self._reader, self._ages = HistoryReader(group, self.grid), np.asarray(group["ages"][:], np.float32)
+            self._pid = os.getpid()
+        return self._reader, self._ages
 
 
 class VolumeDataset(torch.utils.data.Dataset):
@@ -251,29 +267,22 @@ class VolumeDataset(torch.utils.data.Dataset):
         self.data_cfg: DataConfig = cfg.data
         self.grid, self.train, self.seed = cfg.grid, train, seed
         self.reader = IngestReader(ingest)  # GT boxes, opened lazily per process
-        self._pid = -1
+        self.history = OpenedHistory(costvolume, cfg.grid)
 
     def __len__(self) -> int:
         return len(self.rows)
 
-    def _open(self) -> None:
-        if self._pid != os.getpid():  # zarr's event loop does not survive fork: open in each worker
-            self._cv = stores.open_store(self.costvolume)
-            self._history = HistoryReader(self._cv, self.grid)
-            self._ages = np.asarray(self._cv["ages"][:], np.float32)
-            self._pid = os.getpid()
-
     def __getitem__(self, key: tuple[int, ...]) -> dict:
         """``(index, epoch)``, or ``(index, epoch, copy)`` for a class-balanced list's repeat (its own augmentation)."""
-        self._open()
+        history, ages = self.history.opened()
         index, epoch, *copy = key
         row = int(self.rows[index])
-        volume = self._history.volume(row).float()  # (T+1) x C x H x W
+        volume = history.volume(row).float()  # (T+1) x C x H x W
         boxes = self.reader.boxes(row, seen_only=self.train and self.data_cfg.seen_boxes_only)
         if self.train:
             m = self._bev_aug(np.random.default_rng([self.seed, epoch, row, *copy]))
             volume, boxes = augment_bev(volume, m, self.grid), augment_boxes(boxes, m)
-        return {"volume": volume, "ages": torch.from_numpy(self._ages[row]),
+        return {"volume": volume, "ages": torch.from_numpy(ages[row]),
                 "boxes": {k: v[: self.data_cfg.max_boxes] for k, v in boxes.items()}, "row": row}
 
     def _bev_aug(self, rng: np.random.Generator) -> np.ndarray:

@@ -94,7 +94,7 @@ class PairDataset(torch.utils.data.Dataset):
             "ida": torch.from_numpy(ida).float(),
             "depth": torch.from_numpy(np.stack([depth_target_map(uvd, ida[c], self.cfg.image_size, self.stride)
                                                 for c, uvd in enumerate(self.reader.lidar_depths(row, n))])),
-            "bda": torch.from_numpy(bda).float(),
+            "bda": torch.from_numpy(bda),  # float64: the end-to-end history composes it into its warps
             "boxes": {k: v[: self.cfg.max_boxes] for k, v in boxes.items()},
             "row": row,
         }

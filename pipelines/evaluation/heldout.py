@@ -14,7 +14,7 @@ order, which is (scene, time) order: the same wherever ``sample.json`` lists sam
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
-from typing import cast
+from typing import Protocol, cast
 
 import numpy as np
 import torch
@@ -24,7 +24,7 @@ from pipelines.core.contract import StageError
 from pipelines.core.precision import cast_batch
 from pipelines.core.stores import array_at, group_at, ragged_offsets
 from pipelines.data.history_store import VolumeDataset, collate_volumes
-from pipelines.data.pairs import PairDataset, collate_pairs
+from pipelines.data.pairs import collate_pairs
 from pipelines.data.splits import resolve_split, split_rows
 from pipelines.evaluation.decode import attribute_names, decode, global_boxes
 from pipelines.evaluation.metrics import ATTRIBUTE_INDEX, DetectionConfig, EvalBoxes, RackBoxes, score_detections
@@ -108,6 +108,15 @@ def check_box_counts(pred: EvalBoxes, cfg: DetectionConfig) -> None:
                          f"{cfg.max_boxes_per_sample} allowed; decode with max_boxes <= {cfg.max_boxes_per_sample}")
 
 
+
+class SizedDataset(Protocol):
+    """What prediction reads of a dataset: its length and ``dataset[(index, epoch)]``."""
+
+    def __len__(self) -> int: ...
+
+    def __getitem__(self, key: tuple[int, int]) -> dict: ...
+
+
 def predict(model: FusionDetector, dataset: VolumeDataset, batch_size: int, device: torch.device,
             progress=lambda it, n: it) -> list[dict[str, np.ndarray]]:
     """Decoded BEV-frame boxes (numpy dicts, best first) for every row of ``dataset``, in order."""
@@ -117,18 +126,17 @@ def predict(model: FusionDetector, dataset: VolumeDataset, batch_size: int, devi
     return _decoded(model, dataset, batch_size, head_maps, progress)
 
 
-def predict_frames(model: EncoderModel, dataset: PairDataset, batch_size: int, device: torch.device, *,
-                   collate: Callable[[list[dict]], dict] = collate_pairs,
+def predict_frames(model: EncoderModel, dataset: SizedDataset, batch_size: int, device: torch.device, *,
                    progress=lambda it, n: it) -> list[dict[str, np.ndarray]]:
     """The decoded BEV-frame boxes for every row of ``dataset`` of a detector that reads images: phase 1's
-    (single-frame + stereo), or the end-to-end phase 2's (``collate``: :func:`collate_end_to_end`)."""
+    (single-frame + stereo, a :class:`PairDataset`), or the end-to-end phase 2's (an ``EndToEndDataset``)."""
     dtype = next(model.parameters()).dtype
-    return _decoded(model, dataset, batch_size, lambda items: model(cast_batch(collate(items), device, dtype))[0],
-                    progress)
+    return _decoded(model, dataset, batch_size,
+                    lambda items: model(cast_batch(collate_pairs(items), device, dtype))[0], progress)
 
 
 @torch.no_grad()
-def _decoded(model: FusionDetector | EncoderModel, dataset: VolumeDataset | PairDataset, batch_size: int,
+def _decoded(model: FusionDetector | EncoderModel, dataset: SizedDataset, batch_size: int,
              head_maps: Callable[[list[dict]], list[dict[str, torch.Tensor]]],
              progress=lambda it, n: it) -> list[dict[str, np.ndarray]]:
     """Decoded boxes of every row of ``dataset``: ``head_maps`` turns a list of items into the head's maps."""

@@ -141,5 +141,21 @@ def require_same_encoder(ckpt: dict, path: Path, encoder: str | None, source: st
     checkpoints from before the record pass unchecked."""
     trained = trained_on_encoder(ckpt)
     if trained is not None and trained != encoder:
-        raise StageError(f"{path}: was trained on the maps of encoder {trained}, but {source} is encoder {encoder}; "
-                         f"pass the phase-2 checkpoint trained on this encoder's costvolume")
+        hint = (f"pass its fine-tuned encoder ({fine_tuned_encoder_path(path).name}) as --encoder"
+                if history_encoder_of(ckpt) else "pass the phase-2 checkpoint trained on this encoder's costvolume")
+        raise StageError(f"{path}: pairs with encoder {trained}, but {source} is encoder {encoder}; {hint}")
+
+
+def history_encoder_of(ckpt: dict) -> str | None:
+    """The encoder of the history store an end-to-end phase 2 trained on (None: a cached phase 2)."""
+    return ckpt.get("upstream", {}).get("history_encoder", {}).get("fingerprint")
+
+
+def require_history_encoder(ckpt: dict, path: Path, store_encoder: str | None, *, encoder: str,
+                            store: str) -> None:
+    """Refuse a history store built with another encoder than ``encoder`` or the one the end-to-end phase 2 at
+    ``path`` read its history from (``ckpt``'s ``history_encoder``)."""
+    history = history_encoder_of(ckpt)
+    if store_encoder is None or store_encoder not in {encoder, history}:
+        raise StageError(f"{store}: built with encoder {store_encoder}, but {path} pairs with encoder {encoder} and "
+                         f"trained on the history of encoder {history}; pass a history store of either")

@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from pipelines.core.config import Config, ModelConfig
+from pipelines.core.config import Config, FusionForm, ModelConfig
 from pipelines.model.bev import BevEncoder
 from pipelines.model.head import CenterPointHead, build_targets, centerpoint_loss
 from pipelines.model.layers import conv_bn_relu, rename_legacy_keys
@@ -30,8 +30,12 @@ class HistoryFusion(nn.Module):
       BEV encoder's phase-2 input width.
     """
 
-    def __init__(self, channels: int, frames: int, *, form: str = "residual", out_channels: int | None = None):
+    def __init__(self, channels: int, frames: int, *, form: FusionForm = "residual", out_channels: int = 0):
+        """``out_channels``: the concat form's width (``residual``: 0, its output is ``channels`` wide)."""
         super().__init__()
+        if (form == "residual") != (out_channels == 0) or form not in ("residual", "concat"):
+            raise ValueError(f"HistoryFusion: form {form!r} with out_channels {out_channels} "
+                             "(residual: 0; concat: > 0)")
         self.form = form
         self.per_frame = conv_bn_relu(channels + 1, channels, kernel=1)
         stacked = (frames + 1) * channels
@@ -39,7 +43,7 @@ class HistoryFusion(nn.Module):
             self.fuse = nn.Conv2d(stacked, channels, 1, bias=False)
             nn.init.zeros_(self.fuse.weight)
         else:
-            self.fuse = conv_bn_relu(stacked, out_channels or channels, kernel=1)
+            self.fuse = conv_bn_relu(stacked, out_channels, kernel=1)
 
     def forward(self, volume: Tensor, ages: Tensor) -> Tensor:
         """volume ``B x (T+1) x C x H x W``, ages ``B x (T+1)`` seconds -> ``B x C' x H x W`` (C' = C, or
@@ -59,7 +63,8 @@ def fused_channels(m: ModelConfig) -> int:
 def detector_parts(cfg: Config, frames: int) -> tuple[HistoryFusion, BevEncoder, CenterPointHead]:
     """The phase-2 modules after the per-frame maps: history fusion, BEV encoder (phase-2 input width), head."""
     m = cfg.model
-    fusion = HistoryFusion(m.context_channels, frames, form=m.fusion, out_channels=fused_channels(m))
+    fusion = HistoryFusion(m.context_channels, frames, form=m.fusion,
+                           out_channels=m.fusion_channels if m.fusion == "concat" else 0)
     bev = BevEncoder(fused_channels(m), widths=tuple(m.bev_widths), strides=tuple(m.bev_strides),
                      out_ch=m.bev_out_channels)
     return fusion, bev, CenterPointHead(m.bev_out_channels, share_ch=m.head_channels, head_ch=m.head_channels)

@@ -7,15 +7,15 @@ report (:func:`pipelines.evaluation.report.run_eval`: ``results_nusc.json``, ``m
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import torch
-import zarr
 
 from pipelines.core import stores
 from pipelines.core.contract import StageError, StageRun, claim_output
-from pipelines.data.end_to_end import EndToEndDataset, collate_end_to_end
+from pipelines.data.end_to_end import EndToEndDataset
 from pipelines.data.history_store import VolumeDataset
 from pipelines.data.reader import IngestReader
 from pipelines.data.splits import split_rows
@@ -26,6 +26,7 @@ from pipelines.model.checkpoints import (
     fusion_model,
     load_encoder_checkpoint,
     load_fusion_checkpoint,
+    require_history_encoder,
     require_same_encoder,
     weights_name,
 )
@@ -62,37 +63,27 @@ def evaluate(ingest_url: str, out_dir: Path, *, split: str | None, costvolume_ur
             ds = VolumeDataset(costvolume_url, ingest_url, rows, model.cfg, train=False)
             preds = predict(model, ds, model.cfg.train_fusion.batch_size, dev, progress)
         else:
-            preds = _predict_from_images(ckpt, Path(checkpoint), Path(encoder), cv, costvolume_url, ingest_url, rows,
-                                         dev, progress, dataroot)
+            preds = _predict_from_images(ckpt, Path(checkpoint), Path(encoder), history=costvolume_url,
+                                         ingest_url=ingest_url, rows=rows, dev=dev, progress=progress,
+                                         dataroot=dataroot)
     with run.phase("metric"):
         summary = run_eval(ingest_url, out_dir, split, run, preds=preds)
     run.items, run.item_name = len(rows), "samples"
     return {"metrics": summary, **run.print_summary()}
 
 
-def _predict_from_images(ckpt: dict, checkpoint: Path, encoder: Path, cv: zarr.Group, costvolume_url: str,
-                         ingest_url: str, rows: np.ndarray, dev: torch.device, progress,
+def _predict_from_images(ckpt: dict, checkpoint: Path, encoder: Path, *, history: str, ingest_url: str,
+                         rows: np.ndarray, dev: torch.device, progress: Callable,
                          dataroot: str | None) -> list[dict]:
-    """The end-to-end detector's predictions: the current keyframe through ``encoder``, the history from ``cv``."""
+    """The end-to-end detector's predictions: the current keyframe through ``encoder``, the history from the store
+    at ``history``."""
     enc = load_encoder_checkpoint(encoder)
     require_same_encoder(ckpt, checkpoint, str(enc["fingerprint"]), str(encoder))
-    require_history_encoder(ckpt, checkpoint, stores.upstream_fingerprint(cv, "encoder"), str(enc["fingerprint"]),
-                            costvolume_url)
+    store_encoder = stores.upstream_fingerprint(stores.open_store(history), "encoder")
+    require_history_encoder(ckpt, checkpoint, store_encoder, encoder=str(enc["fingerprint"]), store=history)
     model = end_to_end_model(enc, ckpt, dev)
-    ds = EndToEndDataset(costvolume_url, IngestReader(ingest_url, dataroot), rows, model.cfg, STRIDE, train=False)
-    return predict_frames(model, ds, model.cfg.train_fusion.batch_size, dev, collate=collate_end_to_end,
-                          progress=progress)
-
-
-def require_history_encoder(ckpt: dict, checkpoint: Path, store_encoder: str | None, encoder: str,
-                            costvolume_url: str) -> None:
-    """Refuse a history store built with an encoder other than ``encoder`` or the one ``ckpt``'s end-to-end phase 2
-    read its history from."""
-    allowed = {encoder, ckpt.get("upstream", {}).get("history_encoder", {}).get("fingerprint")}
-    if store_encoder not in allowed:
-        raise StageError(f"{costvolume_url}: built with encoder {store_encoder}, but {checkpoint} pairs with encoder "
-                         f"{encoder} and trained on the history of {sorted(a for a in allowed if a)[0]}; pass a "
-                         "history store of either")
+    ds = EndToEndDataset(history, IngestReader(ingest_url, dataroot), rows, model.cfg, STRIDE, train=False)
+    return predict_frames(model, ds, model.cfg.train_fusion.batch_size, dev, progress=progress)
 
 
 def check_frames(ckpt: dict, checkpoint: Path, frames: int, costvolume_url: str) -> None:

@@ -27,7 +27,7 @@ from pipelines.core.contract import StageError, StageRun
 from pipelines.core.precision import autocast, cpu_capability, precision_line, resolve_precision
 from pipelines.core.trainer import EpochItems, Scorer, TrainPlan, fit, training_log
 from pipelines.data import cbgs
-from pipelines.data.end_to_end import EndToEndDataset, collate_end_to_end
+from pipelines.data.end_to_end import EndToEndDataset
 from pipelines.data.history_store import VolumeDataset, collate_volumes
 from pipelines.data.pairs import PairDataset, collate_pairs
 from pipelines.data.reader import IngestReader
@@ -184,6 +184,8 @@ def train_fusion(costvolume_url: str, ingest_url: str, out: Path, *, init: Path 
     cfg = _with_model_of(cfg, cv)
     frames, trained = int(cv.attrs["frames"]), cfg.train_fusion.encoder == "trained"
     mode = claim_output(out, overwrite, resume, phase2_state(out, trained=trained))
+    if mode == "overwrite":
+        fine_tuned_encoder_path(out).unlink(missing_ok=True)  # an earlier run's encoder would pair with this run
     history_encoder = stores.upstream_fingerprint(cv, "encoder")
     source = start_encoder(init, history_encoder, costvolume_url, required=trained)
     ranks, dev = join_ranks(device, run)
@@ -203,7 +205,8 @@ def train_fusion(costvolume_url: str, ingest_url: str, out: Path, *, init: Path 
     plan = train_plan(cfg.train_fusion, steps, eval_every, device=dev)
     meta["precision"] = precision_record(cfg.train_fusion, plan, dev, run)
     if mode == "resume" and out.is_file():  # trained, then stopped before its fine-tuned encoder was written
-        write_fine_tuned_encoder(out, source, meta, run)
+        if ranks.main:
+            write_fine_tuned_encoder(out, source, require_same_run(out, meta), run)
         return _finish(run, out, cfg, ranks.main, {"final_loss": last_loss(out), "log": str(training_log(out))})
     ds, collate, loss = phase2_data(costvolume_url, ingest_url, rows, cfg, trained=trained, dataroot=dataroot)
     scorer = phase2_scorer(costvolume_url, ingest_url, cfg, dev, trained=trained, dataroot=dataroot) \
@@ -223,6 +226,16 @@ def phase2_state(out: Path, *, trained: bool) -> bool | None:
     return False if state and trained and not fine_tuned_encoder_path(out).is_file() else state
 
 
+def require_same_run(out: Path, meta: dict) -> dict:
+    """``meta``, refused unless the finished ``out`` was written by this run (its fingerprint: the same config,
+    inputs and mode), so a resumed end-to-end run writes the encoder its fusion pairs with."""
+    done = load_fusion_checkpoint(out)
+    if done["fingerprint"] != meta["fingerprint"]:
+        raise StageError(f"{out}: was written by another phase-2 run (another config, input or encoder mode) and "
+                         "has no fine-tuned encoder beside it; pass --overwrite to train this one")
+    return meta
+
+
 def last_loss(out: Path) -> float:
     """The last loss a finished run logged beside ``out``."""
     lines = [json.loads(line) for line in training_log(out).read_text().splitlines()]
@@ -240,6 +253,9 @@ def start_encoder(init: Path | None, history_encoder: str | None, costvolume_url
         return None
     source = load_encoder_checkpoint(init)
     stored_config(source["config"])  # an encoder of an earlier model layout is refused in one line
+    if required and history_encoder is None:
+        raise StageError(f"{costvolume_url} records no encoder (written before stores named theirs); rebuild it "
+                         f"from --init {init} (`sfcli features` + `sfcli costvolume`)")
     if required and source["fingerprint"] != history_encoder:
         raise StageError(f"--init {init} is encoder {source['fingerprint']}, but {costvolume_url} was built with "
                          f"encoder {history_encoder}; pass that encoder, or rebuild the history store from this one "
@@ -269,7 +285,7 @@ def phase2_data(costvolume_url: str, ingest_url: str, rows: np.ndarray, cfg: Con
     if trained:
         ds = EndToEndDataset(costvolume_url, IngestReader(ingest_url, dataroot), rows, cfg, STRIDE, train=True,
                              seed=seed)
-        return ds, collate_end_to_end, end_to_end_loss
+        return ds, collate_pairs, end_to_end_loss
     return VolumeDataset(costvolume_url, ingest_url, rows, cfg, train=True, seed=seed), collate_volumes, phase2_loss
 
 
@@ -282,7 +298,7 @@ def phase2_scorer(costvolume_url: str, ingest_url: str, cfg: Config, device, *, 
         return _scorer(split, cfg.train_fusion, device, lambda m: predict(m, ds, cfg.train_fusion.batch_size, device))
     ds = EndToEndDataset(costvolume_url, IngestReader(ingest_url, dataroot), split.rows, cfg, STRIDE, train=False)
     return _scorer(split, cfg.train_fusion, device, lambda m: predict_frames(
-        m, ds, cfg.train_fusion.batch_size, device, collate=collate_end_to_end))
+        m, ds, cfg.train_fusion.batch_size, device))
 
 
 def write_fine_tuned_encoder(out: Path, start: dict, meta: dict, run: StageRun) -> None:

@@ -291,7 +291,8 @@ def test_torchrun_head_two_ranks_equals_one_process_on_twice_the_batch(w):
 def test_torchrun_end_to_end_two_ranks_equals_one_process_on_twice_the_batch(w):
     """The end-to-end phase 2 (the image side trained on, its history from the store) under torchrun: rank 0's
     checkpoint and logged loss are one process's on the union batch."""
-    from pipelines.data.end_to_end import EndToEndDataset, collate_end_to_end
+    from pipelines.data.end_to_end import EndToEndDataset
+    from pipelines.data.pairs import collate_pairs
     from pipelines.data.reader import IngestReader
     from pipelines.model.checkpoints import trained_weights
     from pipelines.model.encoder import STRIDE
@@ -312,7 +313,7 @@ def test_torchrun_end_to_end_two_ranks_equals_one_process_on_twice_the_batch(w):
     init_from(model, trained_weights(load_checkpoint(w["encoder"])))
     ds = EndToEndDataset(w["cv"], IngestReader(w["ingest"]), rows, cfg, STRIDE, train=True,
                          seed=cfg.train_fusion.seed)
-    losses = reference_steps(model, ds, collate_end_to_end, end_to_end_loss,
+    losses = reference_steps(model, ds, collate_pairs, end_to_end_loss,
                              dataclasses.replace(train_plan(cfg.train_fusion), steps=1),
                              np.asarray(ing["samples/scene"][:])[rows], steps=1)
     assert_state_close(ckpt["model"], model.state_dict())

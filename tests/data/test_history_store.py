@@ -108,6 +108,35 @@ def test_the_end_to_end_history_is_the_volume_s_previous_slots_moved_by_the_augm
         slots = reader.volume(row)[1:].float()                          # T x C x H x W
         same, flipped = reader.previous(row, np.eye(4)), reader.previous(row, FLIP_X)
         assert same.shape == (FRAMES, 4, cfg.grid.ny, cfg.grid.nx) and same.dtype == torch.float32
-        torch.testing.assert_close(same, slots, atol=1e-3, rtol=0)   # the volume rounds its warps to float16
+        assert torch.equal(same, slots)                                  # both round their warps to float16
         torch.testing.assert_close(flipped, augment_bev(slots, FLIP_X, cfg.grid), atol=1e-3, rtol=0)
         assert not torch.allclose(flipped, same)
+
+
+def ramp_store(path: Path, cfg, plan: hs.HistoryPlan) -> zarr.Group:
+    """A complete shared-layout store whose every map is the same linear ramp over the grid (bilinear sampling
+    reproduces a linear function exactly, so one warp and two warps agree away from the borders)."""
+    group = hs.create_history_store(str(path), FRAMES, cfg, {"features": {}}, plan, "shared")
+    x, y = np.moveaxis(cfg.grid.centres(), -1, 0)  # H x W each, metres
+    ramp = np.stack([0.1 * x + 0.05 * y + 1.0, -0.05 * x + 0.1 * y + 1.0] * 2).astype(np.float16)  # C x H x W
+    for row in range(len(plan.history)):
+        hs.write_row(group, "maps", row, ramp)
+    hs.finalize_history_store(str(path))
+    return stores.open_store(str(path))
+
+
+def test_the_augmentation_is_composed_after_the_warp(ingest, cfg, tmp_path) -> None:
+    """A rotation + scale ``bda`` on rows whose ego moved and turned: the one composed warp equals warping into the
+    row's frame and then augmenting (on a linear map, in the grid's interior), and differs from the wrong order."""
+    from pipelines.data.augment import augment_bev, bev_augment_matrix
+
+    g = ramp_store(tmp_path / "ramp.zarr", cfg, hs.make_history_plan(ingest, FRAMES))
+    reader, bda = hs.HistoryReader(g, cfg.grid), bev_augment_matrix(False, True, np.deg2rad(12.0), 1.05)
+    inner = (slice(None), slice(None), slice(5, -5), slice(5, -5))
+    for row in (2, 4):
+        want = augment_bev(reader.volume(row)[1:].float(), bda, cfg.grid)[inner]
+        got = reader.previous(row, bda)[inner]
+        torch.testing.assert_close(got, want, atol=5e-3, rtol=0)
+        swapped = hs.HistoryReader(g, cfg.grid)
+        swapped._transforms = np.linalg.inv(bda) @ swapped._transforms @ bda   # the augmentation on the wrong side
+        assert (swapped.previous(row, bda)[inner] - want).abs().max() > 0.02

@@ -21,7 +21,12 @@ from pipelines.core import stores
 from pipelines.core.config import Config, load_config, shipped_config
 from pipelines.core.contract import StageError, StageRun
 from pipelines.core.trainer import resume_path, training_log
-from pipelines.model.checkpoints import load_encoder_checkpoint
+from pipelines.model.checkpoints import (
+    fine_tuned_encoder_path,
+    history_encoder_of,
+    load_encoder_checkpoint,
+    load_fusion_checkpoint,
+)
 from pipelines.stages.common import checkpoint_state, pick_device
 from pipelines.stages.costvolume import costvolume
 from pipelines.stages.demo.budget import DEMO_BUDGET_S, Budget, parse_budget, probe_step_seconds
@@ -29,7 +34,7 @@ from pipelines.stages.evaluate import evaluate
 from pipelines.stages.features import features, frame_seconds
 from pipelines.stages.ingest import ingest, require_version
 from pipelines.stages.synth import synth, synth_state
-from pipelines.stages.train import train_encoder, train_fusion
+from pipelines.stages.train import phase2_state, train_encoder, train_fusion
 
 # ``sfcli demo --recipe NAME``: the shipped config each recipe runs (docs/experiments/demo.md, long-recipe.md).
 RECIPES = {"demo": "synthetic.toml", "long": "synthetic-long.toml"}
@@ -185,7 +190,7 @@ def detector_steps(w: Workdir, cfg: Config, frames: int, fusion: Path, budget: B
         ("costvolume", lambda: stores.state(cv),
          lambda r, res: costvolume(w.features, w.ingest, w.encoder, frames, cv, overwrite=False, resume=res,
                                    device="auto", run=r)),
-        ("train", lambda: checkpoint_state(fusion),
+        ("train", lambda: phase2_state(fusion, trained=cfg.train_fusion.encoder == "trained"),
          lambda r, res: train_fusion(cv, w.ingest, fusion, init=w.encoder,
                                      cfg=fusion_config(w, cfg, frames, budget, r, res), split=None,
                                      overwrite=False, resume=res, device="auto", run=r)),
@@ -206,9 +211,12 @@ def run_steps(steps: list[Step], quiet: bool) -> dict:
 
 
 def evaluate_fusion(w: Workdir, frames: int, fusion: Path, out: Path, quiet: bool) -> dict:
-    """``sfcli eval`` of ``fusion`` on its costvolume, into ``out`` (rewritten)."""
+    """``sfcli eval`` of ``fusion`` on its costvolume, into ``out`` (rewritten); an end-to-end phase 2 with its
+    fine-tuned encoder (the current keyframe from the images, as it trained)."""
+    tuned = history_encoder_of(load_fusion_checkpoint(fusion)) is not None
     return evaluate(w.ingest, out, split=None, costvolume_url=w.costvolume(frames), checkpoint=fusion,
-                    submission=None, device="auto", run=StageRun("eval", quiet), overwrite=True)
+                    submission=None, device="auto", run=StageRun("eval", quiet), overwrite=True,
+                    encoder=fine_tuned_encoder_path(fusion) if tuned else None)
 
 
 def demo(workdir: Path, cfg: Config, quiet: bool = False, frames: int = 16, dataset: Dataset | None = None, *,
