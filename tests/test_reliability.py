@@ -163,19 +163,26 @@ def test_train_encoder_sigkill_then_resume_equals_uninterrupted(w):
 @pytest.mark.parametrize("encoder", ["frozen", "trained"])
 def test_train_fusion_sigkill_then_resume_equals_uninterrupted(w, encoder):
     """Phase 2 in either encoder mode, 4 steps with a checkpoint every 2: killed once its state is saved, refused
-    without --resume, resumed to the uninterrupted run's weights (and, end to end, the same fine-tuned encoder)."""
+    without --resume, resumed to the uninterrupted run's weights (and, end to end, the same fine-tuned encoder).
+    The uninterrupted run and the refusal run in this process (the CLI's one-line refusal: the encoder's test)."""
+    from pipelines.core.contract import StageError
+    from pipelines.stages.train import train_fusion
+
     root = w["root"] / f"resume-{encoder}"
     root.mkdir()
-    base = ["train", "--costvolume", w["cv"], "--ingest", w["ingest"], "--init", str(w["encoder"]), "-c",
-            str(w["config"]), "--set", "train_fusion.steps=4", "--set", "train_fusion.checkpoint_every=2", "--set",
-            f"train_fusion.encoder={encoder}", "--device", "cpu", "-q"]
+    t = dataclasses.replace(w["cfg"].train_fusion, steps=4, checkpoint_every=2, encoder=encoder)
+    cfg = dataclasses.replace(w["cfg"], train_fusion=t)
+    (root / "c.toml").write_text(config_to_toml(cfg))
     ref, out = root / "ref.pt", root / "killed.pt"
-    assert sfcli(*base, "--out", str(ref)).returncode == 0
-    args = [*base, "--out", str(out)]
+    train = dict(init=w["encoder"], cfg=cfg, split=None, overwrite=False, device="cpu", run=StageRun("t", **Q))
+    train_fusion(w["cv"], w["ingest"], ref, resume=False, **train)
+    args = ["train", "--costvolume", w["cv"], "--ingest", w["ingest"], "--init", str(w["encoder"]), "-c",
+            str(root / "c.toml"), "--device", "cpu", "-q", "--out", str(out)]
     resume = out.with_name(out.name + ".resume")
     kill_when(args, resume.is_file)
     assert not out.exists() and resume.is_file()
-    one_line_error(sfcli(*args), "--resume")
+    with pytest.raises(StageError, match="--resume"):
+        train_fusion(w["cv"], w["ingest"], out, resume=False, **train)
     proc = sfcli(*args, "--resume")
     assert proc.returncode == 0, proc.stderr
     pairs = [(ref, out)] + ([(ref.with_name("ref.encoder.pt"), out.with_name("killed.encoder.pt"))]

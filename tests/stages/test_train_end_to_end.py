@@ -3,13 +3,22 @@ fusion checkpoint and its fine-tuned encoder, the fusion pairs with that encoder
 history store), and its bad starts are refused in one line."""
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import torch
 
 from conftest import one_line_error, sfcli
 from pipelines.core import stores
 from pipelines.core.checkpoint import load_checkpoint, save_checkpoint
+from pipelines.core.contract import StageError, StageRun
 from pipelines.model.checkpoints import fine_tuned_encoder_path, load_encoder_checkpoint, trained_weights
+from pipelines.stages.costvolume import costvolume
+from pipelines.stages.evaluate import evaluate
+from pipelines.stages.features import features
+from pipelines.stages.train import train_fusion
+
+Q = dict(quiet=True)
 
 TRAINED = ["--set", "train_fusion.encoder=trained"]
 
@@ -63,24 +72,14 @@ def test_detect_takes_the_fine_tuned_encoder_and_refuses_phase_one_s(e2e, tmp_pa
 def test_a_refreshed_history_store_reads_as_the_images_do(e2e):
     """features + costvolume with the fine-tuned encoder: ``eval`` on that store without ``--encoder`` scores what
     ``--encoder`` on it scores (the current map cached in float16 against computed: within the rounding)."""
-    t, root = e2e["t"], e2e["root"]
+    t, root, enc = e2e["t"], e2e["root"], e2e["encoder"]
     feats, cv = str(root / "features2.zarr"), str(root / "cv2.zarr")
-    for args in (["features", "--ingest", t.ingest, "--encoder", str(e2e["encoder"]), "--out", feats],
-                 ["costvolume", "--frames", str(t.frames), "--features", feats, "--ingest", t.ingest, "--encoder",
-                  str(e2e["encoder"]), "--out", cv]):
-        proc = sfcli(*args, "--device", "cpu", "-q")
-        assert proc.returncode == 0, proc.stderr
-    assert stores.upstream_fingerprint(stores.open_store(cv), "encoder") == load_checkpoint(
-        e2e["encoder"])["fingerprint"]
-    scores = {}
-    for name, extra in (("cached", []), ("images", ["--encoder", str(e2e["encoder"])])):
-        out = root / f"eval-{name}"
-        proc = sfcli("eval", "--ingest", t.ingest, "--costvolume", cv, "--fusion", str(e2e["fusion"]), "--out",
-                     str(out), *extra, "--device", "cpu", "-q")
-        assert proc.returncode == 0, proc.stderr
-        scores[name] = (out / "metrics_summary.json").read_text()
-    import json
-    a, b = (json.loads(scores[k]) for k in ("cached", "images"))
+    features(t.ingest, enc, feats, report=False, overwrite=False, resume=False, device="cpu", run=StageRun("f", **Q))
+    costvolume(feats, t.ingest, enc, t.frames, cv, overwrite=False, resume=False, device="cpu", run=StageRun("c", **Q))
+    assert stores.upstream_fingerprint(stores.open_store(cv), "encoder") == load_checkpoint(enc)["fingerprint"]
+    a, b = (evaluate(t.ingest, root / f"eval-{name}", split=None, costvolume_url=cv, checkpoint=e2e["fusion"],
+                     submission=None, device="cpu", run=StageRun("e", **Q), encoder=encoder)["metrics"]
+            for name, encoder in (("cached", None), ("images", enc)))
     assert abs(a["nd_score"] - b["nd_score"]) < 0.02 and abs(a["mean_ap"] - b["mean_ap"]) < 0.02
 
 
@@ -104,11 +103,11 @@ def test_a_run_stopped_before_its_encoder_was_written_is_finished_by_resume(e2e,
     t, out = e2e["t"], tmp_path / "fusion.pt"
     for src in (e2e["fusion"], e2e["fusion"].with_name("fusion.log.jsonl")):
         shutil.copy(src, tmp_path / src.name)
-    args = ["train", "--costvolume", t.cv, "--ingest", t.ingest, "--init", str(t.encoder), "--out", str(out), "-c",
-            str(t.config), *TRAINED, "--device", "cpu", "-q"]
-    one_line_error(sfcli(*args), "--resume")
-    proc = sfcli(*args, "--resume")
-    assert proc.returncode == 0, proc.stderr
+    cfg = dataclasses.replace(t.cfg, train_fusion=dataclasses.replace(t.cfg.train_fusion, encoder="trained"))
+    train = dict(init=t.encoder, cfg=cfg, split=None, overwrite=False, device="cpu", run=StageRun("t", **Q))
+    with pytest.raises(StageError, match="--resume"):
+        train_fusion(t.cv, t.ingest, out, resume=False, **train)
+    train_fusion(t.cv, t.ingest, out, resume=True, **train)
     a, b = load_checkpoint(e2e["encoder"]), load_checkpoint(fine_tuned_encoder_path(out))
     assert a["fingerprint"] == b["fingerprint"] and a["model"].keys() == b["model"].keys()
     assert all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
@@ -120,9 +119,9 @@ def test_the_fusion_form_is_the_phase_2_run_s_own(e2e, tmp_path):
     a concat phase 2 on a store built under the residual default trains and records the concat form."""
     t = e2e["t"]
     out = tmp_path / "concat.pt"
-    proc = sfcli("train", "--costvolume", t.cv, "--ingest", t.ingest, "--init", str(t.encoder), "--out", str(out),
-                 "-c", str(t.config), "--set", "model.fusion=concat", "--device", "cpu", "-q")
-    assert proc.returncode == 0, proc.stderr
+    cfg = dataclasses.replace(t.cfg, model=dataclasses.replace(t.cfg.model, fusion="concat"))
+    train_fusion(t.cv, t.ingest, out, init=t.encoder, cfg=cfg, split=None, overwrite=False, resume=False,
+                 device="cpu", run=StageRun("t", **Q))
     ckpt = load_checkpoint(out)
     m = ckpt["config"]["model"]
     assert (m["fusion"], m["fusion_channels"]) == ("concat", 2 * m["context_channels"])
