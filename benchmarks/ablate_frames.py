@@ -74,22 +74,33 @@ def intervals(rows: list[dict], split: bootstrap.Split, tokens: tuple[str, ...],
               draws: int) -> dict:
     """Bootstrap intervals of every row's metrics (added to the rows) and of each row's difference from the
     T = 0 row of its seed."""
-    preds = {run_name(r["frames"], r["seed"]): devkit_box_order(
-        load_submission(Path(r["eval"]) / "results_nusc.json", tokens)[0], name) for r in rows}
+    keyed = {run_name(r["frames"], r["seed"]): r for r in rows}
+    base = {k: run_name(0, r["seed"]) for k, r in keyed.items() if run_name(0, r["seed"]) in keyed
+            and run_name(0, r["seed"]) != k}
+    own, diffs = paired_intervals(keyed, split, tokens, name, base=base, draws=draws)
+    for k, r in keyed.items():
+        r["interval"] = own[k]
+    return diffs
+
+
+def paired_intervals(rows: dict[str, dict], split: bootstrap.Split, tokens: tuple[str, ...], name: str, *,
+                     base: dict[str, str], draws: int) -> tuple[dict, dict]:
+    """90 % intervals of a paired scene bootstrap (the same draws for every run) of each run's metrics (``rows``:
+    run -> a row with its ``eval`` folder and ``sfcli eval``'s ``mean_ap``, which the full split must give) and of
+    each ``base`` pair's difference (run -> the run it is taken against)."""
+    preds = {k: devkit_box_order(load_submission(Path(r["eval"]) / "results_nusc.json", tokens)[0], name)
+             for k, r in rows.items()}
     full = {k: bootstrap.scores(split, p) for k, p in preds.items()}
-    draws_ = bootstrap.paired_bootstrap(split, preds, draws=draws)
-    diffs = {}
-    for r in rows:
-        k = run_name(r["frames"], r["seed"])
+    samples = bootstrap.paired_bootstrap(split, preds, draws=draws)
+    for k, r in rows.items():
         if abs(full[k]["mean_ap"] - r["mean_ap"]) > 1e-9:
             raise RuntimeError(f"{k}: the bootstrap's full-split mAP {full[k]['mean_ap']} is not sfcli eval's "
                                f"{r['mean_ap']}")
-        r["interval"] = {m: bootstrap.interval(full[k][m], [d[k][m] for d in draws_]).to_dict() for m in ROW_KEYS}
-        base = run_name(0, r["seed"])
-        if base in full and base != k:
-            diffs[k] = {m: bootstrap.interval(full[k][m] - full[base][m],
-                                              [d[k][m] - d[base][m] for d in draws_]).to_dict() for m in ROW_KEYS}
-    return diffs
+    own = {k: {m: bootstrap.interval(full[k][m], [d[k][m] for d in samples]).to_dict() for m in ROW_KEYS}
+           for k in rows}
+    diffs = {k: {m: bootstrap.interval(full[k][m] - full[b][m], [d[k][m] - d[b][m] for d in samples]).to_dict()
+                 for m in ROW_KEYS} for k, b in base.items()}
+    return own, diffs
 
 
 def depth_table(w: Workdir, quiet: bool) -> dict:

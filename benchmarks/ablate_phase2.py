@@ -30,7 +30,7 @@ import json
 import time
 from pathlib import Path
 
-from ablate_frames import ROW_KEYS, _ci, held_out  # (benchmarks/, the script's folder)
+from ablate_frames import _ci, held_out, paired_intervals  # (benchmarks/, the script's folder)
 from common import add_out, emit
 
 from pipelines.core import stores
@@ -38,10 +38,7 @@ from pipelines.core.checkpoint import load_checkpoint
 from pipelines.core.config import Config, config_to_dict, stored_config
 from pipelines.core.contract import StageRun
 from pipelines.core.precision import resolve_precision
-from pipelines.evaluation import bootstrap
 from pipelines.evaluation.depth import depth_report
-from pipelines.evaluation.heldout import devkit_box_order
-from pipelines.evaluation.submission import load_submission
 from pipelines.model.checkpoints import fine_tuned_encoder_path
 from pipelines.stages.common import pick_device
 from pipelines.stages.costvolume import costvolume
@@ -156,20 +153,14 @@ def ablate(i: Inputs, base: Config, steps: int, *, equal_wall_steps: list[int] |
 
 def intervals(i: Inputs, rows: dict, *, draws: int) -> None:
     """Add each row's paired scene-bootstrap intervals (``interval``) and its difference from ``cached`` on the
-    same draws (``vs_cached``); the full-split scores must be ``sfcli eval``'s."""
+    same draws (``vs_cached``): :func:`ablate_frames.paired_intervals`."""
     split, tokens, name = held_out(i.w.ingest)
-    preds = {k: devkit_box_order(load_submission(Path(r["eval"]) / "results_nusc.json", tokens)[0], name)
-             for k, r in rows.items()}
-    full = {k: bootstrap.scores(split, p) for k, p in preds.items()}
-    samples = bootstrap.paired_bootstrap(split, preds, draws=draws)
+    base = {k: "cached" for k in rows if k != "cached"}
+    own, diffs = paired_intervals(rows, split, tokens, name, base=base, draws=draws)
     for k, r in rows.items():
-        if abs(full[k]["mean_ap"] - r["mean_ap"]) > 1e-9:
-            raise RuntimeError(f"{k}: bootstrap mAP {full[k]['mean_ap']} is not sfcli eval's {r['mean_ap']}")
-        r["interval"] = {m: bootstrap.interval(full[k][m], [d[k][m] for d in samples]).to_dict() for m in ROW_KEYS}
-        if k != "cached":
-            r["vs_cached"] = {m: bootstrap.interval(full[k][m] - full["cached"][m],
-                                                    [d[k][m] - d["cached"][m] for d in samples]).to_dict()
-                              for m in ROW_KEYS}
+        r["interval"] = own[k]
+        if k in diffs:
+            r["vs_cached"] = diffs[k]
 
 
 def table(rows: dict) -> str:

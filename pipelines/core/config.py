@@ -403,7 +403,7 @@ def stored_config(data: dict) -> Config:
 
 # [model] keys only phase 2 builds from: an encoder, its features and its history store do not depend on them, so they
 # are the phase-2 run's own and are not compared with an encoder's
-PHASE2_MODEL_KEYS = (("model", "fusion"), ("model", "fusion_channels"))
+PHASE2_MODEL_KEYS = ("fusion", "fusion_channels")
 
 
 def require_same_sections(a: Config, b: Config, refusal: Callable[[str, str, object, object], str], *,
@@ -413,7 +413,7 @@ def require_same_sections(a: Config, b: Config, refusal: Callable[[str, str, obj
     for name in sections:
         x, y = dataclasses.asdict(getattr(a, name)), dataclasses.asdict(getattr(b, name))
         for key in x:
-            if x[key] != y[key] and (name, key) not in PHASE2_MODEL_KEYS:
+            if x[key] != y[key] and not (name == "model" and key in PHASE2_MODEL_KEYS):
                 raise StageError(refusal(name, key, x[key], y[key]))
 
 

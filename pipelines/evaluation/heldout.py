@@ -108,7 +108,6 @@ def check_box_counts(pred: EvalBoxes, cfg: DetectionConfig) -> None:
                          f"{cfg.max_boxes_per_sample} allowed; decode with max_boxes <= {cfg.max_boxes_per_sample}")
 
 
-
 class SizedDataset(Protocol):
     """What prediction reads of a dataset: its length and ``dataset[(index, epoch)]``."""
 

@@ -118,8 +118,8 @@ def end_to_end_model(encoder_ckpt: dict, fusion_ckpt: dict, device: torch.device
     """The end-to-end detector (eval mode, on ``device``) of an encoder checkpoint's image side and a phase-2
     checkpoint's fusion, BEV encoder and head (T and the config from the phase-2 checkpoint)."""
     model = EndToEndDetector(stored_config(fusion_ckpt["config"]), int(fusion_ckpt["frames"]))
-    fusion = fusion_model(fusion_ckpt, torch.device("cpu"))
-    model.load_state_dict({**split_weights(trained_weights(encoder_ckpt), IMAGE_SIDE), **fusion.state_dict()})
+    model.load_state_dict({**split_weights(trained_weights(encoder_ckpt), IMAGE_SIDE),
+                           **split_weights(trained_weights(fusion_ckpt), FUSION_SIDE)})
     return model.to(device).eval()
 
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from pipelines.core.config import Config, FusionForm, ModelConfig
+from pipelines.core.config import Config, FusionForm
 from pipelines.model.bev import BevEncoder
 from pipelines.model.head import CenterPointHead, build_targets, centerpoint_loss
 from pipelines.model.layers import conv_bn_relu, rename_legacy_keys
@@ -36,7 +36,7 @@ class HistoryFusion(nn.Module):
         if (form == "residual") != (out_channels == 0) or form not in ("residual", "concat"):
             raise ValueError(f"HistoryFusion: form {form!r} with out_channels {out_channels} "
                              "(residual: 0; concat: > 0)")
-        self.form = form
+        self.form, self.out_channels = form, out_channels or channels  # the fused map's width
         self.per_frame = conv_bn_relu(channels + 1, channels, kernel=1)
         stacked = (frames + 1) * channels
         if form == "residual":
@@ -55,17 +55,12 @@ class HistoryFusion(nn.Module):
         return volume[:, 0] + fused if self.form == "residual" else fused
 
 
-def fused_channels(m: ModelConfig) -> int:
-    """The fused map's width, the phase-2 BEV encoder's input: C (residual) or ``fusion_channels`` (concat)."""
-    return m.context_channels if m.fusion == "residual" else m.fusion_channels
-
-
 def detector_parts(cfg: Config, frames: int) -> tuple[HistoryFusion, BevEncoder, CenterPointHead]:
     """The phase-2 modules after the per-frame maps: history fusion, BEV encoder (phase-2 input width), head."""
     m = cfg.model
     fusion = HistoryFusion(m.context_channels, frames, form=m.fusion,
                            out_channels=m.fusion_channels if m.fusion == "concat" else 0)
-    bev = BevEncoder(fused_channels(m), widths=tuple(m.bev_widths), strides=tuple(m.bev_strides),
+    bev = BevEncoder(fusion.out_channels, widths=tuple(m.bev_widths), strides=tuple(m.bev_strides),
                      out_ch=m.bev_out_channels)
     return fusion, bev, CenterPointHead(m.bev_out_channels, share_ch=m.head_channels, head_ch=m.head_channels)
 

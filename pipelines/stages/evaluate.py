@@ -64,6 +64,7 @@ def evaluate(ingest_url: str, out_dir: Path, *, split: str | None, costvolume_ur
             preds = predict(model, ds, model.cfg.train_fusion.batch_size, dev, progress)
         else:
             preds = _predict_from_images(ckpt, Path(checkpoint), Path(encoder), history=costvolume_url,
+                                         store_encoder=stores.upstream_fingerprint(cv, "encoder"),
                                          ingest_url=ingest_url, rows=rows, dev=dev, progress=progress,
                                          dataroot=dataroot)
     with run.phase("metric"):
@@ -72,14 +73,13 @@ def evaluate(ingest_url: str, out_dir: Path, *, split: str | None, costvolume_ur
     return {"metrics": summary, **run.print_summary()}
 
 
-def _predict_from_images(ckpt: dict, checkpoint: Path, encoder: Path, *, history: str, ingest_url: str,
-                         rows: np.ndarray, dev: torch.device, progress: Callable,
+def _predict_from_images(ckpt: dict, checkpoint: Path, encoder: Path, *, history: str, store_encoder: str | None,
+                         ingest_url: str, rows: np.ndarray, dev: torch.device, progress: Callable,
                          dataroot: str | None) -> list[dict]:
     """The end-to-end detector's predictions: the current keyframe through ``encoder``, the history from the store
-    at ``history``."""
+    at ``history`` (built with encoder ``store_encoder``)."""
     enc = load_encoder_checkpoint(encoder)
     require_same_encoder(ckpt, checkpoint, str(enc["fingerprint"]), str(encoder))
-    store_encoder = stores.upstream_fingerprint(stores.open_store(history), "encoder")
     require_history_encoder(ckpt, checkpoint, store_encoder, encoder=str(enc["fingerprint"]), store=history)
     model = end_to_end_model(enc, ckpt, dev)
     ds = EndToEndDataset(history, IngestReader(ingest_url, dataroot), rows, model.cfg, STRIDE, train=False)

@@ -206,7 +206,8 @@ def train_fusion(costvolume_url: str, ingest_url: str, out: Path, *, init: Path 
     meta["precision"] = precision_record(cfg.train_fusion, plan, dev, run)
     if mode == "resume" and out.is_file():  # trained, then stopped before its fine-tuned encoder was written
         if ranks.main:
-            write_fine_tuned_encoder(out, source, require_same_run(out, meta), run)
+            require_same_run(out, meta)
+            write_fine_tuned_encoder(out, source, meta, run)
         return _finish(run, out, cfg, ranks.main, {"final_loss": last_loss(out), "log": str(training_log(out))})
     ds, collate, loss = phase2_data(costvolume_url, ingest_url, rows, cfg, trained=trained, dataroot=dataroot)
     scorer = phase2_scorer(costvolume_url, ingest_url, cfg, dev, trained=trained, dataroot=dataroot) \
@@ -226,14 +227,12 @@ def phase2_state(out: Path, *, trained: bool) -> bool | None:
     return False if state and trained and not fine_tuned_encoder_path(out).is_file() else state
 
 
-def require_same_run(out: Path, meta: dict) -> dict:
-    """``meta``, refused unless the finished ``out`` was written by this run (its fingerprint: the same config,
-    inputs and mode), so a resumed end-to-end run writes the encoder its fusion pairs with."""
-    done = load_fusion_checkpoint(out)
-    if done["fingerprint"] != meta["fingerprint"]:
+def require_same_run(out: Path, meta: dict) -> None:
+    """Refuse a finished ``out`` not written by this run (``meta``'s fingerprint: the same config, inputs and mode),
+    so a resumed end-to-end run writes the encoder its fusion pairs with."""
+    if load_fusion_checkpoint(out)["fingerprint"] != meta["fingerprint"]:
         raise StageError(f"{out}: was written by another phase-2 run (another config, input or encoder mode) and "
                          "has no fine-tuned encoder beside it; pass --overwrite to train this one")
-    return meta
 
 
 def last_loss(out: Path) -> float:
@@ -327,5 +326,5 @@ def _with_model_of(cfg: Config, cv: zarr.Group) -> Config:
     """``cfg`` with the [model] and [grid] the costvolume was built with (they fix the volume's shape), but for the
     [model] keys only phase 2 builds from (``config.PHASE2_MODEL_KEYS``: the fusion form), which stay ``cfg``'s."""
     built = stored_config(cv.attrs["config"])
-    own = {key: getattr(cfg.model, key) for section, key in PHASE2_MODEL_KEYS if section == "model"}
+    own = {key: getattr(cfg.model, key) for key in PHASE2_MODEL_KEYS}
     return dataclasses.replace(cfg, model=dataclasses.replace(built.model, **own), grid=built.grid)
