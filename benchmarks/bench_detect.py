@@ -78,7 +78,8 @@ def detectors(args: argparse.Namespace, device: torch.device, tmp: Path) -> dict
         export_model(longest, tmp / "onnx", cfg=cfg, sources=Sources(str(args.encoder), "-", "-", "-"))
         for module in (longest.encoder, longest.lifter.layers, longest.fusion):  # the export ran them on the CPU
             module.to(device)
-        made[f"T{longest.frames} onnx"] = build_onnx_detector(tmp / "onnx", threads=torch.get_num_threads())
+        made[f"T{longest.frames} onnx"] = build_onnx_detector(tmp / "onnx", args.ingest,
+                                                              threads=torch.get_num_threads())
     return made
 
 
@@ -120,7 +121,8 @@ def summary(times: dict[str, list[dict[str, float]]], dets: dict[str, StreamingL
         warm = {i for i in range(0, len(ms), per_pass)}
         kept = [m for i, m in enumerate(ms) if i not in warm]
         runtime = "onnx" if t.endswith("onnx") else "torch"
-        rep = timing_report(kept, frames=dets[t].frames, device=device, runtime=runtime, warmup=0)
+        rep = timing_report(kept, frames=dets[t].frames, device=device, runtime=runtime, phases=dets[t].phases,
+                            warmup=0)
         rep.pop("per_frame_ms")
         rep["warmup_frames"] = len(warm)
         reports[t] = rep
@@ -128,16 +130,26 @@ def summary(times: dict[str, list[dict[str, float]]], dets: dict[str, StreamingL
     lo, hi = torch_t[0], torch_t[-1]
     out = {"reports": reports, **ratios(reports[f"T{hi}"], reports[f"T{lo}"], f"t{hi}_over_t{lo}")}
     if f"T{hi} onnx" in reports:
-        out.update(ratios(reports[f"T{hi} onnx"], reports[f"T{hi}"], "onnx_over_torch"))
+        out.update(ratios(reports[f"T{hi} onnx"], reports[f"T{hi}"], "onnx_over_torch", parts=PARTS))
     return out
 
 
-def ratios(b: dict, a: dict, name: str) -> dict:
-    """Median (and mean) per-frame latency of report ``b`` over ``a``, per phase, and the extra milliseconds."""
-    per_phase = {p: round(b["phases_ms"][p]["median"] / max(a["phases_ms"][p]["median"], 1e-9), 3) for p in PHASES}
+# The runtimes time their phases differently; compared part by part: phases of (torch, onnx).
+PARTS = {"images": (("images",), ("images",)),
+         "encoder, stereo, splat, BEV layers + host geometry": (("encoder + stereo", "lift"), ("host", "frame graph")),
+         "history warp, fusion, BEV encoder, head": (("history warp", "head"), ("fusion graph",)),
+         "decode": (("decode",), ("decode",))}
+
+
+def ratios(b: dict, a: dict, name: str, *, parts: dict | None = None) -> dict:
+    """Median (and mean) per-frame latency of report ``b`` over ``a``, per phase (``parts``: per part, the sums of
+    each runtime's phases), and the extra milliseconds."""
+    median = lambda r, phases: sum(r["phases_ms"][p]["median"] for p in phases)  # noqa: E731
+    parts = parts or {p: ((p,), (p,)) for p in PHASES}
+    per_part = {k: round(median(b, nb) / max(median(a, na), 1e-9), 3) for k, (na, nb) in parts.items()}
     return {name: round(b["total_ms"]["median"] / a["total_ms"]["median"], 4),
             f"{name}_mean": round(b["total_ms"]["mean"] / a["total_ms"]["mean"], 4),
-            f"{name}_phase_ratio_median": per_phase,
+            f"{name}_phase_ratio_median": per_part,
             f"{name}_extra_ms_median": round(b["total_ms"]["median"] - a["total_ms"]["median"], 3)}
 
 

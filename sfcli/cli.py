@@ -42,6 +42,11 @@ class Runtime(enum.StrEnum):
     onnx = "onnx"
 
 
+class MissingCamera(enum.StrEnum):
+    fail = "fail"
+    skip = "skip"
+
+
 class Layout(enum.StrEnum):
     shared = "shared"
     dense = "dense"
@@ -395,6 +400,9 @@ def detect(
     runtime: Runtime = typer.Option(Runtime.torch, help="torch, or onnx: the graphs of an `sfcli export` folder "
                                     "(--model) run by ONNX Runtime on the CPU."),
     model: Path | None = typer.Option(None, help="With --runtime onnx: the `sfcli export` folder."),
+    missing_camera: MissingCamera = typer.Option(MissingCamera.fail, help="An unreadable or missing image: stop "
+                                                 "(fail, for evaluation) or detect that frame without the camera "
+                                                 "(skip: listed in timing.json, one warning each)."),
     images_root: str | None = ImagesRootOpt,
     device: Device = DeviceOpt,
     overwrite: bool = OverwriteOpt,
@@ -404,7 +412,7 @@ def detect(
 
     stage.detect(ingest, encoder, fusion, out, split=split, scenes=scene, device=device.value, video=video,
                  runtime=runtime.value, model=model, overwrite=overwrite, dataroot=images_root,
-                 run=quiet_run("detect"))
+                 missing_camera=missing_camera.value, run=quiet_run("detect"))
 
 
 @app.command()

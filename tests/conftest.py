@@ -50,6 +50,29 @@ def sfcli(*args: str, cwd: Path | None = None, timeout: float = 300) -> subproce
                           timeout=timeout)
 
 
+# ``python -c`` prelude: importing torch, pipelines or sfcli fails, as on a machine with only sfcli-runtime installed.
+WITHOUT_TORCH = """
+import importlib.abc, sys
+class Blocked(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] in ("torch", "pipelines", "sfcli"):
+            raise ImportError(f"{name} is blocked: the runtime must run without it")
+sys.meta_path.insert(0, Blocked())
+from sfcli_runtime.cli import main
+main(sys.argv[1:])
+"""
+
+
+def runtime_command(*args: str) -> list[str]:
+    """The command line of ``sfcli-runtime ARGS`` in a Python where torch, pipelines and sfcli cannot be imported."""
+    return [sys.executable, "-c", WITHOUT_TORCH, *args]
+
+
+def sfcli_runtime(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    """``sfcli-runtime ARGS`` without torch (:func:`runtime_command`), output captured."""
+    return subprocess.run(runtime_command(*args), capture_output=True, text=True, timeout=timeout)
+
+
 def one_line_error(result, *needles: str) -> str:
     """A refusal: exit code 2, one line on stderr naming every one of ``needles``, no traceback.
 

@@ -177,3 +177,22 @@ def test_design_states_the_same_order():
     section = text[text.index("### 10.1 Layers"):]
     listed = re.findall(r"^\d+\. (.+)$", section, flags=re.M)[:len(LAYERS)]
     assert [tuple(re.findall(r"`(\w+)`", line)) for line in listed] == list(LAYERS)
+
+
+RUNTIME_IMPORTS = {"numpy", "cv2", "onnxruntime", "zarr", "sfcli_runtime"}  # and the standard library
+
+
+def test_the_runtime_imports_neither_torch_nor_sfcli():
+    """``runtime/sfcli_runtime`` (the sfcli-runtime distribution) imports only numpy, opencv, onnxruntime, zarr,
+    itself and the standard library (its tests also run it with torch blocked)."""
+    import sys
+
+    for path in (REPO / "runtime" / "sfcli_runtime").rglob("*.py"):
+        names = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                names |= {a.name.split(".")[0] for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and not node.level:
+                names.add((node.module or "").split(".")[0])
+        foreign = names - RUNTIME_IMPORTS - set(sys.stdlib_module_names)
+        assert not foreign, (path.name, foreign)

@@ -166,6 +166,10 @@ class StageRun:
         if not self.quiet:
             console.print(f"[bold]{self.stage}[/]: {escape(message)}")
 
+    def warn(self, message: str) -> None:
+        """One warning line on stderr, shown even with ``quiet`` (e.g. an image a run went on without)."""
+        print(f"warning: {message}", file=sys.stderr)
+
     def summary(self) -> dict:
         """Items, wall time per phase, throughput, peak memory and bytes written, as a dict."""
         wall = time.perf_counter() - self._t0

@@ -90,9 +90,26 @@ def warp_bev(maps: Tensor, bev_prev_from_curr: np.ndarray | Tensor, grid: BevGri
     """
     m = bev_prev_from_curr.detach().cpu().double().numpy() if isinstance(bev_prev_from_curr, Tensor) \
         else bev_prev_from_curr
-    theta = torch.as_tensor(sampling_affine(m, grid), dtype=maps.dtype, device=maps.device)  # B x 2 x 3
-    coords = F.affine_grid(theta, list(maps.shape), align_corners=False)  # B x H x W x 2 (gx, gy)
+    return resample(maps, torch.as_tensor(sampling_affine(m, grid), dtype=maps.dtype, device=maps.device))
+
+
+def resample(maps: Tensor, theta: Tensor) -> Tensor:
+    """Maps ``[B, C, H, W]`` sampled through ``theta [B, 2, 3]`` (output grid coordinates -> input ones; bilinear,
+    zeros outside, align_corners=False) -> ``[B, C, H, W]``. Also the warp inside the exported fusion graph."""
+    coords = affine_coords(theta, maps.shape[-2:])  # B x H x W x 2 (gx, gy)
     return F.grid_sample(maps, coords, mode="bilinear", padding_mode="zeros", align_corners=False)
+
+
+def affine_coords(theta: Tensor, size: tuple[int, int]) -> Tensor:
+    """``F.affine_grid(theta, align_corners=False)`` as one matmul of the cell-centre grid ``[H W, 3]`` with
+    ``theta [B, 2, 3]`` -> ``[B, H, W, 2]`` (the same values; exported, a MatMul where affine_grid's own
+    decomposition is a broadcast product and a slow ReduceSum)."""
+    h, w = size
+    xs = torch.linspace(-1, 1, w, dtype=theta.dtype, device=theta.device) * ((w - 1) / w)
+    ys = torch.linspace(-1, 1, h, dtype=theta.dtype, device=theta.device) * ((h - 1) / h)
+    base = torch.stack([xs.expand(h, w), ys[:, None].expand(h, w), torch.ones(h, w, dtype=theta.dtype,
+                                                                             device=theta.device)], -1)
+    return (base.reshape(1, h * w, 3) @ theta.transpose(1, 2)).view(-1, h, w, 2)
 
 
 # ----------------------------------------------------------------------------- volumes

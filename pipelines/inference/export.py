@@ -6,8 +6,11 @@ bins, image size) and ``manifest.json``:
 
 - ``graphs``: each graph's file, its inputs and outputs in order (name, shape with named dynamic axes, dtype, what
   the host puts there);
-- ``host``: what the host keeps between frames (the history ring, the previous keyframe's matching features), the
-  warp, the splat plan and the decode, each with the function of this project that does it;
+- ``host``: what the host keeps between frames (the history ring, the previous keyframe's matching features) and
+  computes (the images, the splat plan, the stereo inputs, the warp's affines, the decode), each with the function
+  of the torch-free runtime (``runtime/``, ``sfcli_runtime``) that does it;
+- ``runtime``: the settings that host needs (test-time image transform, depth bins, z range, strides, decode,
+  class and attribute names), so it reads nothing of this package;
 - ``history_frames`` (T), ``cameras`` (their order), ``image_size``, ``grid``, the sources' fingerprints, and
   ``verified``: the largest ONNX Runtime vs torch difference on the export's example inputs.
 """
@@ -28,42 +31,74 @@ from torch import Tensor
 
 from pipelines.core.config import Config, config_to_toml
 from pipelines.core.contract import StageError
-from pipelines.core.vocabulary import CAMERAS
-from pipelines.inference.graphs import PLAN_INPUTS, FrameGraph, FusionGraph
+from pipelines.core.vocabulary import (
+    CAMERAS,
+    DEFAULT_ATTRIBUTE,
+    DETECTION_CLASSES,
+    MOVING_ATTRIBUTE,
+    MOVING_SPEED,
+    TASK_GROUPS,
+)
+from pipelines.data.pairs import IMAGE_MEAN, IMAGE_STD
+from pipelines.inference.graphs import FrameGraph, FusionGraph
 from pipelines.inference.streaming import StreamingDetector
+from pipelines.model.encoder import STRIDE
 
-FORMAT = "sfcli-onnx-streaming/1"
+FORMAT = "sfcli-onnx-streaming/2"
 MANIFEST_NAME, CONFIG_NAME = "manifest.json", "config.toml"
 FRAME_FILE, FUSION_FILE = "frame.onnx", "fusion.onnx"
 DEFAULT_OPSET = MIN_OPSET = 18
+MATCH_STRIDE = 4  # the stereo matching features' stride
 EXPORT_EXTRA = 'pip install -e ".[export]"'
 
 HOST_CONTRACT = {
     "keeps": {
         "history_ring": "the last T+1 frames of the scene: the frame graph's bev [C, H, W] rounded to float16, the "
-                        "LIDAR_TOP ego2global 4x4 and the timestamp (inference.streaming.HistoryRing)",
-        "previous_keyframe": "the frame graph's match output and that frame's intrinsics, ida and camera poses, for "
-                             "the next keyframe's stereo inputs; cleared at a scene start",
+                        "LIDAR_TOP ego2global 4x4 and the timestamp (sfcli_runtime.history.HistoryRing)",
+        "previous_keyframe": "the frame graph's match output, that frame's intrinsics, ida, camera poses and dropped "
+                             "cameras, for the next keyframe's stereo inputs; cleared at a scene start",
     },
     "computes": {
         "images": "the six camera images in manifest 'cameras' order, warped by the test-time ida to image_size "
-                  "and normalised (data.pairs.image_transforms / network_images)",
+                  "and normalised (runtime.image; sfcli_runtime.geometry.ImageSettings); a dropped camera's image "
+                  "is zeros",
         "splat_plan": "from cam2bev, intrinsics, ida, the image size, the depth bins, the grid and the z range "
-                      "(model.splat.plan_splat: the kept frustum points sorted by (cell, pixel)); it changes only "
-                      "with the calibration, so it is cached per geometry (model.splat.SplatPlanCache)",
-        "stereo": "stereo_rays = K^-1 A^-1 [u, v, 1] of the stride-4 pixels (model.splat.pixel_rays, float64), "
-                  "prev_proj = grid_sample matrix @ ida_prev @ K_prev, curr2prev = inv(ego2global_prev @ "
-                  "sensor2ego_prev) @ ego2global_curr @ sensor2ego_curr (float64); a scene's first keyframe: "
-                  "self_match = 1, prev_* of the frame itself and curr2prev with the frame's own poses",
-        "warp": "every kept map warped from its own frame into the current one in one step "
-                "(data.history.assemble_volume: bilinear, zero outside; float16 values); slot j shows frame "
-                "max(r - j, scene start) and ages are the real timestamp differences in seconds",
-        "decode": "sigmoid heatmaps, peaks, score >= 0.1, NMS per task, the 500 best (evaluation.decode.decode)",
+                      "(sfcli_runtime.geometry.plan_splat: the kept frustum points sorted by (cell, pixel)); it "
+                      "changes only with the calibration, so it is cached per geometry; a dropped camera's points "
+                      "are left out",
+        "stereo": "stereo_rays = K^-1 A^-1 [u, v, 1] of the stride-4 pixels (the inverse in float64), prev_proj = "
+                  "grid_sample matrix @ ida_prev @ K_prev, curr2prev = inv(ego2global_prev @ sensor2ego_prev) @ "
+                  "ego2global_curr @ sensor2ego_curr (float64); a scene's first keyframe: self_match = 1, prev_* of "
+                  "the frame itself; the pairs (pair_curr, pair_prev, pair_curr2prev) are every (current, previous) "
+                  "camera pair in which some pixel's ray between the first and last depth bin lands in the previous "
+                  "image in front of it (sfcli_runtime.geometry.stereo_pairs); a dropped previous camera is in none",
+        "warp": "the maps of slots 0..T (slot j shows frame max(r - j, scene start)) and theta, each slot's "
+                "affine_grid matrix of bev_slot <- bev_curr (sfcli_runtime.geometry.sampling_affines); fusion.onnx "
+                "warps them (bilinear, zeros outside, float16 values); ages are the real timestamp differences (s)",
+        "decode": "sigmoid heatmaps, peaks, score > threshold, NMS per task, the best max_boxes "
+                  "(runtime.decode; sfcli_runtime.decode)",
     },
     "why_on_the_host": "the splat plan is a sort of the frustum that depends on the calibration only, and the "
-                       "stereo rays need a matrix inverse, which ONNX lacks; the warp needs the poses of frames the "
-                       "graph never sees",
+                       "stereo rays need a matrix inverse, which ONNX lacks; the warp's affines need the poses of "
+                       "frames the graph never sees; NMS keeps a data-dependent number of boxes",
 }
+
+
+def host_manifest(detector: StreamingDetector, cfg: Config) -> dict:
+    """The manifest's part the torch-free runtime's host reads (:class:`sfcli_runtime.model.Settings`): T, the
+    cameras, the grid and ``runtime``, the test-time image transform and normalisation, the depth bins, the z range,
+    the strides, the decode and the vocabulary."""
+    m, d = cfg.model, cfg.data
+    image = {"size": list(d.image_size), "test_resize": d.test_resize, "crop_bottom": d.crop_bottom,
+             "mean": IMAGE_MEAN.tolist(), "std": IMAGE_STD.tolist()}
+    decode = {**dataclasses.asdict(detector.decode), "tasks": [list(t) for t in TASK_GROUPS],
+              "classes": list(DETECTION_CLASSES)}
+    runtime = {"image": image, "depth_bins": {"min": m.depth_min, "max": m.depth_max, "step": m.depth_step},
+               "z_range": [m.z_min, m.z_max], "feature_stride": STRIDE,
+               "match_stride": MATCH_STRIDE if detector.encoder.stereo is not None else None, "decode": decode,
+               "attributes": {"moving_speed": MOVING_SPEED, "standing": DEFAULT_ATTRIBUTE, "moving": MOVING_ATTRIBUTE}}
+    return {"history_frames": detector.frames, "cameras": list(CAMERAS), "grid": dataclasses.asdict(detector.grid),
+            "runtime": runtime}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -103,18 +138,25 @@ def frame_example(graph: FrameGraph, *, image_size: tuple[int, int], points: int
               "pair_pixel": torch.randint(0, n * feat, (pairs,), generator=g)}
     if graph.stereo is not None:
         c, h4, w4 = graph.encoder.stereo.neck.out[-1].out_channels, h // 4, w // 4
+        ring = (torch.arange(n)[:, None] + torch.tensor([0, 1, -1])) % n  # each camera and its neighbours
         values.update({"stereo_rays": torch.randn(1, n, h4 * w4, 3, generator=g).abs() + 0.5,
                        "prev_match": torch.randn(1, n, c, h4, w4, generator=g), "prev_proj": eye3.contiguous() * 0.01,
-                       "curr2prev": torch.eye(4).expand(1, n, n, 4, 4).contiguous(), "self_match": torch.zeros(1)})
+                       "pair_curr": torch.arange(n).repeat_interleave(3), "pair_prev": ring.reshape(-1),
+                       "pair_curr2prev": torch.eye(4).expand(3 * n, 4, 4).contiguous(), "self_match": torch.zeros(1)})
     return tuple(values[name] for name in graph.input_names)
 
 
-def fusion_example(graph: FusionGraph) -> tuple[Tensor, Tensor]:
-    """``volume [1, T+1, C, H, W]`` and ``ages [1, T+1]`` of the fusion graph's shapes, seeded."""
+def fusion_example(graph: FusionGraph) -> tuple[Tensor, ...]:
+    """``maps [1, T+1, C, H, W]`` (float16), ``theta [1, T, 2, 3]`` (T > 0: small rotations and shifts) and
+    ``ages [1, T+1]`` of the fusion graph's shapes, seeded (:attr:`FusionGraph.input_names` order)."""
     f = graph.fusion
     g = torch.Generator().manual_seed(0)
-    volume = torch.randn(1, f.frames + 1, f.fusion.per_frame[0].in_channels - 1, f.grid.ny, f.grid.nx, generator=g)
-    return volume, torch.arange(f.frames + 1, dtype=torch.float32)[None] * 0.5
+    maps = torch.randn(1, f.frames + 1, f.fusion.per_frame[0].in_channels - 1, f.grid.ny, f.grid.nx, generator=g)
+    angle = 0.05 * torch.randn(f.frames, generator=g)
+    rot = torch.stack([angle.cos(), -angle.sin(), angle.sin(), angle.cos()], -1).view(-1, 2, 2)
+    theta = torch.cat([rot, 0.05 * torch.randn(f.frames, 2, 1, generator=g)], -1)[None]
+    values = {"maps": maps.half(), "theta": theta, "ages": torch.arange(f.frames + 1, dtype=torch.float32)[None] * 0.5}
+    return tuple(values[name] for name in graph.input_names)
 
 
 # ----------------------------------------------------------------------------- writing
@@ -147,15 +189,18 @@ def quiet_exporter() -> Iterator[None]:
 
 
 def plan_axes() -> dict[str, dict[int, torch.export.Dim]]:
-    """The splat plan's lengths are the graph's only dynamic axes: ``points`` (P) and ``pairs`` (U)."""
-    p, u = torch.export.Dim("points", min=2), torch.export.Dim("pairs", min=2)
-    return {"point_depth": {0: p}, "point_pair": {0: p}, "pair_cell": {0: u}, "pair_pixel": {0: u}}
+    """The frame graph's dynamic axes: the splat plan's ``points`` (P) and ``pairs`` (U), and the stereo's camera
+    pairs (``camera_pairs``, Q)."""
+    p, u, q = (torch.export.Dim(name, min=2) for name in ("points", "pairs", "camera_pairs"))
+    return {"point_depth": {0: p}, "point_pair": {0: p}, "pair_cell": {0: u}, "pair_pixel": {0: u},
+            "pair_curr": {0: q}, "pair_prev": {0: q}, "pair_curr2prev": {0: q}}
 
 
 def io_spec(names: tuple[str, ...], tensors: tuple[Tensor, ...]) -> list[dict]:
     """Name, shape (``points`` / ``pairs`` for the plan's axes) and dtype of each graph input or output."""
-    axis = {"point_depth": "points", "point_pair": "points", "pair_cell": "pairs", "pair_pixel": "pairs"}
-    return [{"name": n, "shape": [axis[n]] if n in PLAN_INPUTS else list(t.shape),
+    axis = {"point_depth": "points", "point_pair": "points", "pair_cell": "pairs", "pair_pixel": "pairs",
+            "pair_curr": "camera_pairs", "pair_prev": "camera_pairs", "pair_curr2prev": "camera_pairs"}
+    return [{"name": n, "shape": [axis[n], *t.shape[1:]] if n in axis else list(t.shape),
              "dtype": str(t.dtype).removeprefix("torch.")} for n, t in zip(names, tensors)]
 
 
@@ -181,17 +226,17 @@ def export_model(detector: StreamingDetector, folder: Path, *, cfg: Config, sour
         frame_out, fusion_out = frame(*frame_in), fusion(*fusion_in)
     write_onnx(frame, frame_in, folder / FRAME_FILE, inputs=frame.input_names, outputs=frame.output_names,
                dynamic=plan_axes(), opset=opset)
-    write_onnx(fusion, fusion_in, folder / FUSION_FILE, inputs=("volume", "ages"), outputs=fusion.output_names,
+    write_onnx(fusion, fusion_in, folder / FUSION_FILE, inputs=fusion.input_names, outputs=fusion.output_names,
                dynamic={}, opset=opset)
     (folder / CONFIG_NAME).write_text(config_to_toml(dataclasses.replace(cfg, decode=detector.decode)))
     verified = {"frame": largest_difference(folder / FRAME_FILE, frame.input_names, frame_in, frame_out),
-                "fusion": largest_difference(folder / FUSION_FILE, ("volume", "ages"), fusion_in, fusion_out)}
-    manifest = {"format": FORMAT, "opset": opset, "history_frames": detector.frames, "cameras": list(CAMERAS),
-                "image_size": [h, w], "grid": dataclasses.asdict(detector.grid), "config": CONFIG_NAME,
+                "fusion": largest_difference(folder / FUSION_FILE, fusion.input_names, fusion_in, fusion_out)}
+    manifest = {"format": FORMAT, "opset": opset, **host_manifest(detector, cfg), "image_size": [h, w],
+                "config": CONFIG_NAME,
                 "sources": dataclasses.asdict(sources), "graphs": {
                     "frame": {"file": FRAME_FILE, "inputs": io_spec(frame.input_names, frame_in),
                               "outputs": io_spec(frame.output_names, frame_out)},
-                    "fusion": {"file": FUSION_FILE, "inputs": io_spec(("volume", "ages"), fusion_in),
+                    "fusion": {"file": FUSION_FILE, "inputs": io_spec(fusion.input_names, fusion_in),
                                "outputs": io_spec(fusion.output_names, fusion_out)}},
                 "host": HOST_CONTRACT, "verified_max_abs_difference": verified}
     (folder / MANIFEST_NAME).write_text(json.dumps(manifest, indent=2))

@@ -3,13 +3,14 @@
 - :class:`FrameGraph`, once per keyframe: the six images, their calibration, the previous keyframe's matching
   features and the frame's splat plan -> the frame's BEV map after the per-frame BEV layers and this frame's
   matching features (kept by the host for the next keyframe).
-- :class:`FusionGraph`, once per keyframe: the current map and the T kept maps, already warped into the current
-  frame, with their ages -> the raw CenterPoint maps (decoded by the host).
+- :class:`FusionGraph`, once per keyframe: the current map and the T kept maps in slot order, the affines that warp
+  each into the current frame, and their ages -> the raw CenterPoint maps (decoded by the host).
 
 They run the trained modules themselves (backbone, neck, depth net, stereo neck and cost head, BEV layers, fusion,
 BEV encoder, head) and differ from :class:`~pipelines.inference.streaming.StreamingDetector`'s torch path only where a
-static graph needs it: the stereo correlation samples every (point, previous camera) pair and masks the unseen ones
-(:func:`~pipelines.model.stereo.dense_stereo_correlation`), the splat is two scatter-adds over the host's plan
+static graph needs it: the stereo correlation samples every point in each (current camera, previous camera) pair
+the host lists, the previous cameras that can see any of that camera's points, and masks the unseen samples
+(:func:`~pipelines.model.stereo.paired_stereo_correlation`), the splat is two scatter-adds over the host's plan
 (:func:`~pipelines.model.splat.splat_scatter`), and the Gaussian top-k is written without in-place buffers.
 
 What depends on the calibration only, and needs a matrix inverse or a sort of the frustum, is computed by the host
@@ -25,14 +26,21 @@ import torch
 from torch import Tensor, nn
 
 from pipelines.core.geometry import BevGrid
+from pipelines.data.history import resample
 from pipelines.model.bev import FrameBevLayers
 from pipelines.model.depthnet import DepthEncoder, camera_params
 from pipelines.model.fusion import FusionDetector
 from pipelines.model.splat import SplatPlan, splat_scatter
-from pipelines.model.stereo import LOG_FLOOR, TemporalStereo, dense_stereo_correlation, log_damping, upsample_nearest
+from pipelines.model.stereo import (
+    LOG_FLOOR,
+    TemporalStereo,
+    log_damping,
+    paired_stereo_correlation,
+    upsample_nearest,
+)
 
 PLAN_INPUTS = ("point_depth", "point_pair", "pair_cell", "pair_pixel")
-STEREO_INPUTS = ("stereo_rays", "prev_match", "prev_proj", "curr2prev", "self_match")
+STEREO_INPUTS = ("stereo_rays", "prev_match", "prev_proj", "pair_curr", "pair_prev", "pair_curr2prev", "self_match")
 CAMERA_INPUTS = ("images", "intrinsics", "sensor2ego", "ida")
 
 
@@ -67,12 +75,13 @@ class StereoGraph(nn.Module):
         return idx.sort(dim=1).values.view(b, n, self.stereo.k, h, w)
 
     def forward(self, mono_logits: Tensor, curr: Tensor, prev: Tensor, rays: Tensor, prev_proj: Tensor,
-                curr2prev: Tensor) -> Tensor:
-        """Stereo-refined depth logits ``[B, N, D, h16, w16]`` (see :meth:`TemporalStereo.forward`)."""
-        idx = self.hypotheses(mono_logits)  # B x N x k x h16 x w16
-        depth = upsample_nearest(self.stereo.depths[idx], curr.shape[-2:])  # B x N x k x h4 x w4
-        corr = dense_stereo_correlation(curr, prev, depth, rays, prev_proj, curr2prev,
-                                        groups=self.stereo.groups)  # B x N x G x k x h4 x w4
+                pair_curr: Tensor, pair_prev: Tensor, pair_curr2prev: Tensor) -> Tensor:
+        """Stereo-refined depth logits ``[1, N, D, h16, w16]`` (see :meth:`TemporalStereo.forward`), each camera
+        matched in the previous cameras it is paired with (:func:`paired_stereo_correlation`)."""
+        idx = self.hypotheses(mono_logits)  # 1 x N x k x h16 x w16
+        depth = upsample_nearest(self.stereo.depths[idx], curr.shape[-2:])  # 1 x N x k x h4 x w4
+        corr = paired_stereo_correlation(curr, prev, depth, rays, prev_proj, pair_curr, pair_prev, pair_curr2prev,
+                                         groups=self.stereo.groups)  # 1 x N x G x k x h4 x w4
         scores = self.stereo.head(corr.flatten(0, 1)).view_as(depth)  # B x N x k x h4 x w4
         return self.stereo.fuse(mono_logits, idx, scores)
 
@@ -121,13 +130,20 @@ class FrameGraph(nn.Module):
         match = enc.stereo.features(feats)
         match = match.view(b, n, *match.shape[1:])  # 1 x N x C_match x h4 x w4
         prev = torch.where(x["self_match"].view(1, 1, 1, 1, 1) > 0, match, x["prev_match"])
-        depth = self.stereo(depth, match, prev, x["stereo_rays"], x["prev_proj"], x["curr2prev"])
+        pairs = (x["pair_curr"], x["pair_prev"], x["pair_curr2prev"])
+        depth = self.stereo(depth, match, prev, x["stereo_rays"], x["prev_proj"], *pairs)
         return depth, context, match
 
 
 class FusionGraph(nn.Module):
-    """Per-keyframe graph: ``volume [1, T+1, C, H, W]`` (warped maps) and ``ages [1, T+1]`` -> the head's maps, one
-    output per task and map (:meth:`output_names`: ``task<i>.<map>``)."""
+    """Per-keyframe graph: the history ring's maps in slot order ``maps [1, T+1, C, H, W]`` (float16, as the ring
+    keeps them), the slots' sampling affines ``theta [1, T, 2, 3]`` (bev_slot <- bev_curr, from the poses; absent
+    at T = 0) and ``ages [1, T+1]`` -> the head's maps, one output per task and map (``task<i>.<map>``).
+
+    Slots 1..T are warped into the current frame inside the graph (:func:`~pipelines.data.history.resample`,
+    float16 values, as :func:`~pipelines.data.history.warp_slots` warps them): the host only picks the slots and
+    computes the affines.
+    """
 
     def __init__(self, fusion: FusionDetector):
         super().__init__()
@@ -135,12 +151,21 @@ class FusionGraph(nn.Module):
         self.names = [(i, name) for i, head in enumerate(fusion.head.task_heads) for name in head.branches]
 
     @property
+    def input_names(self) -> tuple[str, ...]:
+        return ("maps", "theta", "ages") if self.fusion.frames else ("maps", "ages")
+
+    @property
     def output_names(self) -> tuple[str, ...]:
         return tuple(f"task{i}.{name}" for i, name in self.names)
 
-    def forward(self, volume: Tensor, ages: Tensor) -> tuple[Tensor, ...]:
-        maps = self.fusion({"volume": volume, "ages": ages})
-        return tuple(maps[i][name] for i, name in self.names)
+    def forward(self, *inputs: Tensor) -> tuple[Tensor, ...]:
+        named = dict(zip(self.input_names, inputs))
+        maps = named["maps"].float()  # 1 x (T+1) x C x H x W
+        if self.fusion.frames:
+            warped = resample(maps[0, 1:], named["theta"][0]).half().float()  # T x C x H x W
+            maps = torch.cat([maps[:, :1], warped[None]], 1)
+        out = self.fusion({"volume": maps, "ages": named["ages"]})
+        return tuple(out[i][name] for i, name in self.names)
 
 
 def task_maps(outputs: dict[str, np.ndarray | Tensor], tasks: int) -> list[dict[str, Tensor]]:

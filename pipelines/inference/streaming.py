@@ -26,19 +26,20 @@ code itself. ``sfcli detect`` (:mod:`pipelines.stages.detect`) drives it and wri
 """
 from __future__ import annotations
 
-import abc
 import dataclasses
 import time
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from pipelines.core.config import DataConfig, DecodeConfig
+from pipelines.core.config import DataConfig
+from pipelines.core.contract import StageError
 from pipelines.core.geometry import BevGrid
 from pipelines.core.transforms import curr2prev_transforms
 from pipelines.data.history import assemble_volume, history_slots, slot_ages, slot_transforms
@@ -56,14 +57,16 @@ from pipelines.model.depthnet import DepthEncoder
 from pipelines.model.encoder import STRIDE
 from pipelines.model.fusion import FusionDetector
 from pipelines.model.lifter import FrameLifter, make_lifter
-from pipelines.model.stereo import PrevFrame
+from pipelines.model.stereo import PrevFrame, self_curr2prev, unseen_cameras
+from sfcli_runtime.loop import PHASE_NOTES as RUNTIME_NOTES
+from sfcli_runtime.timing import WARMUP_FRAMES
+from sfcli_runtime.timing import timing_report as runtime_timing
 
 PHASES = ("images", "encoder + stereo", "lift", "history warp", "head", "decode")
 
 
-RUNTIME_PHASE_NOTES = {"onnx": {"lift": "host geometry: the cached splat plan and the stereo inputs",
-                                "encoder + stereo": "frame.onnx: encoder, stereo, splat and the per-frame BEV layers"}}
-WARMUP_FRAMES = 1        # the first frame builds the splat plan and allocates: left out of the latency statistics
+RUNTIME_PHASE_NOTES = {"onnx": RUNTIME_NOTES}
+MISSING_CAMERA = ("fail", "skip")  # an unreadable image stops the run, or that camera is left out of its frame
 
 
 @dataclasses.dataclass
@@ -79,18 +82,34 @@ class CameraFrame:
     sensor2ego: Tensor                # 1 x N x 4 x 4
     ida: Tensor                       # 1 x N x 3 x 3, original pixel -> network pixel
     sample: dict                      # the ingest row's calibration and poses (float64)
-    raw: list[np.ndarray]             # N original RGB images H0 x W0 x 3 (for --video)
+    raw: list[np.ndarray | None]      # N original RGB images H0 x W0 x 3 (for --video); None: dropped
+    dropped: list[int] = dataclasses.field(default_factory=list)  # cameras left out (unreadable, --missing-camera)
 
 
-def read_frame(reader: IngestReader, row: int, data: DataConfig, device: torch.device) -> CameraFrame:
-    """One keyframe's six images and calibration; a missing or unreadable image is a StageError naming it."""
+def read_frame(reader: IngestReader, row: int, data: DataConfig, device: torch.device, *,
+               missing: str = "fail") -> CameraFrame:
+    """One keyframe's six images and calibration. A missing or unreadable image is a StageError naming it, or with
+    ``missing="skip"`` that camera is dropped: its raw image None, its network image zeros (:attr:`dropped`)."""
     s = reader.sample(row)
     ida = image_transforms(s["image_hw"], data, False, np.random.default_rng(0))  # the ida features stores
-    raw = [reader.image(p) for p in s["image_path"]]
-    images = network_images(raw, ida, data.image_size)
+    raw = [read_image(reader, p, missing) for p in s["image_path"]]
+    dropped = [c for c, img in enumerate(raw) if img is None]
+    blank = lambda c: np.zeros((*s["image_hw"][c], 3), np.uint8)  # noqa: E731
+    images = network_images([blank(c) if img is None else img for c, img in enumerate(raw)], ida, data.image_size)
+    images[dropped] = 0.0
     as_t = lambda a: torch.from_numpy(np.asarray(a)).float()[None].to(device)  # noqa: E731
     return CameraFrame(row, int(s["scene"]), int(s["timestamp"]), np.asarray(s["lidar_ego2global"], np.float64),
-                       as_t(images), as_t(s["cam_intrinsic"]), as_t(s["cam_sensor2ego"]), as_t(ida), s, raw)
+                       as_t(images), as_t(s["cam_intrinsic"]), as_t(s["cam_sensor2ego"]), as_t(ida), s, raw, dropped)
+
+
+def read_image(reader: IngestReader, path: str, missing: str) -> np.ndarray | None:
+    """One camera's RGB image; unreadable: the reader's StageError, or None with ``missing="skip"``."""
+    try:
+        return reader.image(path)
+    except StageError:
+        if missing == "skip":
+            return None
+        raise
 
 
 def stereo_transforms(curr: CameraFrame, prev: CameraFrame) -> Tensor:
@@ -163,25 +182,12 @@ class FrameClock:
         self.ms[name] = self.ms.get(name, 0.0) + 1e3 * (time.perf_counter() - t)
 
 
-def stats(values: Sequence[float]) -> dict[str, float]:
-    """Median, p90 and mean of ``values`` (ms), rounded to µs."""
-    v = np.asarray(values, np.float64)
-    return {"median": round(float(np.median(v)), 3), "p90": round(float(np.percentile(v, 90)), 3),
-            "mean": round(float(v.mean()), 3)}
-
-
 def timing_report(per_frame: Sequence[dict[str, float]], *, frames: int, device: torch.device, runtime: str = "torch",
-                  warmup: int = WARMUP_FRAMES) -> dict:
-    """``timing.json``: per phase and total median / p90 / mean ms over the frames after the first ``warmup``,
-    FPS (1000 / median total); ``phase_notes`` says what a phase covers where a runtime draws it otherwise."""
-    timed = list(per_frame[warmup:]) or list(per_frame)
-    total = [sum(f[p] for p in PHASES) for f in timed]
-    return {"history_frames": frames, "device": str(device), "runtime": runtime,
-            "phase_notes": RUNTIME_PHASE_NOTES.get(runtime, {}), "frames": len(per_frame),
-            "timed_frames": len(timed), "warmup_frames": len(per_frame) - len(timed),
-            "phases_ms": {p: stats([f[p] for f in timed]) for p in PHASES}, "total_ms": stats(total),
-            "fps": round(1e3 / float(np.median(total)), 3), "fps_mean": round(1e3 / float(np.mean(total)), 3),
-            "per_frame_ms": [{p: round(f[p], 3) for p in PHASES} for f in per_frame]}
+                  phases: Sequence[str] = PHASES, warmup: int = WARMUP_FRAMES) -> dict:
+    """``timing.json`` (:func:`sfcli_runtime.timing.timing_report`: per phase and total median / p90 / mean ms after
+    the first ``warmup`` frames, FPS) of a runtime's ``phases``."""
+    return runtime_timing(per_frame, phases=phases, frames=frames, device=str(device), runtime=runtime,
+                          notes=RUNTIME_PHASE_NOTES.get(runtime), warmup=warmup)
 
 
 @dataclasses.dataclass
@@ -194,24 +200,45 @@ class FrameResult:
     history: int                      # real history frames in the volume
     ms: dict[str, float]              # wall milliseconds per phase (PHASES)
     volume: np.ndarray | None = None  # [T+1, C, H, W] float16, only with keep_volume
+    dropped: list[int] = dataclasses.field(default_factory=list)  # cameras left out of this frame
 
 
-class StreamingLoop(abc.ABC):
-    """The frame-by-frame loop (batch 1) every runtime shares: read the frame, make its BEV map
-    (:meth:`frame_map`, per runtime), push it into the history ring and warp the kept maps
-    (:meth:`remember`), run the fusion + head (:meth:`run_head`, per runtime), decode.
+class StreamingLoop(Protocol):
+    """What :func:`walk` and ``sfcli detect`` drive, batch 1, frame by frame: the torch runtime
+    (:class:`StreamingDetector`) or the ONNX one (:class:`pipelines.inference.onnx_runtime.OnnxStreamingDetector`).
+    ``frames`` is the history length T, ``phases`` the names of its timed phases."""
 
-    State: the scene, the previous keyframe's matching features and the ring. ``grid`` is the BEV grid,
-    ``frames`` the history length T.
+    frames: int
+    grid: BevGrid
+    phases: tuple[str, ...]
+
+    def reset(self) -> None:
+        """A new scene: no history, no previous keyframe for stereo."""
+
+    def step(self, reader: IngestReader, row: int) -> tuple[FrameResult, CameraFrame]:
+        """Detect on ingest row ``row`` (rows of a scene in time order)."""
+
+
+class StreamingDetector:
+    """The torch runtime: read the frame, encoder + stereo -> lift -> history ring -> phase-2 fusion + head ->
+    decode, keeping the scene, the previous keyframe's matching features and the ring.
+
+    ``encoder``: the phase-1 depth encoder (eval mode); ``lifter``: splat + per-frame BEV layers; ``fusion``: the
+    phase-2 model, whose ``frames`` is T. ``missing``: an unreadable image stops the run (``fail``) or drops its
+    camera from that frame (``skip``: its depth is zeroed, so it adds nothing to the BEV map, and stereo does not
+    look into it).
     """
 
-    def __init__(self, *, frames: int, grid: BevGrid, data: DataConfig, decode: DecodeConfig, device: torch.device,
-                 keep_volume: bool = False) -> None:
-        self.frames, self.grid, self.data, self.decode = frames, grid, data, decode
-        self.device, self.keep_volume = device, keep_volume
-        self.ring = HistoryRing(frames)
+    phases = PHASES
+
+    def __init__(self, encoder: DepthEncoder, lifter: FrameLifter, fusion: FusionDetector, *, data: DataConfig,
+                 device: torch.device, keep_volume: bool = False, missing: str = "fail") -> None:
+        self.frames, self.grid, self.data, self.decode = fusion.frames, lifter.grid, data, fusion.cfg.decode
+        self.device, self.keep_volume, self.missing = device, keep_volume, missing
+        self.encoder, self.lifter, self.fusion = encoder.eval(), lifter, fusion.eval()
+        self.ring = HistoryRing(self.frames)
         self.scene: int | None = None
-        self.prev: tuple[object, CameraFrame] | None = None
+        self.prev: tuple[Tensor, CameraFrame] | None = None
 
     def reset(self, scene: int | None = None) -> None:
         """A new scene: no history, no previous keyframe for stereo."""
@@ -223,26 +250,47 @@ class StreamingLoop(abc.ABC):
         """Detect on ingest row ``row`` (rows of a scene in time order; a new scene resets the state)."""
         clock = FrameClock(self.device)
         with clock("images"):
-            frame = read_frame(reader, row, self.data, self.device)
+            frame = read_frame(reader, row, self.data, self.device, missing=self.missing)
         if frame.scene != self.scene:
             self.reset(frame.scene)
-        bev = self.frame_map(frame, clock)
+        with clock("encoder + stereo"):
+            context, depth = self.encode(frame)
+        with clock("lift"):
+            bev = self.lift(context, depth, frame)
         with clock("history warp"):
             volume, ages, history = self.remember(bev, frame)
         with clock("head"):
-            maps = self.run_head(volume, ages)
+            maps = self.fusion({"volume": volume[None], "ages": torch.from_numpy(ages)[None].to(self.device)})
         with clock("decode"):
             boxes = {k: v.cpu().numpy() for k, v in decode(maps, self.grid, self.decode)[0].items()}
         kept = volume.half().cpu().numpy() if self.keep_volume else None
-        return FrameResult(row, boxes, ages, history, clock.ms, kept), frame
+        return FrameResult(row, boxes, ages, history, clock.ms, kept, frame.dropped), frame
 
-    @abc.abstractmethod
-    def frame_map(self, frame: CameraFrame, clock: FrameClock) -> Tensor:
-        """The frame's BEV map ``[C, H, W]`` (float32), timing the "encoder + stereo" and "lift" phases."""
+    def encode(self, frame: CameraFrame) -> tuple[np.ndarray, np.ndarray]:
+        """Context ``[1, N, C, h, w]`` and depth probabilities ``[1, N, D, h, w]``, float16 as features stores them
+        (a dropped camera's depth zero); keeps this frame's matching features for the next one."""
+        out = self.encoder(frame.images, frame.intrinsics, frame.sensor2ego, frame.ida, self.previous(frame))
+        self.prev = (out.match, frame) if out.match is not None else None
+        depth = out.depth_logits.softmax(2).half().cpu().numpy()
+        depth[:, frame.dropped] = 0
+        return out.context.half().cpu().numpy(), depth
 
-    @abc.abstractmethod
-    def run_head(self, volume: Tensor, ages: np.ndarray) -> list[dict[str, Tensor]]:
-        """Volume ``[T+1, C, H, W]`` and ages ``[T+1]`` -> the head's per-task maps (batch 1)."""
+    def previous(self, frame: CameraFrame) -> PrevFrame | None:
+        """What stereo matches against: the previous keyframe, or the frame itself at a scene start (None, or with a
+        dropped camera the frame's own rig with that camera unseen); a dropped previous camera is unseen."""
+        if self.prev is not None:
+            match, pf = self.prev
+            return PrevFrame(match, pf.intrinsics, pf.ida, unseen_cameras(stereo_transforms(frame, pf), pf.dropped))
+        if frame.dropped:
+            own = unseen_cameras(self_curr2prev(frame.sensor2ego), frame.dropped)
+            return PrevFrame(None, frame.intrinsics, frame.ida, own)
+        return None
+
+    def lift(self, context: np.ndarray, depth: np.ndarray, frame: CameraFrame) -> Tensor:
+        """The frame's BEV map after the per-frame BEV layers ``[C, H, W]`` (float32, on the device)."""
+        s = frame.sample
+        ida = frame.ida.cpu().numpy()  # 1 x N x 3 x 3 float32, as features.zarr stores it
+        return self.lifter(context, depth, s["cam2bev"][None], s["cam_intrinsic"][None], ida)[0]
 
     def remember(self, bev: Tensor, frame: CameraFrame) -> tuple[Tensor, np.ndarray, int]:
         """Push the map; the volume ``[T+1, C, H, W]`` (float16 values, as costvolume stores them, in float32 as
@@ -251,46 +299,6 @@ class StreamingLoop(abc.ABC):
         slots = self.ring.slots()
         volume = self.ring.volume(slots, self.grid)  # float16, as the costvolume store holds it
         return volume.float(), self.ring.ages(slots), self.ring.history
-
-
-class StreamingDetector(StreamingLoop):
-    """The torch runtime: encoder + stereo -> lift -> history ring -> phase-2 fusion + head -> decode.
-
-    ``encoder``: the phase-1 depth encoder (eval mode); ``lifter``: splat + per-frame BEV layers; ``fusion``: the
-    phase-2 model, whose ``frames`` is T.
-    """
-
-    def __init__(self, encoder: DepthEncoder, lifter: FrameLifter, fusion: FusionDetector, *, data: DataConfig,
-                 device: torch.device, keep_volume: bool = False) -> None:
-        super().__init__(frames=fusion.frames, grid=lifter.grid, data=data, decode=fusion.cfg.decode, device=device,
-                         keep_volume=keep_volume)
-        self.encoder, self.lifter, self.fusion = encoder.eval(), lifter, fusion.eval()
-
-    def frame_map(self, frame: CameraFrame, clock: FrameClock) -> Tensor:
-        with clock("encoder + stereo"):
-            context, depth = self.encode(frame)
-        with clock("lift"):
-            return self.lift(context, depth, frame)
-
-    def run_head(self, volume: Tensor, ages: np.ndarray) -> list[dict[str, Tensor]]:
-        return self.fusion({"volume": volume[None], "ages": torch.from_numpy(ages)[None].to(self.device)})
-
-    def encode(self, frame: CameraFrame) -> tuple[np.ndarray, np.ndarray]:
-        """Context ``[1, N, C, h, w]`` and depth probabilities ``[1, N, D, h, w]``, float16 as features stores them;
-        keeps this frame's matching features for the next one."""
-        prev = None
-        if self.prev is not None:
-            match, pf = self.prev
-            prev = PrevFrame(match, pf.intrinsics, pf.ida, stereo_transforms(frame, pf))
-        out = self.encoder(frame.images, frame.intrinsics, frame.sensor2ego, frame.ida, prev)
-        self.prev = (out.match, frame) if out.match is not None else None
-        return out.context.half().cpu().numpy(), out.depth_logits.softmax(2).half().cpu().numpy()
-
-    def lift(self, context: np.ndarray, depth: np.ndarray, frame: CameraFrame) -> Tensor:
-        """The frame's BEV map after the per-frame BEV layers ``[C, H, W]`` (float32, on the device)."""
-        s = frame.sample
-        ida = frame.ida.cpu().numpy()  # 1 x N x 3 x 3 float32, as features.zarr stores it
-        return self.lifter(context, depth, s["cam2bev"][None], s["cam_intrinsic"][None], ida)[0]
 
 
 def walk(detector: StreamingLoop, reader: IngestReader, scenes: Iterable[np.ndarray], *,
@@ -312,7 +320,7 @@ def walk(detector: StreamingLoop, reader: IngestReader, scenes: Iterable[np.ndar
 
 
 def build_detector(checkpoint: Path, fusion: Path | FusionDetector, device: torch.device, *,
-                   keep_volume: bool = False) -> StreamingDetector:
+                   keep_volume: bool = False, missing: str = "fail") -> StreamingDetector:
     """A :class:`StreamingDetector` from an encoder checkpoint and a phase-2 checkpoint (or a phase-2 model);
     a phase-2 model of another ``[model]`` / ``[grid]`` than the encoder's is refused."""
     ckpt, cfg, encoder = load_encoder(checkpoint, device)
@@ -326,4 +334,4 @@ def build_detector(checkpoint: Path, fusion: Path | FusionDetector, device: torc
     h, w = cfg.data.image_size
     lifter = make_lifter(layers, cfg, image_size=(h, w), feature_hw=(h // STRIDE, w // STRIDE), device=device)
     return StreamingDetector(encoder.encoder, lifter, model.to(device), data=cfg.data, device=device,
-                             keep_volume=keep_volume)
+                             keep_volume=keep_volume, missing=missing)

@@ -129,5 +129,7 @@ class DepthEncoder(nn.Module):
         match = match.view(b, n, *match.shape[1:])
         if prev is None:
             prev = PrevFrame(match, intrinsics, img_aug, self_curr2prev(sensor2ego))
+        elif prev.match is None:  # the frame itself, with the caller's transforms (e.g. a dropped camera unseen)
+            prev = prev._replace(match=match)
         fused = self.stereo(depth, match, intrinsics, img_aug, prev, (img_h, img_w))
         return EncoderOutput(fused, context, match, depth)

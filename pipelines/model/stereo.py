@@ -20,6 +20,7 @@ Pixel, image-aug and depth-bin conventions are those of :mod:`pipelines.model.sp
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import torch
@@ -100,6 +101,17 @@ def self_curr2prev(sensor2ego: Tensor) -> Tensor:
     return curr2prev_transforms(eye, sensor2ego, eye, sensor2ego)
 
 
+def unseen_cameras(curr2prev: Tensor, cameras: Sequence[int]) -> Tensor:
+    """``curr2prev [B, N, M, 4, 4]`` with the previous ``cameras`` made unseen: every point lands 1 m behind them
+    (z < MIN_Z), so their correlation is masked out (a camera whose image was not read)."""
+    if not cameras:
+        return curr2prev
+    out = curr2prev.clone()
+    out[:, :, list(cameras)] = 0.0
+    out[:, :, list(cameras), 2, 3], out[:, :, list(cameras), 3, 3] = -1.0, 1.0
+    return out
+
+
 def warp_to_prev(rays: Tensor, depth: Tensor, curr2prev: Tensor, prev_proj: Tensor) -> tuple[Tensor, Tensor]:
     """Current pixels at hypothesis depths -> image coordinates in previous cameras.
 
@@ -161,29 +173,30 @@ def stereo_correlation(curr: Tensor, prev: Tensor, depth: Tensor, intrinsics: Te
     return corr.view(b, n, k, h, w, groups).permute(0, 1, 5, 2, 3, 4)
 
 
-def dense_stereo_correlation(curr: Tensor, prev: Tensor, depth: Tensor, rays: Tensor, prev_proj: Tensor,
-                             curr2prev: Tensor, *, groups: int = 8) -> Tensor:
-    """:func:`stereo_correlation` with every (point, previous camera) sample taken and the unseen ones masked out:
-    no data-dependent shapes, so it exports to a static graph (``sfcli export``); the same values.
+def paired_stereo_correlation(curr: Tensor, prev: Tensor, depth: Tensor, rays: Tensor, prev_proj: Tensor,
+                              pair_curr: Tensor, pair_prev: Tensor, pair_curr2prev: Tensor, *,
+                              groups: int = 8) -> Tensor:
+    """:func:`stereo_correlation` for batch 1 over a list of (current camera, previous camera) pairs, every sample
+    of a pair taken and the unseen ones masked out: static ranks and one dynamic axis (the Q pairs), the form
+    ``sfcli export`` writes. It equals :func:`stereo_correlation` when the pairs hold every previous camera that
+    sees any of a current camera's points (the host lists them, :func:`sfcli_runtime.geometry.stereo_pairs`).
 
-    curr ``[B, N, C, h, w]``, prev ``[B, M, C, h, w]``, depth ``[B, N, k, h, w]`` metres, rays ``[B, N, h*w, 3]``
-    (:func:`pixel_rays` of the current cameras at this stride), prev_proj ``[B, M, 3, 3]`` (:func:`grid_matrix`
-    @ img_aug @ intrinsics of the previous cameras), curr2prev ``[B, N, M, 4, 4]`` -> ``[B, N, G, k, h, w]``.
+    curr ``[1, N, C, h, w]``, prev ``[1, M, C, h, w]``, depth ``[1, N, k, h, w]`` metres, rays ``[1, N, h*w, 3]``
+    (:func:`pixel_rays` of the current cameras at this stride), prev_proj ``[1, M, 3, 3]`` (:func:`grid_matrix`
+    @ img_aug @ intrinsics of the previous cameras), pair_curr / pair_prev ``[Q]`` (int64) and pair_curr2prev
+    ``[Q, 4, 4]`` (cam_curr -> cam_prev of each pair) -> ``[1, N, G, k, h, w]``.
     """
-    b, n, c, h, w = curr.shape
+    _, n, c, h, w = curr.shape
     k, p = depth.shape[2], h * w
-    mine = curr.reshape(b, n, c, p).transpose(1, 2).reshape(b, groups, c // groups, n, 1, p)  # B G C/G N 1 P
-    total = curr.new_zeros(b, groups, n, k, p)
-    count = curr.new_zeros(b, 1, n, k, p)
-    for j in range(prev.shape[1]):
-        grid, z = warp_to_prev(rays, depth.reshape(b, n, k, p), curr2prev[:, :, j], prev_proj[:, j, None])
-        seen = ((grid.abs().amax(-1) <= 1) & (z > MIN_Z)).to(curr.dtype)[:, None]  # B x 1 x N x k x P
-        sampled = F.grid_sample(prev[:, j], grid.reshape(b, 1, n * k * p, 2), align_corners=False)  # B C 1 NkP
-        sampled = sampled.reshape(b, groups, c // groups, n, k, p)
-        total = total + (sampled * mine).sum(2) * seen
-        count = count + seen
-    corr = total / count.clamp(min=1)  # B x G x N x k x P
-    return corr.view(b, groups, n, k, h, w).transpose(1, 2)
+    grid, z = warp_to_prev(rays[0, pair_curr], depth[0, pair_curr].reshape(-1, k, p), pair_curr2prev,
+                           prev_proj[0, pair_prev])  # Q x k x P x 2, Q x k x P
+    seen = ((grid.abs().amax(-1) <= 1) & (z > MIN_Z)).to(curr.dtype)[:, None]  # Q x 1 x k x P
+    sampled = F.grid_sample(prev[0, pair_prev], grid.reshape(-1, 1, k * p, 2), align_corners=False)  # Q C 1 kP
+    mine = curr[0, pair_curr].reshape(-1, groups, c // groups, 1, p)  # Q x G x C/G x 1 x P
+    corr = (sampled.reshape(-1, groups, c // groups, k, p) * mine).sum(2) * seen  # Q x G x k x P
+    total = curr.new_zeros(n, groups, k, p).index_add(0, pair_curr, corr)
+    count = curr.new_zeros(n, 1, k, p).index_add(0, pair_curr, seen)
+    return (total / count.clamp(min=1)).view(1, n, groups, k, h, w)
 
 
 def _pack(mask: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -198,7 +211,7 @@ def _pack(mask: Tensor) -> tuple[Tensor, Tensor, Tensor]:
 class PrevFrame(NamedTuple):
     """What stereo needs of the previous keyframe (M cameras)."""
 
-    match: Tensor          # B x M x C x H/4 x W/4 matching features (StereoNeck output)
+    match: Tensor | None   # B x M x C x H/4 x W/4 matching features (StereoNeck output); None: the frame's own
     intrinsics: Tensor     # B x M x 3 x 3
     img_aug: Tensor        # B x M x 3 x 3
     curr2prev: Tensor      # B x N x M x 4 x 4, cam_curr n -> cam_prev m

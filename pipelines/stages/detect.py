@@ -24,6 +24,7 @@ from pipelines.core import stores
 from pipelines.core.checkpoint import load_stage_checkpoint
 from pipelines.core.contract import StageError, StageRun, atomic_dir, claim_output, dir_bytes
 from pipelines.core.geometry import BevGrid
+from pipelines.core.vocabulary import CAMERAS
 from pipelines.data.reader import IngestReader
 from pipelines.data.scenes import scene_bounds, scene_names
 from pipelines.data.splits import split_rows
@@ -32,7 +33,15 @@ from pipelines.evaluation.report import SUBMISSION_NAME, run_eval
 from pipelines.evaluation.submission import DEFAULT_META, write_submission
 from pipelines.evaluation.video import SceneVideo, compose_frame
 from pipelines.inference.onnx_runtime import build_onnx_detector
-from pipelines.inference.streaming import CameraFrame, FrameResult, StreamingLoop, build_detector, timing_report, walk
+from pipelines.inference.streaming import (
+    MISSING_CAMERA,
+    CameraFrame,
+    FrameResult,
+    StreamingLoop,
+    build_detector,
+    timing_report,
+    walk,
+)
 from pipelines.model.checkpoints import ENCODER_RERUN, ENCODER_STAGE, FUSION_RERUN, FUSION_STAGES
 from pipelines.stages.common import pick_device
 
@@ -77,7 +86,9 @@ class VideoRecorder:
         gt = self.reader.boxes(frame.row)
         title = f"{self.names[frame.row]}  row {frame.row}  history {result.history}  GT {len(gt['yaw'])}  " \
                 f"pred {len(result.boxes['score'])}"
-        self.video.add(compose_frame(frame.raw, gt, result.boxes, title, self.extent))
+        raw = [np.zeros((*self.reader.sample(frame.row)["image_hw"][c], 3), np.uint8) if img is None else img
+               for c, img in enumerate(frame.raw)]  # a dropped camera shows black
+        self.video.add(compose_frame(raw, gt, result.boxes, title, self.extent))
 
     def close(self) -> None:
         """Finish the current scene's file."""
@@ -113,11 +124,15 @@ def say_latency(run: StageRun, timing: dict) -> None:
 
 # ----------------------------------------------------------------------------- the stage
 def make_detector(runtime: str, checkpoint: Path | None, fusion: Path | None, model: Path | None,
-                  device: torch.device) -> StreamingLoop:
+                  device: torch.device, *, ingest: str, dataroot: str | None, missing: str) -> StreamingLoop:
     """The torch runtime's detector from the checkpoint pair (defaults ``work/encoder.pt``, ``work/fusion.pt``), or
-    the ONNX Runtime one from an export folder (the checkpoints, when given, must be the ones it was exported from)."""
+    the ONNX one (:mod:`sfcli_runtime`) from an export folder (the checkpoints, when given, must be the ones it
+    was exported from); ``missing``: what an unreadable image does (``fail`` or ``skip``)."""
+    if missing not in MISSING_CAMERA:
+        raise StageError(f"--missing-camera {missing}: unknown; choose fail or skip")
     if runtime == "torch":
-        return build_detector(Path(checkpoint or DEFAULT_ENCODER), Path(fusion or DEFAULT_FUSION), device)
+        return build_detector(Path(checkpoint or DEFAULT_ENCODER), Path(fusion or DEFAULT_FUSION), device,
+                              missing=missing)
     if runtime != "onnx":
         raise StageError(f"--runtime {runtime}: unknown; choose torch or onnx")
     if model is None:
@@ -128,36 +143,60 @@ def make_detector(runtime: str, checkpoint: Path | None, fusion: Path | None, mo
     prints = [None if p is None else str(load_stage_checkpoint(Path(p), stages, rerun)["fingerprint"])
               for p, stages, rerun in ((checkpoint, ENCODER_STAGE, ENCODER_RERUN),
                                        (fusion, FUSION_STAGES, FUSION_RERUN))]
-    return build_onnx_detector(Path(model), encoder=prints[0], fusion=prints[1])
+    return build_onnx_detector(Path(model), ingest, threads=torch.get_num_threads(), encoder=prints[0],
+                               fusion=prints[1], images_root=dataroot, missing=missing)
+
+
+class DropLog:
+    """``on_frame`` hook: every camera a frame went without, one warning line each, for ``timing.json``."""
+
+    def __init__(self, run: StageRun, names: np.ndarray, tokens: np.ndarray, then=None) -> None:
+        self.run, self.names, self.tokens, self.then, self.dropped = run, names, tokens, then, []
+
+    def __call__(self, result: FrameResult, frame) -> None:
+        for c in result.dropped:
+            entry = {"row": result.row, "sample_token": str(self.tokens[result.row]), "camera": CAMERAS[c],
+                     "scene": str(self.names[result.row])}
+            self.dropped.append(entry)
+            self.run.warn(f"{entry['camera']} of sample {entry['sample_token']} (row {result.row}) unreadable; "
+                          f"detected without it")
+        if self.then is not None:
+            self.then(result, frame)
 
 
 def detect(ingest_url: str, checkpoint: Path | None, fusion: Path | None, out: Path, *, split: str | None = None,
            scenes: Sequence[str] | None = None, device: str = "auto", video: bool = False, runtime: str = "torch",
-           model: Path | None = None, overwrite: bool = False, dataroot: str | None = None, run: StageRun) -> dict:
+           model: Path | None = None, overwrite: bool = False, dataroot: str | None = None,
+           missing_camera: str = "fail", run: StageRun) -> dict:
     """``sfcli detect``: walk the scenes of a split frame by frame and write the outputs of the module docstring.
 
     An existing ``out`` is refused without ``overwrite``; everything is written into ``<out>.partial`` and renamed
     onto ``out`` only once complete (a failure removes the partial folder; a kill leaves only it behind).
+    ``missing_camera="skip"`` detects a frame without the cameras whose images cannot be read (listed in
+    ``timing.json``'s ``dropped_images``, one warning each).
     """
     out = Path(out)
     claim_output(out, overwrite, False, True if out.exists() else None)
     dev = pick_device("cpu" if runtime == "onnx" and device == "auto" else device)
     ingest = stores.require_complete(ingest_url, "ingest", f"sfcli ingest DATAROOT --out {ingest_url}")
     walked = walked_scenes(ingest, ingest_url, split, scenes)
-    detector = make_detector(runtime, checkpoint, fusion, model, dev)
+    detector = make_detector(runtime, checkpoint, fusion, model, dev, ingest=ingest_url, dataroot=dataroot,
+                             missing=missing_camera)
     reader = IngestReader(ingest_url, dataroot)
     n = sum(len(r) for r in walked)
     run.say(f"{len(walked)} scenes, {n} keyframes, T = {detector.frames} history frames, device {dev}")
     with atomic_dir(out) as tmp:
         names = scene_names(ingest)
         recorder = VideoRecorder(tmp, reader, detector.grid, names) if video else None
+        drops = DropLog(run, names, np.asarray(ingest["samples/token"][:]), recorder)
         with run.phase("detect"):
-            results = walk(detector, reader, walked, on_frame=recorder,
-                           progress=lambda it, k: run.track(it, k, "frames"))
+            results = walk(detector, reader, walked, on_frame=drops, progress=lambda it, k: run.track(it, k, "frames"))
         if recorder:
             recorder.close()
             run.extra["videos"] = str(len(recorder.written))
-        timing = timing_report([r.ms for r in results], frames=detector.frames, device=dev, runtime=runtime)
+        timing = timing_report([r.ms for r in results], frames=detector.frames, device=dev, runtime=runtime,
+                               phases=detector.phases)
+        timing.update({"missing_camera": missing_camera, "dropped_images": drops.dropped})
         say_latency(run, timing)
         summary = write_outputs(tmp, results, ingest_url=ingest_url, split=split, whole_split=not scenes,
                                 timing=timing, run=run)

@@ -109,3 +109,14 @@ def test_maps_enter_rounded_to_float16() -> None:
     transforms = np.stack([pose(-1.0, 0.5, 7.0), pose(-2.0, 1.0, 14.0)])
     full = hist.assemble_slots(maps, 2, 2, transforms, grid)
     assert torch.equal(full, hist.assemble_slots([m.half() for m in maps], 2, 2, transforms, grid))
+
+
+def test_affine_coords_are_affine_grid_s():
+    """The warp's sampling grid as one matmul: torch's own affine_grid values, bit for bit."""
+    import torch.nn.functional as F
+
+    from pipelines.data.history import affine_coords
+
+    theta = torch.randn(4, 2, 3, generator=torch.Generator().manual_seed(0))
+    for h, w in ((64, 64), (5, 7)):
+        assert torch.equal(affine_coords(theta, (h, w)), F.affine_grid(theta, [4, 1, h, w], align_corners=False))

@@ -1,11 +1,13 @@
-"""``sfcli export`` and ``sfcli detect --runtime onnx``: the exported graphs run by ONNX Runtime give the torch
-runtime's maps and boxes; the manifest states the contract; pairs and folders that do not belong together, a
-missing extra and a killed export are refused or leave nothing complete-looking.
+"""``sfcli export``, ``sfcli detect --runtime onnx`` and ``sfcli-runtime``: the exported graphs run by ONNX Runtime
+give the torch runtime's boxes, with torch or without it (an import blocker); the manifest states the contract; a
+dropped camera is skipped alike by both runtimes; pairs and folders that do not belong together, a missing extra
+and a killed export or runtime are refused or leave nothing complete-looking.
 
 Needs the ``export`` extra (onnx, onnxruntime, onnxscript); CI installs it."""
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import signal
 import subprocess
@@ -18,9 +20,10 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from conftest import one_line_error, sfcli
+from conftest import one_line_error, runtime_command, sfcli, sfcli_runtime
 from pipelines.core import stores
 from pipelines.core.checkpoint import load_checkpoint, save_checkpoint
+from pipelines.core.vocabulary import CAMERAS
 from pipelines.data.reader import IngestReader
 from pipelines.data.scenes import scene_bounds
 from pipelines.inference.export import HOST_CONTRACT
@@ -28,6 +31,9 @@ from pipelines.inference.graphs import CAMERA_INPUTS, PLAN_INPUTS, STEREO_INPUTS
 from pipelines.inference.onnx_runtime import build_onnx_detector
 from pipelines.inference.streaming import build_detector, walk
 from sfcli.cli import app
+from sfcli_runtime import FORMAT, Refused, Runtime
+from sfcli_runtime.ingest import IngestSource
+from sfcli_runtime.loop import PHASES as RUNTIME_PHASES
 
 pytest.importorskip("onnxruntime", reason="the export extra is not installed (pip install -e '.[export]')")
 pytest.importorskip("onnxscript", reason="the export extra is not installed (pip install -e '.[export]')")
@@ -42,31 +48,43 @@ def exported(tiny_pipeline, tmp_path_factory) -> Path:
     return out
 
 
+@pytest.fixture(scope="module")
+def torch_detect(tiny_pipeline, tmp_path_factory) -> Path:
+    """``sfcli detect`` (torch runtime) over the tiny pipeline's val split."""
+    out = tmp_path_factory.mktemp("detect") / "torch"
+    result = CliRunner().invoke(app, ["detect", "--ingest", tiny_pipeline.ingest, "--out", str(out), "--quiet",
+                                      "--device", "cpu", "--encoder", str(tiny_pipeline.encoder), "--fusion",
+                                      str(tiny_pipeline.fusion)])
+    assert result.exit_code == 0, result.output
+    return out
+
+
 def test_the_manifest_states_the_streaming_contract(exported, tiny_pipeline):
     manifest = json.loads((exported / "manifest.json").read_text())
     assert sorted(p.name for p in exported.iterdir()) == ["config.toml", "frame.onnx", "fusion.onnx", "manifest.json"]
-    assert manifest["history_frames"] == tiny_pipeline.frames and len(manifest["cameras"]) == 6
+    assert manifest["format"] == FORMAT and manifest["history_frames"] == tiny_pipeline.frames
+    assert len(manifest["cameras"]) == 6
     frame, fusion = manifest["graphs"]["frame"], manifest["graphs"]["fusion"]
     assert [i["name"] for i in frame["inputs"]] == list(CAMERA_INPUTS + STEREO_INPUTS + PLAN_INPUTS)
     assert [o["name"] for o in frame["outputs"]] == ["bev", "match"]
     assert frame["inputs"][-1] == {"name": "pair_pixel", "shape": ["pairs"], "dtype": "int64"}
-    assert [i["shape"] for i in fusion["inputs"]] == [[1, 3, 16, 64, 64], [1, 3]]
+    assert [(i["name"], i["shape"], i["dtype"]) for i in fusion["inputs"]] == [
+        ("maps", [1, 3, 16, 64, 64], "float16"), ("theta", [1, 2, 2, 3], "float32"), ("ages", [1, 3], "float32")]
     assert set(manifest["host"]) == set(HOST_CONTRACT) and "warp" in manifest["host"]["computes"]
+    assert manifest["runtime"]["match_stride"] == 4 and manifest["runtime"]["decode"]["max_pool"] is True
     assert manifest["sources"]["encoder_fingerprint"] == load_checkpoint(tiny_pipeline.encoder)["fingerprint"]
     assert max(manifest["verified_max_abs_difference"].values()) < 1e-3
 
 
-def test_onnx_runtime_gives_the_torch_runtime_maps_and_boxes(exported, tiny_pipeline):
+def test_onnx_runtime_gives_the_torch_runtime_boxes(exported, tiny_pipeline):
     store = stores.open_store(tiny_pipeline.ingest)
     scenes = [np.arange(a, b) for a, b in scene_bounds(store, tiny_pipeline.ingest)]
     reader = IngestReader(tiny_pipeline.ingest)
-    ref = walk(build_detector(tiny_pipeline.encoder, tiny_pipeline.fusion, torch.device("cpu"), keep_volume=True),
-               reader, scenes)
-    got = walk(build_onnx_detector(exported, keep_volume=True), reader, scenes)
+    ref = walk(build_detector(tiny_pipeline.encoder, tiny_pipeline.fusion, torch.device("cpu")), reader, scenes)
+    got = walk(build_onnx_detector(exported, tiny_pipeline.ingest), reader, scenes)
     assert len(got) == len(ref) == sum(len(s) for s in scenes)
     for a, b in zip(got, ref):
         assert a.history == b.history and np.array_equal(a.ages, b.ages)
-        assert np.abs(a.volume.astype(np.float32) - b.volume.astype(np.float32)).max() < 1e-2
         strong = b.boxes["score"] > 0.11  # clear of the 0.1 threshold, where a rounding can flip a box
         n = int(strong.sum())
         assert np.array_equal(a.boxes["label"][:n], b.boxes["label"][:n])
@@ -74,21 +92,126 @@ def test_onnx_runtime_gives_the_torch_runtime_maps_and_boxes(exported, tiny_pipe
         assert np.allclose(a.boxes["center"][:n], b.boxes["center"][:n], atol=1e-2)
 
 
-def test_detect_runtime_onnx_writes_the_torch_runtime_outputs(exported, tiny_pipeline, tmp_path):
-    outs = {}
-    for runtime in ("torch", "onnx"):
-        args = ["detect", "--ingest", tiny_pipeline.ingest, "--out", str(tmp_path / runtime), "--quiet",
-                "--device", "cpu", "--runtime", runtime]
-        args += ["--model", str(exported)] if runtime == "onnx" else \
-            ["--encoder", str(tiny_pipeline.encoder), "--fusion", str(tiny_pipeline.fusion)]
-        result = CliRunner().invoke(app, args)
-        assert result.exit_code == 0, result.output
-        outs[runtime] = tmp_path / runtime
-    timing = json.loads((outs["onnx"] / "timing.json").read_text())
-    assert timing["runtime"] == "onnx" and "frame.onnx" in timing["phase_notes"]["encoder + stereo"]
-    metrics = {r: json.loads((o / "metrics_summary.json").read_text()) for r, o in outs.items()}
+def test_detect_runtime_onnx_writes_the_torch_runtime_outputs(exported, tiny_pipeline, torch_detect, tmp_path):
+    args = ["detect", "--ingest", tiny_pipeline.ingest, "--out", str(tmp_path / "onnx"), "--quiet", "--device",
+            "cpu", "--runtime", "onnx", "--model", str(exported)]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    timing = json.loads((tmp_path / "onnx" / "timing.json").read_text())
+    assert timing["runtime"] == "onnx" and "frame.onnx" in timing["phase_notes"]["frame graph"]
+    assert timing["dropped_images"] == [] and timing["missing_camera"] == "fail"
+    metrics = {r: json.loads((o / "metrics_summary.json").read_text())
+               for r, o in (("onnx", tmp_path / "onnx"), ("torch", torch_detect))}
     for key in ("mean_ap", "nd_score"):
         assert abs(metrics["onnx"][key] - metrics["torch"][key]) <= 0.002
+
+
+def matched_differences(a: Path, b: Path) -> dict:
+    """Two ``results_nusc.json``: per sample the box counts' difference, and each box of ``a`` matched to the nearest
+    box of ``b`` of its class: the largest centre and score differences."""
+    ra, rb = (json.loads((p / "results_nusc.json").read_text())["results"] for p in (a, b))
+    assert set(ra) == set(rb)
+    worst = {"count": 0, "centre": 0.0, "score": 0.0}
+    for token, boxes in ra.items():
+        other = rb[token]
+        worst["count"] = max(worst["count"], abs(len(boxes) - len(other)))
+        for box in boxes:
+            same = [o for o in other if o["detection_name"] == box["detection_name"]]
+            if not same:
+                worst["centre"] = np.inf
+                continue
+            o = min(same, key=lambda o: np.abs(np.subtract(o["translation"], box["translation"])).max())
+            gap = float(np.abs(np.subtract(o["translation"], box["translation"])).max())
+            worst["centre"] = max(worst["centre"], gap)
+            worst["score"] = max(worst["score"], abs(o["detection_score"] - box["detection_score"]))
+    return worst
+
+
+def test_the_runtime_without_torch_gives_the_torch_runtime_boxes(exported, tiny_pipeline, torch_detect, tmp_path):
+    """``sfcli-runtime detect`` in a Python where torch, pipelines and sfcli cannot be imported: the same samples, the
+    same number of boxes each, centres within 1 cm and scores within 1e-3 of ``sfcli detect`` (torch)."""
+    result = sfcli_runtime("detect", "--model", str(exported), "--ingest", tiny_pipeline.ingest, "--out",
+                           str(tmp_path / "rt"), "--quiet")
+    assert result.returncode == 0, result.stderr
+    worst = matched_differences(tmp_path / "rt", torch_detect)
+    assert worst["count"] == 0 and worst["centre"] < 0.01 and worst["score"] < 1e-3, worst
+    timing = json.loads((tmp_path / "rt" / "timing.json").read_text())
+    assert timing["runtime"] == "sfcli-runtime" and list(timing["phases_ms"]) == list(RUNTIME_PHASES)
+
+
+def mirror_with_unreadable(tiny_pipeline, tmp_path: Path, rows_cameras: list[tuple[int, int]]) -> Path:
+    """The dataset's images root as links, with the images of ``(row, camera)`` truncated to 64 bytes (unreadable)."""
+    root = Path(stores.open_store(tiny_pipeline.ingest).attrs["dataroot"])
+    mirror = tmp_path / "images"
+    shutil.copytree(root, mirror, copy_function=os.symlink)
+    paths = IngestReader(tiny_pipeline.ingest).column("image_path")
+    for row, camera in rows_cameras:
+        target = mirror / str(paths[row, camera])
+        data = target.read_bytes()[:64]
+        target.unlink()
+        target.write_bytes(data)
+    return mirror
+
+
+def test_a_dropped_camera_is_skipped_alike_by_both_runtimes(exported, tiny_pipeline, tmp_path):
+    """CAM_FRONT unreadable on the second keyframe of the val split: ``--missing-camera fail`` stops in one line
+    naming it and writes nothing; ``skip`` detects every frame, warns once, lists it in timing.json, and the
+    torch-free runtime and the torch one give the same boxes."""
+    row = int(IngestSource(tiny_pipeline.ingest, cameras=CAMERAS).split_scenes(None)[0][1])
+    mirror = mirror_with_unreadable(tiny_pipeline, tmp_path, [(row, 0)])
+    common = ["--ingest", tiny_pipeline.ingest, "--images-root", str(mirror)]
+    failed = sfcli_runtime("detect", "--model", str(exported), *common, "--out", str(tmp_path / "fail"), "--quiet")
+    one_line_error(failed, "unreadable", "--missing-camera skip")
+    assert not (tmp_path / "fail").exists()
+    skipped = sfcli_runtime("detect", "--model", str(exported), *common, "--out", str(tmp_path / "rt"), "--quiet",
+                            "--missing-camera", "skip")
+    assert skipped.returncode == 0, skipped.stderr
+    warnings = [ln for ln in skipped.stderr.splitlines() if ln.startswith("warning:")]
+    assert len(warnings) == 1 and "CAM_FRONT" in warnings[0]
+    result = CliRunner().invoke(app, ["detect", *common, "--out", str(tmp_path / "torch"), "--quiet", "--device",
+                                      "cpu", "--encoder", str(tiny_pipeline.encoder), "--fusion",
+                                      str(tiny_pipeline.fusion), "--missing-camera", "skip"])
+    assert result.exit_code == 0, result.output
+    for folder in ("rt", "torch"):
+        dropped = json.loads((tmp_path / folder / "timing.json").read_text())["dropped_images"]
+        assert [(d["row"], d["camera"]) for d in dropped] == [(row, "CAM_FRONT")]
+    worst = matched_differences(tmp_path / "rt", tmp_path / "torch")
+    assert worst["count"] == 0 and worst["centre"] < 0.01 and worst["score"] < 1e-3, worst
+
+
+def test_the_runtime_refuses_folders_of_another_version_or_missing_graphs(exported, tiny_pipeline, tmp_path):
+    def run(folder: Path) -> subprocess.CompletedProcess:
+        return sfcli_runtime("detect", "--model", str(folder), "--ingest", tiny_pipeline.ingest, "--out",
+                             str(tmp_path / "out"))
+
+    one_line_error(run(edited_copy(exported, tmp_path, format="sfcli-onnx-streaming/1")), "sfcli-onnx-streaming/1",
+                   FORMAT, "sfcli export")
+    (tmp_path / "edited" / "manifest.json").write_text((exported / "manifest.json").read_text())
+    (tmp_path / "edited" / "fusion.onnx").unlink()
+    one_line_error(run(tmp_path / "edited"), "fusion.onnx is missing")
+    one_line_error(run(tmp_path / "nothing"), "no manifest.json", "sfcli export")
+    assert not (tmp_path / "out").exists()
+
+
+def test_the_runtime_refuses_an_image_of_another_size(exported, tiny_pipeline):
+    runtime = Runtime(exported)
+    frame = IngestSource(tiny_pipeline.ingest, cameras=runtime.settings.cameras).frame(0)
+    frame.raw[2] = frame.raw[2][::2, ::2]
+    with pytest.raises(Refused, match="CAM_FRONT_LEFT: image is .* but its calibration is for"):
+        runtime.step(frame)
+
+
+def test_a_killed_runtime_writes_nothing_that_looks_complete(exported, tiny_pipeline, tmp_path):
+    out = tmp_path / "rt"
+    proc = subprocess.Popen(runtime_command("detect", "--model", str(exported), "--ingest", tiny_pipeline.ingest,
+                                            "--out", str(out), "--quiet"))
+    partial = out.with_name("rt.partial")
+    deadline = time.monotonic() + 120
+    while not partial.exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert partial.exists() and not out.exists()
 
 
 def edited_copy(exported: Path, tmp_path: Path, **changes) -> Path:

@@ -1,27 +1,46 @@
 """The graph forms :mod:`pipelines.inference.graphs` exports give the torch path's values: each op against the one
-the torch runtime runs (its oracle), then the whole frame graph against the streaming detector, in torch."""
+the torch runtime runs (its oracle), then the whole frame graph, fed by the torch-free runtime's host, against the
+streaming detector (a dropped camera too), and the fusion graph's warp against the torch ring, all in torch."""
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 import pytest
 import torch
 
+from pipelines.core.config import stored_config
+from pipelines.core.contract import StageError
 from pipelines.core.geometry import BevGrid, make_transform
 from pipelines.core.transforms import curr2prev_transforms
 from pipelines.core.vocabulary import CAMERA_LAYOUT
+from pipelines.core.vocabulary import CAMERAS as VOCABULARY_CAMERAS
 from pipelines.data.reader import IngestReader
 from pipelines.data.rig import rig_inputs
-from pipelines.inference.graphs import FrameGraph, FusionGraph, gaussian_topk_static, plan_inputs, task_maps
-from pipelines.inference.onnx_runtime import stereo_inputs
-from pipelines.inference.streaming import build_detector, read_frame
+from pipelines.inference.export import host_manifest
+from pipelines.inference.graphs import (
+    FrameGraph,
+    FusionGraph,
+    gaussian_topk_static,
+    plan_inputs,
+    task_maps,
+)
+from pipelines.inference.streaming import HistoryRing, build_detector, read_frame
+from pipelines.model.checkpoints import load_encoder_checkpoint
 from pipelines.model.splat import depth_bin_centres, feature_pixels, pixel_rays, plan_splat, splat, splat_scatter
 from pipelines.model.stereo import (
-    dense_stereo_correlation,
     gaussian_topk,
     grid_matrix,
     log_damping,
+    paired_stereo_correlation,
     stereo_correlation,
 )
+from sfcli_runtime.geometry import Grid as RuntimeGrid
+from sfcli_runtime.geometry import stereo_pairs
+from sfcli_runtime.history import HistoryRing as RuntimeRing
+from sfcli_runtime.ingest import IngestSource
+from sfcli_runtime.loop import Clock, Host
+from sfcli_runtime.model import Settings
 
 CAMERAS = sum(CAMERA_LAYOUT, ())
 
@@ -30,23 +49,36 @@ def rig(image_size: tuple[int, int], n: int) -> tuple[torch.Tensor, ...]:
     return tuple(torch.tensor(a, dtype=torch.float32)[None] for a in rig_inputs(image_size, CAMERAS[:n]))
 
 
-def test_dense_stereo_correlation_equals_the_packed_one():
-    torch.manual_seed(0)
-    size, (h, w), n = (64, 176), (16, 44), 3
-    k, s2e, aug = rig(size, n)
-    turn = [np.cos(0.35), 0.0, 0.0, np.sin(0.35)]  # 40 degrees to the left
-    moved = torch.tensor(make_transform([0.0, -1.5, 0.0], turn), dtype=torch.float64)[None, None]
+def moved_rig(n: int, forward: float, turn_deg: float) -> tuple[torch.Tensor, ...]:
+    """The rig's first ``n`` cameras (front row first) and ``cam_curr -> cam_prev`` after the car drove ``forward``
+    metres while turning ``turn_deg`` to the left."""
+    k, s2e, aug = rig((64, 176), n)
+    half = np.radians(turn_deg) / 2
+    moved = torch.tensor(make_transform([-forward, 0.0, 0.0], [np.cos(half), 0.0, 0.0, np.sin(half)]))[None, None]
     eye = torch.eye(4, dtype=torch.float64).expand(1, n, 4, 4)
-    c2p = curr2prev_transforms(eye, s2e, moved.expand(1, n, 4, 4), s2e)  # the rig turned: some points unseen
+    return k, aug, curr2prev_transforms(eye, s2e, moved.expand(1, n, 4, 4), s2e)
+
+
+@pytest.mark.parametrize("n, forward, turn_deg", [(3, 1.5, 40.0), (6, 7.0, 20.0), (6, 0.0, 0.0)])
+def test_paired_stereo_correlation_on_the_host_s_pairs_equals_the_packed_one(n, forward, turn_deg):
+    """The pairs the runtime's host lists (3 cameras turned 40 degrees: some points unseen; the whole rig 7 m ahead
+    and turned 20 degrees, where near points behind are seen by front cameras; the rig against itself): the packed
+    correlation's values, with fewer pairs than every camera against every other."""
+    torch.manual_seed(0)
+    size, (h, w) = (64, 176), (16, 44)
+    k, aug, c2p = moved_rig(n, forward, turn_deg)
     curr, prev = torch.randn(1, n, 8, h, w), torch.randn(1, n, 8, h, w)
-    depth = depth_bin_centres(2.0, 58.0, 0.5)[torch.randint(0, 112, (1, n, 5, h, w))]
+    bins = depth_bin_centres(2.0, 58.0, 0.5)
+    depth = bins[torch.randint(0, 112, (1, n, 5, h, w))]
     packed = stereo_correlation(curr, prev, depth, k, aug, prev_intrinsics=k, prev_img_aug=aug, curr2prev=c2p,
                                 image_size=size, groups=4)
-    rays = pixel_rays(feature_pixels(size, (h, w)), k, aug)
-    dense = dense_stereo_correlation(curr, prev, depth, rays, grid_matrix(size) @ aug @ k, c2p, groups=4)
-    seen = (packed != 0).float().mean()
-    assert 0.2 < seen < 0.95  # both seen and unseen samples
-    assert dense.shape == packed.shape and torch.allclose(dense, packed, atol=1e-6)
+    rays, proj = pixel_rays(feature_pixels(size, (h, w)), k, aug), grid_matrix(size) @ aug @ k
+    pairs = stereo_pairs(rays[0].numpy(), c2p[0].float().numpy(), proj[0].numpy(), (float(bins[0]), float(bins[-1])))
+    assert n <= len(pairs[0]) < n * n
+    got = paired_stereo_correlation(curr, prev, depth, rays, proj, *(torch.from_numpy(a) for a in pairs), groups=4)
+    assert got.shape == packed.shape and torch.allclose(got, packed, atol=1e-6)
+    if forward:
+        assert 0.2 < (packed != 0).float().mean() < 0.95  # both seen and unseen samples
 
 
 def test_gaussian_topk_static_picks_the_same_bins():
@@ -74,40 +106,97 @@ def torch_detector(tiny_pipeline):
     return build_detector(tiny_pipeline.encoder, tiny_pipeline.fusion, torch.device("cpu"))
 
 
-def test_frame_graph_gives_the_streaming_maps(tiny_pipeline, torch_detector):
-    """Two keyframes of a scene (the first matches itself, the second its predecessor): the frame graph in torch
-    gives the streaming detector's BEV maps and matching features."""
+@pytest.fixture(scope="module")
+def host(tiny_pipeline, torch_detector) -> Host:
+    """The torch-free runtime's host for the tiny pipeline's encoder (no export needed)."""
+    d = torch_detector
+    cfg = stored_config(load_encoder_checkpoint(tiny_pipeline.encoder)["config"])
+    h, w = d.data.image_size
+    return Host(Settings.of(host_manifest(d, cfg)), [1, len(CAMERAS), cfg.model.stereo_channels, h // 4, w // 4])
+
+
+def test_frame_graph_on_the_runtime_host_inputs_gives_the_streaming_maps(tiny_pipeline, torch_detector, host):
+    """Two keyframes of a scene (the first matches itself, the second its predecessor): the frame graph in torch, fed
+    what the runtime's numpy host computes, gives the torch streaming detector's BEV maps and matching features."""
     d = torch_detector
     graph = FrameGraph(d.encoder, d.lifter.layers, d.grid)
-    reader = IngestReader(tiny_pipeline.ingest)
-    h, w = d.data.image_size
-    match_shape = [1, len(CAMERAS), tiny_pipeline.cfg.model.stereo_channels, h // 4, w // 4]
-    prev, prev_match = None, None
+    reader, source = IngestReader(tiny_pipeline.ingest), IngestSource(tiny_pipeline.ingest, cameras=VOCABULARY_CAMERAS)
+    host.prev, d.prev = None, None
     for row in (0, 1):
-        frame = read_frame(reader, row, d.data, d.device)
-        s = frame.sample
-        feed = {k: getattr(frame, k) for k in ("images", "intrinsics", "sensor2ego", "ida")}
-        plan = d.lifter.plan(s["cam2bev"], s["cam_intrinsic"], frame.ida.numpy()[0])
-        feed.update({k: torch.from_numpy(v) for k, v in plan_inputs(plan).items()})
-        extra = stereo_inputs(frame, None if prev is None else (prev_match.numpy(), prev),
-                              image_size=d.lifter.image_size, match_shape=match_shape)
-        feed.update({k: torch.from_numpy(v) for k, v in extra.items()})
+        frame = source.frame(row)
+        feed = host.frame_inputs(frame, Clock())
         with torch.no_grad():
-            bev, match = graph(*(feed[name] for name in graph.input_names))
-            context, depth = d.encode(frame)
-            want = d.lift(context, depth, frame)
+            bev, match = graph(*(torch.from_numpy(feed[name]) for name in graph.input_names))
+            camera = read_frame(reader, row, d.data, d.device)
+            context, depth = d.encode(camera)
+            want = d.lift(context, depth, camera)
+        assert np.array_equal(feed["images"], camera.images.numpy()) and np.array_equal(feed["ida"], camera.ida)
         assert torch.allclose(bev[0], want, atol=1e-4), (row, (bev[0] - want).abs().max())
         assert torch.allclose(match, d.prev[0], atol=1e-6)
-        prev, prev_match = frame, match
+        host.keep(frame, feed, {"match": match.numpy()})
 
 
-def test_fusion_graph_outputs_are_the_head_maps(torch_detector):
+def test_a_dropped_camera_adds_nothing_and_both_runtimes_drop_it_alike(tiny_pipeline, torch_detector, host):
+    """CAM_FRONT's image unreadable on the second keyframe: the torch runtime zeroes its depth and makes it unseen for
+    stereo, the runtime's host leaves its points out of the plan; the maps agree, and differ from the full frame's."""
+    d = torch_detector
+    graph = FrameGraph(d.encoder, d.lifter.layers, d.grid)
+    source = IngestSource(tiny_pipeline.ingest, cameras=VOCABULARY_CAMERAS)
+    maps = {}
+    for dropped in ((), (0,)):
+        host.prev, d.prev = None, None
+        for row in (0, 1, 2):
+            frame = source.frame(row)
+            if row == 1:
+                frame.raw = [None if c in dropped else img for c, img in enumerate(frame.raw)]
+            feed = host.frame_inputs(frame, Clock())
+            with torch.no_grad():
+                bev, match = graph(*(torch.from_numpy(feed[name]) for name in graph.input_names))
+                camera = dropped_frame(tiny_pipeline, row, d, dropped if row == 1 else ())
+                want = d.lift(*d.encode(camera), camera)
+            assert torch.allclose(bev[0], want, atol=1e-4), (dropped, row, (bev[0] - want).abs().max())
+            host.keep(frame, feed, {"match": match.numpy()})
+            maps[dropped, row] = want
+    assert not torch.allclose(maps[(), 1], maps[(0,), 1], atol=1e-3)  # the drop changes the frame ...
+    assert not torch.allclose(maps[(), 2], maps[(0,), 2], atol=1e-6)  # ... and the next one's stereo
+
+
+def dropped_frame(tiny_pipeline, row: int, d, dropped: tuple[int, ...]):
+    """The torch runtime's frame of ``row`` with the ``dropped`` cameras' images unreadable (an images root whose
+    files for them are truncated)."""
+    reader = IngestReader(tiny_pipeline.ingest)
+    if not dropped:
+        return read_frame(reader, row, d.data, d.device)
+    real = reader.image
+
+    def image(path):
+        if any(str(path) == str(reader.sample(row)["image_path"][c]) for c in dropped):
+            raise StageError(f"{path}: missing or unreadable image")
+        return real(path)
+
+    reader.image = image
+    return read_frame(reader, row, d.data, d.device, missing="skip")
+
+
+def test_fusion_graph_warps_the_ring_as_the_torch_runtime_does(torch_detector):
+    """Three frames of random maps and moving poses in both rings: the fusion graph on the runtime ring's slots,
+    affines and ages gives the torch detector's head on the volume its ring assembles."""
     d = torch_detector
     graph = FusionGraph(d.fusion)
-    volume, ages = torch.randn(1, d.frames + 1, 16, *d.grid.shape), torch.tensor([[0.0, 0.5, 1.0]])
+    g = torch.Generator().manual_seed(3)
+    ours, theirs = RuntimeRing(d.frames, RuntimeGrid.of(dataclasses.asdict(d.grid))), HistoryRing(d.frames)
+    for k in range(3):
+        bev = torch.randn(16, *d.grid.shape, generator=g)
+        pose = make_transform([1.5 * k, 0.3 * k, 0.0], [np.cos(0.05 * k), 0.0, 0.0, np.sin(0.05 * k)])
+        ours.push(bev.numpy(), pose, 500_000 * k)
+        theirs.push(bev, pose, 500_000 * k)
+    feed = ours.fusion_inputs()
+    slots = theirs.slots()
+    volume, ages = theirs.volume(slots, d.grid).float(), theirs.ages(slots)
+    assert np.array_equal(feed["ages"][0], ages)
     with torch.no_grad():
-        out = dict(zip(graph.output_names, graph(volume, ages)))
-        want = d.fusion({"volume": volume, "ages": ages})
+        out = dict(zip(graph.output_names, graph(*(torch.from_numpy(feed[n]) for n in graph.input_names))))
+        want = d.fusion({"volume": volume[None], "ages": torch.from_numpy(ages)[None]})
     maps = task_maps(out, len(want))
     assert [sorted(m) for m in maps] == [sorted(m) for m in want]
-    assert all(torch.equal(maps[i][k], want[i][k]) for i in range(len(want)) for k in want[i])
+    assert all(torch.allclose(maps[i][k], want[i][k], atol=1e-5) for i in range(len(want)) for k in want[i])
