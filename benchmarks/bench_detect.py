@@ -21,6 +21,7 @@ Heads: trained phase-2 checkpoints (``--fusion T0.pt T16.pt``), or with ``--rand
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import tempfile
 from pathlib import Path
@@ -81,6 +82,13 @@ def detectors(args: argparse.Namespace, device: torch.device, tmp: Path) -> dict
         made[f"T{longest.frames} onnx"] = build_onnx_detector(tmp / "onnx", args.ingest,
                                                               threads=torch.get_num_threads())
     return made
+
+
+def exported(folder: Path) -> dict:
+    """The export's graph sizes (bytes) and its largest ONNX Runtime vs torch difference on its example inputs."""
+    manifest = json.loads((folder / "manifest.json").read_text())
+    return {"onnx_graph_bytes": {name: (folder / g["file"]).stat().st_size for name, g in manifest["graphs"].items()},
+            "onnx_verified_max_abs_difference": manifest["verified_max_abs_difference"]}
 
 
 def rows_to_walk(ingest: str, split: str | None, max_frames: int) -> list[np.ndarray]:
@@ -180,7 +188,8 @@ def main() -> None:
         dets = detectors(args, device, Path(tmp))
         scenes = rows_to_walk(args.ingest, args.split, args.max_frames)
         times = interleaved(dets, IngestReader(args.ingest), scenes, args.passes)
-    cfg = next(iter(dets.values())).fusion.cfg
+        export = exported(Path(tmp) / "onnx") if args.onnx else {}
+    cfg = next(d for d in dets.values() if hasattr(d, "fusion")).fusion.cfg
     result = {"benchmark": "bench_detect", "device": str(device),
               "device_name": torch.cuda.get_device_name(device) if device.type == "cuda" else cpu_name(),
               "threads": torch.get_num_threads(), "torch": torch.__version__,
@@ -189,7 +198,8 @@ def main() -> None:
               "heads": "random" if args.random_heads else [str(h) for h in args.fusion],
               "image_size": list(cfg.data.image_size), "grid": [cfg.grid.ny, cfg.grid.nx],
               "context_channels": cfg.model.context_channels, "frames_per_pass": int(sum(len(r) for r in scenes)),
-              "passes": args.passes, **summary(times, dets, device, [len(r) for r in scenes]), "paper": PAPER}
+              "passes": args.passes, **summary(times, dets, device, [len(r) for r in scenes]), **export,
+              "paper": PAPER}
     emit(result, args.out, precision="float32")
 
 

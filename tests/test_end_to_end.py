@@ -6,8 +6,9 @@ import dataclasses
 import json
 
 import pytest
+from typer.testing import CliRunner
 
-from conftest import TINY_TOML, sfcli, small_sizes
+from conftest import TINY_TOML, small_sizes
 from pipelines.core.config import load_config
 from pipelines.core.contract import StageRun
 from pipelines.stages.costvolume import costvolume
@@ -16,6 +17,7 @@ from pipelines.stages.features import features
 from pipelines.stages.ingest import ingest
 from pipelines.stages.synth import synth
 from pipelines.stages.train import train_encoder, train_fusion
+from sfcli.cli import app
 
 
 # Not the shared tiny pipeline: a learnability check needs its own config (no augmentation, train = eval, long runs).
@@ -23,14 +25,14 @@ from pipelines.stages.train import train_encoder, train_fusion
 def pipeline(tmp_path_factory) -> dict:
     # Overfitting: no augmentation, both scenes for training and evaluation, enough steps for phase 1 to make the BEV
     # features informative and for the head to memorise the scenes, on small_sizes (2.3x faster than tiny.toml's).
-    # Measured: 40 + 160 steps give mAP 0.56 (40 + 120: 0.65; 24 + 120 only 0.34).
+    # Measured: 40 + 120 steps give mAP 0.65 (40 + 160: 0.56; 24 + 120 only 0.34).
     base = small_sizes(load_config(TINY_TOML))
     cfg = dataclasses.replace(
         base, synth=dataclasses.replace(base.synth, val_scenes=0),  # both scenes in synth_train: train = eval
         data=dataclasses.replace(base.data, flip=False, rotate_deg=0.0, resize_jitter=(0.0, 0.0),
                                        bev_flip=False, bev_rotate_deg=0.0, bev_scale=(1.0, 1.0)),
         train_encoder=dataclasses.replace(base.train_encoder, steps=40, lr=3e-3, checkpoint_every=1000),
-        train_fusion=dataclasses.replace(base.train_fusion, steps=160, batch_size=2, lr=4e-3, checkpoint_every=1000))
+        train_fusion=dataclasses.replace(base.train_fusion, steps=120, batch_size=2, lr=4e-3, checkpoint_every=1000))
     w = tmp_path_factory.mktemp("e2e")
     q = dict(quiet=True)
     synth(w / "data", cfg, preview=False, overwrite=False, resume=False, run=StageRun("synth", **q))
@@ -85,14 +87,16 @@ def test_eval_refuses_to_replace_and_scores_its_own_submission_the_same(pipeline
 
 
 @pytest.mark.slow
-def test_the_stages_chain_by_their_defaults_in_an_empty_folder(tmp_path):
-    """Each command with no flag but the config finds the previous stage's default output under work/."""
+def test_the_stages_chain_by_their_defaults_in_an_empty_folder(tmp_path, monkeypatch):
+    """Each command with no flag but the config finds the previous stage's default output under work/ (the CLI run
+    in process, in an empty working directory)."""
+    monkeypatch.chdir(tmp_path)
     tiny = ["-c", str(TINY_TOML)]
     steps = [["synth", "work/data", *tiny, "--scenes", "2"], ["ingest", "work/data", *tiny],
              ["train", "--stage", "encoder", *tiny], ["features"], ["costvolume"], ["train", *tiny], ["eval"]]
     for args in steps:
-        proc = sfcli("-q", *args, cwd=tmp_path)
-        assert proc.returncode == 0, (args, proc.stderr[-2000:])
+        result = CliRunner().invoke(app, ["-q", *args])
+        assert result.exit_code == 0, (args, result.output[-2000:])
     work = tmp_path / "work"
     assert {p.name for p in work.iterdir()} >= {"data", "ingest.zarr", "encoder.pt", "features.zarr",
                                                 "costvolume-16.zarr", "fusion.pt", "eval"}

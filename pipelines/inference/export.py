@@ -63,9 +63,9 @@ HOST_CONTRACT = {
                   "and normalised (runtime.image; sfcli_runtime.geometry.ImageSettings); a dropped camera's image "
                   "is zeros",
         "splat_plan": "from cam2bev, intrinsics, ida, the image size, the depth bins, the grid and the z range "
-                      "(sfcli_runtime.geometry.plan_splat: the kept frustum points sorted by (cell, pixel)); it "
-                      "changes only with the calibration, so it is cached per geometry; a dropped camera's points "
-                      "are left out",
+                      "(sfcli_runtime.geometry.plan_splat: the kept frustum points sorted by (cell, pixel), grouped "
+                      "in (cell, pixel) pairs: point_depth, pair_end, pair_pixel, cell_ptr); it changes only with "
+                      "the calibration, so it is cached per geometry; a dropped camera's points are left out",
         "stereo": "stereo_rays = K^-1 A^-1 [u, v, 1] of the stride-4 pixels (the inverse in float64), prev_proj = "
                   "grid_sample matrix @ ida_prev @ K_prev, curr2prev = inv(ego2global_prev @ sensor2ego_prev) @ "
                   "ego2global_curr @ sensor2ego_curr (float64); a scene's first keyframe: self_match = 1, prev_* of "
@@ -130,12 +130,15 @@ def frame_example(graph: FrameGraph, *, image_size: tuple[int, int], points: int
     eye3, eye4 = torch.eye(3).expand(1, n, 3, 3), torch.eye(4).expand(1, n, 4, 4)
     k = eye3 * torch.tensor([w / 2, w / 2, 1.0]) + torch.tensor([[0, 0, w / 2], [0, 0, h / 2], [0, 0, 0]])
     bins, feat = graph.encoder.depths.numel(), (h // 16) * (w // 16)
+    cells = graph.grid.ny * graph.grid.nx
+    pair_end = torch.randint(0, points + 1, (pairs,), generator=g).sort().values
+    pair_end[-1] = points
     values = {"images": torch.randn(1, n, 3, h, w, generator=g), "intrinsics": k.contiguous(),
               "sensor2ego": eye4.contiguous(), "ida": eye3.contiguous(),
-              "point_depth": torch.randint(0, n * bins * feat, (points,), generator=g),
-              "point_pair": torch.randint(0, pairs, (points,), generator=g).sort().values,
-              "pair_cell": torch.randint(0, graph.grid.ny * graph.grid.nx, (pairs,), generator=g).sort().values,
-              "pair_pixel": torch.randint(0, n * feat, (pairs,), generator=g)}
+              "point_depth": torch.randint(0, n * bins * feat, (points,), generator=g), "pair_end": pair_end,
+              "pair_pixel": torch.randint(0, n * feat, (pairs,), generator=g),
+              "cell_ptr": torch.searchsorted(torch.randint(0, cells, (pairs,), generator=g).sort().values,
+                                             torch.arange(cells + 1))}
     if graph.stereo is not None:
         c, h4, w4 = graph.encoder.stereo.neck.out[-1].out_channels, h // 4, w // 4
         ring = (torch.arange(n)[:, None] + torch.tensor([0, 1, -1])) % n  # each camera and its neighbours
@@ -192,13 +195,13 @@ def plan_axes() -> dict[str, dict[int, torch.export.Dim]]:
     """The frame graph's dynamic axes: the splat plan's ``points`` (P) and ``pairs`` (U), and the stereo's camera
     pairs (``camera_pairs``, Q)."""
     p, u, q = (torch.export.Dim(name, min=2) for name in ("points", "pairs", "camera_pairs"))
-    return {"point_depth": {0: p}, "point_pair": {0: p}, "pair_cell": {0: u}, "pair_pixel": {0: u},
+    return {"point_depth": {0: p}, "pair_end": {0: u}, "pair_pixel": {0: u},
             "pair_curr": {0: q}, "pair_prev": {0: q}, "pair_curr2prev": {0: q}}
 
 
 def io_spec(names: tuple[str, ...], tensors: tuple[Tensor, ...]) -> list[dict]:
     """Name, shape (``points`` / ``pairs`` for the plan's axes) and dtype of each graph input or output."""
-    axis = {"point_depth": "points", "point_pair": "points", "pair_cell": "pairs", "pair_pixel": "pairs",
+    axis = {"point_depth": "points", "pair_end": "pairs", "pair_pixel": "pairs",
             "pair_curr": "camera_pairs", "pair_prev": "camera_pairs", "pair_curr2prev": "camera_pairs"}
     return [{"name": n, "shape": [axis[n], *t.shape[1:]] if n in axis else list(t.shape),
              "dtype": str(t.dtype).removeprefix("torch.")} for n, t in zip(names, tensors)]

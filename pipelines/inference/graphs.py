@@ -10,8 +10,10 @@ They run the trained modules themselves (backbone, neck, depth net, stereo neck 
 BEV encoder, head) and differ from :class:`~pipelines.inference.streaming.StreamingDetector`'s torch path only where a
 static graph needs it: the stereo correlation samples every point in each (current camera, previous camera) pair
 the host lists, the previous cameras that can see any of that camera's points, and masks the unseen samples
-(:func:`~pipelines.model.stereo.paired_stereo_correlation`), the splat is two scatter-adds over the host's plan
-(:func:`~pipelines.model.splat.splat_scatter`), and the Gaussian top-k is written without in-place buffers.
+(:func:`~pipelines.model.stereo.paired_stereo_correlation`), the splat is two segment sums over the host's plan
+(:func:`~pipelines.model.splat.splat_segments`), and the Gaussian top-k is written without in-place buffers. No
+scatter-add: ONNX Runtime's parallel one races on repeated indices, and the graphs must give one answer on any
+number of threads.
 
 What depends on the calibration only, and needs a matrix inverse or a sort of the frustum, is computed by the host
 (:mod:`pipelines.inference.onnx_runtime`): the splat plan (it changes only with the calibration, so the host
@@ -30,7 +32,7 @@ from pipelines.data.history import resample
 from pipelines.model.bev import FrameBevLayers
 from pipelines.model.depthnet import DepthEncoder, camera_params
 from pipelines.model.fusion import FusionDetector
-from pipelines.model.splat import SplatPlan, splat_scatter
+from pipelines.model.splat import SplatPlan, plan_segments, splat_segments
 from pipelines.model.stereo import (
     LOG_FLOOR,
     TemporalStereo,
@@ -39,7 +41,7 @@ from pipelines.model.stereo import (
     upsample_nearest,
 )
 
-PLAN_INPUTS = ("point_depth", "point_pair", "pair_cell", "pair_pixel")
+PLAN_INPUTS = ("point_depth", "pair_end", "pair_pixel", "cell_ptr")
 STEREO_INPUTS = ("stereo_rays", "prev_match", "prev_proj", "pair_curr", "pair_prev", "pair_curr2prev", "self_match")
 CAMERA_INPUTS = ("images", "intrinsics", "sensor2ego", "ida")
 
@@ -112,7 +114,7 @@ class FrameGraph(nn.Module):
         named = dict(zip(self.input_names, inputs))
         depth, context, match = self.encode(named)
         probs = depth.softmax(2).half().float()  # 1 x N x D x h x w, as features.zarr stores it
-        bev = splat_scatter(probs, context.half().float(), *(named[k] for k in PLAN_INPUTS),
+        bev = splat_segments(probs, context.half().float(), *(named[k] for k in PLAN_INPUTS),
                             bev_shape=(1, self.grid.ny, self.grid.nx))  # 1 x C x ny x nx
         return (self.layers(bev),) + ((match,) if match is not None else ())
 
@@ -180,5 +182,5 @@ def task_maps(outputs: dict[str, np.ndarray | Tensor], tasks: int) -> list[dict[
 # ----------------------------------------------------------------------------- what the host computes
 def plan_inputs(plan: SplatPlan) -> dict[str, np.ndarray]:
     """A frame's :class:`SplatPlan` as :data:`PLAN_INPUTS` (int64)."""
-    tensors = (plan.point_depth, plan.point_pair, plan.rows, plan.col)
+    tensors = plan_segments(plan)
     return {k: t.cpu().numpy().astype(np.int64) for k, t in zip(PLAN_INPUTS, tensors)}

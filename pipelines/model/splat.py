@@ -228,21 +228,37 @@ def splat(depth_probs: Tensor, context: Tensor, plan: SplatPlan) -> Tensor:
     return bev.view(b, ny, nx, c).permute(0, 3, 1, 2).contiguous()
 
 
-def splat_scatter(depth_probs: Tensor, context: Tensor, point_depth: Tensor, point_pair: Tensor, pair_cell: Tensor,
-                  pair_pixel: Tensor, *, bev_shape: tuple[int, int, int]) -> Tensor:
-    """:func:`splat` from the plan's index tensors with two scatter-adds (no sparse matrix): the form a graph
-    exporter can write (``sfcli export``; the host passes a :class:`SplatPlan`'s ``point_depth``, ``point_pair``,
-    ``rows`` and ``col``). The same sums, added in another order.
+def splat_segments(depth_probs: Tensor, context: Tensor, point_depth: Tensor, pair_end: Tensor, pair_pixel: Tensor,
+                   cell_ptr: Tensor, *, bev_shape: tuple[int, int, int]) -> Tensor:
+    """:func:`splat` from the plan's index tensors by segment sums (``sfcli export``'s form): the points' depth
+    probabilities summed per pair and the pairs' weighted context summed per cell, each as differences of a
+    float64 running sum at the segments' ends. Only gathers and cumulative sums: a graph runs it the same way on any
+    number of threads (a scatter-add with repeated indices races in ONNX Runtime's parallel kernel).
 
-    depth ``[B, N, D, h, w]``, context ``[B, N, C, h, w]``, point_* ``[P]``, pair_* ``[U]`` -> ``[B, C, ny, nx]``.
+    depth ``[B, N, D, h, w]``, context ``[B, N, C, h, w]``, point_depth ``[P]`` (sorted by pair), pair_end ``[U]``
+    (each pair's end in that order), pair_pixel ``[U]``, cell_ptr ``[B ny nx + 1]`` (each cell's first pair; CSR)
+    -> ``[B, C, ny, nx]``.
     """
     b, ny, nx = bev_shape
     c = context.shape[2]
     depth_flat = at_least_float32(depth_probs).reshape(-1)
     context_flat = at_least_float32(context).permute(0, 1, 3, 4, 2).reshape(-1, c)  # (B N h w) x C
-    pair_vals = depth_flat.new_zeros(pair_cell.shape[0]).index_add(0, point_pair, depth_flat[point_depth])  # U
-    bev = context_flat.new_zeros(b * ny * nx, c).index_add(0, pair_cell, pair_vals[:, None] * context_flat[pair_pixel])
+    pair_vals = segment_sums(depth_flat[point_depth][:, None], torch.cat([pair_end.new_zeros(1), pair_end]))  # U x 1
+    bev = segment_sums(pair_vals * context_flat[pair_pixel], cell_ptr)  # (B ny nx) x C
     return bev.view(b, ny, nx, c).permute(0, 3, 1, 2)
+
+
+def segment_sums(values: Tensor, bounds: Tensor) -> Tensor:
+    """Sums of the consecutive row segments ``[bounds[i], bounds[i + 1])`` of ``values [L, C]`` -> ``[S, C]`` (in
+    ``values``' dtype; accumulated in float64, so the differences keep float32's precision)."""
+    running = torch.cat([values.new_zeros(1, values.shape[1], dtype=torch.float64), values.double().cumsum(0)])
+    return (running[bounds[1:]] - running[bounds[:-1]]).to(values.dtype)
+
+
+def plan_segments(plan: SplatPlan) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """A :class:`SplatPlan` as :func:`splat_segments`' index tensors: point_depth, pair_end, pair_pixel, cell_ptr."""
+    ends = torch.bincount(plan.point_pair, minlength=len(plan.col)).cumsum(0)
+    return plan.point_depth, ends, plan.col, plan.crow
 
 
 def splat_naive(depth_probs: Tensor, context: Tensor, cam2bev: Tensor, intrinsics: Tensor, img_aug: Tensor,

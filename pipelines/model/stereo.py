@@ -194,8 +194,9 @@ def paired_stereo_correlation(curr: Tensor, prev: Tensor, depth: Tensor, rays: T
     sampled = F.grid_sample(prev[0, pair_prev], grid.reshape(-1, 1, k * p, 2), align_corners=False)  # Q C 1 kP
     mine = curr[0, pair_curr].reshape(-1, groups, c // groups, 1, p)  # Q x G x C/G x 1 x P
     corr = (sampled.reshape(-1, groups, c // groups, k, p) * mine).sum(2) * seen  # Q x G x k x P
-    total = curr.new_zeros(n, groups, k, p).index_add(0, pair_curr, corr)
-    count = curr.new_zeros(n, 1, k, p).index_add(0, pair_curr, seen)
+    to_camera = (pair_curr[None] == torch.arange(n, device=curr.device)[:, None]).to(curr.dtype)  # N x Q
+    total = (to_camera @ corr.flatten(1)).view(n, groups, k, p)  # a matmul, not a scatter-add: no race
+    count = (to_camera @ seen.flatten(1)).view(n, 1, k, p)
     return (total / count.clamp(min=1)).view(1, n, groups, k, h, w)
 
 

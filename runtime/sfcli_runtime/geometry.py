@@ -87,15 +87,21 @@ class Grid:
 
 @dataclasses.dataclass(frozen=True)
 class SplatPlan:
-    """The frame graph's plan inputs (int64): kept frustum points sorted by (cell, pixel), grouped in pairs."""
+    """Kept frustum points sorted by (cell, pixel), grouped in pairs (points of one pixel in one cell)."""
 
     point_depth: np.ndarray   # [P] flat index into depth probs [1, N, D, h, w]
     point_pair: np.ndarray    # [P] the point's (cell, pixel) pair, non-decreasing
-    pair_cell: np.ndarray     # [U] cell of each pair
+    pair_cell: np.ndarray     # [U] cell of each pair, non-decreasing
     pair_pixel: np.ndarray    # [U] pixel of each pair, flat into [1, N, h, w]
+    cells: int
 
     def feed(self) -> dict[str, np.ndarray]:
-        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        """The frame graph's plan inputs (int64): point_depth, pair_end (each pair's end among the sorted points),
+        pair_pixel and cell_ptr (each cell's first pair, ``[cells + 1]``)."""
+        ends = np.cumsum(np.bincount(self.point_pair, minlength=len(self.pair_cell)))
+        ptr = np.searchsorted(self.pair_cell, np.arange(self.cells + 1))
+        return {"point_depth": self.point_depth, "pair_end": ends.astype(np.int64), "pair_pixel": self.pair_pixel,
+                "cell_ptr": ptr.astype(np.int64)}
 
     def without_cameras(self, cameras: list[int], pixels_per_camera: int) -> SplatPlan:
         """The plan with every point of ``cameras`` left out (they add nothing to the BEV map)."""
@@ -103,7 +109,7 @@ class SplatPlan:
         keep = keep_pair[self.point_pair]
         renumber = np.cumsum(keep_pair) - 1
         return SplatPlan(self.point_depth[keep], renumber[self.point_pair[keep]], self.pair_cell[keep_pair],
-                         self.pair_pixel[keep_pair])
+                         self.pair_pixel[keep_pair], self.cells)
 
 
 def plan_splat(cam2bev: np.ndarray, intrinsics: np.ndarray, ida: np.ndarray, *, image_size: tuple[int, int],
@@ -122,7 +128,8 @@ def plan_splat(cam2bev: np.ndarray, intrinsics: np.ndarray, ida: np.ndarray, *, 
     key = (row * grid.nx + col).reshape(-1)[point_depth] * (n * p) + camera * p + pixel
     order = np.argsort(key, kind="stable")
     pair_key, point_pair = np.unique(key[order], return_inverse=True)
-    return SplatPlan(point_depth[order], point_pair.astype(np.int64), pair_key // (n * p), pair_key % (n * p))
+    return SplatPlan(point_depth[order], point_pair.astype(np.int64), pair_key // (n * p), pair_key % (n * p),
+                     grid.ny * grid.nx)
 
 
 class PlanCache:

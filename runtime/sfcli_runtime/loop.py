@@ -177,8 +177,8 @@ class Host:
 class Runtime:
     """An export folder's detector, stepped one keyframe at a time (:meth:`step`)."""
 
-    def __init__(self, folder: Path | str, *, threads: int = 1, optimisation: str = "all") -> None:
-        self.model = ExportedModel(Path(folder), threads=threads, optimisation=optimisation)
+    def __init__(self, folder: Path | str, *, threads: int = 1, optimisation: str = "all", profile: bool = False):
+        self.model = ExportedModel(Path(folder), threads=threads, optimisation=optimisation, profile=profile)
         self.settings = self.model.settings
         self.host = Host(self.settings, self.model.match_shape)
         self.ring = HistoryRing(self.settings.frames, self.settings.grid)

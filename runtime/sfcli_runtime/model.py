@@ -36,11 +36,13 @@ def read_manifest(folder: Path) -> dict:
     return manifest
 
 
-def session(path: Path, threads: int, optimisation: str):
-    """An ONNX Runtime CPU session of ``path``: ``threads`` intra-op threads, one inter-op, the optimisation level."""
+def session(path: Path, threads: int, optimisation: str, profile: bool = False):
+    """An ONNX Runtime CPU session of ``path``: ``threads`` intra-op threads, one inter-op, the optimisation level
+    (``profile``: ONNX Runtime's per-node profile, for benchmarks)."""
     import onnxruntime
 
     options = onnxruntime.SessionOptions()
+    options.enable_profiling = profile
     options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
     options.graph_optimization_level = getattr(onnxruntime.GraphOptimizationLevel, OPTIMISATION[optimisation])
     options.log_severity_level = 3
@@ -84,12 +86,12 @@ class ExportedModel:
     """The two sessions of an export folder, with its settings; graphs that disagree with the manifest are
     refused (another T, grid or image size)."""
 
-    def __init__(self, folder: Path, *, threads: int = 1, optimisation: str = "all") -> None:
+    def __init__(self, folder: Path, *, threads: int = 1, optimisation: str = "all", profile: bool = False) -> None:
         self.folder, self.manifest = Path(folder), read_manifest(Path(folder))
         self.settings = Settings.of(self.manifest)
         graphs = self.manifest["graphs"]
-        self.frame = session(self.folder / graphs["frame"]["file"], threads, optimisation)
-        self.fusion = session(self.folder / graphs["fusion"]["file"], threads, optimisation)
+        self.frame = session(self.folder / graphs["frame"]["file"], threads, optimisation, profile)
+        self.fusion = session(self.folder / graphs["fusion"]["file"], threads, optimisation, profile)
         self.frame_outputs = [o.name for o in self.frame.get_outputs()]
         self.fusion_outputs = [o.name for o in self.fusion.get_outputs()]
         self.require_matching_graphs()

@@ -67,7 +67,8 @@ def test_the_manifest_states_the_streaming_contract(exported, tiny_pipeline):
     frame, fusion = manifest["graphs"]["frame"], manifest["graphs"]["fusion"]
     assert [i["name"] for i in frame["inputs"]] == list(CAMERA_INPUTS + STEREO_INPUTS + PLAN_INPUTS)
     assert [o["name"] for o in frame["outputs"]] == ["bev", "match"]
-    assert frame["inputs"][-1] == {"name": "pair_pixel", "shape": ["pairs"], "dtype": "int64"}
+    assert frame["inputs"][-2] == {"name": "pair_pixel", "shape": ["pairs"], "dtype": "int64"}
+    assert frame["inputs"][-1] == {"name": "cell_ptr", "shape": [64 * 64 + 1], "dtype": "int64"}
     assert [(i["name"], i["shape"], i["dtype"]) for i in fusion["inputs"]] == [
         ("maps", [1, 3, 16, 64, 64], "float16"), ("theta", [1, 2, 2, 3], "float32"), ("ages", [1, 3], "float32")]
     assert set(manifest["host"]) == set(HOST_CONTRACT) and "warp" in manifest["host"]["computes"]
@@ -191,6 +192,19 @@ def test_the_runtime_refuses_folders_of_another_version_or_missing_graphs(export
     one_line_error(run(tmp_path / "edited"), "fusion.onnx is missing")
     one_line_error(run(tmp_path / "nothing"), "no manifest.json", "sfcli export")
     assert not (tmp_path / "out").exists()
+
+
+def test_the_graphs_give_one_answer_on_any_number_of_threads(exported, tiny_pipeline):
+    """No scatter-add in the graphs (ONNX Runtime's parallel one races on repeated indices): two threads give one
+    thread's boxes."""
+    source = IngestSource(tiny_pipeline.ingest, cameras=CAMERAS)
+    rows = [int(r) for r in source.split_scenes(None)[0]]
+    runtimes = [Runtime(exported, threads=t) for t in (1, 2)]
+    for r in rows:
+        one, two = (runtime.step(source.frame(r)).boxes for runtime in runtimes)
+        assert len(one["score"]) == len(two["score"]) > 0
+        assert np.allclose(one["score"], two["score"], atol=1e-5)
+        assert np.allclose(one["center"], two["center"], atol=1e-4)
 
 
 def test_the_runtime_refuses_an_image_of_another_size(exported, tiny_pipeline):

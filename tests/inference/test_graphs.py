@@ -27,7 +27,7 @@ from pipelines.inference.graphs import (
 )
 from pipelines.inference.streaming import HistoryRing, build_detector, read_frame
 from pipelines.model.checkpoints import load_encoder_checkpoint
-from pipelines.model.splat import depth_bin_centres, feature_pixels, pixel_rays, plan_splat, splat, splat_scatter
+from pipelines.model.splat import depth_bin_centres, feature_pixels, pixel_rays, plan_splat, splat, splat_segments
 from pipelines.model.stereo import (
     gaussian_topk,
     grid_matrix,
@@ -88,7 +88,7 @@ def test_gaussian_topk_static_picks_the_same_bins():
     assert torch.equal(static, gaussian_topk(lp, 7, 2.0, dim=1))
 
 
-def test_splat_scatter_equals_the_sparse_splat():
+def test_splat_segments_equal_the_sparse_splat():
     torch.manual_seed(2)
     grid, size, feat = BevGrid(), (64, 176), (4, 11)
     k, s2e, aug = rig(size, 3)
@@ -96,7 +96,7 @@ def test_splat_scatter_equals_the_sparse_splat():
     plan = plan_splat(s2e, k, aug, image_size=size, feat_size=feat, depths=depths, grid=grid, z_range=(-5.0, 3.0))
     depth, context = torch.randn(1, 3, 56, *feat).softmax(2), torch.randn(1, 3, 8, *feat)
     idx = {name: torch.from_numpy(a) for name, a in plan_inputs(plan).items()}
-    got = splat_scatter(depth, context, *idx.values(), bev_shape=plan.bev_shape)
+    got = splat_segments(depth, context, *idx.values(), bev_shape=plan.bev_shape)
     want = splat(depth, context, plan)
     assert got.abs().sum() > 0 and torch.allclose(got, want, atol=1e-5)
 

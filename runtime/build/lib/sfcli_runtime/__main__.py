@@ -1,0 +1,3 @@
+from sfcli_runtime.cli import main
+
+main()

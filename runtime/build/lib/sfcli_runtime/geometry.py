@@ -1,0 +1,243 @@
+"""What the host computes around the graphs, in numpy (the manifest's ``host.computes``): the test-time image
+transform, the splat plan, the stereo inputs and the BEV warp's sampling affines.
+
+Each mirrors the sfcli function it stands in for, in the same dtypes (float32 where the torch path computes in
+float32, float64 for poses), so the graphs see the torch runtime's inputs; ``tests/runtime`` checks each against
+that function.
+"""
+from __future__ import annotations
+
+import dataclasses
+import itertools
+
+import cv2
+import numpy as np
+
+F32, F64 = np.float32, np.float64
+MIN_OPTICAL_Z = -1.0  # an "unseen" previous camera: every point lands behind it (z = -1 < the stereo's MIN_Z)
+
+
+@dataclasses.dataclass(frozen=True)
+class ImageSettings:
+    """The network image: ``size`` (H, W), the test-time resize offset and bottom crop, the normalisation."""
+
+    size: tuple[int, int]
+    test_resize: float
+    crop_bottom: float
+    mean: tuple[float, float, float]
+    std: tuple[float, float, float]
+
+    def ida(self, image_hw: np.ndarray) -> np.ndarray:
+        """Original pixel -> network pixel per camera ``[N, 3, 3]`` (float64): the centred test-time resize-crop."""
+        h_out, w_out = self.size
+        out = []
+        for h0, w0 in np.asarray(image_hw):
+            scale = w_out / w0 + self.test_resize
+            x0, y0 = (w0 * scale - w_out) / 2, h0 * scale * (1 - self.crop_bottom) - h_out
+            out.append([[scale, 0, 0.5 * scale - 0.5 - x0], [0, scale, 0.5 * scale - 0.5 - y0], [0, 0, 1]])
+        return np.asarray(out, F64)
+
+    def network_image(self, rgb: np.ndarray, ida: np.ndarray) -> np.ndarray:
+        """RGB uint8 ``H0 x W0 x 3`` warped by ``ida [3, 3]`` and normalised -> ``3 x H x W`` float32."""
+        h, w = self.size
+        img = cv2.warpAffine(rgb, ida[:2], (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        return ((img.astype(F32) - np.asarray(self.mean, F32)) / np.asarray(self.std, F32)).transpose(2, 0, 1)
+
+
+def feature_pixels(image_size: tuple[int, int], feat_size: tuple[int, int]) -> np.ndarray:
+    """Image-pixel centres ``[h * w, 2]`` (u, v; row-major, float32) of a feature map of ``feat_size``."""
+    (img_h, img_w), (h, w) = image_size, feat_size
+    u = (np.arange(w, dtype=F32) + F32(0.5)) * F32(img_w / w) - F32(0.5)
+    v = (np.arange(h, dtype=F32) + F32(0.5)) * F32(img_h / h) - F32(0.5)
+    vv, uu = np.meshgrid(v, u, indexing="ij")
+    return np.stack([uu, vv], -1).reshape(-1, 2)
+
+
+def pixel_rays(uv: np.ndarray, intrinsics: np.ndarray, ida: np.ndarray) -> np.ndarray:
+    """Pixels ``[P, 2]`` -> camera rays with z = 1 ``[N, P, 3]`` (float32): ``K^-1 A^-1 [u, v, 1]``, the inverse
+    in float64 (intrinsics and ida ``[N, 3, 3]``, float32 as the graph takes them)."""
+    homog = np.concatenate([uv, np.ones_like(uv[:, :1])], -1)  # P x 3
+    back = np.linalg.inv(ida.astype(F64) @ intrinsics.astype(F64)).astype(F32)  # N x 3 x 3
+    return np.einsum("nij,pj->npi", back, homog)
+
+
+def depth_bins(depth_min: float, depth_max: float, step: float) -> np.ndarray:
+    """Depth bin centres ``[D]`` (float32 metres)."""
+    n = int(round((depth_max - depth_min) / step))
+    return F32(depth_min) + (np.arange(n, dtype=F32) + F32(0.5)) * F32(step)
+
+
+@dataclasses.dataclass(frozen=True)
+class Grid:
+    """The BEV grid (x across columns, y across rows, metres): the manifest's ``grid``."""
+
+    x_min: float
+    y_min: float
+    cell: float
+    nx: int
+    ny: int
+
+    @classmethod
+    def of(cls, spec: dict) -> Grid:
+        """From the manifest's ``grid`` (x_min, x_max, y_min, y_max, cell)."""
+        cell = float(spec["cell"])
+        return cls(float(spec["x_min"]), float(spec["y_min"]), cell, int(round((spec["x_max"] - spec["x_min"]) / cell)),
+                   int(round((spec["y_max"] - spec["y_min"]) / cell)))
+
+
+@dataclasses.dataclass(frozen=True)
+class SplatPlan:
+    """Kept frustum points sorted by (cell, pixel), grouped in pairs (points of one pixel in one cell)."""
+
+    point_depth: np.ndarray   # [P] flat index into depth probs [1, N, D, h, w]
+    point_pair: np.ndarray    # [P] the point's (cell, pixel) pair, non-decreasing
+    pair_cell: np.ndarray     # [U] cell of each pair, non-decreasing
+    pair_pixel: np.ndarray    # [U] pixel of each pair, flat into [1, N, h, w]
+    cells: int
+
+    def feed(self) -> dict[str, np.ndarray]:
+        """The frame graph's plan inputs (int64): point_depth, pair_end (each pair's end among the sorted points),
+        pair_pixel and cell_ptr (each cell's first pair, ``[cells + 1]``)."""
+        ends = np.cumsum(np.bincount(self.point_pair, minlength=len(self.pair_cell)))
+        ptr = np.searchsorted(self.pair_cell, np.arange(self.cells + 1))
+        return {"point_depth": self.point_depth, "pair_end": ends.astype(np.int64), "pair_pixel": self.pair_pixel,
+                "cell_ptr": ptr.astype(np.int64)}
+
+    def without_cameras(self, cameras: list[int], pixels_per_camera: int) -> SplatPlan:
+        """The plan with every point of ``cameras`` left out (they add nothing to the BEV map)."""
+        keep_pair = ~np.isin(self.pair_pixel // pixels_per_camera, cameras)
+        keep = keep_pair[self.point_pair]
+        renumber = np.cumsum(keep_pair) - 1
+        return SplatPlan(self.point_depth[keep], renumber[self.point_pair[keep]], self.pair_cell[keep_pair],
+                         self.pair_pixel[keep_pair], self.cells)
+
+
+def plan_splat(cam2bev: np.ndarray, intrinsics: np.ndarray, ida: np.ndarray, *, image_size: tuple[int, int],
+               feat_size: tuple[int, int], depths: np.ndarray, grid: Grid, z_range: tuple[float, float]) -> SplatPlan:
+    """The splat plan of one frame from cam2bev ``[N, 4, 4]``, intrinsics and ida ``[N, 3, 3]`` (all float32)."""
+    rays = pixel_rays(feature_pixels(image_size, feat_size), intrinsics, ida)  # N x P x 3
+    rot, trans = cam2bev[:, :3, :3], cam2bev[:, :3, 3]
+    pts = depths[None, :, None, None] * np.einsum("nij,npj->npi", rot, rays)[:, None] + trans[:, None, None]
+    col = np.floor((pts[..., 0] - F32(grid.x_min)) / F32(grid.cell)).astype(np.int64)  # N x D x P
+    row = np.floor((pts[..., 1] - F32(grid.y_min)) / F32(grid.cell)).astype(np.int64)
+    z = pts[..., 2]
+    kept = (col >= 0) & (col < grid.nx) & (row >= 0) & (row < grid.ny) & (z >= z_range[0]) & (z < z_range[1])
+    n, d, p = kept.shape
+    point_depth = np.flatnonzero(kept)
+    camera, pixel = point_depth // (d * p), point_depth % p
+    key = (row * grid.nx + col).reshape(-1)[point_depth] * (n * p) + camera * p + pixel
+    order = np.argsort(key, kind="stable")
+    pair_key, point_pair = np.unique(key[order], return_inverse=True)
+    return SplatPlan(point_depth[order], point_pair.astype(np.int64), pair_key // (n * p), pair_key % (n * p),
+                     grid.ny * grid.nx)
+
+
+class PlanCache:
+    """The last ``size`` plans, keyed exactly on the geometry's bytes (a plan changes with the calibration only)."""
+
+    def __init__(self, size: int = 4) -> None:
+        self.size, self.plans, self.hits, self.misses = size, {}, 0, 0
+
+    def get(self, arrays: tuple[np.ndarray, ...], build) -> SplatPlan:
+        key = tuple(a.tobytes() for a in arrays)
+        if key in self.plans:
+            self.hits += 1
+            self.plans[key] = self.plans.pop(key)
+            return self.plans[key]
+        self.misses += 1
+        if len(self.plans) >= self.size:
+            self.plans.pop(next(iter(self.plans)))
+        self.plans[key] = build()
+        return self.plans[key]
+
+
+# ----------------------------------------------------------------------------- stereo
+def grid_matrix(image_size: tuple[int, int]) -> np.ndarray:
+    """Pixels -> ``grid_sample`` coordinates (align_corners=False), ``3 x 3`` float32."""
+    h, w = image_size
+    return np.array([[2 / w, 0, 1 / w - 1], [0, 2 / h, 1 / h - 1], [0, 0, 1]], F32)
+
+
+def curr2prev(cam_ego2global_curr: np.ndarray, sensor2ego_curr: np.ndarray, cam_ego2global_prev: np.ndarray,
+              sensor2ego_prev: np.ndarray) -> np.ndarray:
+    """``cam_curr n -> cam_prev m`` ``[N, M, 4, 4]`` (float64 products, float32 out) from per-camera poses."""
+    curr2global = cam_ego2global_curr.astype(F64) @ sensor2ego_curr.astype(F64)  # N x 4 x 4
+    global2prev = np.linalg.inv(cam_ego2global_prev.astype(F64) @ sensor2ego_prev.astype(F64))  # M x 4 x 4
+    return (global2prev[None] @ curr2global[:, None]).astype(F32)
+
+
+TRIPLES = np.array(list(itertools.combinations(range(11), 3)))  # the constraint triples that may meet at a vertex
+
+
+def stereo_pairs(rays: np.ndarray, c2p: np.ndarray, prev_proj: np.ndarray, depth_range: tuple[float, float], *,
+                 min_z: float = 0.1, slack: float = 1e-6) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The (current, previous) camera pairs stereo samples: those where the current camera's frustum (its pixel
+    rays' bounding pyramid between the first and last hypothesis depth) meets the previous camera's view (inside
+    its image: ``|x| <= z``, ``|y| <= z`` in ``grid_sample`` coordinates, in front: ``z > min_z``). Both are convex
+    polyhedra (11 half-spaces in the current camera's frame); they meet iff one of the vertices, where three of
+    the planes cross, satisfies all eleven. The frustum holds every sampled point, so every point a previous camera
+    sees lies in a listed pair.
+
+    rays ``[N, P, 3]`` (z = 1), c2p ``[N, M, 4, 4]``, prev_proj ``[M, 3, 3]`` -> pair_curr, pair_prev ``[Q]`` (int64)
+    and their transforms ``[Q, 4, 4]`` (float32); none seen: one pair whose camera sees nothing.
+    """
+    planes = half_spaces(rays, c2p, prev_proj, depth_range, min_z)  # N x M x 11 x 4, a . X + b >= 0
+    a, b = planes[..., TRIPLES, :3], -planes[..., TRIPLES, 3]  # N x M x 165 x 3 (x 3)
+    cof = np.stack([np.cross(a[..., 1, :], a[..., 2, :]), np.cross(a[..., 2, :], a[..., 0, :]),
+                    np.cross(a[..., 0, :], a[..., 1, :])], -2)  # Cramer: X = sum_i b_i cof_i / det
+    det = np.einsum("...i,...i->...", a[..., 0, :], cof[..., 0, :])
+    solid = np.abs(det) > 1e-9
+    vertex = np.einsum("...k,...ki->...i", b, cof) / np.where(solid, det, 1.0)[..., None]
+    inside = (np.einsum("nmci,nmvi->nmvc", planes[..., :3], vertex) + planes[..., None, :, 3] >= -slack).all(-1)
+    curr, prev = np.nonzero((inside & solid).any(-1))
+    if not len(curr):
+        return np.zeros(1, np.int64), np.zeros(1, np.int64), unseen_cameras(c2p[:1, :1], [0])[0]
+    return curr.astype(np.int64), prev.astype(np.int64), np.ascontiguousarray(c2p[curr, prev], F32)
+
+
+def half_spaces(rays: np.ndarray, c2p: np.ndarray, prev_proj: np.ndarray, depth_range: tuple[float, float],
+                min_z: float) -> np.ndarray:
+    """:func:`stereo_pairs`' 11 half-spaces ``a . X + b >= 0`` (rows normalised) per pair ``[N, M, 11, 4]``: the
+    frustum's six (depth between the bounds, x / z and y / z within the rays' range), the view's five."""
+    n, m = c2p.shape[:2]
+    (x0, y0), (x1, y1) = rays[..., :2].min(1).T, rays[..., :2].max(1).T
+    one, zero, (d0, d1) = np.ones(n), np.zeros(n), depth_range
+    frustum = np.stack([np.stack(r, -1) for r in (
+        (zero, zero, one, -d0 * one), (zero, zero, -one, d1 * one), (one, zero, -x0, zero), (-one, zero, x1, zero),
+        (zero, one, -y0, zero), (zero, -one, y1, zero))], 1)  # N x 6 x 4
+    lin = prev_proj[None].astype(F64) @ c2p[..., :3, :3]  # N x M x 3 x 3: q = lin X + off
+    off = (prev_proj[None].astype(F64) @ c2p[..., :3, 3:])[..., 0]  # N x M x 3
+    q = np.concatenate([lin, off[..., None]], -1)  # N x M x 3 x 4
+    view = np.stack([q[..., 2, :] - np.array([0, 0, 0, min_z])] + [q[..., 2, :] + s * q[..., i, :]
+                                                                   for i in (0, 1) for s in (1.0, -1.0)], 2)
+    planes = np.concatenate([np.broadcast_to(frustum[:, None], (n, m, 6, 4)), view], 2)  # N x M x 11 x 4
+    return planes / np.maximum(np.linalg.norm(planes[..., :3], axis=-1, keepdims=True), 1e-12)
+
+
+def unseen_cameras(c2p: np.ndarray, cameras: list[int]) -> np.ndarray:
+    """``c2p [N, M, 4, 4]`` with previous ``cameras`` made unseen: every point lands behind them, so their
+    correlation is masked out (their images were not read)."""
+    out = c2p.copy()
+    out[:, cameras] = 0.0
+    out[:, cameras, 2, 3], out[:, cameras, 3, 3] = MIN_OPTICAL_Z, 1.0
+    return out
+
+
+# ----------------------------------------------------------------------------- the BEV warp
+def sampling_affines(bev_prev_from_curr: np.ndarray, grid: Grid) -> np.ndarray:
+    """``[T, 4, 4]`` bev_slot <- bev_curr -> ``[T, 2, 3]`` float32 ``affine_grid`` thetas (align_corners=False)."""
+    sx, sy = 2.0 / (grid.nx * grid.cell), 2.0 / (grid.ny * grid.cell)
+    norm = np.array([[sx, 0.0, -sx * grid.x_min - 1.0], [0.0, sy, -sy * grid.y_min - 1.0], [0.0, 0.0, 1.0]])
+    planar = np.zeros(bev_prev_from_curr.shape[:-2] + (3, 3))
+    planar[..., :2, :2], planar[..., :2, 2] = bev_prev_from_curr[..., :2, :2], bev_prev_from_curr[..., :2, 3]
+    planar[..., 2, 2] = 1.0
+    return (norm @ planar @ np.linalg.inv(norm))[..., :2, :].astype(F32)
+
+
+def invert_rigid(m: np.ndarray) -> np.ndarray:
+    """Inverse of rigid transforms ``[..., 4, 4]`` (float64)."""
+    r = np.swapaxes(m[..., :3, :3], -1, -2)
+    out = np.zeros_like(m, dtype=F64)
+    out[..., :3, :3], out[..., 3, 3] = r, 1.0
+    out[..., :3, 3] = -np.einsum("...ij,...j->...i", r, m[..., :3, 3])
+    return out
