@@ -1,3 +1,0 @@
-from sfcli_runtime.cli import main
-
-main()
