@@ -50,6 +50,17 @@ def sfcli(*args: str, cwd: Path | None = None, timeout: float = 300) -> subproce
                           timeout=timeout)
 
 
+def sfcli_here(*args: str) -> subprocess.CompletedProcess:
+    """``sfcli ARGS`` in this process (typer's runner), as a CompletedProcess: for refusals, which need no process
+    of their own (each ``python -m sfcli`` spends ~3 s importing torch)."""
+    from typer.testing import CliRunner
+
+    from sfcli.cli import app
+
+    result = CliRunner().invoke(app, list(args))
+    return subprocess.CompletedProcess(list(args), result.exit_code, result.stdout, result.stderr)
+
+
 # ``python -c`` prelude: importing torch, pipelines or sfcli fails, as on a machine with only sfcli-runtime installed.
 WITHOUT_TORCH = """
 import importlib.abc, sys

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import assert_same_stores, one_line_error, sfcli
+from conftest import assert_same_stores, one_line_error, sfcli, sfcli_here
 from pipelines.core import stores
 from pipelines.core.checkpoint import load_checkpoint, save_checkpoint
 from pipelines.core.config import config_to_toml
@@ -196,7 +196,7 @@ def test_train_fusion_sigkill_then_resume_equals_uninterrupted(w, encoder):
 # ----------------------------------------------------------------------------- 2. provenance, each edge
 def test_features_refuses_a_head_checkpoint(w):
     out = w["root"] / "f-head.zarr"
-    one_line_error(sfcli("features", "--ingest", w["ingest"], "--encoder", str(w["fusion"]), "--out", str(out),
+    one_line_error(sfcli_here("features", "--ingest", w["ingest"], "--encoder", str(w["fusion"]), "--out", str(out),
                          "--device", "cpu"), "expected 'encoder'", "sfcli train --stage encoder")
     assert not out.exists()
 
@@ -206,7 +206,7 @@ def test_costvolume_refuses_features_of_another_encoder(w):
     other["fingerprint"] = "another-encoder"
     save_checkpoint(w["root"] / "other-encoder.pt", other)
     out = w["root"] / "cv-other.zarr"
-    one_line_error(sfcli("costvolume", "--frames", "2", "--features", w["features"], "--ingest", w["ingest"],
+    one_line_error(sfcli_here("costvolume", "--frames", "2", "--features", w["features"], "--ingest", w["ingest"],
                          "--encoder", str(w["root"] / "other-encoder.pt"), "--out", str(out), "--device", "cpu"),
                    "encoder fingerprint", "sfcli features")
     assert not out.exists()
@@ -214,7 +214,7 @@ def test_costvolume_refuses_features_of_another_encoder(w):
 
 def test_costvolume_refuses_features_of_another_ingest(w):
     out = w["root"] / "cv-i2.zarr"
-    one_line_error(sfcli("costvolume", "--frames", "2", "--features", w["features"], "--ingest", w["ingest2"],
+    one_line_error(sfcli_here("costvolume", "--frames", "2", "--features", w["features"], "--ingest", w["ingest2"],
                          "--encoder", str(w["encoder"]), "--out", str(out), "--device", "cpu"),
                    "ingest fingerprint", "sfcli features")
     assert not out.exists()
@@ -222,14 +222,14 @@ def test_costvolume_refuses_features_of_another_ingest(w):
 
 def test_train_refuses_a_costvolume_of_another_ingest(w):
     out = w["root"] / "head-i2.pt"
-    one_line_error(sfcli("train", "--costvolume", w["cv"], "--ingest", w["ingest2"], "--out", str(out),
+    one_line_error(sfcli_here("train", "--costvolume", w["cv"], "--ingest", w["ingest2"], "--out", str(out),
                          "-c", str(w["config"]), "--device", "cpu"), "another ingest", "sfcli costvolume")
     assert not out.exists()
 
 
 def test_eval_refuses_a_costvolume_with_other_frames(w):
     out = w["root"] / "eval-t1"
-    one_line_error(sfcli("eval", "--costvolume", w["cv1"], "--ingest", w["ingest"], "--fusion", str(w["fusion"]),
+    one_line_error(sfcli_here("eval", "--costvolume", w["cv1"], "--ingest", w["ingest"], "--fusion", str(w["fusion"]),
                          "--out", str(out), "--split", "synth_val", "--device", "cpu"),
                    "2 history frames", "sfcli costvolume --frames 2")
     assert not (out / "metrics_summary.json").exists()
@@ -258,9 +258,9 @@ def test_eval_every_logs_held_out_scores_and_draws_them(w, tmp_path):
 # ----------------------------------------------------------------------------- 3. hostile input
 def test_bad_flags_are_usage_errors(w):
     for args in (["costvolume", "--frames", "abc"], ["features", "--no-such-flag"], ["eval", "--device"]):
-        proc = sfcli(*args)
+        proc = sfcli_here(*args)
         assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
-    one_line_error(sfcli("train", "--stage", "decoder"), "--stage", "'decoder' is not one of 'encoder', 'fusion'")
+    one_line_error(sfcli_here("train", "--stage", "decoder"), "--stage", "'decoder' is not one of 'encoder', 'fusion'")
 
 
 @pytest.mark.parametrize("text, needle", [("[train_fusion]\nstepz = 3\n", "stepz"),
@@ -270,21 +270,22 @@ def test_bad_train_config_is_one_line_and_writes_nothing(w, text, needle):
     bad = w["root"] / "bad.toml"
     bad.write_text(text)
     out = w["root"] / "head-bad.pt"
-    one_line_error(sfcli("train", "--costvolume", w["cv"], "--ingest", w["ingest"], "--out", str(out), "-c", str(bad),
-                         "--device", "cpu"), needle)
+    one_line_error(sfcli_here("train", "--costvolume", w["cv"], "--ingest", w["ingest"], "--out", str(out), "-c",
+                              str(bad), "--device", "cpu"), needle)
     assert not out.exists()
 
 
 def test_missing_upstream_stores(w):
     missing = str(w["root"] / "absent.zarr")
-    one_line_error(sfcli("features", "--ingest", missing, "--encoder", str(w["encoder"]), "--out",
+    one_line_error(sfcli_here("features", "--ingest", missing, "--encoder", str(w["encoder"]), "--out",
                          str(w["root"] / "f-missing.zarr"), "--device", "cpu"), missing, "sfcli ingest")
-    one_line_error(sfcli("costvolume", "--frames", "2", "--features", missing, "--ingest", w["ingest"], "--encoder",
-                         str(w["encoder"]), "--out", str(w["root"] / "cv-missing.zarr"), "--device", "cpu"),
+    one_line_error(sfcli_here("costvolume", "--frames", "2", "--features", missing, "--ingest", w["ingest"],
+                              "--encoder", str(w["encoder"]), "--out", str(w["root"] / "cv-missing.zarr"), "--device",
+                              "cpu"),
                    missing, "sfcli features")
-    one_line_error(sfcli("eval", "--costvolume", missing, "--ingest", w["ingest"], "--fusion", str(w["fusion"]),
+    one_line_error(sfcli_here("eval", "--costvolume", missing, "--ingest", w["ingest"], "--fusion", str(w["fusion"]),
                          "--out", str(w["root"] / "eval-missing"), "--device", "cpu"), missing, "sfcli costvolume")
-    one_line_error(sfcli("features", "--ingest", w["ingest"], "--encoder", str(w["root"] / "absent.pt"), "--out",
+    one_line_error(sfcli_here("features", "--ingest", w["ingest"], "--encoder", str(w["root"] / "absent.pt"), "--out",
                          str(w["root"] / "f-missing.zarr"), "--device", "cpu"), "absent.pt")
     assert not (w["root"] / "f-missing.zarr").exists()
 
@@ -295,7 +296,7 @@ def test_truncated_feature_chunk_is_refused_naming_the_store(w):
     chunk = sorted((bad / "frames" / "context" / "c").rglob("*"))
     chunk = next(f for f in chunk if f.is_file())
     chunk.write_bytes(chunk.read_bytes()[: chunk.stat().st_size // 2])
-    one_line_error(sfcli("costvolume", "--frames", "2", "--features", str(bad), "--ingest", w["ingest"],
+    one_line_error(sfcli_here("costvolume", "--frames", "2", "--features", str(bad), "--ingest", w["ingest"],
                          "--encoder", str(w["encoder"]), "--out", str(w["root"] / "cv-trunc.zarr"), "-q",
                          "--device", "cpu"), "features-truncated.zarr/frames/context", "unreadable", "sfcli features")
     assert stores.state(str(w["root"] / "cv-trunc.zarr")) is not True
@@ -317,7 +318,7 @@ def test_checkpoints_with_pickled_objects_are_refused(w):
                   str(w["config"]), "--out", str(r / "head-evil.pt")],
                  ["eval", "--costvolume", w["cv"], "--ingest", w["ingest"], "--fusion", str(evil),
                   "--out", str(r / "eval-evil")]):
-        proc = sfcli(*args, "--device", "cpu")
+        proc = sfcli_here(*args, "--device", "cpu")
         one_line_error(proc, "weights-only")
         assert "pwned" not in proc.stdout + proc.stderr
     assert not (r / "f-evil.zarr").exists() and not (r / "cv-evil.zarr").exists()
@@ -326,7 +327,7 @@ def test_checkpoints_with_pickled_objects_are_refused(w):
 
 def test_negative_frames_is_refused(w):
     out = w["root"] / "cv-neg.zarr"
-    one_line_error(sfcli("costvolume", "--frames", "-1", "--features", w["features"], "--ingest", w["ingest"],
+    one_line_error(sfcli_here("costvolume", "--frames", "-1", "--features", w["features"], "--ingest", w["ingest"],
                          "--encoder", str(w["encoder"]), "--out", str(out), "--device", "cpu"), "--frames -1")
     assert not out.exists()
 

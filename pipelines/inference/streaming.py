@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
@@ -58,6 +57,7 @@ from pipelines.model.encoder import STRIDE
 from pipelines.model.fusion import FusionDetector
 from pipelines.model.lifter import FrameLifter, make_lifter
 from pipelines.model.stereo import PrevFrame, self_curr2prev, unseen_cameras
+from sfcli_runtime.history import HistoryRing as RuntimeRing
 from sfcli_runtime.loop import PHASE_NOTES as RUNTIME_NOTES
 from sfcli_runtime.timing import WARMUP_FRAMES
 from sfcli_runtime.timing import timing_report as runtime_timing
@@ -119,34 +119,17 @@ def stereo_transforms(curr: CameraFrame, prev: CameraFrame) -> Tensor:
     return curr2prev_transforms(*poses).to(curr.images.device)
 
 
-class HistoryRing:
-    """The last T+1 frames of one scene: ``(map [C, H, W], LIDAR_TOP ego2global [4, 4], timestamp us)``."""
+class HistoryRing(RuntimeRing):
+    """The last T+1 frames of one scene: ``(map [C, H, W], LIDAR_TOP ego2global [4, 4], timestamp us)``, the maps kept
+    as torch tensors on the model's device (the ring of :class:`sfcli_runtime.history.HistoryRing`).
 
-    def __init__(self, frames: int) -> None:
-        self.frames = frames
-        self.maps: deque = deque(maxlen=frames + 1)
-        self.poses: deque = deque(maxlen=frames + 1)
-        self.times: deque = deque(maxlen=frames + 1)
+    Kept as float16: :func:`~pipelines.data.history.assemble_volume` rounds every map to float16 before it warps it
+    (as the stores hold maps), so rounding once here gives the same volume and halves the ring.
+    """
 
-    def reset(self) -> None:
-        """Forget everything (a scene starts)."""
-        for d in (self.maps, self.poses, self.times):
-            d.clear()
-
-    def push(self, bev: Tensor, ego2global: np.ndarray, timestamp: int) -> None:
-        """Keep the current frame's map ``[C, H, W]`` (the oldest falls out once T+1 are kept).
-
-        Kept as float16: :func:`~pipelines.data.history.assemble_volume` rounds every map to float16 before it
-        warps it (as the stores hold maps), so rounding once here gives the same volume and halves the ring.
-        """
-        self.maps.append(bev.to(torch.float16))
-        self.poses.append(np.asarray(ego2global, np.float64))
-        self.times.append(int(timestamp))
-
-    @property
-    def history(self) -> int:
-        """Real history frames: ``min(frames kept - 1, T)``."""
-        return min(len(self.maps) - 1, self.frames)
+    @staticmethod
+    def kept(bev: Tensor) -> Tensor:
+        return bev.to(torch.float16)
 
     def slots(self) -> np.ndarray:
         """Ring index (0 = oldest kept) shown in each slot ``[T+1]``: :func:`history_slots`' rule, the oldest kept

@@ -17,8 +17,8 @@ from sfcli_runtime.geometry import Grid, invert_rigid, sampling_affines
 class HistoryRing:
     """``(map [C, H, W] float16, ego2global [4, 4] float64, timestamp us)`` of the last T+1 frames of one scene."""
 
-    def __init__(self, frames: int, grid: Grid) -> None:
-        self.frames, self.grid = frames, grid
+    def __init__(self, frames: int) -> None:
+        self.frames = frames
         self.maps: deque = deque(maxlen=frames + 1)
         self.poses: deque = deque(maxlen=frames + 1)
         self.times: deque = deque(maxlen=frames + 1)
@@ -28,10 +28,16 @@ class HistoryRing:
             d.clear()
 
     def push(self, bev: np.ndarray, ego2global: np.ndarray, timestamp: int) -> None:
-        """Keep the current frame's map ``[C, H, W]`` (the oldest falls out once T+1 are kept)."""
-        self.maps.append(np.asarray(bev).astype(np.float16))
+        """Keep the current frame's map ``[C, H, W]`` (the oldest falls out once T+1 are kept), rounded to float16 as
+        the stores hold maps (:meth:`kept`)."""
+        self.maps.append(self.kept(bev))
         self.poses.append(np.asarray(ego2global, np.float64))
         self.times.append(int(timestamp))
+
+    @staticmethod
+    def kept(bev: np.ndarray) -> np.ndarray:
+        """A map as the ring keeps it: float16."""
+        return np.asarray(bev).astype(np.float16)
 
     @property
     def history(self) -> int:
@@ -42,7 +48,7 @@ class HistoryRing:
         """Ring index shown in each slot ``[T+1]`` (0 = the oldest kept, which stands for the scene start)."""
         return np.maximum(len(self.maps) - 1 - np.arange(self.frames + 1), 0)
 
-    def fusion_inputs(self) -> dict[str, np.ndarray]:
+    def fusion_inputs(self, grid: Grid) -> dict[str, np.ndarray]:
         """``maps [1, T+1, C, H, W]`` float16 in slot order, ``ages [1, T+1]`` float32 and (T > 0) the slots' sampling
         affines ``theta [1, T, 2, 3]`` (bev_slot <- bev_curr, as ``fusion.onnx`` takes them)."""
         slots = self.slots()
@@ -51,5 +57,5 @@ class HistoryRing:
                 "ages": ((times[slots[0]] - times[slots]) / 1e6).astype(np.float32)[None]}
         if self.frames:
             poses = np.stack(self.poses)
-            feed["theta"] = sampling_affines(invert_rigid(poses[slots[1:]]) @ poses[slots[0]], self.grid)[None]
+            feed["theta"] = sampling_affines(invert_rigid(poses[slots[1:]]) @ poses[slots[0]], grid)[None]
         return feed

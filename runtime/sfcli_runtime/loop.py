@@ -181,7 +181,7 @@ class Runtime:
         self.model = ExportedModel(Path(folder), threads=threads, optimisation=optimisation, profile=profile)
         self.settings = self.model.settings
         self.host = Host(self.settings, self.model.match_shape)
-        self.ring = HistoryRing(self.settings.frames, self.settings.grid)
+        self.ring = HistoryRing(self.settings.frames)
         self.scene: object = object()
 
     @property
@@ -205,7 +205,7 @@ class Runtime:
         self.host.keep(frame, feed, out)
         with clock("fusion graph"):
             self.ring.push(out["bev"][0], frame.lidar_ego2global, frame.timestamp)
-            fusion_feed = self.ring.fusion_inputs()
+            fusion_feed = self.ring.fusion_inputs(self.settings.grid)
             maps = self.model.run_fusion(fusion_feed)
         with clock("decode"):
             boxes = decode(maps, self.settings.grid, self.settings.decode)

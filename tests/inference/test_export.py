@@ -7,7 +7,6 @@ Needs the ``export`` extra (onnx, onnxruntime, onnxscript); CI installs it."""
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import signal
 import subprocess
@@ -20,7 +19,7 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from conftest import one_line_error, runtime_command, sfcli, sfcli_runtime
+from conftest import REPO, one_line_error, runtime_command, sfcli, sfcli_runtime
 from pipelines.core import stores
 from pipelines.core.checkpoint import load_checkpoint, save_checkpoint
 from pipelines.core.vocabulary import CAMERAS
@@ -34,6 +33,9 @@ from sfcli.cli import app
 from sfcli_runtime import FORMAT, Refused, Runtime
 from sfcli_runtime.ingest import IngestSource
 from sfcli_runtime.loop import PHASES as RUNTIME_PHASES
+
+sys.path.insert(0, str(REPO / "benchmarks"))
+from ablate_missing_camera import unreadable_copy  # noqa: E402 (benchmarks/: the images cut the same way)
 
 pytest.importorskip("onnxruntime", reason="the export extra is not installed (pip install -e '.[export]')")
 pytest.importorskip("onnxscript", reason="the export extra is not installed (pip install -e '.[export]')")
@@ -140,18 +142,11 @@ def test_the_runtime_without_torch_gives_the_torch_runtime_boxes(exported, tiny_
     assert timing["runtime"] == "sfcli-runtime" and list(timing["phases_ms"]) == list(RUNTIME_PHASES)
 
 
-def mirror_with_unreadable(tiny_pipeline, tmp_path: Path, rows_cameras: list[tuple[int, int]]) -> Path:
-    """The dataset's images root as links, with the images of ``(row, camera)`` truncated to 64 bytes (unreadable)."""
+def mirror_with_unreadable(tiny_pipeline, tmp_path: Path, drops: list[tuple[int, int]]) -> Path:
+    """The dataset's images root as links, with the images of ``(row, camera)`` cut to 64 bytes (unreadable)."""
     root = Path(stores.open_store(tiny_pipeline.ingest).attrs["dataroot"])
-    mirror = tmp_path / "images"
-    shutil.copytree(root, mirror, copy_function=os.symlink)
     paths = IngestReader(tiny_pipeline.ingest).column("image_path")
-    for row, camera in rows_cameras:
-        target = mirror / str(paths[row, camera])
-        data = target.read_bytes()[:64]
-        target.unlink()
-        target.write_bytes(data)
-    return mirror
+    return unreadable_copy(root, paths, drops, tmp_path / "images")
 
 
 def test_a_dropped_camera_is_skipped_alike_by_both_runtimes(exported, tiny_pipeline, tmp_path):
@@ -217,15 +212,20 @@ def test_the_runtime_refuses_an_image_of_another_size(exported, tiny_pipeline):
 
 def test_a_killed_runtime_writes_nothing_that_looks_complete(exported, tiny_pipeline, tmp_path):
     out = tmp_path / "rt"
-    proc = subprocess.Popen(runtime_command("detect", "--model", str(exported), "--ingest", tiny_pipeline.ingest,
-                                            "--out", str(out), "--quiet"))
-    partial = out.with_name("rt.partial")
+    kill_once_partial(runtime_command("detect", "--model", str(exported), "--ingest", tiny_pipeline.ingest, "--out",
+                                      str(out), "--quiet"), out)
+    assert out.with_name("rt.partial").exists() and not out.exists()
+
+
+def kill_once_partial(command: list[str], out: Path) -> None:
+    """Run ``command`` and SIGKILL it as soon as ``<out>.partial`` appears (or it ends, or 120 s pass)."""
+    proc = subprocess.Popen(command)
+    partial = out.with_name(out.name + ".partial")
     deadline = time.monotonic() + 120
     while not partial.exists() and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.01)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    assert partial.exists() and not out.exists()
 
 
 def edited_copy(exported: Path, tmp_path: Path, **changes) -> Path:
@@ -285,13 +285,8 @@ def test_without_the_extra_export_and_detect_say_what_to_install(tiny_pipeline, 
 
 def test_a_killed_export_leaves_no_complete_looking_folder(tiny_pipeline, tmp_path):
     out = tmp_path / "model"
-    proc = subprocess.Popen([sys.executable, "-m", "sfcli", "export", "--encoder", str(tiny_pipeline.encoder),
-                             "--fusion", str(tiny_pipeline.fusion), "--out", str(out), "--quiet"])
+    kill_once_partial([sys.executable, "-m", "sfcli", "export", "--encoder", str(tiny_pipeline.encoder), "--fusion",
+                       str(tiny_pipeline.fusion), "--out", str(out), "--quiet"], out)
     partial = out.with_name("model.partial")
-    deadline = time.monotonic() + 120
-    while not partial.exists() and proc.poll() is None and time.monotonic() < deadline:
-        time.sleep(0.05)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
     assert partial.exists() and not out.exists()
     one_line_error(detect_onnx(tiny_pipeline, partial, tmp_path), "no manifest.json", "sfcli export")

@@ -184,13 +184,13 @@ def test_fusion_graph_warps_the_ring_as_the_torch_runtime_does(torch_detector):
     d = torch_detector
     graph = FusionGraph(d.fusion)
     g = torch.Generator().manual_seed(3)
-    ours, theirs = RuntimeRing(d.frames, RuntimeGrid.of(dataclasses.asdict(d.grid))), HistoryRing(d.frames)
+    ours, theirs = RuntimeRing(d.frames), HistoryRing(d.frames)
     for k in range(3):
         bev = torch.randn(16, *d.grid.shape, generator=g)
         pose = make_transform([1.5 * k, 0.3 * k, 0.0], [np.cos(0.05 * k), 0.0, 0.0, np.sin(0.05 * k)])
         ours.push(bev.numpy(), pose, 500_000 * k)
         theirs.push(bev, pose, 500_000 * k)
-    feed = ours.fusion_inputs()
+    feed = ours.fusion_inputs(RuntimeGrid.of(dataclasses.asdict(d.grid)))
     slots = theirs.slots()
     volume, ages = theirs.volume(slots, d.grid).float(), theirs.ages(slots)
     assert np.array_equal(feed["ages"][0], ages)

@@ -8,7 +8,7 @@ import shutil
 import pytest
 import zarr
 
-from conftest import TINY_TOML, one_line_error, sfcli
+from conftest import TINY_TOML, one_line_error, sfcli_here
 from pipelines.core.checkpoint import load_checkpoint, save_checkpoint
 from pipelines.core.config import load_config
 from pipelines.core.contract import StageError
@@ -29,7 +29,7 @@ def test_eval_refuses_a_costvolume_of_another_encoder(tiny_pipeline, tmp_path):
     upstream = dict(group.attrs["upstream"])
     upstream["encoder"] = {"fingerprint": "another-encoder"}
     group.attrs["upstream"] = upstream
-    result = sfcli("eval", "--costvolume", str(other), "--ingest", tiny_pipeline.ingest, "--fusion",
+    result = sfcli_here("eval", "--costvolume", str(other), "--ingest", tiny_pipeline.ingest, "--fusion",
                    str(tiny_pipeline.fusion), "--out", str(tmp_path / "eval"), "--device", "cpu")
     one_line_error(result, str(tiny_pipeline.fusion), "another-encoder", str(other))
     assert not (tmp_path / "eval" / "metrics_summary.json").exists()
@@ -38,14 +38,14 @@ def test_eval_refuses_a_costvolume_of_another_encoder(tiny_pipeline, tmp_path):
 def test_detect_refuses_a_fusion_checkpoint_of_another_encoder(tiny_pipeline, tmp_path):
     other = tmp_path / "other-encoder.pt"
     save_checkpoint(other, {**load_checkpoint(tiny_pipeline.encoder), "fingerprint": "another-encoder"})
-    result = sfcli("detect", "--ingest", tiny_pipeline.ingest, "--encoder", str(other), "--fusion",
+    result = sfcli_here("detect", "--ingest", tiny_pipeline.ingest, "--encoder", str(other), "--fusion",
                    str(tiny_pipeline.fusion), "--out", str(tmp_path / "detect"), "--device", "cpu")
     one_line_error(result, str(tiny_pipeline.fusion), "another-encoder", str(other))
     assert not (tmp_path / "detect").exists()
 
 
 def test_init_takes_only_a_phase1_encoder(tiny_pipeline, tmp_path):
-    result = sfcli("train", "--costvolume", tiny_pipeline.cv, "--ingest", tiny_pipeline.ingest, "--init",
+    result = sfcli_here("train", "--costvolume", tiny_pipeline.cv, "--ingest", tiny_pipeline.ingest, "--init",
                    str(tiny_pipeline.fusion), "-c", str(tiny_pipeline.config), "--out", str(tmp_path / "f.pt"),
                    "--device", "cpu")
     one_line_error(result, str(tiny_pipeline.fusion), "'fusion'", "'encoder'")

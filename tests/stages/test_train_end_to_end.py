@@ -8,7 +8,7 @@ import dataclasses
 import pytest
 import torch
 
-from conftest import one_line_error, sfcli
+from conftest import one_line_error, sfcli_here
 from pipelines.core import stores
 from pipelines.core.checkpoint import load_checkpoint, save_checkpoint
 from pipelines.core.contract import StageError, StageRun
@@ -29,7 +29,7 @@ def e2e(tiny_pipeline, tmp_path_factory) -> dict:
     t = tiny_pipeline
     root = tmp_path_factory.mktemp("end_to_end")
     out = root / "fusion.pt"
-    proc = sfcli("train", "--costvolume", t.cv, "--ingest", t.ingest, "--init", str(t.encoder), "--out", str(out),
+    proc = sfcli_here("train", "--costvolume", t.cv, "--ingest", t.ingest, "--init", str(t.encoder), "--out", str(out),
                  "-c", str(t.config), *TRAINED, "--device", "cpu", "-q")
     assert proc.returncode == 0, proc.stderr
     return {"t": t, "root": root, "fusion": out, "encoder": fine_tuned_encoder_path(out)}
@@ -53,9 +53,10 @@ def test_it_writes_the_fusion_and_a_fine_tuned_encoder_that_pairs_with_it(e2e):
 def test_eval_pairs_the_fusion_with_its_encoder_only(e2e, tmp_path):
     t = e2e["t"]
     stale = ["eval", "--ingest", t.ingest, "--costvolume", t.cv, "--fusion", str(e2e["fusion"]), "--device", "cpu"]
-    one_line_error(sfcli(*stale, "--out", str(tmp_path / "a")), "encoder")   # no --encoder: the store's is phase 1's
-    one_line_error(sfcli(*stale, "--encoder", str(t.encoder), "--out", str(tmp_path / "b")), "encoder")
-    proc = sfcli(*stale, "--encoder", str(e2e["encoder"]), "--out", str(tmp_path / "c"), "-q")
+    # no --encoder: the store's is phase 1's
+    one_line_error(sfcli_here(*stale, "--out", str(tmp_path / "a")), "encoder")
+    one_line_error(sfcli_here(*stale, "--encoder", str(t.encoder), "--out", str(tmp_path / "b")), "encoder")
+    proc = sfcli_here(*stale, "--encoder", str(e2e["encoder"]), "--out", str(tmp_path / "c"), "-q")
     assert proc.returncode == 0, proc.stderr
     assert (tmp_path / "c" / "metrics_summary.json").is_file()
 
@@ -63,8 +64,8 @@ def test_eval_pairs_the_fusion_with_its_encoder_only(e2e, tmp_path):
 def test_detect_takes_the_fine_tuned_encoder_and_refuses_phase_one_s(e2e, tmp_path):
     t = e2e["t"]
     args = ["detect", "--ingest", t.ingest, "--fusion", str(e2e["fusion"]), "--device", "cpu"]
-    one_line_error(sfcli(*args, "--encoder", str(t.encoder), "--out", str(tmp_path / "d")), "encoder")
-    proc = sfcli(*args, "--encoder", str(e2e["encoder"]), "--out", str(tmp_path / "e"), "-q")
+    one_line_error(sfcli_here(*args, "--encoder", str(t.encoder), "--out", str(tmp_path / "d")), "encoder")
+    proc = sfcli_here(*args, "--encoder", str(e2e["encoder"]), "--out", str(tmp_path / "e"), "-q")
     assert proc.returncode == 0, proc.stderr
     assert (tmp_path / "e" / "results_nusc.json").is_file()
 
@@ -86,11 +87,11 @@ def test_a_refreshed_history_store_reads_as_the_images_do(e2e):
 def test_bad_starts_are_refused_in_one_line(e2e, tmp_path):
     t = e2e["t"]
     base = ["train", "--costvolume", t.cv, "--ingest", t.ingest, "-c", str(t.config), *TRAINED, "--device", "cpu"]
-    one_line_error(sfcli(*base, "--out", str(tmp_path / "a.pt")), "--init")
+    one_line_error(sfcli_here(*base, "--out", str(tmp_path / "a.pt")), "--init")
     other = load_checkpoint(t.encoder)
     other["fingerprint"] = "0" * 16
     save_checkpoint(tmp_path / "other.pt", other)
-    one_line_error(sfcli(*base, "--init", str(tmp_path / "other.pt"), "--out", str(tmp_path / "b.pt")),
+    one_line_error(sfcli_here(*base, "--init", str(tmp_path / "other.pt"), "--out", str(tmp_path / "b.pt")),
                    "was built with encoder")
     assert not (tmp_path / "a.pt").exists() and not (tmp_path / "b.pt").exists()
 
