@@ -2,6 +2,7 @@
 ``sfcli_runtime`` package, the ``sfcli-runtime`` command, and requirements without torch."""
 from __future__ import annotations
 
+import importlib.util
 import shutil
 import subprocess
 import sys
@@ -13,8 +14,9 @@ from conftest import REPO
 def test_the_runtime_wheel_holds_the_package_and_requires_no_torch(tmp_path):
     source = tmp_path / "runtime"  # built from a copy: the build leaves its build/ beside the sources
     shutil.copytree(REPO / "runtime", source, ignore=shutil.ignore_patterns("build", "*.egg-info", "__pycache__"))
-    build = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w",
-                            str(tmp_path), str(source)], capture_output=True, text=True, timeout=300)
+    isolation = [] if importlib.util.find_spec("setuptools") is None else ["--no-build-isolation"]  # else fetched
+    build = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", *isolation, "-q", "-w", str(tmp_path),
+                            str(source)], capture_output=True, text=True, timeout=300)
     assert build.returncode == 0, build.stderr
     wheel = zipfile.ZipFile(next(tmp_path.glob("sfcli_runtime-*.whl")))
     names = wheel.namelist()
