@@ -37,8 +37,9 @@ def read_manifest(folder: Path) -> dict:
 
 
 def session(path: Path, threads: int, optimisation: str, profile: bool = False):
-    """An ONNX Runtime CPU session of ``path``: ``threads`` intra-op threads, one inter-op, the optimisation level
-    (``profile``: ONNX Runtime's per-node profile, for benchmarks)."""
+    """An ONNX Runtime CPU session of ``path``: ``threads`` intra-op threads that sleep between ops instead of
+    spinning (spinning workers took the cores the host's numpy needs: 165 against 133 ms a frame on 2 threads), one
+    inter-op, the optimisation level (``profile``: ONNX Runtime's per-node profile, for benchmarks)."""
     import onnxruntime
 
     options = onnxruntime.SessionOptions()
@@ -46,6 +47,7 @@ def session(path: Path, threads: int, optimisation: str, profile: bool = False):
     options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
     options.graph_optimization_level = getattr(onnxruntime.GraphOptimizationLevel, OPTIMISATION[optimisation])
     options.log_severity_level = 3
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     return onnxruntime.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
 
 
