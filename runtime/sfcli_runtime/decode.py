@@ -142,10 +142,13 @@ def near_pairs(xy: np.ndarray, reach: np.ndarray) -> tuple[np.ndarray, np.ndarra
 
 def rotated_nms(rect: np.ndarray, scores: np.ndarray, iou: float, max_keep: int) -> np.ndarray:
     """Indices (best first) kept by greedy rotated-IoU NMS (remove IoU > ``iou``); IoU only where the rectangles'
-    circumscribed circles meet."""
+    circumscribed circles meet and their areas are close enough for it to exceed ``iou``."""
     order = np.argsort(-scores, kind="stable")
     r = rect[order]
     i, j = near_pairs(r[:, :2], np.hypot(r[:, 2], r[:, 3]) / 2)
+    area = r[:, 2] * r[:, 3]
+    could = np.minimum(area[i], area[j]) > iou * np.maximum(area[i], area[j])  # IoU <= min / max area
+    i, j = i[could], j[could]
     suppress = np.zeros((len(r), len(r)), bool)
     suppress[i, j] = rotated_iou(r[i], r[j]) > iou
     return order[greedy_keep(suppress)][:max_keep]
