@@ -76,7 +76,10 @@ def onnx_parts(model: Path, ingest: str, rows: list[int], threads: int) -> list[
     """Per frame the ONNX runtime's milliseconds per part: its graphs profiled node by node, its host phases."""
     runtime = Runtime(model, threads=threads, profile=True)
     source = IngestSource(ingest, cameras=runtime.settings.cameras)
-    host = [runtime.step(source.frame(r)).ms for r in rows]
+    host = []
+    for r in rows:
+        frame, read_ms = source.timed_frame(r)
+        host.append({**(ms := runtime.step(frame).ms), "images": ms["images"] + read_ms})
     nodes = {name: node_parts(model / f"{name}.onnx", NODE_PARTS[name]) for name in NODE_PARTS}
     per_frame = [collections.Counter() for _ in rows]
     for name, session in (("frame", runtime.model.frame), ("fusion", runtime.model.fusion)):
@@ -101,7 +104,9 @@ def node_parts(path: Path, rules: tuple[tuple[str, str], ...]) -> dict[str, str]
 def profiled_runs(path: str) -> list[dict[str, float]]:
     """ONNX Runtime's profile -> per run, microseconds per node."""
     runs, current = [], None
-    for event in json.loads(Path(path).read_text()):
+    events = json.loads(Path(path).read_text())
+    Path(path).unlink()
+    for event in events:
         if event.get("name") == "model_run":
             runs.append(current or {})
             current = None

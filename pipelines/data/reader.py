@@ -86,7 +86,8 @@ class IngestReader:
     def image(self, rel_path: str) -> np.ndarray:
         """RGB uint8 image ``H x W x 3`` at ``rel_path`` under the dataroot."""
         path = self.dataroot / str(rel_path)
-        img = cv2.imdecode(np.fromfile(path, np.uint8), cv2.IMREAD_COLOR) if path.is_file() else None
+        data = np.fromfile(path, np.uint8) if path.is_file() else np.zeros(0, np.uint8)
+        img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None  # an empty buffer makes imdecode raise
         if img is None:
             where = "--images-root" if self.moved else f"the dataroot recorded at ingest ({self.dataroot})"
             raise StageError(f"{path}: missing or unreadable image under {where}; if the dataset moved, pass "

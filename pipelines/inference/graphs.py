@@ -15,11 +15,11 @@ the host lists, the previous cameras that can see any of that camera's points, a
 scatter-add: ONNX Runtime's parallel one races on repeated indices, and the graphs must give one answer on any
 number of threads.
 
-What depends on the calibration only, and needs a matrix inverse or a sort of the frustum, is computed by the host
-(:mod:`pipelines.inference.onnx_runtime`): the splat plan (it changes only with the calibration, so the host
-caches it), the stereo pixel rays ``K^-1 A^-1 [u, v, 1]`` (ONNX has no matrix inverse), the previous cameras'
-projections and the ``cam_curr -> cam_prev`` transforms (products of 4 x 4 poses in float64, as the torch path
-computes them).
+What depends on the calibration only, or on frames the graphs never see, is computed by the host (the torch-free
+runtime, :mod:`sfcli_runtime.loop` and :mod:`sfcli_runtime.geometry`): the splat plan (it changes only with the
+calibration, so the host caches it), the stereo pixel rays ``K^-1 A^-1 [u, v, 1]`` (ONNX has no matrix inverse),
+the previous cameras' projections, the camera pairs and their ``cam_curr -> cam_prev`` transforms (products of
+4 x 4 poses in float64, as the torch path computes them) and the warp's affines.
 """
 from __future__ import annotations
 

@@ -37,8 +37,9 @@ class OnnxStreamingDetector:
 
     def step(self, reader: IngestReader, row: int):
         """Detect on ingest row ``row``; returns the result and the frame (``raw``, ``row``, ``scene``: for videos)."""
-        frame = refused_as_stage_error(self.source.frame, row)
+        frame, read_ms = refused_as_stage_error(self.source.timed_frame, row)
         det = refused_as_stage_error(self.runtime.step, frame)
+        det.ms["images"] += read_ms  # the torch runtime's "images" phase reads the files too
         return FrameResult(row, det.boxes, det.ages, det.history, det.ms, None, det.dropped), frame
 
 

@@ -150,13 +150,14 @@ def make_detector(runtime: str, checkpoint: Path | None, fusion: Path | None, mo
 class DropLog:
     """``on_frame`` hook: every camera a frame went without, one warning line each, for ``timing.json``."""
 
-    def __init__(self, run: StageRun, names: np.ndarray, tokens: np.ndarray, then=None) -> None:
+    def __init__(self, run: StageRun, reader: IngestReader, names: np.ndarray, tokens: np.ndarray, then=None) -> None:
         self.run, self.names, self.tokens, self.then, self.dropped = run, names, tokens, then, []
+        self.paths = reader.column("image_path")
 
     def __call__(self, result: FrameResult, frame) -> None:
         for c in result.dropped:
             entry = {"row": result.row, "sample_token": str(self.tokens[result.row]), "camera": CAMERAS[c],
-                     "scene": str(self.names[result.row])}
+                     "scene": str(self.names[result.row]), "path": str(self.paths[result.row, c])}
             self.dropped.append(entry)
             self.run.warn(f"{entry['camera']} of sample {entry['sample_token']} (row {result.row}) unreadable; "
                           f"detected without it")
@@ -188,7 +189,7 @@ def detect(ingest_url: str, checkpoint: Path | None, fusion: Path | None, out: P
     with atomic_dir(out) as tmp:
         names = scene_names(ingest)
         recorder = VideoRecorder(tmp, reader, detector.grid, names) if video else None
-        drops = DropLog(run, names, np.asarray(ingest["samples/token"][:]), recorder)
+        drops = DropLog(run, reader, names, np.asarray(ingest["samples/token"][:]), recorder)
         with run.phase("detect"):
             results = walk(detector, reader, walked, on_frame=drops, progress=lambda it, k: run.track(it, k, "frames"))
         if recorder:

@@ -47,7 +47,9 @@ def walk(runtime: Runtime, source: IngestSource, scenes: list, *, quiet: bool) -
         runtime.reset()
         for row in rows:
             seen = len(source.dropped)
-            det = runtime.step(source.frame(int(row)))
+            frame, read_ms = source.timed_frame(int(row))
+            det = runtime.step(frame)
+            det.ms["images"] += read_ms  # reading the files counts, as in sfcli detect
             for drop in source.dropped[seen:]:
                 print(f"warning: {drop['camera']} of sample {drop['sample_token']} (row {drop['row']}): "
                       f"{drop['path']} unreadable; detected without it", file=sys.stderr)

@@ -170,7 +170,7 @@ TRIPLES = np.array(list(itertools.combinations(range(11), 3)))  # the constraint
 
 
 def stereo_pairs(rays: np.ndarray, c2p: np.ndarray, prev_proj: np.ndarray, depth_range: tuple[float, float], *,
-                 min_z: float = 0.1, slack: float = 1e-6) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                 min_z: float = 0.1, slack: float = 1e-4) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The (current, previous) camera pairs stereo samples: those where the current camera's frustum (its pixel
     rays' bounding pyramid between the first and last hypothesis depth) meets the previous camera's view (inside
     its image: ``|x| <= z``, ``|y| <= z`` in ``grid_sample`` coordinates, in front: ``z > min_z``). Both are convex

@@ -6,6 +6,7 @@ from the frame (``missing="skip"``, as a car runs on); every drop is recorded in
 """
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import cv2
@@ -65,18 +66,25 @@ class IngestSource:
     def image(self, row: int, camera: int) -> np.ndarray | None:
         """RGB uint8 image of one camera of ``row``; unreadable: a refusal (fail) or None, recorded (skip)."""
         path = self.root / str(self.columns["image_path"][row, camera])
-        img = cv2.imdecode(np.fromfile(path, np.uint8), cv2.IMREAD_COLOR) if path.is_file() else None
+        data = np.fromfile(path, np.uint8) if path.is_file() else np.zeros(0, np.uint8)
+        img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None  # an empty buffer makes imdecode raise
         if img is not None:
             return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
         if self.missing == "fail":
             raise Refused(f"{path}: missing or unreadable image; pass --missing-camera skip to detect without it, "
                           f"or --images-root if the dataset moved")
         self.dropped.append({"row": int(row), "sample_token": self.token(row), "camera": self.cameras[camera],
-                             "path": str(path)})
+                             "scene": str(self.columns["scene_name"][row]), "path": str(path)})
         return None
 
     def token(self, row: int) -> str:
         return str(self.columns["token"][row])
+
+    def timed_frame(self, row: int) -> tuple[Frame, float]:
+        """:meth:`frame` and the wall milliseconds its reading took (the callers add it to the "images" phase)."""
+        t = time.perf_counter()
+        frame = self.frame(row)
+        return frame, 1e3 * (time.perf_counter() - t)
 
     def frame(self, row: int) -> Frame:
         """Keyframe ``row`` with its images."""

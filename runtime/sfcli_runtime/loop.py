@@ -33,7 +33,8 @@ from sfcli_runtime.history import HistoryRing
 from sfcli_runtime.model import ExportedModel, Refused, Settings
 
 PHASES = ("images", "host", "frame graph", "fusion graph", "decode")
-PHASE_NOTES = {"host": "the cached splat plan and the stereo inputs (numpy)",
+PHASE_NOTES = {"images": "reading the six files (by the caller), the test-time warp and the normalisation",
+               "host": "the cached splat plan and the stereo inputs (numpy)",
                "frame graph": "frame.onnx: encoder, stereo, splat and the per-frame BEV layers",
                "fusion graph": "the ring's slots and affines, then fusion.onnx: the warp, fusion, BEV encoder, head"}
 F32 = np.float32

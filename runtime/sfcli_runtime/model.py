@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -44,6 +45,8 @@ def session(path: Path, threads: int, optimisation: str, profile: bool = False):
 
     options = onnxruntime.SessionOptions()
     options.enable_profiling = profile
+    if profile:  # ONNX Runtime writes the profile into the working directory unless told otherwise
+        options.profile_file_prefix = str(Path(tempfile.mkdtemp(prefix="sfcli-runtime-profile-")) / path.stem)
     options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
     options.graph_optimization_level = getattr(onnxruntime.GraphOptimizationLevel, OPTIMISATION[optimisation])
     options.log_severity_level = 3

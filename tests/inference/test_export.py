@@ -150,11 +150,14 @@ def mirror_with_unreadable(tiny_pipeline, tmp_path: Path, drops: list[tuple[int,
 
 
 def test_a_dropped_camera_is_skipped_alike_by_both_runtimes(exported, tiny_pipeline, tmp_path):
-    """CAM_FRONT unreadable on the second keyframe of the val split: ``--missing-camera fail`` stops in one line
-    naming it and writes nothing; ``skip`` detects every frame, warns once, lists it in timing.json, and the
-    torch-free runtime and the torch one give the same boxes."""
+    """CAM_FRONT unreadable on the second keyframe of the val split, CAM_BACK an empty file on the third:
+    ``--missing-camera fail`` stops in one line naming one and writes nothing; ``skip`` detects every frame, warns
+    once per image, lists them in timing.json, and the torch-free runtime and the torch one give the same boxes."""
     row = int(IngestSource(tiny_pipeline.ingest, cameras=CAMERAS).split_scenes(None)[0][1])
     mirror = mirror_with_unreadable(tiny_pipeline, tmp_path, [(row, 0)])
+    empty = mirror / str(IngestReader(tiny_pipeline.ingest).column("image_path")[row + 1, 3])
+    empty.unlink()
+    empty.write_bytes(b"")  # an empty file too (an interrupted copy): CAM_BACK of the next keyframe
     common = ["--ingest", tiny_pipeline.ingest, "--images-root", str(mirror)]
     failed = sfcli_runtime("detect", "--model", str(exported), *common, "--out", str(tmp_path / "fail"), "--quiet")
     one_line_error(failed, "unreadable", "--missing-camera skip")
@@ -163,14 +166,15 @@ def test_a_dropped_camera_is_skipped_alike_by_both_runtimes(exported, tiny_pipel
                             "--missing-camera", "skip")
     assert skipped.returncode == 0, skipped.stderr
     warnings = [ln for ln in skipped.stderr.splitlines() if ln.startswith("warning:")]
-    assert len(warnings) == 1 and "CAM_FRONT" in warnings[0]
+    assert len(warnings) == 2 and "CAM_FRONT" in warnings[0] and "CAM_BACK" in warnings[1]
     result = CliRunner().invoke(app, ["detect", *common, "--out", str(tmp_path / "torch"), "--quiet", "--device",
                                       "cpu", "--encoder", str(tiny_pipeline.encoder), "--fusion",
                                       str(tiny_pipeline.fusion), "--missing-camera", "skip"])
     assert result.exit_code == 0, result.output
     for folder in ("rt", "torch"):
         dropped = json.loads((tmp_path / folder / "timing.json").read_text())["dropped_images"]
-        assert [(d["row"], d["camera"]) for d in dropped] == [(row, "CAM_FRONT")]
+        assert [(d["row"], d["camera"]) for d in dropped] == [(row, "CAM_FRONT"), (row + 1, "CAM_BACK")]
+        assert set(dropped[0]) == {"row", "sample_token", "camera", "scene", "path"}
     worst = matched_differences(tmp_path / "rt", tmp_path / "torch")
     assert worst["count"] == 0 and worst["centre"] < 0.01 and worst["score"] < 1e-3, worst
 
@@ -194,12 +198,13 @@ def test_the_graphs_give_one_answer_on_any_number_of_threads(exported, tiny_pipe
     thread's boxes."""
     source = IngestSource(tiny_pipeline.ingest, cameras=CAMERAS)
     rows = [int(r) for r in source.split_scenes(None)[0]]
-    runtimes = [Runtime(exported, threads=t) for t in (1, 2)]
+    runtimes = [Runtime(exported, threads=t) for t in (1, 2, 2)]
     for r in rows:
-        one, two = (runtime.step(source.frame(r)).boxes for runtime in runtimes)
-        assert len(one["score"]) == len(two["score"]) > 0
-        assert np.allclose(one["score"], two["score"], atol=1e-5)
-        assert np.allclose(one["center"], two["center"], atol=1e-4)
+        one, *twos = (runtime.step(source.frame(r)).boxes for runtime in runtimes)
+        for two in twos:
+            assert len(one["score"]) == len(two["score"]) > 0
+            assert np.allclose(one["score"], two["score"], atol=1e-5)
+            assert np.allclose(one["center"], two["center"], atol=1e-4)
 
 
 def test_the_runtime_refuses_an_image_of_another_size(exported, tiny_pipeline):

@@ -54,7 +54,17 @@ def test_the_numpy_decode_keeps_the_torch_decode_s_boxes(max_pool):
         assert np.allclose(ours[key], theirs[key].numpy(), rtol=0, atol=1e-6), key
 
 
-def test_maps_without_a_box_above_the_threshold_decode_to_none():
+def test_maps_with_nothing_above_the_threshold_decode_to_no_box_and_no_record():
+    maps = random_maps(4)
+    for m in maps:
+        m["heatmap"][:] = -9.0
+    boxes = rt.decode(maps, Grid.of(dataclasses.asdict(GRID)), settings(DecodeConfig()))
+    assert all(len(v) == 0 for v in boxes.values())
+    attributes = rt.Attributes(MOVING_SPEED, DEFAULT_ATTRIBUTE, MOVING_ATTRIBUTE)
+    assert rt.submission_records(boxes, np.eye(4), "tok", DETECTION_CLASSES, attributes) == []
+
+
+def test_maps_with_one_box_above_the_threshold_decode_to_it():
     maps = random_maps(3)
     for m in maps:
         m["heatmap"][:] = -9.0
