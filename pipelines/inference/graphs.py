@@ -23,7 +23,6 @@ the previous cameras' projections, the camera pairs and their ``cam_curr -> cam_
 """
 from __future__ import annotations
 
-import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -32,7 +31,7 @@ from pipelines.data.history import resample
 from pipelines.model.bev import FrameBevLayers
 from pipelines.model.depthnet import DepthEncoder, camera_params
 from pipelines.model.fusion import FusionDetector
-from pipelines.model.splat import SplatPlan, plan_segments, splat_segments
+from pipelines.model.splat import splat_segments
 from pipelines.model.stereo import (
     LOG_FLOOR,
     TemporalStereo,
@@ -168,19 +167,3 @@ class FusionGraph(nn.Module):
             maps = torch.cat([maps[:, :1], warped[None]], 1)
         out = self.fusion({"volume": maps, "ages": named["ages"]})
         return tuple(out[i][name] for i, name in self.names)
-
-
-def task_maps(outputs: dict[str, np.ndarray | Tensor], tasks: int) -> list[dict[str, Tensor]]:
-    """:class:`FusionGraph` outputs by name -> the head's per-task dicts of ``[1, n, H, W]`` tensors (for decode)."""
-    maps: list[dict[str, Tensor]] = [{} for _ in range(tasks)]
-    for key, value in outputs.items():
-        task, name = key.split(".", 1)
-        maps[int(task[len("task"):])][name] = torch.as_tensor(np.asarray(value))
-    return maps
-
-
-# ----------------------------------------------------------------------------- what the host computes
-def plan_inputs(plan: SplatPlan) -> dict[str, np.ndarray]:
-    """A frame's :class:`SplatPlan` as :data:`PLAN_INPUTS` (int64)."""
-    tensors = plan_segments(plan)
-    return {k: t.cpu().numpy().astype(np.int64) for k, t in zip(PLAN_INPUTS, tensors)}

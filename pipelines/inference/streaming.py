@@ -94,9 +94,10 @@ def read_frame(reader: IngestReader, row: int, data: DataConfig, device: torch.d
     ida = image_transforms(s["image_hw"], data, False, np.random.default_rng(0))  # the ida features stores
     raw = [read_image(reader, p, missing) for p in s["image_path"]]
     dropped = [c for c, img in enumerate(raw) if img is None]
-    blank = lambda c: np.zeros((*s["image_hw"][c], 3), np.uint8)  # noqa: E731
-    images = network_images([blank(c) if img is None else img for c, img in enumerate(raw)], ida, data.image_size)
-    images[dropped] = 0.0
+    read = [c for c, img in enumerate(raw) if img is not None]
+    images = np.zeros((len(raw), 3, *data.image_size), np.float32)  # N x 3 x H x W, a dropped camera's zeros
+    if read:
+        images[read] = network_images([raw[c] for c in read], ida[read], data.image_size)
     as_t = lambda a: torch.from_numpy(np.asarray(a)).float()[None].to(device)  # noqa: E731
     return CameraFrame(row, int(s["scene"]), int(s["timestamp"]), np.asarray(s["lidar_ego2global"], np.float64),
                        as_t(images), as_t(s["cam_intrinsic"]), as_t(s["cam_sensor2ego"]), as_t(ida), s, raw, dropped)

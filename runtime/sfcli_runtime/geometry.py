@@ -8,6 +8,7 @@ that function.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import itertools
 
 import cv2
@@ -95,9 +96,10 @@ class SplatPlan:
     pair_pixel: np.ndarray    # [U] pixel of each pair, flat into [1, N, h, w]
     cells: int
 
-    def feed(self) -> dict[str, np.ndarray]:
+    @functools.cached_property
+    def inputs(self) -> dict[str, np.ndarray]:
         """The frame graph's plan inputs (int64): point_depth, pair_end (each pair's end among the sorted points),
-        pair_pixel and cell_ptr (each cell's first pair, ``[cells + 1]``)."""
+        pair_pixel and cell_ptr (each cell's first pair, ``[cells + 1]``); built once per plan (plans are cached)."""
         ends = np.cumsum(np.bincount(self.point_pair, minlength=len(self.pair_cell)))
         ptr = np.searchsorted(self.pair_cell, np.arange(self.cells + 1))
         return {"point_depth": self.point_depth, "pair_end": ends.astype(np.int64), "pair_pixel": self.pair_pixel,

@@ -112,7 +112,7 @@ class Host:
         with clock("images"):
             feed = self.camera_inputs(frame)
         with clock("host"):
-            feed.update(self.plan(frame, feed["ida"][0]).feed())
+            feed.update(self.plan(frame, feed["ida"][0]).inputs)
             if self.match_shape is not None:
                 feed.update(self.stereo_inputs(frame, feed))
         return feed

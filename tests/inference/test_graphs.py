@@ -22,12 +22,18 @@ from pipelines.inference.graphs import (
     FrameGraph,
     FusionGraph,
     gaussian_topk_static,
-    plan_inputs,
-    task_maps,
 )
 from pipelines.inference.streaming import HistoryRing, build_detector, read_frame
 from pipelines.model.checkpoints import load_encoder_checkpoint
-from pipelines.model.splat import depth_bin_centres, feature_pixels, pixel_rays, plan_splat, splat, splat_segments
+from pipelines.model.splat import (
+    depth_bin_centres,
+    feature_pixels,
+    pixel_rays,
+    plan_segments,
+    plan_splat,
+    splat,
+    splat_segments,
+)
 from pipelines.model.stereo import (
     gaussian_topk,
     grid_matrix,
@@ -95,8 +101,7 @@ def test_splat_segments_equal_the_sparse_splat():
     depths = depth_bin_centres(2.0, 58.0, 1.0)
     plan = plan_splat(s2e, k, aug, image_size=size, feat_size=feat, depths=depths, grid=grid, z_range=(-5.0, 3.0))
     depth, context = torch.randn(1, 3, 56, *feat).softmax(2), torch.randn(1, 3, 8, *feat)
-    idx = {name: torch.from_numpy(a) for name, a in plan_inputs(plan).items()}
-    got = splat_segments(depth, context, *idx.values(), bev_shape=plan.bev_shape)
+    got = splat_segments(depth, context, *plan_segments(plan), bev_shape=plan.bev_shape)
     want = splat(depth, context, plan)
     assert got.abs().sum() > 0 and torch.allclose(got, want, atol=1e-5)
 
@@ -195,8 +200,10 @@ def test_fusion_graph_warps_the_ring_as_the_torch_runtime_does(torch_detector):
     volume, ages = theirs.volume(slots, d.grid).float(), theirs.ages(slots)
     assert np.array_equal(feed["ages"][0], ages)
     with torch.no_grad():
-        out = dict(zip(graph.output_names, graph(*(torch.from_numpy(feed[n]) for n in graph.input_names))))
+        out = graph(*(torch.from_numpy(feed[n]) for n in graph.input_names))
         want = d.fusion({"volume": volume[None], "ages": torch.from_numpy(ages)[None]})
-    maps = task_maps(out, len(want))
+    maps: list[dict] = [{} for _ in want]
+    for (task, name), value in zip(graph.names, out):
+        maps[task][name] = value
     assert [sorted(m) for m in maps] == [sorted(m) for m in want]
     assert all(torch.allclose(maps[i][k], want[i][k], atol=1e-5) for i in range(len(want)) for k in want[i])

@@ -65,7 +65,7 @@ def test_a_plan_without_a_camera_splats_as_a_zeroed_depth():
                          grid=rt.Grid.of(dataclasses.asdict(GRID)), z_range=(-5.0, 3.0))
     g = torch.Generator().manual_seed(0)
     depth, context = torch.rand(1, 6, 112, *feat, generator=g), torch.randn(1, 6, 8, *feat, generator=g)
-    splat = lambda d, p: splat_segments(d, context, *(torch.from_numpy(v) for v in p.feed().values()),  # noqa: E731
+    splat = lambda d, p: splat_segments(d, context, *(torch.from_numpy(v) for v in p.inputs.values()),  # noqa: E731
                                        bev_shape=(1, GRID.ny, GRID.nx))
     zeroed = depth.clone()
     zeroed[:, [0, 4]] = 0
