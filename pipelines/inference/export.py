@@ -44,7 +44,7 @@ from pipelines.inference.graphs import FrameGraph, FusionGraph
 from pipelines.inference.streaming import StreamingDetector
 from pipelines.model.encoder import STRIDE
 
-FORMAT = "sfcli-onnx-streaming/2"
+FORMAT = "sfcli-onnx-streaming/3"
 MANIFEST_NAME, CONFIG_NAME = "manifest.json", "config.toml"
 FRAME_FILE, FUSION_FILE = "frame.onnx", "fusion.onnx"
 DEFAULT_OPSET = MIN_OPSET = 18
@@ -69,9 +69,11 @@ HOST_CONTRACT = {
         "stereo": "stereo_rays = K^-1 A^-1 [u, v, 1] of the stride-4 pixels (the inverse in float64), prev_proj = "
                   "grid_sample matrix @ ida_prev @ K_prev, curr2prev = inv(ego2global_prev @ sensor2ego_prev) @ "
                   "ego2global_curr @ sensor2ego_curr (float64); a scene's first keyframe: self_match = 1, prev_* of "
-                  "the frame itself; the pairs (pair_curr, pair_prev, pair_curr2prev) are every (current, previous) "
-                  "camera pair in which some pixel's ray between the first and last depth bin lands in the previous "
-                  "image in front of it (sfcli_runtime.geometry.stereo_pairs); a dropped previous camera is in none",
+                  "the frame itself; the entries (column_pair, column_x) are every (camera pair, stride-4 column) in "
+                  "which some pixel's ray between the first and last depth bin lands in the previous camera's "
+                  "image in front of it, the pairs (pair_curr, pair_prev, pair_curr2prev) those with an entry, "
+                  "column_slots the entries of each current column padded with L "
+                  "(sfcli_runtime.geometry.stereo_columns); a dropped previous camera is in none",
         "warp": "the maps of slots 0..T (slot j shows frame max(r - j, scene start)) and theta, each slot's "
                 "affine_grid matrix of bev_slot <- bev_curr (sfcli_runtime.geometry.sampling_affines); fusion.onnx "
                 "warps them (bilinear, zeros outside, float16 values); ages are the real timestamp differences (s)",
@@ -142,10 +144,13 @@ def frame_example(graph: FrameGraph, *, image_size: tuple[int, int], points: int
     if graph.stereo is not None:
         c, h4, w4 = graph.encoder.stereo.neck.out[-1].out_channels, h // 4, w // 4
         ring = (torch.arange(n)[:, None] + torch.tensor([0, 1, -1])) % n  # each camera and its neighbours
+        pair_of = torch.arange(3 * n).repeat_interleave(w4)  # every column of every pair
         values.update({"stereo_rays": torch.randn(1, n, h4 * w4, 3, generator=g).abs() + 0.5,
                        "prev_match": torch.randn(1, n, c, h4, w4, generator=g), "prev_proj": eye3.contiguous() * 0.01,
                        "pair_curr": torch.arange(n).repeat_interleave(3), "pair_prev": ring.reshape(-1),
-                       "pair_curr2prev": torch.eye(4).expand(3 * n, 4, 4).contiguous(), "self_match": torch.zeros(1)})
+                       "pair_curr2prev": torch.eye(4).expand(3 * n, 4, 4).contiguous(), "column_pair": pair_of,
+                       "column_x": torch.arange(w4).repeat(3 * n), "column_slots": (pair_of.view(n, 3, w4) * w4 +
+                       torch.arange(w4)).transpose(1, 2).reshape(n * w4, 3), "self_match": torch.zeros(1)})
     return tuple(values[name] for name in graph.input_names)
 
 
@@ -191,19 +196,22 @@ def quiet_exporter() -> Iterator[None]:
             lg.setLevel(level)
 
 
+AXIS_NAMES = ("points", "pairs", "camera_pairs", "columns", "slots")
+
+
 def plan_axes() -> dict[str, dict[int, torch.export.Dim]]:
-    """The frame graph's dynamic axes: the splat plan's ``points`` (P) and ``pairs`` (U), and the stereo's camera
-    pairs (``camera_pairs``, Q)."""
-    p, u, q = (torch.export.Dim(name, min=2) for name in ("points", "pairs", "camera_pairs"))
+    """The frame graph's dynamic axes: the splat plan's ``points`` (P) and ``pairs`` (U), the stereo's camera pairs
+    (``camera_pairs``, Q), its (pair, column) entries (``columns``, L) and the entries per column (``slots``, J)."""
+    p, u, q, cols, slots = (torch.export.Dim(name, min=2) for name in AXIS_NAMES)
     return {"point_depth": {0: p}, "pair_end": {0: u}, "pair_pixel": {0: u},
-            "pair_curr": {0: q}, "pair_prev": {0: q}, "pair_curr2prev": {0: q}}
+            "pair_curr": {0: q}, "pair_prev": {0: q}, "pair_curr2prev": {0: q},
+            "column_pair": {0: cols}, "column_x": {0: cols}, "column_slots": {1: slots}}
 
 
 def io_spec(names: tuple[str, ...], tensors: tuple[Tensor, ...]) -> list[dict]:
     """Name, shape (``points`` / ``pairs`` for the plan's axes) and dtype of each graph input or output."""
-    axis = {"point_depth": "points", "pair_end": "pairs", "pair_pixel": "pairs",
-            "pair_curr": "camera_pairs", "pair_prev": "camera_pairs", "pair_curr2prev": "camera_pairs"}
-    return [{"name": n, "shape": [axis[n], *t.shape[1:]] if n in axis else list(t.shape),
+    axes = {name: {i: dim.__name__ for i, dim in dims.items()} for name, dims in plan_axes().items()}
+    return [{"name": n, "shape": [axes.get(n, {}).get(i, size) for i, size in enumerate(t.shape)],
              "dtype": str(t.dtype).removeprefix("torch.")} for n, t in zip(names, tensors)]
 
 

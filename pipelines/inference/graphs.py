@@ -8,18 +8,18 @@
 
 They run the trained modules themselves (backbone, neck, depth net, stereo neck and cost head, BEV layers, fusion,
 BEV encoder, head) and differ from :class:`~pipelines.inference.streaming.StreamingDetector`'s torch path only where a
-static graph needs it: the stereo correlation samples every point in each (current camera, previous camera) pair
-the host lists, the previous cameras that can see any of that camera's points, and masks the unseen samples
-(:func:`~pipelines.model.stereo.paired_stereo_correlation`), the splat is two segment sums over the host's plan
-(:func:`~pipelines.model.splat.splat_segments`), and the Gaussian top-k is written without in-place buffers. No
-scatter-add: ONNX Runtime's parallel one races on repeated indices, and the graphs must give one answer on any
-number of threads.
+static graph needs it: the stereo correlation samples every point of each (camera pair, pixel column) entry the
+host lists, the columns of a current camera in which a previous camera can see one of its points, and masks the
+unseen samples (:func:`~pipelines.model.stereo.column_stereo_correlation`), the splat is two segment sums over the
+host's plan (:func:`~pipelines.model.splat.splat_segments`), and the Gaussian top-k is written without in-place
+buffers. No scatter-add: ONNX Runtime's parallel one races on repeated indices, and the graphs must give one
+answer on any number of threads.
 
 What depends on the calibration only, or on frames the graphs never see, is computed by the host (the torch-free
 runtime, :mod:`sfcli_runtime.loop` and :mod:`sfcli_runtime.geometry`): the splat plan (it changes only with the
 calibration, so the host caches it), the stereo pixel rays ``K^-1 A^-1 [u, v, 1]`` (ONNX has no matrix inverse),
 the previous cameras' projections, the camera pairs and their ``cam_curr -> cam_prev`` transforms (products of
-4 x 4 poses in float64, as the torch path computes them) and the warp's affines.
+4 x 4 poses in float64, as the torch path computes them), each pair's seen columns and the warp's affines.
 """
 from __future__ import annotations
 
@@ -35,13 +35,14 @@ from pipelines.model.splat import splat_segments
 from pipelines.model.stereo import (
     LOG_FLOOR,
     TemporalStereo,
+    column_stereo_correlation,
     log_damping,
-    paired_stereo_correlation,
     upsample_nearest,
 )
 
 PLAN_INPUTS = ("point_depth", "pair_end", "pair_pixel", "cell_ptr")
-STEREO_INPUTS = ("stereo_rays", "prev_match", "prev_proj", "pair_curr", "pair_prev", "pair_curr2prev", "self_match")
+PAIR_INPUTS = ("pair_curr", "pair_prev", "pair_curr2prev", "column_pair", "column_x", "column_slots")
+STEREO_INPUTS = ("stereo_rays", "prev_match", "prev_proj", *PAIR_INPUTS, "self_match")
 CAMERA_INPUTS = ("images", "intrinsics", "sensor2ego", "ida")
 
 
@@ -76,12 +77,13 @@ class StereoGraph(nn.Module):
         return idx.sort(dim=1).values.view(b, n, self.stereo.k, h, w)
 
     def forward(self, mono_logits: Tensor, curr: Tensor, prev: Tensor, rays: Tensor, prev_proj: Tensor,
-                pair_curr: Tensor, pair_prev: Tensor, pair_curr2prev: Tensor) -> Tensor:
-        """Stereo-refined depth logits ``[1, N, D, h16, w16]`` (see :meth:`TemporalStereo.forward`), each camera
-        matched in the previous cameras it is paired with (:func:`paired_stereo_correlation`)."""
+                *entries: Tensor) -> Tensor:
+        """Stereo-refined depth logits ``[1, N, D, h16, w16]`` (see :meth:`TemporalStereo.forward`), each camera's
+        columns matched in the previous cameras the host lists (``entries``: :data:`PAIR_INPUTS`,
+        :func:`column_stereo_correlation`)."""
         idx = self.hypotheses(mono_logits)  # 1 x N x k x h16 x w16
         depth = upsample_nearest(self.stereo.depths[idx], curr.shape[-2:])  # 1 x N x k x h4 x w4
-        corr = paired_stereo_correlation(curr, prev, depth, rays, prev_proj, pair_curr, pair_prev, pair_curr2prev,
+        corr = column_stereo_correlation(curr, prev, depth, rays, prev_proj, *entries,
                                          groups=self.stereo.groups)  # 1 x N x G x k x h4 x w4
         scores = self.stereo.head(corr.flatten(0, 1)).view_as(depth)  # B x N x k x h4 x w4
         return self.stereo.fuse(mono_logits, idx, scores)
@@ -131,8 +133,7 @@ class FrameGraph(nn.Module):
         match = enc.stereo.features(feats)
         match = match.view(b, n, *match.shape[1:])  # 1 x N x C_match x h4 x w4
         prev = torch.where(x["self_match"].view(1, 1, 1, 1, 1) > 0, match, x["prev_match"])
-        pairs = (x["pair_curr"], x["pair_prev"], x["pair_curr2prev"])
-        depth = self.stereo(depth, match, prev, x["stereo_rays"], x["prev_proj"], *pairs)
+        depth = self.stereo(depth, match, prev, x["stereo_rays"], x["prev_proj"], *(x[k] for k in PAIR_INPUTS))
         return depth, context, match
 
 

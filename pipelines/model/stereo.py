@@ -173,31 +173,55 @@ def stereo_correlation(curr: Tensor, prev: Tensor, depth: Tensor, intrinsics: Te
     return corr.view(b, n, k, h, w, groups).permute(0, 1, 5, 2, 3, 4)
 
 
-def paired_stereo_correlation(curr: Tensor, prev: Tensor, depth: Tensor, rays: Tensor, prev_proj: Tensor,
-                              pair_curr: Tensor, pair_prev: Tensor, pair_curr2prev: Tensor, *,
-                              groups: int = 8) -> Tensor:
-    """:func:`stereo_correlation` for batch 1 over a list of (current camera, previous camera) pairs, every sample
-    of a pair taken and the unseen ones masked out: static ranks and one dynamic axis (the Q pairs), the form
-    ``sfcli export`` writes. It equals :func:`stereo_correlation` when the pairs hold every previous camera that
-    sees any of a current camera's points (the host lists them, :func:`sfcli_runtime.geometry.stereo_pairs`).
+def column_stereo_correlation(curr: Tensor, prev: Tensor, depth: Tensor, rays: Tensor, prev_proj: Tensor,
+                              pair_curr: Tensor, pair_prev: Tensor, pair_curr2prev: Tensor, column_pair: Tensor,
+                              column_x: Tensor, column_slots: Tensor, *, groups: int = 8) -> Tensor:
+    """:func:`stereo_correlation` for batch 1 over a list of (camera pair, pixel column) entries, every sample of
+    an entry's column taken and the unseen ones masked out: static ranks and dynamic lengths, the form
+    ``sfcli export`` writes. It equals :func:`stereo_correlation` when the entries hold every column in which a
+    previous camera can see one of a current camera's points (the host lists them,
+    :func:`sfcli_runtime.geometry.stereo_columns`).
 
     curr ``[1, N, C, h, w]``, prev ``[1, M, C, h, w]``, depth ``[1, N, k, h, w]`` metres, rays ``[1, N, h*w, 3]``
     (:func:`pixel_rays` of the current cameras at this stride), prev_proj ``[1, M, 3, 3]`` (:func:`grid_matrix`
-    @ img_aug @ intrinsics of the previous cameras), pair_curr / pair_prev ``[Q]`` (int64) and pair_curr2prev
-    ``[Q, 4, 4]`` (cam_curr -> cam_prev of each pair) -> ``[1, N, G, k, h, w]``.
+    @ img_aug @ intrinsics of the previous cameras); the pairs: pair_curr / pair_prev ``[Q]`` (int64) and
+    pair_curr2prev ``[Q, 4, 4]`` (cam_curr -> cam_prev); the entries: column_pair, column_x ``[L]`` (int64, the
+    pair and the column ``0 <= x < w``) and column_slots ``[N*w, J]`` (int64: the entries of current column
+    ``n * w + x``, padded with L) -> ``[1, N, G, k, h, w]``. The sums per current column gather the entries
+    (no scatter-add).
     """
     _, n, c, h, w = curr.shape
-    k, p = depth.shape[2], h * w
-    grid, z = warp_to_prev(rays[0, pair_curr], depth[0, pair_curr].reshape(-1, k, p), pair_curr2prev,
-                           prev_proj[0, pair_prev])  # Q x k x P x 2, Q x k x P
-    seen = ((grid.abs().amax(-1) <= 1) & (z > MIN_Z)).to(curr.dtype)[:, None]  # Q x 1 x k x P
-    sampled = F.grid_sample(prev[0, pair_prev], grid.reshape(-1, 1, k * p, 2), align_corners=False)  # Q C 1 kP
-    mine = curr[0, pair_curr].reshape(-1, groups, c // groups, 1, p)  # Q x G x C/G x 1 x P
-    corr = (sampled.reshape(-1, groups, c // groups, k, p) * mine).sum(2) * seen  # Q x G x k x P
-    to_camera = (pair_curr[None] == torch.arange(n, device=curr.device)[:, None]).to(curr.dtype)  # N x Q
-    total = (to_camera @ corr.flatten(1)).view(n, groups, k, p)  # a matmul, not a scatter-add: no race
-    count = (to_camera @ seen.flatten(1)).view(n, 1, k, p)
-    return (total / count.clamp(min=1)).view(1, n, groups, k, h, w)
+    k = depth.shape[2]
+    at = pair_curr.index_select(0, column_pair) * w + column_x  # L: flat (camera, column) of each entry
+    ray = take_columns(rays.view(1, n, h, w, 3).movedim(-1, 2), at)  # L x 3 x h
+    grid, z = warp_to_prev(ray.transpose(1, 2), take_columns(depth, at), pair_curr2prev.index_select(0, column_pair),
+                           prev_proj[0].index_select(0, pair_prev.index_select(0, column_pair)))  # L x k x h (x 2)
+    seen = ((grid.abs().amax(-1) <= 1) & (z > MIN_Z)).to(curr.dtype)  # L x k x h
+    sampled = sample_stacked(prev[0], grid, pair_prev.index_select(0, column_pair))  # C x L x k x h
+    mine = take_columns(curr, at).transpose(0, 1)  # C x L x h
+    corr = (sampled.view(groups, c // groups, -1, k, h) * mine.reshape(groups, c // groups, -1, 1, h)).sum(1)
+    rows = torch.cat([(corr * seen).transpose(0, 1).flatten(1), seen.flatten(1)], 1)  # L x (G k h + k h)
+    rows = torch.cat([rows, rows.new_zeros(1, rows.shape[1])])  # entry L: the slots' padding
+    total, count = rows[column_slots].sum(1).split([groups * k * h, k * h], 1)  # (N w) x ...
+    corr = total.view(n, w, groups, k, h) / count.view(n, w, 1, k, h).clamp(min=1)
+    return corr.permute(0, 2, 3, 4, 1)[None]
+
+
+def take_columns(t: Tensor, at: Tensor) -> Tensor:
+    """Columns ``at [L]`` (flat ``camera * w + x``) of ``t [1, N, ..., h, w]`` -> ``[L, ..., h]``."""
+    return t[0].movedim(-1, 1).flatten(0, 1).index_select(0, at)
+
+
+def sample_stacked(prev: Tensor, grid: Tensor, camera: Tensor) -> Tensor:
+    """Bilinear samples (zeros outside) of the previous cameras' maps ``[M, C, h, w]`` at ``grid [L, ..., 2]``
+    (each row's in ``grid_sample`` coordinates of its ``camera [L]``) -> ``[C, L, ...]``: one ``grid_sample`` over
+    the maps stacked one above the other with a zero row under each, so no sample reads a neighbour's rows."""
+    m, c, h, w = prev.shape
+    tall = F.pad(prev, (0, 0, 0, 1)).transpose(0, 1).reshape(1, c, m * (h + 1), w)  # 1 x C x M(h+1) x w
+    shift = (2 * (h + 1) * camera).to(grid.dtype).view(-1, *[1] * (grid.dim() - 2))  # L x 1 ...: camera row offsets
+    y = ((grid[..., 1] + 1) * h + shift) / (m * (h + 1)) - 1  # the rows in the stack's grid coordinates
+    g = torch.stack([grid[..., 0], y], -1).reshape(1, 1, -1, 2)
+    return F.grid_sample(tall, g, align_corners=False).view(c, *grid.shape[:-1])
 
 
 def _pack(mask: Tensor) -> tuple[Tensor, Tensor, Tensor]:

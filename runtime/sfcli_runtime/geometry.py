@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import itertools
 
 import cv2
 import numpy as np
@@ -168,52 +167,66 @@ def curr2prev(cam_ego2global_curr: np.ndarray, sensor2ego_curr: np.ndarray, cam_
     return (global2prev[None] @ curr2global[:, None]).astype(F32)
 
 
-TRIPLES = np.array(list(itertools.combinations(range(11), 3)))  # the constraint triples that may meet at a vertex
+def stereo_columns(rays: np.ndarray, c2p: np.ndarray, prev_proj: np.ndarray, depth_range: tuple[float, float], *,
+                   width: int, min_z: float = 0.1, slack: float = 1e-4) -> dict[str, np.ndarray]:
+    """The (camera pair, pixel column) entries stereo samples: each column of a current camera in which some pixel's
+    ray, between the first and last hypothesis depth, lands in a previous camera's image in front of it
+    (:func:`seen_pixels`), so every sample a previous camera sees lies in a listed column.
 
-
-def stereo_pairs(rays: np.ndarray, c2p: np.ndarray, prev_proj: np.ndarray, depth_range: tuple[float, float], *,
-                 min_z: float = 0.1, slack: float = 1e-4) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The (current, previous) camera pairs stereo samples: those where the current camera's frustum (its pixel
-    rays' bounding pyramid between the first and last hypothesis depth) meets the previous camera's view (inside
-    its image: ``|x| <= z``, ``|y| <= z`` in ``grid_sample`` coordinates, in front: ``z > min_z``). Both are convex
-    polyhedra (11 half-spaces in the current camera's frame); they meet iff one of the vertices, where three of
-    the planes cross, satisfies all eleven. The frustum holds every sampled point, so every point a previous camera
-    sees lies in a listed pair.
-
-    rays ``[N, P, 3]`` (z = 1), c2p ``[N, M, 4, 4]``, prev_proj ``[M, 3, 3]`` -> pair_curr, pair_prev ``[Q]`` (int64)
-    and their transforms ``[Q, 4, 4]`` (float32); none seen: one pair whose camera sees nothing.
+    rays ``[N, P, 3]`` (z = 1, P = h x ``width``), c2p ``[N, M, 4, 4]``, prev_proj ``[M, 3, 3]`` -> the frame
+    graph's stereo entries: pair_curr, pair_prev ``[Q]`` (int64), pair_curr2prev ``[Q, 4, 4]`` (float32),
+    column_pair, column_x ``[L]`` (int64, by pair then column) and column_slots ``[N x width, J]`` (int64: the
+    entries of each current column, padded with L; J >= 2). None seen: two unseen entries of one pair.
     """
-    planes = half_spaces(rays, c2p, prev_proj, depth_range, min_z)  # N x M x 11 x 4, a . X + b >= 0
-    a, b = planes[..., TRIPLES, :3], -planes[..., TRIPLES, 3]  # N x M x 165 x 3 (x 3)
-    cof = np.stack([np.cross(a[..., 1, :], a[..., 2, :]), np.cross(a[..., 2, :], a[..., 0, :]),
-                    np.cross(a[..., 0, :], a[..., 1, :])], -2)  # Cramer: X = sum_i b_i cof_i / det
-    det = np.einsum("...i,...i->...", a[..., 0, :], cof[..., 0, :])
-    solid = np.abs(det) > 1e-9
-    vertex = np.einsum("...k,...ki->...i", b, cof) / np.where(solid, det, 1.0)[..., None]
-    inside = (np.einsum("nmci,nmvi->nmvc", planes[..., :3], vertex) + planes[..., None, :, 3] >= -slack).all(-1)
-    curr, prev = np.nonzero((inside & solid).any(-1))
+    seen = seen_pixels(rays, c2p, prev_proj, depth_range, min_z=min_z, slack=slack)  # N x M x P
+    n, m, p = seen.shape
+    columns = seen.reshape(n, m, p // width, width).any(2)  # N x M x width
+    curr, prev = np.nonzero(columns.any(-1))
+    transforms = c2p[curr, prev]
     if not len(curr):
-        return np.zeros(1, np.int64), np.zeros(1, np.int64), unseen_cameras(c2p[:1, :1], [0])[0]
-    return curr.astype(np.int64), prev.astype(np.int64), np.ascontiguousarray(c2p[curr, prev], F32)
+        curr, prev, transforms = np.zeros(1, np.int64), np.zeros(1, np.int64), unseen_cameras(c2p[:1, :1], [0])[0]
+        columns = np.zeros((1, 1, width), bool)
+        columns[0, 0, :2] = True
+    column_pair, column_x = np.nonzero(columns[curr, prev])
+    return {"pair_curr": curr.astype(np.int64), "pair_prev": prev.astype(np.int64),
+            "pair_curr2prev": np.ascontiguousarray(transforms, F32), "column_pair": column_pair.astype(np.int64),
+            "column_x": column_x.astype(np.int64), "column_slots": slots_by_target(curr[column_pair] * width + column_x,
+                                                                                    n * width)}
 
 
-def half_spaces(rays: np.ndarray, c2p: np.ndarray, prev_proj: np.ndarray, depth_range: tuple[float, float],
-                min_z: float) -> np.ndarray:
-    """:func:`stereo_pairs`' 11 half-spaces ``a . X + b >= 0`` (rows normalised) per pair ``[N, M, 11, 4]``: the
-    frustum's six (depth between the bounds, x / z and y / z within the rays' range), the view's five."""
+def seen_pixels(rays: np.ndarray, c2p: np.ndarray, prev_proj: np.ndarray, depth_range: tuple[float, float], *,
+                min_z: float, slack: float) -> np.ndarray:
+    """Whether each pixel's ray ``X = d ray``, ``d`` between the depth bounds, meets each previous camera's view
+    ``[N, M, P]``: with ``q = prev_proj (R X + t)``, ``q_z >= min_z`` and ``|q_x|, |q_y| <= q_z`` (inside its
+    image in ``grid_sample`` coordinates). Each of the five bounds is a plane in X, ``a d + b >= 0`` along the ray,
+    loosened by ``slack`` metres along its normal (float32 rounding in the graph stays inside)."""
     n, m = c2p.shape[:2]
-    (x0, y0), (x1, y1) = rays[..., :2].min(1).T, rays[..., :2].max(1).T
-    one, zero, (d0, d1) = np.ones(n), np.zeros(n), depth_range
-    frustum = np.stack([np.stack(r, -1) for r in (
-        (zero, zero, one, -d0 * one), (zero, zero, -one, d1 * one), (one, zero, -x0, zero), (-one, zero, x1, zero),
-        (zero, one, -y0, zero), (zero, -one, y1, zero))], 1)  # N x 6 x 4
     lin = prev_proj[None].astype(F64) @ c2p[..., :3, :3]  # N x M x 3 x 3: q = lin X + off
     off = (prev_proj[None].astype(F64) @ c2p[..., :3, 3:])[..., 0]  # N x M x 3
-    q = np.concatenate([lin, off[..., None]], -1)  # N x M x 3 x 4
-    view = np.stack([q[..., 2, :] - np.array([0, 0, 0, min_z])] + [q[..., 2, :] + s * q[..., i, :]
-                                                                   for i in (0, 1) for s in (1.0, -1.0)], 2)
-    planes = np.concatenate([np.broadcast_to(frustum[:, None], (n, m, 6, 4)), view], 2)  # N x M x 11 x 4
-    return planes / np.maximum(np.linalg.norm(planes[..., :3], axis=-1, keepdims=True), 1e-12)
+    rows = np.array([[0, 0, 1], [1, 0, 1], [-1, 0, 1], [0, 1, 1], [0, -1, 1]], F64)  # bound c: rows[c] . q >= floor
+    normal = rows @ lin  # N x M x 5 x 3
+    b = off @ rows.T - np.array([min_z, 0, 0, 0, 0]) + slack * np.linalg.norm(normal, axis=-1)  # N x M x 5
+    a = normal.reshape(n, m * 5, 3) @ rays.astype(F64).transpose(0, 2, 1)  # N x (M 5) x P
+    a = a.reshape(n, m, 5, -1).astype(F32)
+    a[a == 0] = F32(1e-30)  # a bound parallel to the ray: all of it or none (by the sign of b)
+    root = (-b[..., None] / a).astype(F32)  # N x M x 5 x P: where the ray crosses each plane
+    lo = np.full(root.shape[:2] + root.shape[3:], depth_range[0], F32)  # N x M x P
+    hi = np.full_like(lo, depth_range[1])
+    for c in range(5):
+        np.maximum(lo, root[:, :, c], out=lo, where=a[:, :, c] > 0)
+        np.minimum(hi, root[:, :, c], out=hi, where=a[:, :, c] < 0)
+    return lo <= hi
+
+
+def slots_by_target(target: np.ndarray, targets: int) -> np.ndarray:
+    """Entry indices grouped by target: ``target [L]`` (each entry's, ``< targets``) -> ``[targets, J]``, each row the
+    entries of that target in order, padded with L (``J >= 2``, the widest row)."""
+    order = np.argsort(target, kind="stable")
+    counts = np.bincount(target, minlength=targets)
+    rank = np.arange(len(target)) - np.repeat(np.cumsum(counts) - counts, counts)
+    slots = np.full((targets, max(2, int(counts.max(initial=0)))), len(target), np.int64)
+    slots[target[order], rank] = order
+    return slots
 
 
 def unseen_cameras(c2p: np.ndarray, cameras: list[int]) -> np.ndarray:

@@ -26,7 +26,7 @@ from sfcli_runtime.geometry import (
     invert_rigid,
     pixel_rays,
     plan_splat,
-    stereo_pairs,
+    stereo_columns,
     unseen_cameras,
 )
 from sfcli_runtime.history import HistoryRing
@@ -169,9 +169,9 @@ class Host:
         if source.dropped:
             c2p = unseen_cameras(c2p, source.dropped)
         rays, proj = pixel_rays(uv, k, ida), grid_matrix(s.image.size) @ ida_prev @ k_prev
-        pair_curr, pair_prev, pair_c2p = stereo_pairs(rays, c2p, proj, (float(s.depths[0]), float(s.depths[-1])))
-        return {"stereo_rays": rays[None], "prev_match": np.asarray(match, F32), "prev_proj": proj[None],
-                "pair_curr": pair_curr, "pair_prev": pair_prev, "pair_curr2prev": pair_c2p,
+        entries = stereo_columns(rays, c2p, proj, (float(s.depths[0]), float(s.depths[-1])),
+                                 width=w // s.match_stride)
+        return {"stereo_rays": rays[None], "prev_match": np.asarray(match, F32), "prev_proj": proj[None], **entries,
                 "self_match": np.array([1.0 if self.prev is None else 0.0], F32)}
 
 

@@ -12,7 +12,7 @@ import numpy as np
 from sfcli_runtime.decode import Attributes, DecodeSettings
 from sfcli_runtime.geometry import Grid, ImageSettings, depth_bins
 
-FORMAT = "sfcli-onnx-streaming/2"
+FORMAT = "sfcli-onnx-streaming/3"
 MANIFEST = "manifest.json"
 OPTIMISATION = {"all": "ORT_ENABLE_ALL", "extended": "ORT_ENABLE_EXTENDED", "basic": "ORT_ENABLE_BASIC",
                 "none": "ORT_DISABLE_ALL"}

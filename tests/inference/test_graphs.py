@@ -8,6 +8,7 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from pipelines.core.config import stored_config
 from pipelines.core.contract import StageError
@@ -35,14 +36,15 @@ from pipelines.model.splat import (
     splat_segments,
 )
 from pipelines.model.stereo import (
+    column_stereo_correlation,
     gaussian_topk,
     grid_matrix,
     log_damping,
-    paired_stereo_correlation,
+    sample_stacked,
     stereo_correlation,
 )
 from sfcli_runtime.geometry import Grid as RuntimeGrid
-from sfcli_runtime.geometry import stereo_pairs
+from sfcli_runtime.geometry import stereo_columns
 from sfcli_runtime.history import HistoryRing as RuntimeRing
 from sfcli_runtime.ingest import IngestSource
 from sfcli_runtime.loop import Clock, Host
@@ -66,10 +68,10 @@ def moved_rig(n: int, forward: float, turn_deg: float) -> tuple[torch.Tensor, ..
 
 
 @pytest.mark.parametrize("n, forward, turn_deg", [(3, 1.5, 40.0), (6, 7.0, 20.0), (6, 0.0, 0.0)])
-def test_paired_stereo_correlation_on_the_host_s_pairs_equals_the_packed_one(n, forward, turn_deg):
-    """The pairs the runtime's host lists (3 cameras turned 40 degrees: some points unseen; the whole rig 7 m ahead
-    and turned 20 degrees, where near points behind are seen by front cameras; the rig against itself): the packed
-    correlation's values, with fewer pairs than every camera against every other."""
+def test_column_stereo_correlation_on_the_host_s_columns_equals_the_packed_one(n, forward, turn_deg):
+    """The (pair, column) entries the runtime's host lists (3 cameras turned 40 degrees: some points unseen; the
+    whole rig 7 m ahead and turned 20 degrees, where near points behind are seen by front cameras; the rig against
+    itself): the packed correlation's values, from fewer columns than every camera's against every other's."""
     torch.manual_seed(0)
     size, (h, w) = (64, 176), (16, 44)
     k, aug, c2p = moved_rig(n, forward, turn_deg)
@@ -79,12 +81,29 @@ def test_paired_stereo_correlation_on_the_host_s_pairs_equals_the_packed_one(n, 
     packed = stereo_correlation(curr, prev, depth, k, aug, prev_intrinsics=k, prev_img_aug=aug, curr2prev=c2p,
                                 image_size=size, groups=4)
     rays, proj = pixel_rays(feature_pixels(size, (h, w)), k, aug), grid_matrix(size) @ aug @ k
-    pairs = stereo_pairs(rays[0].numpy(), c2p[0].float().numpy(), proj[0].numpy(), (float(bins[0]), float(bins[-1])))
-    assert n <= len(pairs[0]) < n * n
-    got = paired_stereo_correlation(curr, prev, depth, rays, proj, *(torch.from_numpy(a) for a in pairs), groups=4)
-    assert got.shape == packed.shape and torch.allclose(got, packed, atol=1e-6)
+    entries = stereo_columns(rays[0].numpy(), c2p[0].float().numpy(), proj[0].numpy(),
+                             (float(bins[0]), float(bins[-1])), width=w)
+    assert n <= len(entries["pair_curr"]) < n * n and len(entries["column_x"]) < 0.9 * n * n * w
+    got = column_stereo_correlation(curr, prev, depth, rays, proj, *(torch.from_numpy(entries[key]) for key in (
+        "pair_curr", "pair_prev", "pair_curr2prev", "column_pair", "column_x", "column_slots")), groups=4)
+    # rows in the stacked maps' coordinates: 1.5e-6 px of float32 rounding, times the features' step between rows
+    assert got.shape == packed.shape and torch.allclose(got, packed, atol=5e-5)
     if forward:
         assert 0.2 < (packed != 0).float().mean() < 0.95  # both seen and unseen samples
+
+
+def test_stacked_sampling_reads_no_neighbour_rows():
+    """Samples on and beyond a camera's top and bottom edges (bilinear, zeros outside) from the stacked maps equal
+    each camera's own ``grid_sample``."""
+    torch.manual_seed(3)
+    prev = torch.randn(3, 4, 5, 7)
+    grid = torch.rand(3, 2, 50, 2) * 2.4 - 1.2  # L x k x h x 2: inside, on the edges and outside
+    grid[:, :, :4, 1] = torch.tensor([-1.0, 1.0, -1.1, 1.1])
+    camera = torch.tensor([2, 0, 1])
+    ours = sample_stacked(prev, grid, camera)  # C x L x k x h
+    alone = torch.stack([F.grid_sample(prev[c, None], grid[i, None], align_corners=False)[0]
+                         for i, c in enumerate(camera.tolist())], 1)
+    assert torch.allclose(ours, alone, atol=1e-6)
 
 
 def test_gaussian_topk_static_picks_the_same_bins():

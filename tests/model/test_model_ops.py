@@ -40,6 +40,7 @@ from pipelines.model.stereo import (
     PrevFrame,
     TemporalStereo,
     gaussian_topk,
+    grid_matrix,
     hypotheses_to_bins,
     self_curr2prev,
     stereo_correlation,
@@ -293,6 +294,47 @@ def patch_features(image: np.ndarray, stride: int = 4) -> torch.Tensor:
     patches = torch.nn.functional.unfold(torch.nn.functional.pad(small, (2, 2, 2, 2), mode="replicate"), 5)
     patches = patches.view(1, 25, *small.shape[-2:])
     return torch.nn.functional.normalize(patches - patches.mean(1, keepdim=True), dim=1)
+
+
+def dense_stereo_correlation(curr, prev, depth, k, aug, c2p, size, groups):
+    """Oracle for ``stereo_correlation``: every (point, previous camera) sample taken, one camera and batch element
+    at a time, its group-wise correlation masked where unseen, averaged over the seeing cameras."""
+    b, n, c, h, w = curr.shape
+    rays = pixel_rays(feature_pixels(size, (h, w)), k, aug)  # B x N x P x 3
+    proj = grid_matrix(size) @ aug @ k
+    out = torch.zeros(b, n, groups, depth.shape[2], h * w)
+    for i in range(b):
+        for a in range(n):
+            total, count = 0, 0
+            for j in range(prev.shape[1]):
+                grid, z = warp_to_prev(rays[i, a], depth[i, a].flatten(1), c2p[i, a, j], proj[i, j])  # k x P (x 2)
+                seen = ((grid.abs().amax(-1) <= 1) & (z > 0.1)).float()
+                sampled = torch.nn.functional.grid_sample(prev[i, j, None], grid[None], align_corners=False)[0]
+                corr = (sampled.view(groups, c // groups, *seen.shape) * curr[i, a].view(groups, c // groups, 1, -1))
+                total, count = total + corr.sum(1) * seen, count + seen
+            out[i, a] = total / count.clamp(min=1)
+    return out.view(b, n, groups, -1, h, w)
+
+
+def test_stereo_correlation_equals_the_dense_oracle_forward_and_backward():
+    """Two samples, three cameras moved and turned (seen and unseen samples): the packed, feature-averaging
+    correlation gives the dense one's values and gradients (current and previous features)."""
+    torch.manual_seed(4)
+    size, (h, w), n = (64, 176), (16, 44), 3
+    k, s2e, aug = (t.expand(2, *t.shape[1:]) for t in rig(size, n))
+    moved = torch.tensor(make_transform([-1.5, 0.3, 0.0], [np.cos(0.2), 0.0, 0.0, np.sin(0.2)]))
+    eye = torch.eye(4, dtype=torch.float64).expand(2, n, 4, 4)
+    c2p = curr2prev_transforms(eye, s2e.double(), moved.expand(2, n, 4, 4), s2e.double()).float()
+    depth = depth_bin_centres(2.0, 58.0, 0.5)[torch.randint(0, 112, (2, n, 4, h, w))]
+    curr, prev = torch.randn(2, n, 8, h, w, requires_grad=True), torch.randn(2, n, 8, h, w, requires_grad=True)
+    ours = stereo_correlation(curr, prev, depth, k, aug, prev_intrinsics=k, prev_img_aug=aug, curr2prev=c2p,
+                              image_size=size, groups=4)
+    dense = dense_stereo_correlation(curr, prev, depth, k, aug, c2p, size, 4)
+    assert torch.allclose(ours, dense, atol=1e-5) and 0.2 < (dense != 0).float().mean() < 0.95
+    weights = torch.randn_like(dense)
+    grads = torch.autograd.grad((ours * weights).sum(), (curr, prev))
+    for got, want in zip(grads, torch.autograd.grad((dense * weights).sum(), (curr, prev))):
+        assert torch.allclose(got, want, atol=1e-4) and want.abs().max() > 0
 
 
 def test_stereo_correlation_peaks_at_true_depth_bin():

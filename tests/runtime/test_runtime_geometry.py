@@ -100,31 +100,41 @@ def test_the_warp_affines_are_sfcli_s():
     assert np.allclose(rt.invert_rigid(moves) @ moves, np.eye(4), atol=1e-12)
 
 
-def pairs_by_rays(rays, c2p, proj, depth_range, min_z=0.1):
-    """Oracle for ``stereo_pairs``: per pixel ray, the depths in range at which it lands in the previous image in
-    front of it (each bound linear in the depth), any ray with a non-empty range."""
-    q = np.einsum("nmij,npj->nmpi", proj[None].astype(np.float64) @ c2p[..., :3, :3], rays.astype(np.float64))
-    off = (proj[None].astype(np.float64) @ c2p[..., :3, 3:])[..., 0][:, :, None]  # N x M x 1 x 3
-    lo, hi = np.full(q.shape[:3], depth_range[0]), np.full(q.shape[:3], depth_range[1])
-    bounds = [(q[..., 2], off[..., 2] - min_z)] + [(q[..., 2] + s * q[..., i], off[..., 2] + s * off[..., i])
-                                                   for i in (0, 1) for s in (1.0, -1.0)]
-    for a, b in bounds:
-        root = -b / np.where(a == 0, 1.0, a)
-        lo, hi = np.where(a > 0, np.maximum(lo, root), lo), np.where(a < 0, np.minimum(hi, root), hi)
-        hi = np.where((a == 0) & (b < 0), -np.inf, hi)
-    return set(zip(*np.nonzero((lo <= hi).any(-1))))
+def columns_by_sampling(rays, c2p, proj, depth_range, width, *, loose=0.0, min_z=0.1):
+    """Oracle for ``stereo_columns``: each pixel's ray sampled at 200 depths in range and the bins' centres,
+    projected into each previous camera; the (current, previous, column) triples where a sample lands in the image
+    (grown by ``loose``) in front of the camera."""
+    depths = np.concatenate([np.linspace(*depth_range, 200), np.arange(depth_range[0], depth_range[1] + 1e-9, 0.5)])
+    x = rays[:, :, None, :].astype(np.float64) * depths[:, None]  # N x P x D x 3
+    seen = []
+    for m in range(c2p.shape[1]):
+        q = (x @ c2p[:, m, None, :3, :3].transpose(0, 1, 3, 2) + c2p[:, m, None, None, :3, 3]) @ proj[m].T
+        z = q[..., 2]
+        seen.append(((np.abs(q[..., :2]).max(-1) <= (1 + loose) * z) & (z > min_z)).any(-1))  # N x P
+    seen = np.stack(seen, 1)  # N x M x P
+    n, m, p = seen.shape
+    return set(zip(*np.nonzero(seen.reshape(n, m, p // width, width).any(2))))
 
 
 @pytest.mark.parametrize("forward, turn_deg", [(0.0, 0.0), (7.0, 20.0), (2.0, -60.0)])
-def test_the_stereo_pairs_are_the_pairs_some_ray_sees(forward, turn_deg):
-    size = (128, 320)
+def test_the_stereo_columns_are_the_columns_some_ray_sees(forward, turn_deg):
+    size, width = (128, 320), 40  # stride 8: a quarter of the stride-4 pixels, the same geometry
     k, s2e, ida = rig_inputs(size)
     half = np.radians(turn_deg) / 2
     moved = make_transform([-forward, 0.0, 0.0], [np.cos(half), 0.0, 0.0, np.sin(half)])
     c2p = rt.curr2prev(np.broadcast_to(np.eye(4), (6, 4, 4)), s2e, np.broadcast_to(moved, (6, 4, 4)), s2e)
     k32, ida32 = k.astype(np.float32), ida.astype(np.float32)
-    rays, proj = rt.pixel_rays(rt.feature_pixels(size, (32, 80)), k32, ida32), rt.grid_matrix(size) @ ida32 @ k32
-    curr, prev, transforms = rt.stereo_pairs(rays, c2p, proj, (2.25, 57.75))
-    assert set(zip(curr.tolist(), prev.tolist())) == pairs_by_rays(rays, c2p, proj, (2.25, 57.75))
-    assert np.array_equal(transforms, c2p[curr, prev]) and 6 <= len(curr) < 36
-    assert len(rt.stereo_pairs(rays, rt.unseen_cameras(c2p, list(range(6))), proj, (2.25, 57.75))[0]) == 1
+    rays, proj = rt.pixel_rays(rt.feature_pixels(size, (16, width)), k32, ida32), rt.grid_matrix(size) @ ida32 @ k32
+    got = rt.stereo_columns(rays, c2p, proj, (2.25, 57.75), width=width)
+    curr, prev, pair, x = got["pair_curr"], got["pair_prev"], got["column_pair"], got["column_x"]
+    listed = set(zip(curr[pair].tolist(), prev[pair].tolist(), x.tolist()))
+    assert columns_by_sampling(rays, c2p, proj, (2.25, 57.75), width) <= listed  # every seen column is listed
+    assert listed <= columns_by_sampling(rays, c2p, proj, (2.25, 57.75), width, loose=0.02)  # and only those
+    assert np.array_equal(got["pair_curr2prev"], c2p[curr, prev].astype(np.float32)) and 6 <= len(curr) < 36
+    assert len(listed) < 0.8 * len(curr) * width  # the columns, not the whole pairs
+    slots = got["column_slots"]
+    assert slots.shape[0] == 6 * width and np.array_equal(np.sort(slots[slots < len(pair)]), np.arange(len(pair)))
+    rows = np.nonzero(slots < len(pair))[0]
+    assert np.array_equal(rows, np.sort(curr[pair[slots[slots < len(pair)]]] * width + x[slots[slots < len(pair)]]))
+    blind = rt.stereo_columns(rays, rt.unseen_cameras(c2p, list(range(6))), proj, (2.25, 57.75), width=width)
+    assert len(blind["pair_curr"]) == 1 and len(blind["column_x"]) == 2 and blind["column_slots"].shape[1] == 2
