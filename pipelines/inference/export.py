@@ -209,7 +209,7 @@ def plan_axes() -> dict[str, dict[int, torch.export.Dim]]:
 
 
 def io_spec(names: tuple[str, ...], tensors: tuple[Tensor, ...]) -> list[dict]:
-    """Name, shape (``points`` / ``pairs`` for the plan's axes) and dtype of each graph input or output."""
+    """Name, shape (a dynamic axis by its name, :data:`AXIS_NAMES`) and dtype of each graph input or output."""
     axes = {name: {i: dim.__name__ for i, dim in dims.items()} for name, dims in plan_axes().items()}
     return [{"name": n, "shape": [axes.get(n, {}).get(i, size) for i, size in enumerate(t.shape)],
              "dtype": str(t.dtype).removeprefix("torch.")} for n, t in zip(names, tensors)]

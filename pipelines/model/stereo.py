@@ -215,7 +215,9 @@ def take_columns(t: Tensor, at: Tensor) -> Tensor:
 def sample_stacked(prev: Tensor, grid: Tensor, camera: Tensor) -> Tensor:
     """Bilinear samples (zeros outside) of the previous cameras' maps ``[M, C, h, w]`` at ``grid [L, ..., 2]``
     (each row's in ``grid_sample`` coordinates of its ``camera [L]``) -> ``[C, L, ...]``: one ``grid_sample`` over
-    the maps stacked one above the other with a zero row under each, so no sample reads a neighbour's rows."""
+    the maps stacked one above the other with a zero row under each. A sample inside its camera's image, or up to
+    one row outside it, reads only that camera's rows and zeros; one further out may read a neighbour's rows, so
+    callers mask the samples outside the image (as :func:`column_stereo_correlation` does)."""
     m, c, h, w = prev.shape
     tall = F.pad(prev, (0, 0, 0, 1)).transpose(0, 1).reshape(1, c, m * (h + 1), w)  # 1 x C x M(h+1) x w
     shift = (2 * (h + 1) * camera).to(grid.dtype).view(-1, *[1] * (grid.dim() - 2))  # L x 1 ...: camera row offsets

@@ -176,22 +176,24 @@ def stereo_columns(rays: np.ndarray, c2p: np.ndarray, prev_proj: np.ndarray, dep
     rays ``[N, P, 3]`` (z = 1, P = h x ``width``), c2p ``[N, M, 4, 4]``, prev_proj ``[M, 3, 3]`` -> the frame
     graph's stereo entries: pair_curr, pair_prev ``[Q]`` (int64), pair_curr2prev ``[Q, 4, 4]`` (float32),
     column_pair, column_x ``[L]`` (int64, by pair then column) and column_slots ``[N x width, J]`` (int64: the
-    entries of each current column, padded with L; J >= 2). None seen: two unseen entries of one pair.
+    entries of each current column, padded with L; J >= 2). Q and L are at least 2 (the graph's dynamic axes
+    start there): fewer are topped up with pairs that see nothing and entries no column sums.
     """
     seen = seen_pixels(rays, c2p, prev_proj, depth_range, min_z=min_z, slack=slack)  # N x M x P
     n, m, p = seen.shape
     columns = seen.reshape(n, m, p // width, width).any(2)  # N x M x width
     curr, prev = np.nonzero(columns.any(-1))
-    transforms = c2p[curr, prev]
-    if not len(curr):
-        curr, prev, transforms = np.zeros(1, np.int64), np.zeros(1, np.int64), unseen_cameras(c2p[:1, :1], [0])[0]
-        columns = np.zeros((1, 1, width), bool)
-        columns[0, 0, :2] = True
     column_pair, column_x = np.nonzero(columns[curr, prev])
+    target = curr[column_pair] * width + column_x  # each entry's current column
+    blind = max(0, 2 - len(curr))
+    transforms = np.concatenate([c2p[curr, prev], np.repeat(unseen_cameras(c2p[:1, :1], [0])[0], blind, 0)])
+    curr, prev = np.append(curr, np.zeros(blind, np.int64)), np.append(prev, np.zeros(blind, np.int64))
+    spare = np.zeros(max(0, 2 - len(column_pair)), np.int64)  # entries of pair 0's column 0 that no slot lists
+    column_pair, column_x = np.append(column_pair, spare), np.append(column_x, spare)
     return {"pair_curr": curr.astype(np.int64), "pair_prev": prev.astype(np.int64),
             "pair_curr2prev": np.ascontiguousarray(transforms, F32), "column_pair": column_pair.astype(np.int64),
-            "column_x": column_x.astype(np.int64), "column_slots": slots_by_target(curr[column_pair] * width + column_x,
-                                                                                    n * width)}
+            "column_x": column_x.astype(np.int64),
+            "column_slots": slots_by_target(target, n * width, fill=len(column_pair))}
 
 
 def seen_pixels(rays: np.ndarray, c2p: np.ndarray, prev_proj: np.ndarray, depth_range: tuple[float, float], *,
@@ -218,13 +220,13 @@ def seen_pixels(rays: np.ndarray, c2p: np.ndarray, prev_proj: np.ndarray, depth_
     return lo <= hi
 
 
-def slots_by_target(target: np.ndarray, targets: int) -> np.ndarray:
+def slots_by_target(target: np.ndarray, targets: int, *, fill: int) -> np.ndarray:
     """Entry indices grouped by target: ``target [L]`` (each entry's, ``< targets``) -> ``[targets, J]``, each row the
-    entries of that target in order, padded with L (``J >= 2``, the widest row)."""
+    entries of that target in order, padded with ``fill`` (``J >= 2``, the widest row)."""
     order = np.argsort(target, kind="stable")
     counts = np.bincount(target, minlength=targets)
     rank = np.arange(len(target)) - np.repeat(np.cumsum(counts) - counts, counts)
-    slots = np.full((targets, max(2, int(counts.max(initial=0)))), len(target), np.int64)
+    slots = np.full((targets, max(2, int(counts.max(initial=0)))), fill, np.int64)
     slots[target[order], rank] = order
     return slots
 

@@ -93,11 +93,11 @@ def test_column_stereo_correlation_on_the_host_s_columns_equals_the_packed_one(n
 
 
 def test_stacked_sampling_reads_no_neighbour_rows():
-    """Samples on and beyond a camera's top and bottom edges (bilinear, zeros outside) from the stacked maps equal
-    each camera's own ``grid_sample``."""
+    """Samples inside a camera's image, on its top and bottom edges and up to one row beyond them (bilinear, zeros
+    outside) from the stacked maps equal each camera's own ``grid_sample``."""
     torch.manual_seed(3)
     prev = torch.randn(3, 4, 5, 7)
-    grid = torch.rand(3, 2, 50, 2) * 2.4 - 1.2  # L x k x h x 2: inside, on the edges and outside
+    grid = torch.rand(3, 2, 50, 2) * 2.4 - 1.2  # L x k x h x 2: inside and up to 1 + 1/h = 1.2 outside
     grid[:, :, :4, 1] = torch.tensor([-1.0, 1.0, -1.1, 1.1])
     camera = torch.tensor([2, 0, 1])
     ours = sample_stacked(prev, grid, camera)  # C x L x k x h

@@ -137,4 +137,8 @@ def test_the_stereo_columns_are_the_columns_some_ray_sees(forward, turn_deg):
     rows = np.nonzero(slots < len(pair))[0]
     assert np.array_equal(rows, np.sort(curr[pair[slots[slots < len(pair)]]] * width + x[slots[slots < len(pair)]]))
     blind = rt.stereo_columns(rays, rt.unseen_cameras(c2p, list(range(6))), proj, (2.25, 57.75), width=width)
-    assert len(blind["pair_curr"]) == 1 and len(blind["column_x"]) == 2 and blind["column_slots"].shape[1] == 2
+    assert len(blind["pair_curr"]) == len(blind["column_x"]) == blind["column_slots"].shape[1] == 2  # axes >= 2
+    assert (blind["column_slots"] == 2).all() and (blind["pair_curr2prev"][:, 2, 3] < 0).all()  # nothing summed
+    ahead = np.array([[[0.0, 0.0, 1.0]]], np.float32)  # one pixel, the first camera's axis, against itself
+    one = rt.stereo_columns(ahead, np.eye(4)[None, None], proj[:1], (2.25, 57.75), width=1)
+    assert len(one["pair_curr"]) == len(one["column_x"]) == 2 and one["column_slots"].tolist() == [[0, 2]]
