@@ -52,6 +52,15 @@ def run_cli(*args: str, ranks: int = 1, env: dict | None = None) -> subprocess.C
 
 
 @pytest.fixture(scope="module", autouse=True)
+def launcher_temp(tmp_path_factory):
+    """The processes this module starts keep their temporary files (torchrun's ``torchelastic_*`` log folders)
+    under pytest's temporary directory, which pytest prunes, not in the system's."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("TMPDIR", str(tmp_path_factory.mktemp("launcher-tmp")))
+        yield
+
+
+@pytest.fixture(scope="module", autouse=True)
 def one_thread():
     """This module's in-process runs use one thread, as every process run_cli starts does (OMP_NUM_THREADS=1):
     another thread count splits the convolutions' sums otherwise and may change a last bit."""
