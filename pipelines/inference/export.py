@@ -142,7 +142,7 @@ def frame_example(graph: FrameGraph, *, image_size: tuple[int, int], points: int
               "cell_ptr": torch.searchsorted(torch.randint(0, cells, (pairs,), generator=g).sort().values,
                                              torch.arange(cells + 1))}
     if graph.stereo is not None:
-        c, h4, w4 = graph.encoder.stereo.neck.out[-1].out_channels, h // 4, w // 4
+        c, h4, w4 = graph.encoder.stereo.neck.out[-1].out_channels, h // MATCH_STRIDE, w // MATCH_STRIDE
         ring = (torch.arange(n)[:, None] + torch.tensor([0, 1, -1])) % n  # each camera and its neighbours
         pair_of = torch.arange(3 * n).repeat_interleave(w4)  # every column of every pair
         values.update({"stereo_rays": torch.randn(1, n, h4 * w4, 3, generator=g).abs() + 0.5,

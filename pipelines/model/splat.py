@@ -255,12 +255,6 @@ def segment_sums(values: Tensor, bounds: Tensor) -> Tensor:
     return (running[bounds[1:]] - running[bounds[:-1]]).to(values.dtype)
 
 
-def plan_segments(plan: SplatPlan) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """A :class:`SplatPlan` as :func:`splat_segments`' index tensors: point_depth, pair_end, pair_pixel, cell_ptr."""
-    ends = torch.bincount(plan.point_pair, minlength=len(plan.col)).cumsum(0)
-    return plan.point_depth, ends, plan.col, plan.crow
-
-
 def splat_naive(depth_probs: Tensor, context: Tensor, cam2bev: Tensor, intrinsics: Tensor, img_aug: Tensor,
                 *, image_size: tuple[int, int], depths: Tensor, grid: BevGrid, z_range: tuple[float, float]) -> Tensor:
     """Oracle for :func:`splat`: materialise the ``B x N x D x h x w x C`` frustum and ``index_add_`` it."""

@@ -193,11 +193,12 @@ def column_stereo_correlation(curr: Tensor, prev: Tensor, depth: Tensor, rays: T
     _, n, c, h, w = curr.shape
     k = depth.shape[2]
     at = pair_curr.index_select(0, column_pair) * w + column_x  # L: flat (camera, column) of each entry
+    source = pair_prev.index_select(0, column_pair)  # L: each entry's previous camera
     ray = take_columns(rays.view(1, n, h, w, 3).movedim(-1, 2), at)  # L x 3 x h
     grid, z = warp_to_prev(ray.transpose(1, 2), take_columns(depth, at), pair_curr2prev.index_select(0, column_pair),
-                           prev_proj[0].index_select(0, pair_prev.index_select(0, column_pair)))  # L x k x h (x 2)
+                           prev_proj[0].index_select(0, source))  # L x k x h (x 2)
     seen = ((grid.abs().amax(-1) <= 1) & (z > MIN_Z)).to(curr.dtype)  # L x k x h
-    sampled = sample_stacked(prev[0], grid, pair_prev.index_select(0, column_pair))  # C x L x k x h
+    sampled = sample_stacked(prev[0], grid, source)  # C x L x k x h
     mine = take_columns(curr, at).transpose(0, 1)  # C x L x h
     corr = (sampled.view(groups, c // groups, -1, k, h) * mine.reshape(groups, c // groups, -1, 1, h)).sum(1)
     rows = torch.cat([(corr * seen).transpose(0, 1).flatten(1), seen.flatten(1)], 1)  # L x (G k h + k h)

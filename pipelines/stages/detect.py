@@ -44,6 +44,7 @@ from pipelines.inference.streaming import (
 )
 from pipelines.model.checkpoints import ENCODER_RERUN, ENCODER_STAGE, FUSION_RERUN, FUSION_STAGES
 from pipelines.stages.common import pick_device
+from sfcli_runtime.ingest import drop_warning, dropped_image
 
 DEFAULT_ENCODER, DEFAULT_FUSION = Path("work/encoder.pt"), Path("work/fusion.pt")
 
@@ -156,11 +157,10 @@ class DropLog:
 
     def __call__(self, result: FrameResult, frame) -> None:
         for c in result.dropped:
-            entry = {"row": result.row, "sample_token": str(self.tokens[result.row]), "camera": CAMERAS[c],
-                     "scene": str(self.names[result.row]), "path": str(self.paths[result.row, c])}
+            entry = dropped_image(result.row, self.tokens[result.row], CAMERAS[c], self.names[result.row],
+                                  self.paths[result.row, c])
             self.dropped.append(entry)
-            self.run.warn(f"{entry['camera']} of sample {entry['sample_token']} (row {result.row}) unreadable; "
-                          f"detected without it")
+            self.run.warn(drop_warning(entry))
         if self.then is not None:
             self.then(result, frame)
 

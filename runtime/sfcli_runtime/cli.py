@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 
 from sfcli_runtime.decode import submission_records
-from sfcli_runtime.ingest import MISSING, IngestSource
+from sfcli_runtime.ingest import MISSING, IngestSource, drop_warning
 from sfcli_runtime.loop import PHASE_NOTES, PHASES, Runtime
 from sfcli_runtime.model import OPTIMISATION, Refused
 from sfcli_runtime.timing import timing_report
@@ -51,8 +51,7 @@ def walk(runtime: Runtime, source: IngestSource, scenes: list, *, quiet: bool) -
             det = runtime.step(frame)
             det.ms["images"] += read_ms  # reading the files counts, as in sfcli detect
             for drop in source.dropped[seen:]:
-                print(f"warning: {drop['camera']} of sample {drop['sample_token']} (row {drop['row']}): "
-                      f"{drop['path']} unreadable; detected without it", file=sys.stderr)
+                print(f"warning: {drop_warning(drop)}", file=sys.stderr)
             token = source.token(int(row))
             results[token] = submission_records(det.boxes, source.columns["lidar_ego2global"][row], token,
                                                 runtime.settings.decode.classes, runtime.settings.attributes)

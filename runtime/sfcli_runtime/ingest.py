@@ -35,6 +35,18 @@ def open_ingest(url: str):
     return group
 
 
+def dropped_image(row: int, token: str, camera: str, scene: str, path: str) -> dict:
+    """One entry of ``timing.json``'s ``dropped_images``: the keyframe (row, sample token, scene), the camera and
+    its file."""
+    return {"row": int(row), "sample_token": str(token), "camera": camera, "scene": str(scene), "path": str(path)}
+
+
+def drop_warning(entry: dict) -> str:
+    """The warning line of one :func:`dropped_image` entry (without the ``warning:`` prefix)."""
+    return (f"{entry['camera']} of sample {entry['sample_token']} (row {entry['row']}): {entry['path']} unreadable; "
+            f"detected without it")
+
+
 class IngestSource:
     """The keyframes of one split of an ingest store, frame by frame (:meth:`frame`)."""
 
@@ -73,8 +85,8 @@ class IngestSource:
         if self.missing == "fail":
             raise Refused(f"{path}: missing or unreadable image; pass --missing-camera skip to detect without it, "
                           f"or --images-root if the dataset moved")
-        self.dropped.append({"row": int(row), "sample_token": self.token(row), "camera": self.cameras[camera],
-                             "scene": str(self.columns["scene_name"][row]), "path": str(path)})
+        self.dropped.append(dropped_image(row, self.token(row), self.cameras[camera], self.columns["scene_name"][row],
+                                          path))
         return None
 
     def token(self, row: int) -> str:

@@ -152,8 +152,9 @@ class Host:
         return plan.without_cameras(frame.dropped, h * w) if frame.dropped else plan
 
     def stereo_inputs(self, frame: Frame, feed: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        """``stereo_rays``, ``prev_match``, ``prev_proj``, ``curr2prev``, ``self_match`` against the previous keyframe
-        (a scene's first: the frame itself); the previous frame's dropped cameras made unseen."""
+        """``stereo_rays``, ``prev_match``, ``prev_proj``, the seen (camera pair, column) entries
+        (:func:`~sfcli_runtime.geometry.stereo_columns`) and ``self_match`` against the previous keyframe (a scene's
+        first: the frame itself); the previous frame's dropped cameras made unseen."""
         s = self.settings
         h, w = s.image.size
         k, ida = feed["intrinsics"][0], feed["ida"][0]

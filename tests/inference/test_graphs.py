@@ -30,7 +30,6 @@ from pipelines.model.splat import (
     depth_bin_centres,
     feature_pixels,
     pixel_rays,
-    plan_segments,
     plan_splat,
     splat,
     splat_segments,
@@ -51,6 +50,13 @@ from sfcli_runtime.loop import Clock, Host
 from sfcli_runtime.model import Settings
 
 CAMERAS = sum(CAMERA_LAYOUT, ())
+
+
+def plan_segments(plan):
+    """A torch :class:`~pipelines.model.splat.SplatPlan` as :func:`splat_segments`' index tensors: point_depth,
+    pair_end, pair_pixel, cell_ptr."""
+    ends = torch.bincount(plan.point_pair, minlength=len(plan.col)).cumsum(0)
+    return plan.point_depth, ends, plan.col, plan.crow
 
 
 def rig(image_size: tuple[int, int], n: int) -> tuple[torch.Tensor, ...]:
